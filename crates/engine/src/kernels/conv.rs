@@ -1,0 +1,133 @@
+//! Convolution drivers: geometry, threading and the choice of microkernel.
+
+use rayon::prelude::*;
+
+use super::{portable, Isa};
+
+/// Geometry of a stride-`s` valid convolution on a channels-last input that is
+/// already padded.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Geom {
+    pub n: usize,
+    pub in_h: usize,
+    pub in_w: usize,
+    pub cin: usize,
+    pub k: usize,
+    pub s: usize,
+    pub cout: usize,
+    pub out_h: usize,
+    pub out_w: usize,
+}
+
+impl Geom {
+    pub fn new(
+        n: usize,
+        in_h: usize,
+        in_w: usize,
+        cin: usize,
+        k: usize,
+        s: usize,
+        cout: usize,
+    ) -> Self {
+        Self {
+            n,
+            in_h,
+            in_w,
+            cin,
+            k,
+            s,
+            cout,
+            out_h: (in_h - k) / s + 1,
+            out_w: (in_w - k) / s + 1,
+        }
+    }
+    pub fn in_sample(&self) -> usize {
+        self.in_h * self.in_w * self.cin
+    }
+    pub fn out_sample(&self) -> usize {
+        self.out_h * self.out_w * self.cout
+    }
+    /// Floats in one kernel row of taps: `k` columns of `cin` channels.
+    pub fn kc(&self) -> usize {
+        self.k * self.cin
+    }
+}
+
+/// `y[n, oh, ow, co] = bias[co] + Σ w[kh][kw][ci][co] · x[n, oh·s+kh, ow·s+kw, ci]`,
+/// then ReLU if asked. `w` is packed `[kh][kw][ci][co]`.
+pub(crate) fn forward(
+    isa: Isa,
+    g: &Geom,
+    x: &[f32],
+    w: &[f32],
+    bias: &[f32],
+    relu: bool,
+    y: &mut [f32],
+) {
+    assert_eq!(x.len(), g.n * g.in_sample());
+    assert_eq!(y.len(), g.n * g.out_sample());
+    assert_eq!(w.len(), g.k * g.kc() * g.cout);
+    assert_eq!(bias.len(), g.cout);
+    let row_len = g.out_w * g.cout;
+    y.par_chunks_mut(row_len).enumerate().for_each(|(r, yrow)| {
+        let (n, oh) = (r / g.out_h, r % g.out_h);
+        let xrow = &x[n * g.in_sample() + oh * g.s * g.in_w * g.cin..];
+        forward_row(isa, g, xrow, w, bias, relu, yrow);
+    });
+}
+
+fn forward_row(
+    isa: Isa,
+    g: &Geom,
+    xrow: &[f32],
+    w: &[f32],
+    bias: &[f32],
+    relu: bool,
+    yrow: &mut [f32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if isa == Isa::Avx512 && super::x86::forward_row(g, xrow, w, bias, relu, yrow) {
+        return;
+    }
+    let _ = isa;
+    portable::forward_row(g, xrow, w, bias, relu, yrow, 0, g.out_w);
+}
+
+/// Adds to `dw` (packed `[kh][kw][ci][co]`) the weight gradient
+/// `Σ_{n,oh,ow} x[n, oh·s+kh, ow·s+kw, ci] · dy[n, oh, ow, co]`.
+pub(crate) fn weight_grad(isa: Isa, g: &Geom, x: &[f32], dy: &[f32], dw: &mut [f32]) {
+    assert_eq!(x.len(), g.n * g.in_sample());
+    assert_eq!(dy.len(), g.n * g.out_sample());
+    assert_eq!(dw.len(), g.k * g.kc() * g.cout);
+    let slab = g.kc() * g.cout;
+    // One task per (sample, kernel row); each rayon split folds into its own
+    // accumulator, which are summed at the end.
+    let total = (0..g.n * g.k)
+        .into_par_iter()
+        .fold(
+            || vec![0.0f32; dw.len()],
+            |mut acc, task| {
+                let (n, kh) = (task / g.k, task % g.k);
+                let xs = &x[n * g.in_sample()..(n + 1) * g.in_sample()];
+                let dys = &dy[n * g.out_sample()..(n + 1) * g.out_sample()];
+                weight_grad_row(isa, g, xs, dys, kh, &mut acc[kh * slab..(kh + 1) * slab]);
+                acc
+            },
+        )
+        .reduce_with(|mut a, b| {
+            a.iter_mut().zip(&b).for_each(|(a, b)| *a += b);
+            a
+        });
+    if let Some(total) = total {
+        dw.iter_mut().zip(&total).for_each(|(d, t)| *d += t);
+    }
+}
+
+fn weight_grad_row(isa: Isa, g: &Geom, xs: &[f32], dys: &[f32], kh: usize, dw_kh: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if isa == Isa::Avx512 && super::x86::weight_grad_row(g, xs, dys, kh, dw_kh) {
+        return;
+    }
+    let _ = isa;
+    portable::weight_grad_row(g, xs, dys, kh, dw_kh, 0, g.kc());
+}

@@ -1,0 +1,303 @@
+//! 2-D convolution on channels-last tensors, with an optional fused ReLU.
+
+use std::fmt;
+
+use rayon::prelude::*;
+
+use crate::kernels::conv::{self as kconv, Geom};
+use crate::kernels::Isa;
+use crate::{Layer, Param, Tensor};
+
+/// `nn.SpatialConvolution` on `[N, H, W, C]` tensors (channels last).
+///
+/// Parameters are kept in PyTorch's layout (`weight [out, in, kh, kw]`,
+/// `bias [out]`); the kernels read a packed `[kh][kw][in][out]` copy made at
+/// each call, which costs a few microseconds. With `relu` set the layer
+/// computes `relu(conv(x))` and its backward applies the ReLU mask.
+pub struct Conv2d {
+    cin: usize,
+    cout: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+    relu: bool,
+    isa: Isa,
+    weight: Param,
+    bias: Param,
+    /// The zero-padded input of the last forward (only when `pad > 0`).
+    padded: Vec<f32>,
+}
+
+impl Conv2d {
+    /// A convolution with zero weights; see [`Conv2d::params_mut`] or the
+    /// model's initialisation to fill them.
+    pub fn new(cin: usize, cout: usize, k: usize, stride: usize, pad: usize, relu: bool) -> Self {
+        Self {
+            cin,
+            cout,
+            k,
+            stride,
+            pad,
+            relu,
+            isa: Isa::detect(),
+            weight: Param::new("weight", Tensor::zeros(&[cout, cin, k, k])),
+            bias: Param::new("bias", Tensor::zeros(&[cout])),
+            padded: Vec::new(),
+        }
+    }
+
+    /// Uses the given kernels instead of the detected ones.
+    pub fn with_isa(mut self, isa: Isa) -> Self {
+        self.isa = isa;
+        self
+    }
+
+    /// Packs PyTorch-layout weights `[co][ci][kh][kw]` as `[kh][kw][ci][co]`;
+    /// with `flip`, as the input-gradient kernel wants them:
+    /// `[kh'][kw'][co][ci] = w[co][ci][k-1-kh'][k-1-kw']`.
+    fn packed(&self, flip: bool) -> Vec<f32> {
+        let (ci_n, co_n, k) = (self.cin, self.cout, self.k);
+        let w = self.weight.value.data();
+        let mut p = vec![0.0; w.len()];
+        for co in 0..co_n {
+            for ci in 0..ci_n {
+                for kh in 0..k {
+                    for kw in 0..k {
+                        let v = w[((co * ci_n + ci) * k + kh) * k + kw];
+                        let idx = if flip {
+                            (((k - 1 - kh) * k + (k - 1 - kw)) * co_n + co) * ci_n + ci
+                        } else {
+                            ((kh * k + kw) * ci_n + ci) * co_n + co
+                        };
+                        p[idx] = v;
+                    }
+                }
+            }
+        }
+        p
+    }
+
+    fn geom(&self, dims: &[usize]) -> Geom {
+        let p2 = 2 * self.pad;
+        Geom::new(
+            dims[0],
+            dims[1] + p2,
+            dims[2] + p2,
+            self.cin,
+            self.k,
+            self.stride,
+            self.cout,
+        )
+    }
+}
+
+/// Copies `[n, h, w, c]` into the middle of `[n, h+2p, w+2p, c]` zeros.
+pub(crate) fn pad_nhwc(
+    x: &[f32],
+    n: usize,
+    h: usize,
+    w: usize,
+    c: usize,
+    p: usize,
+    out: &mut Vec<f32>,
+) {
+    let (ph, pw) = (h + 2 * p, w + 2 * p);
+    out.clear();
+    out.resize(n * ph * pw * c, 0.0);
+    out.par_chunks_mut(ph * pw * c)
+        .enumerate()
+        .for_each(|(s, o)| {
+            let xs = &x[s * h * w * c..(s + 1) * h * w * c];
+            for r in 0..h {
+                let dst = ((r + p) * pw + p) * c;
+                o[dst..dst + w * c].copy_from_slice(&xs[r * w * c..(r + 1) * w * c]);
+            }
+        });
+}
+
+impl Layer for Conv2d {
+    fn output_dims(&self, d: &[usize]) -> Result<Vec<usize>, String> {
+        if d.len() != 4 || d[3] != self.cin {
+            return Err(format!("{self} wants [N, H, W, {}], got {d:?}", self.cin));
+        }
+        if d[1] + 2 * self.pad < self.k || d[2] + 2 * self.pad < self.k {
+            return Err(format!(
+                "{self}: input {}x{} is smaller than the kernel",
+                d[1], d[2]
+            ));
+        }
+        let g = self.geom(d);
+        Ok(vec![d[0], g.out_h, g.out_w, self.cout])
+    }
+
+    fn forward(&mut self, input: &Tensor) -> Tensor {
+        let d = input.dims();
+        let g = self.geom(d);
+        let w = self.packed(false);
+        let mut y = Tensor::zeros(&[g.n, g.out_h, g.out_w, g.cout]);
+        let x = if self.pad > 0 {
+            let mut padded = std::mem::take(&mut self.padded);
+            pad_nhwc(input.data(), d[0], d[1], d[2], d[3], self.pad, &mut padded);
+            self.padded = padded;
+            &self.padded[..]
+        } else {
+            input.data()
+        };
+        kconv::forward(
+            self.isa,
+            &g,
+            x,
+            &w,
+            self.bias.value.data(),
+            self.relu,
+            y.data_mut(),
+        );
+        y
+    }
+
+    fn backward(
+        &mut self,
+        input: &Tensor,
+        output: &Tensor,
+        grad_output: &Tensor,
+        need_input_grad: bool,
+    ) -> Option<Tensor> {
+        let d = input.dims();
+        let g = self.geom(d);
+        let mut dy = grad_output.data().to_vec();
+        if self.relu {
+            dy.par_iter_mut()
+                .zip(output.data().par_iter())
+                .for_each(|(g, &y)| {
+                    if y <= 0.0 {
+                        *g = 0.0;
+                    }
+                });
+        }
+        // Bias gradient: sum over every pixel of every sample.
+        let db = self.bias.grad.data_mut();
+        for px in dy.chunks_exact(g.cout) {
+            db.iter_mut().zip(px).for_each(|(b, v)| *b += v);
+        }
+        // Weight gradient, packed [kh][kw][ci][co], unpacked into PyTorch's layout.
+        let x = if self.pad > 0 {
+            &self.padded[..]
+        } else {
+            input.data()
+        };
+        let mut dwp = vec![0.0; self.weight.value.len()];
+        kconv::weight_grad(self.isa, &g, x, &dy, &mut dwp);
+        let (ci_n, co_n, k) = (self.cin, self.cout, self.k);
+        let dw = self.weight.grad.data_mut();
+        for co in 0..co_n {
+            for ci in 0..ci_n {
+                for kh in 0..k {
+                    for kw in 0..k {
+                        dw[((co * ci_n + ci) * k + kh) * k + kw] +=
+                            dwp[((kh * k + kw) * ci_n + ci) * co_n + co];
+                    }
+                }
+            }
+        }
+        if !need_input_grad {
+            return None;
+        }
+        Some(self.input_grad(d, &g, &dy))
+    }
+
+    fn params(&self) -> Vec<&Param> {
+        vec![&self.weight, &self.bias]
+    }
+
+    fn params_mut(&mut self) -> Vec<&mut Param> {
+        vec![&mut self.weight, &mut self.bias]
+    }
+}
+
+impl Conv2d {
+    /// Input gradient. For stride 1 it is the forward kernel run on the output
+    /// gradient padded by `k-1`, with flipped, transposed weights, cropped by
+    /// the layer's padding; other strides scatter with the portable loop.
+    fn input_grad(&self, d: &[usize], g: &Geom, dy: &[f32]) -> Tensor {
+        let (n, h, w) = (d[0], d[1], d[2]);
+        let mut dx = Tensor::zeros(d);
+        if self.stride == 1 {
+            let e = self.k - 1;
+            let mut dyp = Vec::new();
+            pad_nhwc(dy, n, g.out_h, g.out_w, g.cout, e, &mut dyp);
+            let gb = Geom::new(
+                n,
+                g.out_h + 2 * e,
+                g.out_w + 2 * e,
+                g.cout,
+                self.k,
+                1,
+                g.cin,
+            );
+            let wf = self.packed(true);
+            let zero = vec![0.0; g.cin];
+            let (hp, wp) = (gb.out_h, gb.out_w); // = padded input size
+            let mut full = vec![0.0; n * hp * wp * g.cin];
+            kconv::forward(self.isa, &gb, &dyp, &wf, &zero, false, &mut full);
+            let p = self.pad;
+            let c = g.cin;
+            dx.data_mut()
+                .par_chunks_mut(h * w * c)
+                .enumerate()
+                .for_each(|(s, o)| {
+                    let fs = &full[s * hp * wp * c..];
+                    for r in 0..h {
+                        let src = ((r + p) * wp + p) * c;
+                        o[r * w * c..(r + 1) * w * c].copy_from_slice(&fs[src..src + w * c]);
+                    }
+                });
+        } else {
+            let wts = self.weight.value.data();
+            let (k, s, p, ci_n, co_n) = (self.k, self.stride, self.pad, self.cin, self.cout);
+            dx.data_mut()
+                .par_chunks_mut(h * w * ci_n)
+                .enumerate()
+                .for_each(|(sm, o)| {
+                    for oh in 0..g.out_h {
+                        for ow in 0..g.out_w {
+                            let gy = &dy[((sm * g.out_h + oh) * g.out_w + ow) * co_n..][..co_n];
+                            for kh in 0..k {
+                                let ih = (oh * s + kh) as isize - p as isize;
+                                if ih < 0 || ih >= h as isize {
+                                    continue;
+                                }
+                                for kw in 0..k {
+                                    let iw = (ow * s + kw) as isize - p as isize;
+                                    if iw < 0 || iw >= w as isize {
+                                        continue;
+                                    }
+                                    let px =
+                                        &mut o[(ih as usize * w + iw as usize) * ci_n..][..ci_n];
+                                    for (co, &gv) in gy.iter().enumerate() {
+                                        for (ci, v) in px.iter_mut().enumerate() {
+                                            *v += gv * wts[((co * ci_n + ci) * k + kh) * k + kw];
+                                        }
+                                    }
+                                }
+                            }
+                        }
+                    }
+                });
+        }
+        dx
+    }
+}
+
+impl fmt::Display for Conv2d {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "nn.SpatialConvolution({} -> {}, {}x{}, {},{}, {},{})",
+            self.cin, self.cout, self.k, self.k, self.stride, self.stride, self.pad, self.pad
+        )?;
+        if self.relu {
+            write!(f, " + nn.ReLU")?;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,134 @@
+//! Max pooling on channels-last tensors, remembering each window's argmax.
+
+use std::fmt;
+
+use rayon::prelude::*;
+
+use crate::{Layer, Tensor};
+
+/// `nn.SpatialMaxPooling(k, k, s, s)` on `[N, H, W, C]` (floor mode).
+///
+/// The forward pass records which element of each window won (first on
+/// ties, as Torch7 and PyTorch do), so that the backward pass routes the whole
+/// gradient there.
+pub struct MaxPool2d {
+    k: usize,
+    stride: usize,
+    argmax: Vec<u8>,
+}
+
+impl MaxPool2d {
+    /// A `k`×`k` pooling with stride `stride` (k ≤ 15).
+    pub fn new(k: usize, stride: usize) -> Self {
+        assert!(k * k <= 255, "pooling window too large");
+        Self {
+            k,
+            stride,
+            argmax: Vec::new(),
+        }
+    }
+}
+
+impl Layer for MaxPool2d {
+    fn output_dims(&self, d: &[usize]) -> Result<Vec<usize>, String> {
+        if d.len() != 4 || d[1] < self.k || d[2] < self.k {
+            return Err(format!(
+                "{self} wants [N, H, W, C] with H, W >= {}, got {d:?}",
+                self.k
+            ));
+        }
+        Ok(vec![
+            d[0],
+            (d[1] - self.k) / self.stride + 1,
+            (d[2] - self.k) / self.stride + 1,
+            d[3],
+        ])
+    }
+
+    fn forward(&mut self, input: &Tensor) -> Tensor {
+        let d = input.dims();
+        let od = self.output_dims(d).expect("shape checked by the network");
+        let (h, w, c) = (d[1], d[2], d[3]);
+        let (oh, ow) = (od[1], od[2]);
+        let mut y = Tensor::zeros(&od);
+        self.argmax.clear();
+        self.argmax.resize(y.len(), 0);
+        let (k, s) = (self.k, self.stride);
+        let x = input.data();
+        y.data_mut()
+            .par_chunks_mut(oh * ow * c)
+            .zip(self.argmax.par_chunks_mut(oh * ow * c))
+            .enumerate()
+            .for_each(|(n, (ys, am))| {
+                let xs = &x[n * h * w * c..(n + 1) * h * w * c];
+                for ph in 0..oh {
+                    for pw in 0..ow {
+                        let o = (ph * ow + pw) * c;
+                        let (yo, ao) = (&mut ys[o..o + c], &mut am[o..o + c]);
+                        yo.fill(f32::NEG_INFINITY);
+                        for kh in 0..k {
+                            for kw in 0..k {
+                                let xi = ((ph * s + kh) * w + pw * s + kw) * c;
+                                let idx = (kh * k + kw) as u8;
+                                for ((yv, av), &xv) in
+                                    yo.iter_mut().zip(ao.iter_mut()).zip(&xs[xi..xi + c])
+                                {
+                                    if xv > *yv {
+                                        *yv = xv;
+                                        *av = idx;
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            });
+        y
+    }
+
+    fn backward(
+        &mut self,
+        input: &Tensor,
+        output: &Tensor,
+        grad_output: &Tensor,
+        need_input_grad: bool,
+    ) -> Option<Tensor> {
+        if !need_input_grad {
+            return None;
+        }
+        let d = input.dims();
+        let (h, w, c) = (d[1], d[2], d[3]);
+        let (oh, ow) = (output.dims()[1], output.dims()[2]);
+        let (k, s) = (self.k, self.stride);
+        let mut dx = Tensor::zeros(d);
+        let gy = grad_output.data();
+        let am = &self.argmax;
+        dx.data_mut()
+            .par_chunks_mut(h * w * c)
+            .enumerate()
+            .for_each(|(n, dxs)| {
+                let base = n * oh * ow * c;
+                for ph in 0..oh {
+                    for pw in 0..ow {
+                        let o = base + (ph * ow + pw) * c;
+                        for ch in 0..c {
+                            let a = am[o + ch] as usize;
+                            let (kh, kw) = (a / k, a % k);
+                            dxs[((ph * s + kh) * w + pw * s + kw) * c + ch] += gy[o + ch];
+                        }
+                    }
+                }
+            });
+        Some(dx)
+    }
+}
+
+impl fmt::Display for MaxPool2d {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "nn.SpatialMaxPooling({}x{}, {},{})",
+            self.k, self.k, self.stride, self.stride
+        )
+    }
+}
