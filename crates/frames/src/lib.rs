@@ -1,1 +1,255 @@
-//! placeholder during bootstrap
+//! Camera frames and their preprocessing.
+//!
+//! A frame is a grey or depth image at the camera's size (320×240 on Pepper).
+//! The network sees each frame scaled to 198×198 by Torch7's
+//! `image.scale(img, 198, 198, 'bilinear')`, with 8-bit pixels divided by 255
+//! as `image.load` gives them ([`scale_bilinear_torch`], [`to_unit`]).
+
+#![warn(missing_docs)]
+
+use std::fs;
+use std::path::{Path, PathBuf};
+
+/// What went wrong with a frame.
+#[derive(Debug, thiserror::Error)]
+pub enum FrameError {
+    /// The file could not be read.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// The file is not a usable PNG.
+    #[error("{path}: {message}")]
+    Decode {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// A step directory lacks frames or mixes steps.
+    #[error("{0}")]
+    Layout(String),
+}
+
+/// A single-channel frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Frame {
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// Bits per sample of the source (8 or 16).
+    pub bits: u8,
+    /// Samples, row-major (u16 holds 8-bit samples too).
+    pub pixels: Vec<u16>,
+}
+
+impl Frame {
+    /// Samples scaled to [0, 1], as Torch7's `image.load` gives them.
+    pub fn to_unit(&self) -> Vec<f32> {
+        let max = if self.bits == 16 { 65535.0 } else { 255.0 };
+        self.pixels.iter().map(|&p| p as f32 / max).collect()
+    }
+}
+
+/// Reads a grey (or colour, converted with Rec. 601 luma) PNG of 8 or 16 bits.
+pub fn read_png(path: &Path) -> Result<Frame, FrameError> {
+    let file = fs::File::open(path).map_err(|source| FrameError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let derr = |message: String| FrameError::Decode {
+        path: path.to_path_buf(),
+        message,
+    };
+    let mut decoder = png::Decoder::new(std::io::BufReader::new(file));
+    decoder.set_transformations(png::Transformations::EXPAND);
+    let mut reader = decoder.read_info().map_err(|e| derr(format!("not a readable PNG ({e})")))?;
+    let mut buf = vec![0; reader.output_buffer_size().ok_or_else(|| derr("image too large".into()))?];
+    let info = reader.next_frame(&mut buf).map_err(|e| derr(format!("corrupt PNG data ({e})")))?;
+    let (w, h) = (info.width as usize, info.height as usize);
+    let bits = match info.bit_depth {
+        png::BitDepth::Sixteen => 16u8,
+        _ => 8,
+    };
+    let channels = info.color_type.samples();
+    let bytes = &buf[..info.buffer_size()];
+    let samples: Vec<u16> = if bits == 16 {
+        bytes.chunks_exact(2).map(|c| u16::from_be_bytes([c[0], c[1]])).collect()
+    } else {
+        bytes.iter().map(|&b| b as u16).collect()
+    };
+    let pixels = match channels {
+        1 => samples,
+        2 => samples.chunks_exact(2).map(|c| c[0]).collect(),
+        3 | 4 => samples
+            .chunks_exact(channels)
+            .map(|c| (0.299 * c[0] as f32 + 0.587 * c[1] as f32 + 0.114 * c[2] as f32).round() as u16)
+            .collect(),
+        n => return Err(derr(format!("{n} channels per pixel"))),
+    };
+    Ok(Frame {
+        width: w,
+        height: h,
+        bits,
+        pixels,
+    })
+}
+
+/// Writes a frame as a grey PNG of its bit depth.
+pub fn write_png(path: &Path, frame: &Frame) -> Result<(), FrameError> {
+    let file = fs::File::create(path).map_err(|source| FrameError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), frame.width as u32, frame.height as u32);
+    enc.set_color(png::ColorType::Grayscale);
+    enc.set_depth(if frame.bits == 16 { png::BitDepth::Sixteen } else { png::BitDepth::Eight });
+    let data: Vec<u8> = if frame.bits == 16 {
+        frame.pixels.iter().flat_map(|p| p.to_be_bytes()).collect()
+    } else {
+        frame.pixels.iter().map(|&p| p as u8).collect()
+    };
+    let derr = |e: png::EncodingError| FrameError::Decode {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    };
+    let mut w = enc.write_header().map_err(derr)?;
+    w.write_image_data(&data).map_err(derr)?;
+    w.finish().map_err(derr)
+}
+
+/// One line (row or column) resampled as Torch7's `image.scale` bilinear
+/// mode does: linear interpolation with the end points aligned when
+/// enlarging; when shrinking, each output is the mean of the input span it
+/// covers, fractional at both ends.
+fn scale_line(src: &[f32], dst: &mut [f32]) {
+    let (sl, dl) = (src.len(), dst.len());
+    if dl > sl {
+        if sl == 1 {
+            dst.fill(src[0]);
+            return;
+        }
+        let scale = (sl - 1) as f32 / (dl - 1) as f32;
+        for (di, d) in dst.iter_mut().enumerate().take(dl - 1) {
+            let sf = di as f32 * scale;
+            let si = sf as usize;
+            let f = sf - si as f32;
+            *d = (1.0 - f) * src[si] + f * src[(si + 1).min(sl - 1)];
+        }
+        dst[dl - 1] = src[sl - 1];
+    } else if dl < sl {
+        let scale = sl as f32 / dl as f32;
+        let (mut si0_i, mut si0_f) = (0usize, 0.0f32);
+        for (di, d) in dst.iter_mut().enumerate() {
+            let s1 = (di + 1) as f32 * scale;
+            let si1_i = s1 as usize;
+            let si1_f = s1 - si1_i as f32;
+            let mut acc = (1.0 - si0_f) * src[si0_i.min(sl - 1)];
+            let mut n = 1.0 - si0_f;
+            for &v in &src[(si0_i + 1).min(sl)..si1_i.min(sl)] {
+                acc += v;
+                n += 1.0;
+            }
+            if si1_i < sl {
+                acc += si1_f * src[si1_i];
+                n += si1_f;
+            }
+            *d = acc / n;
+            si0_i = si1_i;
+            si0_f = si1_f;
+        }
+    } else {
+        dst.copy_from_slice(src);
+    }
+}
+
+/// Scales a `w×h` image to `dw×dh` as Torch7's `image.scale(src, dw, dh,
+/// 'bilinear')`: rows first, then columns, in f32.
+pub fn scale_bilinear_torch(src: &[f32], w: usize, h: usize, dw: usize, dh: usize) -> Vec<f32> {
+    assert_eq!(src.len(), w * h, "image size");
+    let mut tmp = vec![0.0; dw * h];
+    for r in 0..h {
+        scale_line(&src[r * w..(r + 1) * w], &mut tmp[r * dw..(r + 1) * dw]);
+    }
+    let mut out = vec![0.0; dw * dh];
+    let (mut col, mut res) = (vec![0.0; h], vec![0.0; dh]);
+    for c in 0..dw {
+        for r in 0..h {
+            col[r] = tmp[r * dw + c];
+        }
+        scale_line(&col, &mut res);
+        for r in 0..dh {
+            out[r * dw + c] = res[r];
+        }
+    }
+    out
+}
+
+/// Which camera a frame file belongs to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Camera {
+    /// `image_<step>_<i>.png`.
+    Gray,
+    /// `depth_<step>_<i>.png`.
+    Depth,
+}
+
+impl Camera {
+    /// File name prefix in the authors' layout.
+    pub fn prefix(self) -> &'static str {
+        match self {
+            Camera::Gray => "image",
+            Camera::Depth => "depth",
+        }
+    }
+}
+
+/// The path of frame `i` (1…8) of `step` in the authors' naming.
+pub fn frame_path(dir: &Path, camera: Camera, step: u64, i: usize) -> PathBuf {
+    dir.join(format!("{}_{step}_{i}.png", camera.prefix()))
+}
+
+/// Steps present in `dir` for a camera (from file names), sorted.
+pub fn steps_in(dir: &Path, camera: Camera) -> Result<Vec<u64>, FrameError> {
+    let rd = fs::read_dir(dir).map_err(|source| FrameError::Io {
+        path: dir.to_path_buf(),
+        source,
+    })?;
+    let prefix = format!("{}_", camera.prefix());
+    let mut steps: Vec<u64> = rd
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let rest = name.strip_prefix(&prefix)?.strip_suffix(".png")?;
+            let (step, _) = rest.split_once('_')?;
+            step.parse().ok()
+        })
+        .collect();
+    steps.sort_unstable();
+    steps.dedup();
+    Ok(steps)
+}
+
+/// Reads the eight frames of one step of one camera and preprocesses them
+/// to the network's input: `8 × side × side` values in [0, 1].
+pub fn load_state(dir: &Path, camera: Camera, step: u64, frames: usize, side: usize) -> Result<Vec<f32>, FrameError> {
+    let mut out = Vec::with_capacity(frames * side * side);
+    for i in 1..=frames {
+        let path = frame_path(dir, camera, step, i);
+        if !path.exists() {
+            return Err(FrameError::Layout(format!(
+                "{} is missing: a step needs {frames} frames {}_{step}_1.png … {}_{step}_{frames}.png",
+                path.display(),
+                camera.prefix(),
+                camera.prefix()
+            )));
+        }
+        let f = read_png(&path)?;
+        out.extend(scale_bilinear_torch(&f.to_unit(), f.width, f.height, side, side));
+    }
+    Ok(out)
+}

@@ -1,0 +1,224 @@
+//! `mdqn`: the command line.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use mdqn_engine::Tensor;
+use mdqn_frames::Camera;
+use mdqn_model::checkpoint;
+use mdqn_model::{Action, Mdqn, Normalisation, RmsPropConfig, StreamKind, FRAMES, SIDE, STATE_DIMS};
+
+mod bench;
+
+// Large activation buffers are allocated and freed at every minibatch;
+// mimalloc keeps them mapped instead of returning them to the kernel each time.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// mdqn: a social robot learns, by trial and error, how to greet people
+/// (Qureshi et al., Humanoids 2016).
+#[derive(Parser)]
+#[command(name = "mdqn", version, about, long_about = None)]
+struct Cli {
+    /// Worker threads (default: one per core).
+    #[arg(long, global = true)]
+    threads: Option<usize>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Write a freshly initialised two-stream checkpoint (Torch7's default
+    /// initialisation from a seed).
+    Init {
+        /// Seed of the grey stream (the depth stream uses seed + 1).
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Checkpoint to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Q-values and the decision for one recorded step.
+    Infer {
+        /// Checkpoint to use.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Directory holding one step's frames in the authors' naming
+        /// (`image_<step>_<i>.png`, `depth_<step>_<i>.png`, i = 1…8).
+        #[arg(long)]
+        state: PathBuf,
+        /// Which step, when the directory holds several.
+        #[arg(long)]
+        step: Option<u64>,
+        /// Fusion normalisation: softmax (default) or sum-ratio (the original's).
+        #[arg(long, default_value = "softmax")]
+        fusion: Normalisation,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Import a model from another system.
+    Import {
+        #[command(subcommand)]
+        what: ImportCommand,
+    },
+    /// Measure training throughput, decision latency and memory.
+    Bench(bench::BenchArgs),
+}
+
+#[derive(Subcommand)]
+enum ImportCommand {
+    /// One stream from the authors' Torch7 `nn.Sequential` (e.g. model_cpu.net).
+    Torch7 {
+        /// The Torch7 file.
+        file: PathBuf,
+        /// Which stream it is.
+        #[arg(long)]
+        stream: StreamKind,
+        /// Checkpoint to update (created, with the other stream initialised
+        /// from --seed, if absent).
+        #[arg(long)]
+        into: PathBuf,
+        /// Seed for the other stream when the checkpoint is created.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    if let Some(t) = cli.threads {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(t)
+            .build_global()
+            .context("setting up worker threads")?;
+    }
+    match cli.command {
+        Command::Init { seed, out } => {
+            let model = Mdqn::new(seed, RmsPropConfig::default());
+            let mut notes = BTreeMap::new();
+            notes.insert("init".into(), format!("torch7-default seed={seed} (depth: seed+1)"));
+            checkpoint::save(&model, &out, &notes)?;
+            println!("wrote {} (seed {seed})", out.display());
+        }
+        Command::Infer {
+            checkpoint: ckpt,
+            state,
+            step,
+            fusion,
+            json,
+        } => infer(&ckpt, &state, step, fusion, json)?,
+        Command::Import {
+            what: ImportCommand::Torch7 { file, stream, into, seed },
+        } => import_torch7(&file, stream, &into, seed)?,
+        Command::Bench(args) => bench::run(args)?,
+    }
+    Ok(())
+}
+
+fn import_torch7(file: &Path, stream: StreamKind, into: &Path, seed: u64) -> Result<()> {
+    let bytes = std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
+    let doc = mdqn_torch7::Document::from_bytes(&bytes).with_context(|| format!("{} is not a readable Torch7 file", file.display()))?;
+    let (mut model, mut notes) = if into.exists() {
+        let l = checkpoint::load(into)?;
+        (l.model, l.metadata)
+    } else {
+        let mut notes = BTreeMap::new();
+        notes.insert("init".into(), format!("torch7-default seed={seed} (depth: seed+1)"));
+        (Mdqn::new(seed, RmsPropConfig::default()), notes)
+    };
+    let report = mdqn_model::import::import_stream(&doc, model.stream_mut(stream))
+        .with_context(|| format!("{} does not hold an MDQN stream", file.display()))?;
+    notes.insert(format!("imported.{}", stream.name()), file.display().to_string());
+    for k in ["format", "format_version", "architecture", "optimizer", "counters"] {
+        notes.remove(k);
+    }
+    checkpoint::save(&model, into, &notes)?;
+    println!(
+        "imported the {} stream from {} ({} modules: {}) into {}",
+        stream.name(),
+        file.display(),
+        report.modules.len(),
+        report.modules.join(", "),
+        into.display()
+    );
+    Ok(())
+}
+
+fn infer(ckpt: &Path, dir: &Path, step: Option<u64>, fusion: Normalisation, json: bool) -> Result<()> {
+    let mut model = checkpoint::load(ckpt)?.model;
+    let gray_steps = mdqn_frames::steps_in(dir, Camera::Gray)?;
+    let depth_steps = mdqn_frames::steps_in(dir, Camera::Depth)?;
+    let step = match step {
+        Some(s) => s,
+        None => {
+            let mut all: Vec<u64> = gray_steps.iter().chain(&depth_steps).copied().collect();
+            all.sort_unstable();
+            all.dedup();
+            match all.as_slice() {
+                [] => bail!(
+                    "{} holds no frames named image_<step>_<i>.png or depth_<step>_<i>.png",
+                    dir.display()
+                ),
+                [s] => *s,
+                many => bail!("{} holds steps {many:?}; choose one with --step", dir.display()),
+            }
+        }
+    };
+    let load = |cam: Camera, present: &[u64]| -> Result<Option<Tensor>> {
+        if !present.contains(&step) {
+            return Ok(None);
+        }
+        let v = mdqn_frames::load_state(dir, cam, step, FRAMES, SIDE)?;
+        Ok(Some(Tensor::from_vec(&[1, STATE_DIMS[0], SIDE, SIDE], v)?))
+    };
+    let gray = load(Camera::Gray, &gray_steps)?;
+    let depth = load(Camera::Depth, &depth_steps)?;
+    if gray.is_none() && depth.is_none() {
+        bail!("{} has no frames of step {step}", dir.display());
+    }
+    let d = model.decide(gray, depth, fusion)?;
+    let action = Action::from_index(d.action()).expect("four actions");
+    if json {
+        let out = serde_json::json!({
+            "step": step,
+            "gray": d.gray,
+            "depth": d.depth,
+            "fused": d.fused.values,
+            "fusion": format!("{fusion:?}").to_lowercase(),
+            "fusion_fell_back": d.fused.fell_back,
+            "action": action.name(),
+            "action_index": d.action(),
+        });
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        let fmt = |q: &[f32]| {
+            Action::ALL
+                .iter()
+                .zip(q)
+                .map(|(a, v)| format!("{}={v:.6}", a.name()))
+                .collect::<Vec<_>>()
+                .join(" ")
+        };
+        println!("step {step}");
+        if let Some(q) = &d.gray {
+            println!("gray   Q: {}", fmt(q));
+        }
+        if let Some(q) = &d.depth {
+            println!("depth  Q: {}", fmt(q));
+        }
+        println!("fused ({fusion:?}): {}", fmt(&d.fused.values));
+        if d.fused.fell_back {
+            println!("note: a stream's Q-values were not all positive, so it was normalised by softmax");
+        }
+        println!("decision: {}", action.name());
+    }
+    Ok(())
+}
