@@ -9,7 +9,9 @@ use anyhow::{Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use mdqn_engine::Tensor;
-use mdqn_model::{DqnConfig, Mdqn, Minibatch, NextValues, Normalisation, RmsPropConfig, FRAMES, SIDE, STATE_LEN};
+use mdqn_model::{
+    DqnConfig, Mdqn, Minibatch, NextValues, Normalisation, RmsPropConfig, FRAMES, SIDE, STATE_LEN,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -32,6 +34,9 @@ pub struct BenchArgs {
     /// Python interpreter for the reference.
     #[arg(long, default_value = "python3")]
     python: String,
+    /// Print time per layer (forward and backward) of the training runs.
+    #[arg(long)]
+    layers: bool,
     /// Path of the reference script.
     #[arg(long, default_value = "bench/pytorch_reference.py")]
     reference: PathBuf,
@@ -44,7 +49,9 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 fn random_states(rng: &mut ChaCha8Rng, n: usize) -> Tensor {
     // Pixel-like values: what a preprocessed u8 frame divided by 255 gives.
-    let data = (0..n * STATE_LEN).map(|_| rng.random_range(0u8..=255) as f32 / 255.0).collect();
+    let data = (0..n * STATE_LEN)
+        .map(|_| rng.random_range(0u8..=255) as f32 / 255.0)
+        .collect();
     Tensor::from_vec(&[n, FRAMES, SIDE, SIDE], data).expect("shape")
 }
 
@@ -52,7 +59,9 @@ fn minibatch(rng: &mut ChaCha8Rng, n: usize) -> Minibatch {
     Minibatch {
         states: random_states(rng, n),
         actions: (0..n).map(|_| rng.random_range(0..4)).collect(),
-        rewards: (0..n).map(|_| [0.0, 0.0, 1.0, -0.1][rng.random_range(0..4)]).collect(),
+        rewards: (0..n)
+            .map(|_| [0.0, 0.0, 1.0, -0.1][rng.random_range(0..4)])
+            .collect(),
         terminal: (0..n).map(|_| rng.random_range(0..20) == 0).collect(),
         next: NextValues::States(random_states(rng, n)),
     }
@@ -89,9 +98,18 @@ pub fn run(args: BenchArgs) -> Result<()> {
     let mut model = Mdqn::new(1, RmsPropConfig::default());
     let cfg = DqnConfig::default();
     let mut figures = Vec::new();
-    let total: u64 = args.batches.iter().map(|_| args.iters as u64 + 1).sum::<u64>() + 2 * args.decisions as u64;
-    let bar = ProgressBar::new(total).with_style(ProgressStyle::with_template("{bar:40} {pos}/{len} {msg}").expect("template"));
+    let total: u64 = args
+        .batches
+        .iter()
+        .map(|_| args.iters as u64 + 1)
+        .sum::<u64>()
+        + 2 * args.decisions as u64;
+    let bar = ProgressBar::new(total)
+        .with_style(ProgressStyle::with_template("{bar:40} {pos}/{len} {msg}").expect("template"));
     for &b in &args.batches {
+        if args.layers {
+            mdqn_engine::profile_start();
+        }
         bar.set_message(format!("train batch={b}"));
         let mut times = Vec::new();
         for it in 0..=args.iters {
@@ -102,6 +120,16 @@ pub fn run(args: BenchArgs) -> Result<()> {
                 times.push(t.elapsed().as_secs_f64());
             }
             bar.inc(1);
+        }
+        if args.layers {
+            let rows = mdqn_engine::profile_take();
+            let n = (args.iters + 1) as f64;
+            bar.suspend(|| {
+                println!("per layer, batch={b}, ms per update of both streams (forward incl. target, backward):");
+                for (layer, f, bw) in rows {
+                    println!("  {layer:<52} {:>8.2} {:>8.2}", f / n * 1e3, bw / n * 1e3);
+                }
+            });
         }
         figures.push(Figure {
             key: format!("train batch={b}"),
@@ -130,8 +158,12 @@ pub fn run(args: BenchArgs) -> Result<()> {
     // Decision from raw camera frames: eight 320×240 grey (u8) and depth
     // (u16 mm) frames, scaled to 198×198, then both streams.
     bar.set_message("decide from frames");
-    let gray_raw: Vec<Vec<u16>> = (0..FRAMES).map(|_| (0..320 * 240).map(|_| rng.random_range(0..256)).collect()).collect();
-    let depth_raw: Vec<Vec<u16>> = (0..FRAMES).map(|_| (0..320 * 240).map(|_| rng.random_range(0..4000)).collect()).collect();
+    let gray_raw: Vec<Vec<u16>> = (0..FRAMES)
+        .map(|_| (0..320 * 240).map(|_| rng.random_range(0..256)).collect())
+        .collect();
+    let depth_raw: Vec<Vec<u16>> = (0..FRAMES)
+        .map(|_| (0..320 * 240).map(|_| rng.random_range(0..4000)).collect())
+        .collect();
     let mut times = Vec::new();
     for i in 0..args.decisions + 3 {
         let t = Instant::now();
@@ -177,7 +209,10 @@ pub fn run(args: BenchArgs) -> Result<()> {
 
 fn compare(args: &BenchArgs, threads: usize, ours: &[Figure]) -> Result<()> {
     let batches: Vec<String> = args.batches.iter().map(|b| b.to_string()).collect();
-    println!("running the PyTorch reference ({}) …", args.reference.display());
+    println!(
+        "running the PyTorch reference ({}) …",
+        args.reference.display()
+    );
     let out = Command::new(&args.python)
         .arg(&args.reference)
         .arg("--batches")
@@ -203,19 +238,33 @@ fn compare(args: &BenchArgs, threads: usize, ours: &[Figure]) -> Result<()> {
     let mut theirs = std::collections::HashMap::new();
     for line in text.lines() {
         if let Some((k, rest)) = line.split_once(": ") {
-            if let Some(v) = rest.split_whitespace().next().and_then(|v| v.parse::<f64>().ok()) {
+            if let Some(v) = rest
+                .split_whitespace()
+                .next()
+                .and_then(|v| v.parse::<f64>().ok())
+            {
                 theirs.insert(k.trim().to_string(), v);
             }
         } else if !line.trim().is_empty() {
             println!("pytorch: {line}");
         }
     }
-    println!("{:<28} {:>12} {:>12} {:>8}", "figure", "mdqn", "pytorch", "ratio");
+    println!(
+        "{:<28} {:>12} {:>12} {:>8}",
+        "figure", "mdqn", "pytorch", "ratio"
+    );
     for f in ours {
         if let Some(&t) = theirs.get(&f.key) {
             // Ratio > 1 means mdqn is better: higher throughput, lower latency.
-            let ratio = if f.unit == "samples/s" { f.value / t } else { t / f.value };
-            println!("{:<28} {:>12.2} {:>12.2} {:>7.2}x  ({})", f.key, f.value, t, ratio, f.unit);
+            let ratio = if f.unit == "samples/s" {
+                f.value / t
+            } else {
+                t / f.value
+            };
+            println!(
+                "{:<28} {:>12.2} {:>12.2} {:>7.2}x  ({})",
+                f.key, f.value, t, ratio, f.unit
+            );
         }
     }
     Ok(())

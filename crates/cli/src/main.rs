@@ -8,7 +8,9 @@ use clap::{Parser, Subcommand};
 use mdqn_engine::Tensor;
 use mdqn_frames::Camera;
 use mdqn_model::checkpoint;
-use mdqn_model::{Action, Mdqn, Normalisation, RmsPropConfig, StreamKind, FRAMES, SIDE, STATE_DIMS};
+use mdqn_model::{
+    Action, Mdqn, Normalisation, RmsPropConfig, StreamKind, FRAMES, SIDE, STATE_DIMS,
+};
 
 mod bench;
 
@@ -90,7 +92,9 @@ enum ImportCommand {
 
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
@@ -104,7 +108,10 @@ fn main() -> Result<()> {
         Command::Init { seed, out } => {
             let model = Mdqn::new(seed, RmsPropConfig::default());
             let mut notes = BTreeMap::new();
-            notes.insert("init".into(), format!("torch7-default seed={seed} (depth: seed+1)"));
+            notes.insert(
+                "init".into(),
+                format!("torch7-default seed={seed} (depth: seed+1)"),
+            );
             checkpoint::save(&model, &out, &notes)?;
             println!("wrote {} (seed {seed})", out.display());
         }
@@ -116,7 +123,13 @@ fn main() -> Result<()> {
             json,
         } => infer(&ckpt, &state, step, fusion, json)?,
         Command::Import {
-            what: ImportCommand::Torch7 { file, stream, into, seed },
+            what:
+                ImportCommand::Torch7 {
+                    file,
+                    stream,
+                    into,
+                    seed,
+                },
         } => import_torch7(&file, stream, &into, seed)?,
         Command::Bench(args) => bench::run(args)?,
     }
@@ -125,19 +138,32 @@ fn main() -> Result<()> {
 
 fn import_torch7(file: &Path, stream: StreamKind, into: &Path, seed: u64) -> Result<()> {
     let bytes = std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
-    let doc = mdqn_torch7::Document::from_bytes(&bytes).with_context(|| format!("{} is not a readable Torch7 file", file.display()))?;
+    let doc = mdqn_torch7::Document::from_bytes(&bytes)
+        .with_context(|| format!("{} is not a readable Torch7 file", file.display()))?;
     let (mut model, mut notes) = if into.exists() {
         let l = checkpoint::load(into)?;
         (l.model, l.metadata)
     } else {
         let mut notes = BTreeMap::new();
-        notes.insert("init".into(), format!("torch7-default seed={seed} (depth: seed+1)"));
+        notes.insert(
+            "init".into(),
+            format!("torch7-default seed={seed} (depth: seed+1)"),
+        );
         (Mdqn::new(seed, RmsPropConfig::default()), notes)
     };
     let report = mdqn_model::import::import_stream(&doc, model.stream_mut(stream))
         .with_context(|| format!("{} does not hold an MDQN stream", file.display()))?;
-    notes.insert(format!("imported.{}", stream.name()), file.display().to_string());
-    for k in ["format", "format_version", "architecture", "optimizer", "counters"] {
+    notes.insert(
+        format!("imported.{}", stream.name()),
+        file.display().to_string(),
+    );
+    for k in [
+        "format",
+        "format_version",
+        "architecture",
+        "optimizer",
+        "counters",
+    ] {
         notes.remove(k);
     }
     checkpoint::save(&model, into, &notes)?;
@@ -152,7 +178,13 @@ fn import_torch7(file: &Path, stream: StreamKind, into: &Path, seed: u64) -> Res
     Ok(())
 }
 
-fn infer(ckpt: &Path, dir: &Path, step: Option<u64>, fusion: Normalisation, json: bool) -> Result<()> {
+fn infer(
+    ckpt: &Path,
+    dir: &Path,
+    step: Option<u64>,
+    fusion: Normalisation,
+    json: bool,
+) -> Result<()> {
     let mut model = checkpoint::load(ckpt)?.model;
     let gray_steps = mdqn_frames::steps_in(dir, Camera::Gray)?;
     let depth_steps = mdqn_frames::steps_in(dir, Camera::Depth)?;
@@ -168,7 +200,10 @@ fn infer(ckpt: &Path, dir: &Path, step: Option<u64>, fusion: Normalisation, json
                     dir.display()
                 ),
                 [s] => *s,
-                many => bail!("{} holds steps {many:?}; choose one with --step", dir.display()),
+                many => bail!(
+                    "{} holds steps {many:?}; choose one with --step",
+                    dir.display()
+                ),
             }
         }
     };
@@ -216,7 +251,9 @@ fn infer(ckpt: &Path, dir: &Path, step: Option<u64>, fusion: Normalisation, json
         }
         println!("fused ({fusion:?}): {}", fmt(&d.fused.values));
         if d.fused.fell_back {
-            println!("note: a stream's Q-values were not all positive, so it was normalised by softmax");
+            println!(
+                "note: a stream's Q-values were not all positive, so it was normalised by softmax"
+            );
         }
         println!("decision: {}", action.name());
     }

@@ -17,7 +17,7 @@ mod tensor;
 
 pub use kernels::Isa;
 pub use layer::{Layer, Param};
-pub use network::{Network, Sequential};
+pub use network::{profile_start, profile_take, Network, Sequential};
 pub use tensor::Tensor;
 
 /// What can go wrong in the engine.

@@ -1,6 +1,8 @@
 //! Networks: a sequence of layers, and the seam where another backend fits.
 
 use std::fmt;
+use std::sync::Mutex;
+use std::time::Instant;
 
 use crate::{EngineError, Layer, Param, Tensor};
 
@@ -30,6 +32,43 @@ pub trait Network: Send + Sync + fmt::Display {
             p.grad.fill_zero();
         }
     }
+}
+
+/// Time spent per layer (by its printed description), forward and backward,
+/// summed over every [`Sequential`] of the process while profiling is on.
+static PROFILE: Mutex<Option<Vec<(String, f64, f64)>>> = Mutex::new(None);
+
+/// Starts (or restarts) per-layer timing of every [`Sequential`].
+pub fn profile_start() {
+    *PROFILE.lock().expect("profile lock") = Some(Vec::new());
+}
+
+/// Stops per-layer timing and returns (layer, forward seconds, backward
+/// seconds), in order of first appearance.
+pub fn profile_take() -> Vec<(String, f64, f64)> {
+    PROFILE
+        .lock()
+        .expect("profile lock")
+        .take()
+        .unwrap_or_default()
+}
+
+fn profile_add(layer: &dyn Layer, forward: f64, backward: f64) {
+    let mut guard = PROFILE.lock().expect("profile lock");
+    if let Some(rows) = guard.as_mut() {
+        let key = layer.to_string();
+        match rows.iter_mut().find(|r| r.0 == key) {
+            Some(r) => {
+                r.1 += forward;
+                r.2 += backward;
+            }
+            None => rows.push((key, forward, backward)),
+        }
+    }
+}
+
+fn profiling() -> bool {
+    PROFILE.lock().expect("profile lock").is_some()
 }
 
 /// Layers applied one after another, as Torch7's `nn.Sequential`.
@@ -83,8 +122,13 @@ impl Network for Sequential {
         self.output_dims(input.dims())?;
         self.activations.clear();
         self.activations.push(input);
+        let timed = profiling();
         for (_, layer) in &mut self.layers {
+            let t = timed.then(Instant::now);
             let y = layer.forward(self.activations.last().expect("input pushed"));
+            if let Some(t) = t {
+                profile_add(layer.as_ref(), t.elapsed().as_secs_f64(), 0.0);
+            }
             self.activations.push(y);
         }
         Ok(self.activations.last().expect("input pushed"))
@@ -113,7 +157,11 @@ impl Network for Sequential {
             let g = grad.as_ref().unwrap_or(grad_output);
             let need = i > first_learning;
             let (x, y) = (&self.activations[i], &self.activations[i + 1]);
+            let t = profiling().then(Instant::now);
             let next = self.layers[i].1.backward(x, y, g, need);
+            if let Some(t) = t {
+                profile_add(self.layers[i].1.as_ref(), 0.0, t.elapsed().as_secs_f64());
+            }
             grad = next;
         }
         Ok(())

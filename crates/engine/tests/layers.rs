@@ -30,6 +30,7 @@ fn nchw_to_nhwc(x: &[f32], n: usize, c: usize, h: usize, w: usize) -> Vec<f32> {
     y
 }
 
+#[derive(Clone, Copy)]
 struct ConvCase {
     n: usize,
     cin: usize,
@@ -107,9 +108,17 @@ fn assert_close(name: &str, got: &[f32], want: &[f64], tol: f64) {
 }
 
 fn check_conv_case(c: ConvCase, isa: Isa) {
+    check_conv_layout(&c, isa, false);
+    check_conv_layout(&c, isa, true);
+}
+
+fn check_conv_layout(c: &ConvCase, isa: Isa, nchw: bool) {
     let mut rng = ChaCha8Rng::seed_from_u64(7 + c.cout as u64);
     let x = random(&mut rng, &[c.n, c.cin, c.h, c.w], 1.0);
     let mut conv = Conv2d::new(c.cin, c.cout, c.k, c.s, c.p, true).with_isa(isa);
+    if nchw {
+        conv = conv.with_nchw_input();
+    }
     {
         let mut ps = conv.params_mut();
         let wd = ps[0].value.dims().to_vec();
@@ -120,17 +129,21 @@ fn check_conv_case(c: ConvCase, isa: Isa) {
         let ps = conv.params();
         (ps[0].value.data().to_vec(), ps[1].value.data().to_vec())
     };
-    let xl = Tensor::from_vec(
-        &[c.n, c.h, c.w, c.cin],
-        nchw_to_nhwc(x.data(), c.n, c.cin, c.h, c.w),
-    )
-    .unwrap();
+    let xl = if nchw {
+        x.clone()
+    } else {
+        Tensor::from_vec(
+            &[c.n, c.h, c.w, c.cin],
+            nchw_to_nhwc(x.data(), c.n, c.cin, c.h, c.w),
+        )
+        .unwrap()
+    };
     let y = conv.forward(&xl);
     let (oh, ow) = (y.dims()[1], y.dims()[2]);
     let gy = random(&mut rng, &[c.n, c.cout, oh, ow], 1.0);
     let gyl = Tensor::from_vec(y.dims(), nchw_to_nhwc(gy.data(), c.n, c.cout, oh, ow)).unwrap();
     let dx = conv.backward(&xl, &y, &gyl, true).unwrap();
-    let (ry, rdx, rdw, rdb) = reference_conv(&c, x.data(), &w, &b, gy.data());
+    let (ry, rdx, rdw, rdb) = reference_conv(c, x.data(), &w, &b, gy.data());
     let to_nhwc64 = |v: &[f64], ch: usize, h: usize, w: usize| {
         let f: Vec<f32> = v.iter().map(|&a| a as f32).collect();
         nchw_to_nhwc(&f, c.n, ch, h, w)
@@ -139,7 +152,11 @@ fn check_conv_case(c: ConvCase, isa: Isa) {
             .collect::<Vec<_>>()
     };
     assert_close("y", y.data(), &to_nhwc64(&ry, c.cout, oh, ow), 1e-5);
-    assert_close("dx", dx.data(), &to_nhwc64(&rdx, c.cin, c.h, c.w), 1e-5);
+    if nchw {
+        assert_close("dx", dx.data(), &rdx, 1e-5);
+    } else {
+        assert_close("dx", dx.data(), &to_nhwc64(&rdx, c.cin, c.h, c.w), 1e-5);
+    }
     let ps = conv.params();
     assert_close("dw", ps[0].grad.data(), &rdw, 1e-5);
     assert_close("db", ps[1].grad.data(), &rdb, 1e-5);
@@ -379,8 +396,7 @@ fn sequential_whole_stream_gradient_check() {
     // A miniature stream with every layer kind, checked end to end.
     let mut rng = ChaCha8Rng::seed_from_u64(21);
     let mut net = Sequential::new()
-        .push("", ToChannelsLast)
-        .push("conv1", Conv2d::new(8, 16, 9, 3, 1, true))
+        .push("conv1", Conv2d::new(8, 16, 9, 3, 1, true).with_nchw_input())
         .push("", MaxPool2d::new(2, 2))
         .push("conv2", Conv2d::new(16, 32, 3, 1, 0, true))
         .push("", MaxPool2d::new(2, 2))

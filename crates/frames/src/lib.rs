@@ -67,9 +67,18 @@ pub fn read_png(path: &Path) -> Result<Frame, FrameError> {
     };
     let mut decoder = png::Decoder::new(std::io::BufReader::new(file));
     decoder.set_transformations(png::Transformations::EXPAND);
-    let mut reader = decoder.read_info().map_err(|e| derr(format!("not a readable PNG ({e})")))?;
-    let mut buf = vec![0; reader.output_buffer_size().ok_or_else(|| derr("image too large".into()))?];
-    let info = reader.next_frame(&mut buf).map_err(|e| derr(format!("corrupt PNG data ({e})")))?;
+    let mut reader = decoder
+        .read_info()
+        .map_err(|e| derr(format!("not a readable PNG ({e})")))?;
+    let mut buf = vec![
+        0;
+        reader
+            .output_buffer_size()
+            .ok_or_else(|| derr("image too large".into()))?
+    ];
+    let info = reader
+        .next_frame(&mut buf)
+        .map_err(|e| derr(format!("corrupt PNG data ({e})")))?;
     let (w, h) = (info.width as usize, info.height as usize);
     let bits = match info.bit_depth {
         png::BitDepth::Sixteen => 16u8,
@@ -78,7 +87,10 @@ pub fn read_png(path: &Path) -> Result<Frame, FrameError> {
     let channels = info.color_type.samples();
     let bytes = &buf[..info.buffer_size()];
     let samples: Vec<u16> = if bits == 16 {
-        bytes.chunks_exact(2).map(|c| u16::from_be_bytes([c[0], c[1]])).collect()
+        bytes
+            .chunks_exact(2)
+            .map(|c| u16::from_be_bytes([c[0], c[1]]))
+            .collect()
     } else {
         bytes.iter().map(|&b| b as u16).collect()
     };
@@ -87,7 +99,9 @@ pub fn read_png(path: &Path) -> Result<Frame, FrameError> {
         2 => samples.chunks_exact(2).map(|c| c[0]).collect(),
         3 | 4 => samples
             .chunks_exact(channels)
-            .map(|c| (0.299 * c[0] as f32 + 0.587 * c[1] as f32 + 0.114 * c[2] as f32).round() as u16)
+            .map(|c| {
+                (0.299 * c[0] as f32 + 0.587 * c[1] as f32 + 0.114 * c[2] as f32).round() as u16
+            })
             .collect(),
         n => return Err(derr(format!("{n} channels per pixel"))),
     };
@@ -105,9 +119,17 @@ pub fn write_png(path: &Path, frame: &Frame) -> Result<(), FrameError> {
         path: path.to_path_buf(),
         source,
     })?;
-    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), frame.width as u32, frame.height as u32);
+    let mut enc = png::Encoder::new(
+        std::io::BufWriter::new(file),
+        frame.width as u32,
+        frame.height as u32,
+    );
     enc.set_color(png::ColorType::Grayscale);
-    enc.set_depth(if frame.bits == 16 { png::BitDepth::Sixteen } else { png::BitDepth::Eight });
+    enc.set_depth(if frame.bits == 16 {
+        png::BitDepth::Sixteen
+    } else {
+        png::BitDepth::Eight
+    });
     let data: Vec<u8> = if frame.bits == 16 {
         frame.pixels.iter().flat_map(|p| p.to_be_bytes()).collect()
     } else {
@@ -236,7 +258,13 @@ pub fn steps_in(dir: &Path, camera: Camera) -> Result<Vec<u64>, FrameError> {
 
 /// Reads the eight frames of one step of one camera and preprocesses them
 /// to the network's input: `8 × side × side` values in [0, 1].
-pub fn load_state(dir: &Path, camera: Camera, step: u64, frames: usize, side: usize) -> Result<Vec<f32>, FrameError> {
+pub fn load_state(
+    dir: &Path,
+    camera: Camera,
+    step: u64,
+    frames: usize,
+    side: usize,
+) -> Result<Vec<f32>, FrameError> {
     let mut out = Vec::with_capacity(frames * side * side);
     for i in 1..=frames {
         let path = frame_path(dir, camera, step, i);
@@ -249,7 +277,13 @@ pub fn load_state(dir: &Path, camera: Camera, step: u64, frames: usize, side: us
             )));
         }
         let f = read_png(&path)?;
-        out.extend(scale_bilinear_torch(&f.to_unit(), f.width, f.height, side, side));
+        out.extend(scale_bilinear_torch(
+            &f.to_unit(),
+            f.width,
+            f.height,
+            side,
+            side,
+        ));
     }
     Ok(out)
 }

@@ -1,6 +1,6 @@
 //! The network of one stream (paper §V.B, with the original's padding).
 
-use mdqn_engine::layers::{Conv2d, Flatten, Linear, MaxPool2d, Relu, ToChannelsLast};
+use mdqn_engine::layers::{Conv2d, Flatten, Linear, MaxPool2d, Relu};
 use mdqn_engine::{Network, Sequential};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -32,7 +32,8 @@ pub enum Action {
 
 impl Action {
     /// All actions in output order.
-    pub const ALL: [Action; ACTIONS] = [Action::Wait, Action::Look, Action::Wave, Action::Handshake];
+    pub const ALL: [Action; ACTIONS] =
+        [Action::Wait, Action::Look, Action::Wave, Action::Handshake];
 
     /// The action with output index `i`.
     pub fn from_index(i: usize) -> Option<Action> {
@@ -56,8 +57,10 @@ impl Action {
 /// are PyTorch's (`conv1.weight` …).
 pub fn stream_network() -> Sequential {
     Sequential::new()
-        .push("", ToChannelsLast)
-        .push("conv1", Conv2d::new(FRAMES, 16, 9, 3, 1, true))
+        .push(
+            "conv1",
+            Conv2d::new(FRAMES, 16, 9, 3, 1, true).with_nchw_input(),
+        )
         .push("", MaxPool2d::new(2, 2))
         .push("conv2", Conv2d::new(16, 32, 5, 1, 0, true))
         .push("", MaxPool2d::new(2, 2))
@@ -79,6 +82,9 @@ pub fn init_torch7(net: &mut dyn Network, seed: u64) {
             fan_in = p.value.dims()[1..].iter().product::<usize>();
         }
         let bound = 1.0 / (fan_in as f32).sqrt();
-        p.value.data_mut().iter_mut().for_each(|v| *v = rng.random_range(-bound..bound));
+        p.value
+            .data_mut()
+            .iter_mut()
+            .for_each(|v| *v = rng.random_range(-bound..bound));
     }
 }

@@ -73,15 +73,27 @@ pub fn tensors_of(model: &Mdqn) -> BTreeMap<String, (Vec<usize>, Vec<f32>)> {
         let s = model.stream(kind);
         let k = kind.name();
         for (name, p) in s.online.params() {
-            out.insert(format!("{k}.{name}"), (p.value.dims().to_vec(), p.value.data().to_vec()));
+            out.insert(
+                format!("{k}.{name}"),
+                (p.value.dims().to_vec(), p.value.data().to_vec()),
+            );
         }
         for (name, p) in s.target.params() {
-            out.insert(format!("target.{k}.{name}"), (p.value.dims().to_vec(), p.value.data().to_vec()));
+            out.insert(
+                format!("target.{k}.{name}"),
+                (p.value.dims().to_vec(), p.value.data().to_vec()),
+            );
         }
         for (i, (name, p)) in s.online.params().into_iter().enumerate() {
             let dims = p.value.dims().to_vec();
-            out.insert(format!("optim.{k}.{name}.mean_grad"), (dims.clone(), s.optimizer.mean_grad[i].clone()));
-            out.insert(format!("optim.{k}.{name}.mean_square"), (dims, s.optimizer.mean_square[i].clone()));
+            out.insert(
+                format!("optim.{k}.{name}.mean_grad"),
+                (dims.clone(), s.optimizer.mean_grad[i].clone()),
+            );
+            out.insert(
+                format!("optim.{k}.{name}.mean_square"),
+                (dims, s.optimizer.mean_square[i].clone()),
+            );
         }
     }
     out
@@ -97,11 +109,20 @@ fn optimizer_json(c: &RmsPropConfig, updates: [u64; 2]) -> String {
 }
 
 /// Writes `model` to `path` atomically, with extra metadata `notes`.
-pub fn save(model: &Mdqn, path: &Path, notes: &BTreeMap<String, String>) -> Result<(), CheckpointError> {
+pub fn save(
+    model: &Mdqn,
+    path: &Path,
+    notes: &BTreeMap<String, String>,
+) -> Result<(), CheckpointError> {
     let tensors = tensors_of(model);
     let bytes: BTreeMap<&str, (Vec<usize>, Vec<u8>)> = tensors
         .iter()
-        .map(|(k, (d, v))| (k.as_str(), (d.clone(), v.iter().flat_map(|x| x.to_le_bytes()).collect())))
+        .map(|(k, (d, v))| {
+            (
+                k.as_str(),
+                (d.clone(), v.iter().flat_map(|x| x.to_le_bytes()).collect()),
+            )
+        })
         .collect();
     let views = bytes
         .iter()
@@ -117,17 +138,22 @@ pub fn save(model: &Mdqn, path: &Path, notes: &BTreeMap<String, String>) -> Resu
     meta.insert("architecture".into(), ARCHITECTURE.into());
     meta.insert(
         "optimizer".into(),
-        optimizer_json(&model.gray.optimizer.config, [model.gray.optimizer.updates, model.depth.optimizer.updates]),
+        optimizer_json(
+            &model.gray.optimizer.config,
+            [model.gray.optimizer.updates, model.depth.optimizer.updates],
+        ),
     );
     let c = model.counters;
     meta.insert(
         "counters".into(),
-        serde_json::json!({"episodes": c.episodes, "steps": c.steps, "updates": c.updates}).to_string(),
+        serde_json::json!({"episodes": c.episodes, "steps": c.steps, "updates": c.updates})
+            .to_string(),
     );
-    let data = safetensors::tensor::serialize(views, Some(meta)).map_err(|e| CheckpointError::Format {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    })?;
+    let data =
+        safetensors::tensor::serialize(views, Some(meta)).map_err(|e| CheckpointError::Format {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
     write_atomic(path, &data)
 }
 
@@ -137,7 +163,10 @@ pub fn write_atomic(path: &Path, data: &[u8]) -> Result<(), CheckpointError> {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => PathBuf::from("."),
     };
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
     let result = (|| {
         let mut f = fs::File::create(&tmp).map_err(io_err(&tmp))?;
@@ -172,12 +201,22 @@ pub fn load(path: &Path) -> Result<Loaded, CheckpointError> {
         path: path.to_path_buf(),
         message,
     };
-    let st = SafeTensors::deserialize(&bytes).map_err(|e| fmt_err(format!("not a readable safetensors file ({e})")))?;
+    let st = SafeTensors::deserialize(&bytes)
+        .map_err(|e| fmt_err(format!("not a readable safetensors file ({e})")))?;
     let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| fmt_err(e.to_string()))?;
-    let metadata: BTreeMap<String, String> = header.metadata().clone().unwrap_or_default().into_iter().collect();
+    let metadata: BTreeMap<String, String> = header
+        .metadata()
+        .clone()
+        .unwrap_or_default()
+        .into_iter()
+        .collect();
     match metadata.get("format").map(String::as_str) {
         Some("mdqn") => {}
-        other => return Err(fmt_err(format!("not an mdqn checkpoint (format tag {other:?}); `mdqn init` writes one"))),
+        other => {
+            return Err(fmt_err(format!(
+                "not an mdqn checkpoint (format tag {other:?}); `mdqn init` writes one"
+            )))
+        }
     }
     if metadata.get("format_version").map(String::as_str) != Some(FORMAT_VERSION) {
         return Err(fmt_err(format!(
@@ -196,10 +235,13 @@ pub fn load(path: &Path) -> Result<Loaded, CheckpointError> {
     for (name, (dims, _)) in &expected {
         match st.tensor(name) {
             Err(_) => problems.push(format!("missing tensor {name} (expected f32 {dims:?})")),
-            Ok(t) if t.dtype() != Dtype::F32 => problems.push(format!("{name} is {:?}, expected F32", t.dtype())),
-            Ok(t) if t.shape() != dims.as_slice() => {
-                problems.push(format!("{name} has shape {:?}, expected {dims:?}", t.shape()))
+            Ok(t) if t.dtype() != Dtype::F32 => {
+                problems.push(format!("{name} is {:?}, expected F32", t.dtype()))
             }
+            Ok(t) if t.shape() != dims.as_slice() => problems.push(format!(
+                "{name} has shape {:?}, expected {dims:?}",
+                t.shape()
+            )),
             Ok(_) => {}
         }
     }
@@ -217,16 +259,23 @@ pub fn load(path: &Path) -> Result<Loaded, CheckpointError> {
     }
     let values = |name: &str| -> Vec<f32> {
         let t = st.tensor(name).expect("checked above");
-        t.data().chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()
+        t.data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect()
     };
     for kind in StreamKind::BOTH {
         let k = kind.name();
         let s = model.stream_mut(kind);
         for (name, p) in s.online.params_mut() {
-            p.value.data_mut().copy_from_slice(&values(&format!("{k}.{name}")));
+            p.value
+                .data_mut()
+                .copy_from_slice(&values(&format!("{k}.{name}")));
         }
         for (name, p) in s.target.params_mut() {
-            p.value.data_mut().copy_from_slice(&values(&format!("target.{k}.{name}")));
+            p.value
+                .data_mut()
+                .copy_from_slice(&values(&format!("target.{k}.{name}")));
         }
         let names: Vec<String> = s.online.params().into_iter().map(|(n, _)| n).collect();
         for (i, name) in names.iter().enumerate() {
@@ -239,8 +288,12 @@ pub fn load(path: &Path) -> Result<Loaded, CheckpointError> {
 
 fn parse_optimizer(s: Option<&String>) -> Result<(RmsPropConfig, [u64; 2]), String> {
     let s = s.ok_or("metadata has no optimizer entry")?;
-    let v: serde_json::Value = serde_json::from_str(s).map_err(|e| format!("optimizer metadata: {e}"))?;
-    let num = |k: &str| v[k].as_f64().ok_or_else(|| format!("optimizer metadata lacks {k}"));
+    let v: serde_json::Value =
+        serde_json::from_str(s).map_err(|e| format!("optimizer metadata: {e}"))?;
+    let num = |k: &str| {
+        v[k].as_f64()
+            .ok_or_else(|| format!("optimizer metadata lacks {k}"))
+    };
     let kind = match v["kind"].as_str() {
         Some("centred-rmsprop") => RmsPropKind::Centred,
         Some("rmsprop") => RmsPropKind::Plain,
@@ -259,9 +312,15 @@ fn parse_optimizer(s: Option<&String>) -> Result<(RmsPropConfig, [u64; 2]), Stri
 }
 
 fn parse_counters(s: Option<&String>) -> Result<Counters, String> {
-    let Some(s) = s else { return Ok(Counters::default()) };
-    let v: serde_json::Value = serde_json::from_str(s).map_err(|e| format!("counters metadata: {e}"))?;
-    let get = |k: &str| v[k].as_u64().ok_or_else(|| format!("counters metadata lacks {k}"));
+    let Some(s) = s else {
+        return Ok(Counters::default());
+    };
+    let v: serde_json::Value =
+        serde_json::from_str(s).map_err(|e| format!("counters metadata: {e}"))?;
+    let get = |k: &str| {
+        v[k].as_u64()
+            .ok_or_else(|| format!("counters metadata lacks {k}"))
+    };
     Ok(Counters {
         episodes: get("episodes")?,
         steps: get("steps")?,

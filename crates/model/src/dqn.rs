@@ -114,14 +114,24 @@ impl StreamDqn {
     /// `max_a Q̂(s′, a)` of the target network for each state.
     pub fn target_max_q(&mut self, states: Tensor) -> Result<Vec<f32>, EngineError> {
         let q = self.target.forward(states)?;
-        Ok(q.data().chunks_exact(ACTIONS).map(|r| r[argmax(r)]).collect())
+        Ok(q.data()
+            .chunks_exact(ACTIONS)
+            .map(|r| r[argmax(r)])
+            .collect())
     }
 
     /// One gradient step on the loss `(y − Q(s, a))²` with the TD error
     /// clipped: `y = r` for terminal transitions, else `r + γ·max Q̂(s′)`.
-    pub fn update(&mut self, batch: Minibatch, cfg: &DqnConfig) -> Result<UpdateStats, EngineError> {
+    pub fn update(
+        &mut self,
+        batch: Minibatch,
+        cfg: &DqnConfig,
+    ) -> Result<UpdateStats, EngineError> {
         let n = batch.actions.len();
-        if batch.rewards.len() != n || batch.terminal.len() != n || batch.states.dims().first() != Some(&n) {
+        if batch.rewards.len() != n
+            || batch.terminal.len() != n
+            || batch.states.dims().first() != Some(&n)
+        {
             return Err(EngineError::Shape(format!(
                 "minibatch of {n} actions has {} rewards, {} terminal flags and {:?} states",
                 batch.rewards.len(),
@@ -134,7 +144,10 @@ impl StreamDqn {
             NextValues::MaxQ(v) => v,
         };
         if next_max.len() != n {
-            return Err(EngineError::Shape(format!("{} next values for {n} transitions", next_max.len())));
+            return Err(EngineError::Shape(format!(
+                "{} next values for {n} transitions",
+                next_max.len()
+            )));
         }
         let q = self.online.forward(batch.states)?;
         let mut grad = Tensor::zeros(q.dims());
@@ -147,7 +160,9 @@ impl StreamDqn {
             let row = &q.data()[i * ACTIONS..(i + 1) * ACTIONS];
             let a = batch.actions[i];
             if a >= ACTIONS {
-                return Err(EngineError::Shape(format!("action {a} out of range 0..{ACTIONS}")));
+                return Err(EngineError::Shape(format!(
+                    "action {a} out of range 0..{ACTIONS}"
+                )));
             }
             let y = if batch.terminal[i] {
                 batch.rewards[i]

@@ -32,7 +32,9 @@ impl std::str::FromStr for Normalisation {
         match s {
             "softmax" => Ok(Self::Softmax),
             "sum-ratio" | "original" => Ok(Self::SumRatio),
-            _ => Err(format!("unknown fusion normalisation {s:?}: use softmax or sum-ratio")),
+            _ => Err(format!(
+                "unknown fusion normalisation {s:?}: use softmax or sum-ratio"
+            )),
         }
     }
 }
@@ -95,7 +97,10 @@ pub fn fuse(streams: &[&[f32]], rule: Normalisation) -> Fused {
     for q in streams {
         let (n, f) = normalise(q, rule);
         fell_back |= f;
-        values.iter_mut().zip(&n).for_each(|(v, x)| *v += x / streams.len() as f32);
+        values
+            .iter_mut()
+            .zip(&n)
+            .for_each(|(v, x)| *v += x / streams.len() as f32);
     }
     Fused { values, fell_back }
 }

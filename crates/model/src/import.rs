@@ -31,15 +31,27 @@ pub fn import_stream(doc: &Document, stream: &mut StreamDqn) -> Result<ImportRep
     let root = doc.root.as_ref().ok_or_else(|| err("empty document"))?;
     match doc.class_of(root) {
         Some("nn.Sequential") => {}
-        other => return Err(err(format!("expected an nn.Sequential, found {}", other.unwrap_or("a plain value")))),
+        other => {
+            return Err(err(format!(
+                "expected an nn.Sequential, found {}",
+                other.unwrap_or("a plain value")
+            )))
+        }
     }
-    let fields = doc.fields(root).ok_or_else(|| err("nn.Sequential without fields"))?;
-    let modules = doc.get(fields, "modules").ok_or_else(|| err("nn.Sequential without a modules list"))?;
+    let fields = doc
+        .fields(root)
+        .ok_or_else(|| err("nn.Sequential without fields"))?;
+    let modules = doc
+        .get(fields, "modules")
+        .ok_or_else(|| err("nn.Sequential without a modules list"))?;
     let Value::Table(list) = modules else {
         return Err(err("modules is not a table"));
     };
     let modules = doc.array(*list)?;
-    let classes: Vec<String> = modules.iter().map(|m| doc.class_of(m).unwrap_or("?").to_string()).collect();
+    let classes: Vec<String> = modules
+        .iter()
+        .map(|m| doc.class_of(m).unwrap_or("?").to_string())
+        .collect();
     let learning: Vec<&Value> = modules
         .iter()
         .copied()
@@ -56,16 +68,22 @@ pub fn import_stream(doc: &Document, stream: &mut StreamDqn) -> Result<ImportRep
     }
     let pools = classes.iter().filter(|c| c.contains("MaxPooling")).count();
     if pools != 3 {
-        return Err(err(format!("expected 3 max-pooling layers, found {pools} in {classes:?}")));
+        return Err(err(format!(
+            "expected 3 max-pooling layers, found {pools} in {classes:?}"
+        )));
     }
     let mut weights = Vec::new();
     for (m, &(name, family, cin, cout, k, s, p)) in learning.iter().zip(&EXPECTED) {
         let class = doc.class_of(m).unwrap_or("?");
-        let f = doc.fields(m).ok_or_else(|| err(format!("{class} without fields")))?;
+        let f = doc
+            .fields(m)
+            .ok_or_else(|| err(format!("{class} without fields")))?;
         let num = |key: &str| doc.get(f, key).and_then(Value::as_number);
         if family == "conv" {
             if !class.contains("Convolution") {
-                return Err(err(format!("{name}: expected a convolution, found {class}")));
+                return Err(err(format!(
+                    "{name}: expected a convolution, found {class}"
+                )));
             }
             let got = [
                 num("nInputPlane"),
@@ -87,12 +105,20 @@ pub fn import_stream(doc: &Document, stream: &mut StreamDqn) -> Result<ImportRep
             return Err(err(format!("{name}: expected nn.Linear, found {class}")));
         }
         let tensor = |key: &str| -> Result<Vec<f32>, Torch7Error> {
-            let v = doc.get(f, key).ok_or_else(|| err(format!("{name}: {class} has no {key}")))?;
-            let (_, vals) = doc.tensor_values(v).map_err(|e| err(format!("{name}.{key}: {e}")))?;
+            let v = doc
+                .get(f, key)
+                .ok_or_else(|| err(format!("{name}: {class} has no {key}")))?;
+            let (_, vals) = doc
+                .tensor_values(v)
+                .map_err(|e| err(format!("{name}.{key}: {e}")))?;
             Ok(vals.into_iter().map(|x| x as f32).collect())
         };
         let (w, b) = (tensor("weight")?, tensor("bias")?);
-        let want_w = if family == "conv" { cout * cin * k * k } else { cout * cin };
+        let want_w = if family == "conv" {
+            cout * cin * k * k
+        } else {
+            cout * cin
+        };
         if w.len() != want_w || b.len() != cout {
             return Err(err(format!(
                 "{name}: weight has {} values and bias {}, expected {want_w} and {cout}",

@@ -108,7 +108,12 @@ impl Mdqn {
 
     /// Q-values of one state per stream given (`[1, 8, 198, 198]` each; at
     /// least one), and their fusion. The two streams run in parallel.
-    pub fn decide(&mut self, gray: Option<Tensor>, depth: Option<Tensor>, rule: Normalisation) -> Result<Decision, EngineError> {
+    pub fn decide(
+        &mut self,
+        gray: Option<Tensor>,
+        depth: Option<Tensor>,
+        rule: Normalisation,
+    ) -> Result<Decision, EngineError> {
         let (g, d) = rayon::join(
             || gray.map(|s| self.gray.q_values(s)).transpose(),
             || depth.map(|s| self.depth.q_values(s)).transpose(),
@@ -117,15 +122,26 @@ impl Mdqn {
         let (g, d) = (g?.map(first_row), d?.map(first_row));
         let present: Vec<&[f32]> = [g.as_deref(), d.as_deref()].into_iter().flatten().collect();
         if present.is_empty() {
-            return Err(EngineError::State("a decision needs a grey or a depth state".into()));
+            return Err(EngineError::State(
+                "a decision needs a grey or a depth state".into(),
+            ));
         }
         let fused = fuse(&present, rule);
-        Ok(Decision { gray: g, depth: d, fused })
+        Ok(Decision {
+            gray: g,
+            depth: d,
+            fused,
+        })
     }
 
     /// One update of each stream given a minibatch, independently (each
     /// from its own Q-values), the two in parallel.
-    pub fn update(&mut self, gray: Option<Minibatch>, depth: Option<Minibatch>, cfg: &DqnConfig) -> Result<[Option<UpdateStats>; 2], EngineError> {
+    pub fn update(
+        &mut self,
+        gray: Option<Minibatch>,
+        depth: Option<Minibatch>,
+        cfg: &DqnConfig,
+    ) -> Result<[Option<UpdateStats>; 2], EngineError> {
         let (g, d) = rayon::join(
             || gray.map(|b| self.gray.update(b, cfg)).transpose(),
             || depth.map(|b| self.depth.update(b, cfg)).transpose(),

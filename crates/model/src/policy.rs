@@ -52,7 +52,12 @@ pub struct Choice {
 }
 
 /// With probability ε a uniformly random action, otherwise the greedy one.
-pub fn epsilon_greedy(greedy_action: usize, actions: usize, epsilon: f64, rng: &mut impl Rng) -> Choice {
+pub fn epsilon_greedy(
+    greedy_action: usize,
+    actions: usize,
+    epsilon: f64,
+    rng: &mut impl Rng,
+) -> Choice {
     if rng.random::<f64>() < epsilon {
         Choice {
             action: rng.random_range(0..actions),

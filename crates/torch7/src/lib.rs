@@ -199,7 +199,9 @@ impl Object {
     /// The class name.
     pub fn class(&self) -> &str {
         match self {
-            Object::Tensor { class, .. } | Object::Storage { class, .. } | Object::Class { class, .. } => class,
+            Object::Tensor { class, .. }
+            | Object::Storage { class, .. }
+            | Object::Class { class, .. } => class,
         }
     }
 }
@@ -250,7 +252,10 @@ impl Document {
         match v {
             Value::Table(t) => Some(*t),
             Value::Object(o) => match self.object(*o) {
-                Object::Class { content: Value::Table(t), .. } => Some(*t),
+                Object::Class {
+                    content: Value::Table(t),
+                    ..
+                } => Some(*t),
                 _ => None,
             },
             _ => None,
@@ -291,7 +296,10 @@ impl Document {
         items.sort_by_key(|(k, _)| *k);
         for (i, (k, _)) in items.iter().enumerate() {
             if *k != i as i64 + 1 {
-                return Err(Torch7Error::Unexpected(format!("list is missing index {}", i + 1)));
+                return Err(Torch7Error::Unexpected(format!(
+                    "list is missing index {}",
+                    i + 1
+                )));
             }
         }
         Ok(items.into_iter().map(|(_, v)| v).collect())
@@ -301,7 +309,9 @@ impl Document {
     /// row-major), following its strides and offset.
     pub fn tensor_values(&self, v: &Value) -> Result<(Vec<usize>, Vec<f64>)> {
         let Value::Object(id) = v else {
-            return Err(Torch7Error::Unexpected(format!("expected a tensor, found {v:?}")));
+            return Err(Torch7Error::Unexpected(format!(
+                "expected a tensor, found {v:?}"
+            )));
         };
         let Object::Tensor { header, class } = self.object(*id) else {
             return Err(Torch7Error::Unexpected(format!(
@@ -310,15 +320,23 @@ impl Document {
             )));
         };
         let sizes: Vec<usize> = header.sizes.iter().map(|&s| s as usize).collect();
-        let count: usize = if sizes.is_empty() { 0 } else { sizes.iter().product() };
+        let count: usize = if sizes.is_empty() {
+            0
+        } else {
+            sizes.iter().product()
+        };
         let Some(sid) = header.storage else {
             if count == 0 {
                 return Ok((sizes, Vec::new()));
             }
-            return Err(Torch7Error::Unexpected(format!("{class} of size {sizes:?} has no storage")));
+            return Err(Torch7Error::Unexpected(format!(
+                "{class} of size {sizes:?} has no storage"
+            )));
         };
         let Object::Storage { data, .. } = self.object(sid) else {
-            return Err(Torch7Error::Unexpected(format!("{class} points at a non-storage")));
+            return Err(Torch7Error::Unexpected(format!(
+                "{class} points at a non-storage"
+            )));
         };
         // Check the furthest element lies inside the storage.
         let mut last = header.offset;
@@ -375,10 +393,14 @@ impl Reader<'_> {
         Ok(s)
     }
     fn int(&mut self, what: &'static str) -> Result<i32> {
-        Ok(i32::from_le_bytes(self.take(4, what)?.try_into().expect("4 bytes")))
+        Ok(i32::from_le_bytes(
+            self.take(4, what)?.try_into().expect("4 bytes"),
+        ))
     }
     fn long(&mut self, what: &'static str) -> Result<i64> {
-        Ok(i64::from_le_bytes(self.take(8, what)?.try_into().expect("8 bytes")))
+        Ok(i64::from_le_bytes(
+            self.take(8, what)?.try_into().expect("8 bytes"),
+        ))
     }
     fn length(&mut self, what: &'static str, elem: usize) -> Result<usize> {
         let at = self.pos;
@@ -477,7 +499,8 @@ impl Reader<'_> {
         } else {
             (0, first)
         };
-        let class = String::from_utf8(class).map_err(|_| self.malformed(at, "class name is not UTF-8".into()))?;
+        let class = String::from_utf8(class)
+            .map_err(|_| self.malformed(at, "class name is not UTF-8".into()))?;
         let id = ObjectId(self.doc.objects.len());
         // Reserve the slot so that back-references inside resolve to it.
         self.doc.objects.push(Object::Class {
@@ -486,8 +509,12 @@ impl Reader<'_> {
             content: Value::Nil,
         });
         self.memo.insert(index, Value::Object(id));
-        let obj = if let Some(kind) = class.strip_prefix("torch.").and_then(|c| c.strip_suffix("Tensor")) {
-            storage_kind(kind).ok_or_else(|| self.malformed(at, format!("unsupported tensor class {class}")))?;
+        let obj = if let Some(kind) = class
+            .strip_prefix("torch.")
+            .and_then(|c| c.strip_suffix("Tensor"))
+        {
+            storage_kind(kind)
+                .ok_or_else(|| self.malformed(at, format!("unsupported tensor class {class}")))?;
             let nd = self.int("a tensor's dimension count")?;
             if !(0..=64).contains(&nd) {
                 return Err(self.malformed(at, format!("{class} with {nd} dimensions")));
@@ -506,7 +533,9 @@ impl Reader<'_> {
             let offset = self.long("a storage offset")? - 1;
             let storage = match self.value()? {
                 Value::Nil => None,
-                Value::Object(s) if matches!(self.doc.objects[s.0], Object::Storage { .. }) => Some(s),
+                Value::Object(s) if matches!(self.doc.objects[s.0], Object::Storage { .. }) => {
+                    Some(s)
+                }
                 other => return Err(self.malformed(at, format!("{class} storage is {other:?}"))),
             };
             Object::Tensor {
@@ -518,13 +547,21 @@ impl Reader<'_> {
                     storage,
                 },
             }
-        } else if let Some(kind) = class.strip_prefix("torch.").and_then(|c| c.strip_suffix("Storage")) {
-            let elem = storage_kind(kind).ok_or_else(|| self.malformed(at, format!("unsupported storage class {class}")))?;
+        } else if let Some(kind) = class
+            .strip_prefix("torch.")
+            .and_then(|c| c.strip_suffix("Storage"))
+        {
+            let elem = storage_kind(kind)
+                .ok_or_else(|| self.malformed(at, format!("unsupported storage class {class}")))?;
             let n = self.long("a storage size")?;
-            if n < 0 || (n as u64).saturating_mul(elem as u64) > (self.bytes.len() - self.pos) as u64 {
+            if n < 0
+                || (n as u64).saturating_mul(elem as u64) > (self.bytes.len() - self.pos) as u64
+            {
                 return Err(Torch7Error::Truncated {
                     offset: self.pos,
-                    needed: (n.max(0) as usize).saturating_mul(elem).saturating_sub(self.bytes.len() - self.pos),
+                    needed: (n.max(0) as usize)
+                        .saturating_mul(elem)
+                        .saturating_sub(self.bytes.len() - self.pos),
                     what: "storage data",
                 });
             }
@@ -532,10 +569,17 @@ impl Reader<'_> {
             let data = decode_storage(kind, raw);
             Object::Storage { class, data }
         } else if class.starts_with("torch.Cuda") {
-            return Err(self.malformed(at, format!("{class} is a GPU object; save the model with :float() first")));
+            return Err(self.malformed(
+                at,
+                format!("{class} is a GPU object; save the model with :float() first"),
+            ));
         } else {
             let content = self.value()?;
-            Object::Class { class, version, content }
+            Object::Class {
+                class,
+                version,
+                content,
+            }
         };
         self.doc.objects[id.0] = obj;
         Ok(Value::Object(id))
@@ -556,11 +600,31 @@ fn storage_kind(kind: &str) -> Option<usize> {
 
 fn decode_storage(kind: &str, raw: &[u8]) -> StorageData {
     match kind {
-        "Float" => StorageData::F32(raw.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()),
-        "Double" => StorageData::F64(raw.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect()),
-        "Long" => StorageData::I64(raw.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap())).collect()),
-        "Int" => StorageData::I32(raw.chunks_exact(4).map(|c| i32::from_le_bytes(c.try_into().unwrap())).collect()),
-        "Short" => StorageData::I16(raw.chunks_exact(2).map(|c| i16::from_le_bytes(c.try_into().unwrap())).collect()),
+        "Float" => StorageData::F32(
+            raw.chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+                .collect(),
+        ),
+        "Double" => StorageData::F64(
+            raw.chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+                .collect(),
+        ),
+        "Long" => StorageData::I64(
+            raw.chunks_exact(8)
+                .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+                .collect(),
+        ),
+        "Int" => StorageData::I32(
+            raw.chunks_exact(4)
+                .map(|c| i32::from_le_bytes(c.try_into().unwrap()))
+                .collect(),
+        ),
+        "Short" => StorageData::I16(
+            raw.chunks_exact(2)
+                .map(|c| i16::from_le_bytes(c.try_into().unwrap()))
+                .collect(),
+        ),
         "Char" => StorageData::I8(raw.iter().map(|&b| b as i8).collect()),
         _ => StorageData::U8(raw.to_vec()),
     }

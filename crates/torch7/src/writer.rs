@@ -103,7 +103,11 @@ impl Writer {
     }
     /// A back-reference to an earlier table (`is_table`) or object.
     pub fn reference(&mut self, is_table: bool, index: i32) {
-        self.int(if is_table { super::TYPE_TABLE } else { super::TYPE_TORCH });
+        self.int(if is_table {
+            super::TYPE_TABLE
+        } else {
+            super::TYPE_TORCH
+        });
         self.int(index);
     }
     /// The bytes written.

@@ -21,6 +21,9 @@ pub struct Conv2d {
     stride: usize,
     pad: usize,
     relu: bool,
+    /// Input given as `[N, C, H, W]` (PyTorch's layout) instead of
+    /// channels-last; the layout change is fused into the padding copy.
+    input_nchw: bool,
     isa: Isa,
     weight: Param,
     bias: Param,
@@ -39,11 +42,20 @@ impl Conv2d {
             stride,
             pad,
             relu,
+            input_nchw: false,
             isa: Isa::detect(),
             weight: Param::new("weight", Tensor::zeros(&[cout, cin, k, k])),
             bias: Param::new("bias", Tensor::zeros(&[cout])),
             padded: Vec::new(),
         }
+    }
+
+    /// Takes its input as `[N, C, H, W]`, the layout of PyTorch and of the
+    /// network's input, and moves it to channels-last while padding it (one
+    /// pass instead of two). Its input gradient, if asked for, is `[N, C, H, W]` too.
+    pub fn with_nchw_input(mut self) -> Self {
+        self.input_nchw = true;
+        self
     }
 
     /// Uses the given kernels instead of the detected ones.
@@ -77,18 +89,73 @@ impl Conv2d {
         p
     }
 
+    /// `[N, H, W, C]` of the input, whatever its layout.
+    fn nhwc_dims(&self, d: &[usize]) -> [usize; 4] {
+        if self.input_nchw {
+            [d[0], d[2], d[3], d[1]]
+        } else {
+            [d[0], d[1], d[2], d[3]]
+        }
+    }
+
     fn geom(&self, dims: &[usize]) -> Geom {
+        let d = self.nhwc_dims(dims);
         let p2 = 2 * self.pad;
         Geom::new(
-            dims[0],
-            dims[1] + p2,
-            dims[2] + p2,
+            d[0],
+            d[1] + p2,
+            d[2] + p2,
             self.cin,
             self.k,
             self.stride,
             self.cout,
         )
     }
+
+    /// Whether forward keeps its own padded channels-last copy of the input.
+    fn copies_input(&self) -> bool {
+        self.pad > 0 || self.input_nchw
+    }
+}
+
+/// Copies `[n, c, h, w]` into the middle of `[n, h+2p, w+2p, c]` zeros.
+///
+/// Each output row is written once, borders included, so the buffer needs
+/// no clearing when it is reused.
+fn pad_from_nchw(x: &[f32], n: usize, c: usize, h: usize, w: usize, p: usize, out: &mut Vec<f32>) {
+    let (ph, pw) = (h + 2 * p, w + 2 * p);
+    out.resize(n * ph * pw * c, 0.0);
+    out.par_chunks_mut(pw * c).enumerate().for_each(|(row, o)| {
+        let (s, r) = (row / ph, row % ph);
+        if r < p || r >= h + p {
+            o.fill(0.0);
+            return;
+        }
+        o[..p * c].fill(0.0);
+        o[(w + p) * c..].fill(0.0);
+        let xs = &x[s * c * h * w..(s + 1) * c * h * w];
+        let r = r - p;
+        let mid = &mut o[p * c..(w + p) * c];
+        if c == 8 {
+            // The network's input: eight frames. Gathering a pixel's eight
+            // values and storing them together is several times faster
+            // than eight strided passes.
+            let rows: [&[f32]; 8] =
+                std::array::from_fn(|ch| &xs[(ch * h + r) * w..(ch * h + r + 1) * w]);
+            for (j, px) in mid.chunks_exact_mut(8).enumerate() {
+                for ch in 0..8 {
+                    px[ch] = rows[ch][j];
+                }
+            }
+        } else {
+            for ch in 0..c {
+                let src = &xs[(ch * h + r) * w..(ch * h + r + 1) * w];
+                for (j, &v) in src.iter().enumerate() {
+                    mid[j * c + ch] = v;
+                }
+            }
+        }
+    });
 }
 
 /// Copies `[n, h, w, c]` into the middle of `[n, h+2p, w+2p, c]` zeros.
@@ -116,17 +183,23 @@ pub(crate) fn pad_nhwc(
 }
 
 impl Layer for Conv2d {
-    fn output_dims(&self, d: &[usize]) -> Result<Vec<usize>, String> {
-        if d.len() != 4 || d[3] != self.cin {
-            return Err(format!("{self} wants [N, H, W, {}], got {d:?}", self.cin));
+    fn output_dims(&self, dims: &[usize]) -> Result<Vec<usize>, String> {
+        if dims.len() != 4 || self.nhwc_dims(dims)[3] != self.cin {
+            let want = if self.input_nchw {
+                format!("[N, {}, H, W]", self.cin)
+            } else {
+                format!("[N, H, W, {}]", self.cin)
+            };
+            return Err(format!("{self} wants {want}, got {dims:?}"));
         }
+        let d = self.nhwc_dims(dims);
         if d[1] + 2 * self.pad < self.k || d[2] + 2 * self.pad < self.k {
             return Err(format!(
                 "{self}: input {}x{} is smaller than the kernel",
                 d[1], d[2]
             ));
         }
-        let g = self.geom(d);
+        let g = self.geom(dims);
         Ok(vec![d[0], g.out_h, g.out_w, self.cout])
     }
 
@@ -135,9 +208,13 @@ impl Layer for Conv2d {
         let g = self.geom(d);
         let w = self.packed(false);
         let mut y = Tensor::zeros(&[g.n, g.out_h, g.out_w, g.cout]);
-        let x = if self.pad > 0 {
+        let x = if self.copies_input() {
             let mut padded = std::mem::take(&mut self.padded);
-            pad_nhwc(input.data(), d[0], d[1], d[2], d[3], self.pad, &mut padded);
+            if self.input_nchw {
+                pad_from_nchw(input.data(), d[0], d[1], d[2], d[3], self.pad, &mut padded);
+            } else {
+                pad_nhwc(input.data(), d[0], d[1], d[2], d[3], self.pad, &mut padded);
+            }
             self.padded = padded;
             &self.padded[..]
         } else {
@@ -180,7 +257,7 @@ impl Layer for Conv2d {
             db.iter_mut().zip(px).for_each(|(b, v)| *b += v);
         }
         // Weight gradient, packed [kh][kw][ci][co], unpacked into PyTorch's layout.
-        let x = if self.pad > 0 {
+        let x = if self.copies_input() {
             &self.padded[..]
         } else {
             input.data()
@@ -202,7 +279,22 @@ impl Layer for Conv2d {
         if !need_input_grad {
             return None;
         }
-        Some(self.input_grad(d, &g, &dy))
+        let dx = self.input_grad(&self.nhwc_dims(d), &g, &dy);
+        if !self.input_nchw {
+            return Some(dx);
+        }
+        // Back to [N, C, H, W].
+        let [n, h, w, c] = self.nhwc_dims(d);
+        let mut out = Tensor::zeros(d);
+        let (src, dst) = (dx.data(), out.data_mut());
+        for s in 0..n {
+            for px in 0..h * w {
+                for ch in 0..c {
+                    dst[(s * c + ch) * h * w + px] = src[(s * h * w + px) * c + ch];
+                }
+            }
+        }
+        Some(out)
     }
 
     fn params(&self) -> Vec<&Param> {
@@ -297,6 +389,9 @@ impl fmt::Display for Conv2d {
         )?;
         if self.relu {
             write!(f, " + nn.ReLU")?;
+        }
+        if self.input_nchw {
+            write!(f, " [NCHW input]")?;
         }
         Ok(())
     }

@@ -65,10 +65,35 @@ impl Layer for MaxPool2d {
                     for pw in 0..ow {
                         let o = (ph * ow + pw) * c;
                         let (yo, ao) = (&mut ys[o..o + c], &mut am[o..o + c]);
+                        let tap = |kh: usize, kw: usize| ((ph * s + kh) * w + pw * s + kw) * c;
+                        if c % 16 == 0 {
+                            // Sixteen channels at a time in fixed-size arrays,
+                            // which the compiler turns into vector compares
+                            // and blends.
+                            for c0 in (0..c).step_by(16) {
+                                let mut m = [f32::NEG_INFINITY; 16];
+                                let mut a = [0u8; 16];
+                                for kh in 0..k {
+                                    for kw in 0..k {
+                                        let xv: &[f32; 16] =
+                                            xs[tap(kh, kw) + c0..][..16].try_into().expect("16");
+                                        let idx = (kh * k + kw) as u8;
+                                        for l in 0..16 {
+                                            let gt = xv[l] > m[l];
+                                            m[l] = if gt { xv[l] } else { m[l] };
+                                            a[l] = if gt { idx } else { a[l] };
+                                        }
+                                    }
+                                }
+                                yo[c0..c0 + 16].copy_from_slice(&m);
+                                ao[c0..c0 + 16].copy_from_slice(&a);
+                            }
+                            continue;
+                        }
                         yo.fill(f32::NEG_INFINITY);
                         for kh in 0..k {
                             for kw in 0..k {
-                                let xi = ((ph * s + kh) * w + pw * s + kw) * c;
+                                let xi = tap(kh, kw);
                                 let idx = (kh * k + kw) as u8;
                                 for ((yv, av), &xv) in
                                     yo.iter_mut().zip(ao.iter_mut()).zip(&xs[xi..xi + c])
