@@ -193,6 +193,15 @@ pub struct Loaded {
     pub metadata: BTreeMap<String, String>,
 }
 
+impl std::fmt::Debug for Loaded {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Loaded")
+            .field("counters", &self.model.counters)
+            .field("metadata", &self.metadata)
+            .finish_non_exhaustive()
+    }
+}
+
 /// Reads and checks a checkpoint: every expected tensor present, `F32`, with
 /// its shape, and nothing else; the format tag and version known.
 pub fn load(path: &Path) -> Result<Loaded, CheckpointError> {
