@@ -251,7 +251,7 @@ fn finite_difference_check(name: &str, layer: &mut dyn Layer, x: Tensor, seed: u
     let y = layer.forward(&x);
     let r: Vec<f32> = (0..y.len()).map(|_| rng.random_range(-1.0..1.0)).collect();
     let gy = Tensor::from_vec(y.dims(), r.clone()).unwrap();
-    for (_, p) in layer.params_mut().into_iter().enumerate() {
+    for p in layer.params_mut().into_iter() {
         p.grad.fill_zero();
     }
     let dx = layer.backward(&x, &y, &gy, true).expect("input gradient");

@@ -144,48 +144,61 @@ pub fn write_png(path: &Path, frame: &Frame) -> Result<(), FrameError> {
     w.finish().map_err(derr)
 }
 
-/// One line (row or column) resampled as Torch7's `image.scale` bilinear
-/// mode does: linear interpolation with the end points aligned when
-/// enlarging; when shrinking, each output is the mean of the input span it
-/// covers, fractional at both ends.
-fn scale_line(src: &[f32], dst: &mut [f32]) {
-    let (sl, dl) = (src.len(), dst.len());
-    if dl > sl {
-        if sl == 1 {
-            dst.fill(src[0]);
-            return;
-        }
-        let scale = (sl - 1) as f32 / (dl - 1) as f32;
-        for (di, d) in dst.iter_mut().enumerate().take(dl - 1) {
-            let sf = di as f32 * scale;
-            let si = sf as usize;
-            let f = sf - si as f32;
-            *d = (1.0 - f) * src[si] + f * src[(si + 1).min(sl - 1)];
-        }
-        dst[dl - 1] = src[sl - 1];
-    } else if dl < sl {
-        let scale = sl as f32 / dl as f32;
-        let (mut si0_i, mut si0_f) = (0usize, 0.0f32);
-        for (di, d) in dst.iter_mut().enumerate() {
-            let s1 = (di + 1) as f32 * scale;
-            let si1_i = s1 as usize;
-            let si1_f = s1 - si1_i as f32;
-            let mut acc = (1.0 - si0_f) * src[si0_i.min(sl - 1)];
-            let mut n = 1.0 - si0_f;
-            for &v in &src[(si0_i + 1).min(sl)..si1_i.min(sl)] {
-                acc += v;
-                n += 1.0;
+/// How each output of a resampled line is made from the input: a run of
+/// consecutive inputs with their weights, and a divisor.
+///
+/// It follows Torch7's `image.scale` bilinear mode: linear interpolation with
+/// the end points aligned when enlarging; when shrinking, each output is the
+/// mean of the input span it covers, fractional at both ends. Terms are
+/// summed in Torch7's order, so results are the same to the last bit.
+struct LinePlan {
+    /// (first input, weights of the consecutive inputs from it, divisor).
+    taps: Vec<(usize, Vec<f32>, f32)>,
+}
+
+impl LinePlan {
+    fn new(sl: usize, dl: usize) -> LinePlan {
+        let mut taps = Vec::with_capacity(dl);
+        if dl > sl {
+            if sl == 1 {
+                taps.resize(dl, (0, vec![1.0], 1.0));
+                return LinePlan { taps };
             }
-            if si1_i < sl {
-                acc += si1_f * src[si1_i];
-                n += si1_f;
+            let scale = (sl - 1) as f32 / (dl - 1) as f32;
+            for di in 0..dl - 1 {
+                let sf = di as f32 * scale;
+                let si = sf as usize;
+                let f = sf - si as f32;
+                taps.push((si, vec![1.0 - f, f], 1.0));
             }
-            *d = acc / n;
-            si0_i = si1_i;
-            si0_f = si1_f;
+            taps.push((sl - 1, vec![1.0], 1.0));
+        } else if dl < sl {
+            let scale = sl as f32 / dl as f32;
+            let (mut si0_i, mut si0_f) = (0usize, 0.0f32);
+            for di in 0..dl {
+                let s1 = (di + 1) as f32 * scale;
+                let si1_i = s1 as usize;
+                let si1_f = s1 - si1_i as f32;
+                let mut w = vec![1.0 - si0_f];
+                let mut n = 1.0 - si0_f;
+                let interior = (si0_i + 1..si1_i.min(sl)).len();
+                w.extend(std::iter::repeat_n(1.0, interior));
+                // Torch7 adds the ones one at a time; so does this, for the same divisor.
+                for _ in 0..interior {
+                    n += 1.0;
+                }
+                if si1_i < sl {
+                    w.push(si1_f);
+                    n += si1_f;
+                }
+                taps.push((si0_i, w, n));
+                si0_i = si1_i;
+                si0_f = si1_f;
+            }
+        } else {
+            taps.extend((0..sl).map(|i| (i, vec![1.0], 1.0)));
         }
-    } else {
-        dst.copy_from_slice(src);
+        LinePlan { taps }
     }
 }
 
@@ -193,20 +206,32 @@ fn scale_line(src: &[f32], dst: &mut [f32]) {
 /// 'bilinear')`: rows first, then columns, in f32.
 pub fn scale_bilinear_torch(src: &[f32], w: usize, h: usize, dw: usize, dh: usize) -> Vec<f32> {
     assert_eq!(src.len(), w * h, "image size");
+    let (rows, cols) = (LinePlan::new(w, dw), LinePlan::new(h, dh));
     let mut tmp = vec![0.0; dw * h];
     for r in 0..h {
-        scale_line(&src[r * w..(r + 1) * w], &mut tmp[r * dw..(r + 1) * dw]);
+        let (s, d) = (&src[r * w..(r + 1) * w], &mut tmp[r * dw..(r + 1) * dw]);
+        for (o, (start, wts, n)) in d.iter_mut().zip(&rows.taps) {
+            let mut acc = 0.0f32;
+            for (k, &wt) in wts.iter().enumerate() {
+                let v = wt * s[start + k];
+                acc = if k == 0 { v } else { acc + v };
+            }
+            *o = acc / n;
+        }
     }
+    // Columns: whole rows at a time, so that the inner loop runs along
+    // memory; each output keeps Torch7's order of terms.
     let mut out = vec![0.0; dw * dh];
-    let (mut col, mut res) = (vec![0.0; h], vec![0.0; dh]);
-    for c in 0..dw {
-        for r in 0..h {
-            col[r] = tmp[r * dw + c];
+    for (orow, (start, wts, n)) in out.chunks_exact_mut(dw).zip(&cols.taps) {
+        for (k, &wt) in wts.iter().enumerate() {
+            let trow = &tmp[(start + k) * dw..(start + k + 1) * dw];
+            if k == 0 {
+                orow.iter_mut().zip(trow).for_each(|(o, &t)| *o = wt * t);
+            } else {
+                orow.iter_mut().zip(trow).for_each(|(o, &t)| *o += wt * t);
+            }
         }
-        scale_line(&col, &mut res);
-        for r in 0..dh {
-            out[r * dw + c] = res[r];
-        }
+        orow.iter_mut().for_each(|o| *o /= n);
     }
     out
 }

@@ -122,6 +122,7 @@ impl StreamDqn {
 
     /// One gradient step on the loss `(y − Q(s, a))²` with the TD error
     /// clipped: `y = r` for terminal transitions, else `r + γ·max Q̂(s′)`.
+    #[allow(clippy::needless_range_loop)] // one index into six parallel arrays
     pub fn update(
         &mut self,
         batch: Minibatch,

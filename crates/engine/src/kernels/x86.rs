@@ -10,13 +10,13 @@ use super::portable;
 
 /// Output-channel vectors per tile for a channel count.
 fn vectors_for(cout: usize) -> Option<usize> {
-    if cout % 16 != 0 {
+    if !cout.is_multiple_of(16) {
         return None;
     }
     let v = cout / 16;
-    Some(if v % 4 == 0 {
+    Some(if v.is_multiple_of(4) {
         4
-    } else if v % 2 == 0 {
+    } else if v.is_multiple_of(2) {
         2
     } else {
         1
@@ -169,7 +169,7 @@ fn taps_for(nv: usize, kc: usize) -> usize {
     choices
         .iter()
         .copied()
-        .find(|&t| kc % t == 0)
+        .find(|&t| kc.is_multiple_of(t))
         .unwrap_or(choices[0])
 }
 

@@ -1,0 +1,257 @@
+//! The `mdqn` binary end to end: init, infer (against the library and, where
+//! torch is importable, against PyTorch), import, and its error messages.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use mdqn_frames::{frame_path, write_png, Camera, Frame};
+
+fn mdqn() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_mdqn"))
+}
+
+fn run_ok(cmd: &mut Command) -> String {
+    let out = cmd.output().expect("run mdqn");
+    assert!(
+        out.status.success(),
+        "mdqn failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+fn repo_root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// Eight grey and (optionally) eight 16-bit depth frames of one step, with
+/// a moving bright blob so that the frames differ.
+fn write_step(dir: &Path, step: u64, gray: bool) {
+    for i in 1..=8usize {
+        let px = |x: usize, y: usize| {
+            ((x as i64 - 100 - 10 * i as i64).pow(2) + (y as i64 - 120).pow(2)) < 900
+        };
+        if gray {
+            let f = Frame {
+                width: 320,
+                height: 240,
+                bits: 8,
+                pixels: (0..320 * 240)
+                    .map(|p| {
+                        if px(p % 320, p / 320) {
+                            230
+                        } else {
+                            ((p * 7) % 50) as u16
+                        }
+                    })
+                    .collect(),
+            };
+            write_png(&frame_path(dir, Camera::Gray, step, i), &f).unwrap();
+        }
+        let d = Frame {
+            width: 320,
+            height: 240,
+            bits: 16,
+            pixels: (0..320 * 240)
+                .map(|p| {
+                    if px(p % 320, p / 320) {
+                        1200
+                    } else {
+                        3500 + (p % 13) as u16
+                    }
+                })
+                .collect(),
+        };
+        write_png(&frame_path(dir, Camera::Depth, step, i), &d).unwrap();
+    }
+}
+
+#[test]
+fn init_then_infer_matches_the_library() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("init.safetensors");
+    run_ok(mdqn().args(["init", "--seed", "3", "--out"]).arg(&ckpt));
+    let state = dir.path().join("step");
+    std::fs::create_dir(&state).unwrap();
+    write_step(&state, 17, true);
+    let out = run_ok(
+        mdqn()
+            .args(["infer", "--json", "--checkpoint"])
+            .arg(&ckpt)
+            .arg("--state")
+            .arg(&state),
+    );
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["step"], 17);
+    // The same computation in-process.
+    let mut model = mdqn_model::checkpoint::load(&ckpt).unwrap().model;
+    let load = |cam| {
+        let s = mdqn_frames::load_state(&state, cam, 17, 8, 198).unwrap();
+        Some(mdqn_engine::Tensor::from_vec(&[1, 8, 198, 198], s).unwrap())
+    };
+    let d = model
+        .decide(
+            load(Camera::Gray),
+            load(Camera::Depth),
+            mdqn_model::Normalisation::Softmax,
+        )
+        .unwrap();
+    let got: Vec<f32> = v["gray"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap() as f32)
+        .collect();
+    assert_eq!(got, d.gray.unwrap());
+    assert_eq!(
+        v["action_index"].as_u64().unwrap() as usize,
+        d.fused.argmax()
+    );
+    // Text output names the decision.
+    let text = run_ok(
+        mdqn()
+            .args(["infer", "--checkpoint"])
+            .arg(&ckpt)
+            .arg("--state")
+            .arg(&state),
+    );
+    assert!(text.contains("decision: "), "{text}");
+}
+
+#[test]
+fn depth_only_steps_use_the_depth_stream_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("m.safetensors");
+    run_ok(mdqn().args(["init", "--out"]).arg(&ckpt));
+    write_step(dir.path(), 5, false);
+    let out = run_ok(
+        mdqn()
+            .args(["infer", "--json", "--checkpoint"])
+            .arg(&ckpt)
+            .arg("--state")
+            .arg(dir.path()),
+    );
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert!(v["gray"].is_null());
+    assert_eq!(v["depth"].as_array().unwrap().len(), 4);
+}
+
+#[test]
+fn errors_name_the_file_and_what_is_wrong() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.safetensors");
+    std::fs::write(&bad, b"garbage").unwrap();
+    let out = mdqn()
+        .args(["infer", "--checkpoint"])
+        .arg(&bad)
+        .arg("--state")
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("bad.safetensors"), "{err}");
+
+    let ckpt = dir.path().join("m.safetensors");
+    run_ok(mdqn().args(["init", "--out"]).arg(&ckpt));
+    let out = mdqn()
+        .args(["infer", "--checkpoint"])
+        .arg(&ckpt)
+        .arg("--state")
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("holds no frames"));
+
+    let not_t7 = dir.path().join("x.net");
+    std::fs::write(&not_t7, [1u8, 0, 0, 0, 1]).unwrap();
+    let out = mdqn()
+        .args(["import", "torch7"])
+        .arg(&not_t7)
+        .args(["--stream", "depth", "--into"])
+        .arg(&ckpt)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("x.net") && err.contains("truncated"), "{err}");
+}
+
+#[test]
+fn the_authors_model_imports_from_the_command_line() {
+    let fixture = repo_root().join("../shared/fixtures/deephri/model_cpu.net");
+    if !fixture.exists() {
+        eprintln!("skipping: {} is absent", fixture.display());
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("imported.safetensors");
+    let out = run_ok(
+        mdqn()
+            .args(["import", "torch7"])
+            .arg(&fixture)
+            .args(["--stream", "depth", "--into"])
+            .arg(&ckpt),
+    );
+    assert!(out.contains("nn.SpatialConvolution"), "{out}");
+    let l = mdqn_model::checkpoint::load(&ckpt).unwrap();
+    assert!(l.metadata["imported.depth"].ends_with("model_cpu.net"));
+    // Importing again into the existing checkpoint keeps its other stream.
+    let before = mdqn_model::checkpoint::tensors_of(&l.model)["gray.conv1.weight"]
+        .1
+        .clone();
+    run_ok(
+        mdqn()
+            .args(["import", "torch7"])
+            .arg(&fixture)
+            .args(["--stream", "depth", "--into"])
+            .arg(&ckpt),
+    );
+    let after = mdqn_model::checkpoint::load(&ckpt).unwrap();
+    assert_eq!(
+        mdqn_model::checkpoint::tensors_of(&after.model)["gray.conv1.weight"].1,
+        before
+    );
+}
+
+#[test]
+fn infer_matches_pytorch_loading_the_same_checkpoint() {
+    let probe = Command::new("python3")
+        .args(["-c", "import torch, safetensors, PIL, numpy"])
+        .output();
+    if !matches!(probe, Ok(ref o) if o.status.success()) {
+        eprintln!("skipping: python3 with torch, safetensors, pillow and numpy is not available");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("m.safetensors");
+    run_ok(mdqn().args(["init", "--seed", "11", "--out"]).arg(&ckpt));
+    write_step(dir.path(), 2, true);
+    let ours: serde_json::Value = serde_json::from_str(&run_ok(
+        mdqn()
+            .args(["infer", "--json", "--checkpoint"])
+            .arg(&ckpt)
+            .arg("--state")
+            .arg(dir.path()),
+    ))
+    .unwrap();
+    let script = repo_root().join("bench/pytorch_reference.py");
+    let theirs: serde_json::Value = serde_json::from_str(&run_ok(
+        Command::new("python3")
+            .arg(script)
+            .arg("--infer")
+            .arg(&ckpt)
+            .arg("--state")
+            .arg(dir.path()),
+    ))
+    .unwrap();
+    for stream in ["gray", "depth"] {
+        let a = ours[stream].as_array().unwrap();
+        let b = theirs[stream].as_array().unwrap();
+        for (x, y) in a.iter().zip(b) {
+            let (x, y) = (x.as_f64().unwrap(), y.as_f64().unwrap());
+            assert!((x - y).abs() < 1e-4, "{stream}: mdqn {x} vs PyTorch {y}");
+        }
+    }
+}

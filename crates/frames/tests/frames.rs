@@ -1,0 +1,158 @@
+//! Frames: Torch7's scaling, PNG reading and writing, the authors' naming.
+#![allow(clippy::needless_range_loop)] // the reference is written as generic/image.c is
+
+use mdqn_frames::{
+    frame_path, load_state, read_png, scale_bilinear_torch, steps_in, write_png, Camera, Frame,
+    FrameError,
+};
+
+/// Torch7's algorithm written out directly, one line at a time with strides,
+/// as generic/image.c does it: the reference for the planned version.
+fn reference_line(src: &[f32], dl: usize) -> Vec<f32> {
+    let sl = src.len();
+    let mut dst = vec![0.0f32; dl];
+    if dl > sl {
+        let scale = (sl - 1) as f32 / (dl - 1) as f32;
+        for di in 0..dl - 1 {
+            let mut sf = di as f32 * scale;
+            let si = sf as usize;
+            sf -= si as f32;
+            dst[di] = (1.0 - sf) * src[si] + sf * src[si + 1];
+        }
+        dst[dl - 1] = src[sl - 1];
+    } else if dl < sl {
+        let scale = sl as f32 / dl as f32;
+        let (mut si0_i, mut si0_f) = (0usize, 0.0f32);
+        for di in 0..dl {
+            let mut si1_f = (di + 1) as f32 * scale;
+            let si1_i = si1_f as usize;
+            si1_f -= si1_i as f32;
+            let mut acc = (1.0 - si0_f) * src[si0_i];
+            let mut n = 1.0 - si0_f;
+            for &v in &src[si0_i + 1..si1_i] {
+                acc += v;
+                n += 1.0;
+            }
+            if si1_i < sl {
+                acc += si1_f * src[si1_i];
+                n += si1_f;
+            }
+            dst[di] = acc / n;
+            si0_i = si1_i;
+            si0_f = si1_f;
+        }
+    } else {
+        dst.copy_from_slice(src);
+    }
+    dst
+}
+
+fn reference_scale(src: &[f32], w: usize, h: usize, dw: usize, dh: usize) -> Vec<f32> {
+    let mut tmp = vec![0.0; dw * h];
+    for r in 0..h {
+        tmp[r * dw..(r + 1) * dw].copy_from_slice(&reference_line(&src[r * w..(r + 1) * w], dw));
+    }
+    let mut out = vec![0.0; dw * dh];
+    for c in 0..dw {
+        let col: Vec<f32> = (0..h).map(|r| tmp[r * dw + c]).collect();
+        for (r, v) in reference_line(&col, dh).into_iter().enumerate() {
+            out[r * dw + c] = v;
+        }
+    }
+    out
+}
+
+#[test]
+fn scaling_matches_torch7_bit_for_bit() {
+    let img: Vec<f32> = (0..320 * 240)
+        .map(|i| ((i * 37 % 256) as f32) / 255.0)
+        .collect();
+    for (dw, dh) in [(198, 198), (640, 480), (320, 240), (100, 300)] {
+        assert_eq!(
+            scale_bilinear_torch(&img, 320, 240, dw, dh),
+            reference_scale(&img, 320, 240, dw, dh),
+            "{dw}x{dh}"
+        );
+    }
+}
+
+#[test]
+fn scaling_by_hand() {
+    // Shrinking 4 -> 2 averages pairs; 3 -> 2 weighs the middle sample half.
+    assert_eq!(
+        scale_bilinear_torch(&[1.0, 3.0, 5.0, 7.0], 4, 1, 2, 1),
+        vec![2.0, 6.0]
+    );
+    let v = scale_bilinear_torch(&[0.0, 3.0, 6.0], 3, 1, 2, 1);
+    assert!(
+        (v[0] - 1.0).abs() < 1e-6 && (v[1] - 5.0).abs() < 1e-6,
+        "{v:?}"
+    );
+    // Enlarging 2 -> 3 keeps the ends and interpolates the middle.
+    assert_eq!(
+        scale_bilinear_torch(&[0.0, 1.0], 2, 1, 3, 1),
+        vec![0.0, 0.5, 1.0]
+    );
+    // A constant image stays constant.
+    let c = scale_bilinear_torch(&vec![0.25; 320 * 240], 320, 240, 198, 198);
+    assert!(c.iter().all(|&v| (v - 0.25).abs() < 1e-6));
+}
+
+#[test]
+fn png_round_trip_and_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let f8 = Frame {
+        width: 5,
+        height: 3,
+        bits: 8,
+        pixels: (0..15).map(|i| i * 17).collect(),
+    };
+    let f16 = Frame {
+        width: 4,
+        height: 2,
+        bits: 16,
+        pixels: vec![0, 1, 500, 1000, 4000, 65535, 12, 7],
+    };
+    for f in [&f8, &f16] {
+        let p = dir.path().join(format!("f{}.png", f.bits));
+        write_png(&p, f).unwrap();
+        assert_eq!(&read_png(&p).unwrap(), f);
+    }
+    assert_eq!(f8.to_unit()[1], 17.0 / 255.0);
+    let bad = dir.path().join("bad.png");
+    std::fs::write(&bad, b"\x89PNG\r\n\x1a\nnot really").unwrap();
+    let e = read_png(&bad).unwrap_err();
+    assert!(
+        matches!(e, FrameError::Decode { .. }) && e.to_string().contains("bad.png"),
+        "{e}"
+    );
+    assert!(matches!(
+        read_png(&dir.path().join("absent.png")).unwrap_err(),
+        FrameError::Io { .. }
+    ));
+}
+
+#[test]
+fn steps_are_found_and_incomplete_steps_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let f = Frame {
+        width: 320,
+        height: 240,
+        bits: 8,
+        pixels: vec![128; 320 * 240],
+    };
+    for i in 1..=8 {
+        write_png(&frame_path(dir.path(), Camera::Depth, 42, i), &f).unwrap();
+    }
+    for i in 1..=7 {
+        write_png(&frame_path(dir.path(), Camera::Gray, 42, i), &f).unwrap();
+    }
+    assert_eq!(steps_in(dir.path(), Camera::Depth).unwrap(), vec![42]);
+    let s = load_state(dir.path(), Camera::Depth, 42, 8, 198).unwrap();
+    assert_eq!(s.len(), 8 * 198 * 198);
+    assert!(s.iter().all(|&v| (v - 128.0 / 255.0).abs() < 1e-6));
+    let e = load_state(dir.path(), Camera::Gray, 42, 8, 198)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("image_42_8.png is missing"), "{e}");
+}
