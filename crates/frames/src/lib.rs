@@ -312,3 +312,61 @@ pub fn load_state(
     }
     Ok(out)
 }
+
+/// How 16-bit depth (millimetres) becomes the network's 8-bit input.
+///
+/// 0 (no return) stays 0; `near..=far` maps linearly onto 1…255 and values
+/// outside it are clamped, so that a valid reading is never mistaken for a
+/// missing one. 8-bit depth (as the original recorded it) is used as is.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DepthRange {
+    /// Nearest distance kept apart, mm (default 400).
+    pub near_mm: f32,
+    /// Farthest distance kept apart, mm (default 4500).
+    pub far_mm: f32,
+}
+
+impl Default for DepthRange {
+    fn default() -> Self {
+        Self {
+            near_mm: 400.0,
+            far_mm: 4500.0,
+        }
+    }
+}
+
+impl DepthRange {
+    /// A 16-bit depth sample in [0, 1].
+    pub fn unit(&self, mm: u16) -> f32 {
+        if mm == 0 {
+            return 0.0;
+        }
+        let t = ((mm as f32 - self.near_mm) / (self.far_mm - self.near_mm)).clamp(0.0, 1.0);
+        (1.0 + 254.0 * t) / 255.0
+    }
+}
+
+/// A frame's samples in [0, 1]: 8-bit ones divided by 255, 16-bit depth
+/// through `range`.
+pub fn frame_unit(f: &Frame, range: &DepthRange) -> Vec<f32> {
+    if f.bits == 16 {
+        f.pixels.iter().map(|&p| range.unit(p)).collect()
+    } else {
+        f.to_unit()
+    }
+}
+
+/// The network's view of eight frames: each scaled to `side`×`side` as
+/// Torch7 does, then quantised to 8 bits (`round(255·v)`), frames stacked.
+pub fn preprocess_u8(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<u8> {
+    let mut out = Vec::with_capacity(frames.len() * side * side);
+    for f in frames {
+        let scaled = scale_bilinear_torch(&frame_unit(f, range), f.width, f.height, side, side);
+        out.extend(
+            scaled
+                .iter()
+                .map(|&v| (v * 255.0).round().clamp(0.0, 255.0) as u8),
+        );
+    }
+    out
+}

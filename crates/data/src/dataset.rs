@@ -1,0 +1,722 @@
+//! Interaction datasets: one SQLite file per dataset, one transaction per step.
+//!
+//! Schema version 1 (`PRAGMA user_version = 1`; the same text is in
+//! [`SCHEMA`]):
+//!
+//! - `meta(key, value)`: `schema_version`, `created_by`.
+//! - `episodes(id, started_at, place, environment, scenario, seed,
+//!   reward_rule, notes)`: one row per day; `environment` says where the data
+//!   came from (`simulator`, `robot:pepper`, `import:deephri`, …).
+//! - `steps(episode, step, action, raw_reward, reward, terminal, started_at,
+//!   ended_at, epsilon, greedy, q_gray, q_depth, q_fused)`: one row per step;
+//!   `action` 0…3 (wait, look, wave, handshake), `raw_reward` the sensor's
+//!   signal and `reward` the learning reward derived from it, times in Unix
+//!   seconds, Q-values as JSON arrays (`json_extract(q_fused, '$[3]')`), NULL
+//!   where the agent's view was not recorded.
+//! - `frames(id, hash, camera, width, height, bits, codec, data)`: each
+//!   distinct frame once (BLAKE3 of its size and pixels), losslessly
+//!   compressed by `codec`.
+//! - `step_frames(episode, step, camera, i, frame)`: frame `i` (1…8) of a
+//!   step's `camera` (`gray` or `depth`).
+//!
+//! From Python: `pandas.read_sql("select * from steps", sqlite3.connect(path))`.
+//!
+//! The database runs in WAL mode with `synchronous = FULL`: a step is on disk
+//! when [`Dataset::record_step`] returns, and a process killed at any moment
+//! loses at most the step it was writing.
+
+use std::path::{Path, PathBuf};
+
+use mdqn_frames::Frame;
+use rusqlite::{params, Connection, OpenFlags, OptionalExtension};
+
+use crate::codec::{self, Codec};
+
+/// The schema this code writes and reads.
+pub const SCHEMA_VERSION: i64 = 1;
+
+/// The schema, as created.
+pub const SCHEMA: &str = "
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE episodes (
+  id INTEGER PRIMARY KEY,
+  started_at TEXT,
+  place TEXT,
+  environment TEXT NOT NULL,
+  scenario TEXT,
+  seed INTEGER,
+  reward_rule TEXT NOT NULL,
+  notes TEXT NOT NULL DEFAULT ''
+);
+CREATE TABLE steps (
+  episode INTEGER NOT NULL REFERENCES episodes(id),
+  step INTEGER NOT NULL,
+  action INTEGER NOT NULL CHECK (action BETWEEN 0 AND 3),
+  raw_reward REAL NOT NULL,
+  reward REAL NOT NULL,
+  terminal INTEGER NOT NULL,
+  started_at REAL,
+  ended_at REAL,
+  epsilon REAL,
+  greedy INTEGER,
+  q_gray TEXT,
+  q_depth TEXT,
+  q_fused TEXT,
+  PRIMARY KEY (episode, step)
+) WITHOUT ROWID;
+CREATE TABLE frames (
+  id INTEGER PRIMARY KEY,
+  hash BLOB NOT NULL UNIQUE,
+  camera TEXT NOT NULL,
+  width INTEGER NOT NULL,
+  height INTEGER NOT NULL,
+  bits INTEGER NOT NULL,
+  codec TEXT NOT NULL,
+  data BLOB NOT NULL
+);
+CREATE TABLE step_frames (
+  episode INTEGER NOT NULL,
+  step INTEGER NOT NULL,
+  camera TEXT NOT NULL CHECK (camera IN ('gray', 'depth')),
+  i INTEGER NOT NULL,
+  frame INTEGER NOT NULL REFERENCES frames(id),
+  PRIMARY KEY (episode, step, camera, i),
+  FOREIGN KEY (episode, step) REFERENCES steps(episode, step)
+) WITHOUT ROWID;
+";
+
+/// What can go wrong with a dataset.
+#[derive(Debug, thiserror::Error)]
+pub enum DataError {
+    /// SQLite refused (a full disk, a read-only path, a corrupt file, …).
+    #[error("{path}: {source}")]
+    Sqlite {
+        /// The dataset file.
+        path: PathBuf,
+        /// SQLite's error.
+        source: rusqlite::Error,
+    },
+    /// A file of the dataset or of an import could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// Content that is not what it should be.
+    #[error("{path}: {message}")]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+/// Where and how an episode (day) was recorded.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct EpisodeMeta {
+    /// When it started (ISO 8601, or free text for imports).
+    pub started_at: Option<String>,
+    /// Where: `cafeteria`, `reception`, …
+    pub place: Option<String>,
+    /// The source: `simulator`, `robot:pepper`, `import:deephri`, …
+    pub environment: String,
+    /// Simulator scenario, if any.
+    pub scenario: Option<String>,
+    /// Simulator seed, if any.
+    pub seed: Option<i64>,
+    /// How raw rewards became learning rewards, e.g. `raw>3:+1, raw<0:-0.1, else 0`.
+    pub reward_rule: String,
+    /// Free-form notes.
+    pub notes: String,
+}
+
+/// What the agent knew when it chose the action of a step.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DecisionRecord {
+    /// Grey stream's Q-values (absent for a depth-only agent).
+    pub q_gray: Option<Vec<f32>>,
+    /// Depth stream's Q-values.
+    pub q_depth: Option<Vec<f32>>,
+    /// The fused values.
+    pub q_fused: Vec<f32>,
+    /// ε at the step.
+    pub epsilon: f64,
+    /// Greedy (`true`) or random.
+    pub greedy: bool,
+}
+
+/// One recorded step.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StepRecord {
+    /// Episode (day), from 1.
+    pub episode: i64,
+    /// Step within the episode, from 1.
+    pub step: i64,
+    /// The grey frames (eight, or none).
+    pub gray: Vec<Frame>,
+    /// The depth frames (eight, or none).
+    pub depth: Vec<Frame>,
+    /// Action 0…3.
+    pub action: u8,
+    /// The raw reward signal (e.g. the touch sensor's reading).
+    pub raw_reward: f64,
+    /// The learning reward.
+    pub reward: f64,
+    /// Whether the step ended the episode.
+    pub terminal: bool,
+    /// Start time, Unix seconds.
+    pub started_at: Option<f64>,
+    /// End time, Unix seconds.
+    pub ended_at: Option<f64>,
+    /// The agent's view, if recorded.
+    pub decision: Option<DecisionRecord>,
+}
+
+/// An episode and its counts.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EpisodeSummary {
+    /// Episode id.
+    pub id: i64,
+    /// Its metadata.
+    pub meta: EpisodeMeta,
+    /// Steps recorded.
+    pub steps: i64,
+    /// Steps per action 0…3.
+    pub actions: [i64; 4],
+    /// Steps whose learning reward is positive (successful handshakes).
+    pub successes: i64,
+    /// Steps whose learning reward is negative (failed handshakes).
+    pub failures: i64,
+    /// Sum of learning rewards.
+    pub reward_sum: f64,
+}
+
+/// A dataset file.
+pub struct Dataset {
+    conn: Connection,
+    path: PathBuf,
+    codec: Codec,
+}
+
+impl Dataset {
+    fn sql_err(&self) -> impl Fn(rusqlite::Error) -> DataError + '_ {
+        |source| DataError::Sqlite {
+            path: self.path.clone(),
+            source,
+        }
+    }
+
+    /// Creates a new, empty dataset; fails if the file exists.
+    pub fn create(path: &Path) -> Result<Dataset, DataError> {
+        if path.exists() {
+            return Err(DataError::Invalid {
+                path: path.to_path_buf(),
+                message: "already exists; open it to add to it".into(),
+            });
+        }
+        let e = |source| DataError::Sqlite {
+            path: path.to_path_buf(),
+            source,
+        };
+        let conn = Connection::open(path).map_err(e)?;
+        Self::configure(&conn).map_err(e)?;
+        let tx_sql = format!(
+            "BEGIN; {SCHEMA} INSERT INTO meta VALUES ('schema_version', '{SCHEMA_VERSION}'), ('created_by', 'mdqn {}'); PRAGMA user_version = {SCHEMA_VERSION}; COMMIT;",
+            env!("CARGO_PKG_VERSION")
+        );
+        conn.execute_batch(&tx_sql).map_err(e)?;
+        Ok(Dataset {
+            conn,
+            path: path.to_path_buf(),
+            codec: Codec::Zstd,
+        })
+    }
+
+    /// Opens an existing dataset for reading and writing.
+    pub fn open(path: &Path) -> Result<Dataset, DataError> {
+        Self::open_with(path, OpenFlags::SQLITE_OPEN_READ_WRITE)
+    }
+
+    /// Opens an existing dataset for reading only.
+    pub fn open_read_only(path: &Path) -> Result<Dataset, DataError> {
+        Self::open_with(path, OpenFlags::SQLITE_OPEN_READ_ONLY)
+    }
+
+    /// Opens a dataset, creating it if absent.
+    pub fn open_or_create(path: &Path) -> Result<Dataset, DataError> {
+        if path.exists() {
+            Self::open(path)
+        } else {
+            Self::create(path)
+        }
+    }
+
+    fn open_with(path: &Path, flags: OpenFlags) -> Result<Dataset, DataError> {
+        if !path.exists() {
+            return Err(DataError::Io {
+                path: path.to_path_buf(),
+                source: std::io::Error::new(std::io::ErrorKind::NotFound, "no such dataset"),
+            });
+        }
+        let e = |source| DataError::Sqlite {
+            path: path.to_path_buf(),
+            source,
+        };
+        let conn = Connection::open_with_flags(path, flags | OpenFlags::SQLITE_OPEN_NO_MUTEX)
+            .map_err(e)?;
+        let version: i64 = conn
+            .query_row("PRAGMA user_version", [], |r| r.get(0))
+            .map_err(e)?;
+        if version != SCHEMA_VERSION {
+            return Err(DataError::Invalid {
+                path: path.to_path_buf(),
+                message: format!(
+                    "dataset schema version {version}; this mdqn reads version {SCHEMA_VERSION}"
+                ),
+            });
+        }
+        if !flags.contains(OpenFlags::SQLITE_OPEN_READ_ONLY) {
+            Self::configure(&conn).map_err(e)?;
+        }
+        Ok(Dataset {
+            conn,
+            path: path.to_path_buf(),
+            codec: Codec::Zstd,
+        })
+    }
+
+    fn configure(conn: &Connection) -> rusqlite::Result<()> {
+        conn.query_row("PRAGMA journal_mode = WAL", [], |_| Ok(()))?;
+        conn.execute_batch("PRAGMA synchronous = FULL; PRAGMA foreign_keys = ON;")?;
+        conn.busy_timeout(std::time::Duration::from_secs(10))
+    }
+
+    /// The file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Sets the codec for frames written from now on.
+    pub fn set_codec(&mut self, codec: Codec) {
+        self.codec = codec;
+    }
+
+    /// Limits the file to `pages` database pages (SQLite's
+    /// `max_page_count`): a stand-in for a full disk, for tests.
+    pub fn limit_pages(&self, pages: u64) -> Result<(), DataError> {
+        self.conn
+            .query_row(&format!("PRAGMA max_page_count = {pages}"), [], |_| Ok(()))
+            .map_err(self.sql_err())
+    }
+
+    /// Adds an episode; `id` None takes the next free number.
+    pub fn add_episode(&mut self, id: Option<i64>, meta: &EpisodeMeta) -> Result<i64, DataError> {
+        let id = match id {
+            Some(id) => id,
+            None => self
+                .conn
+                .query_row("SELECT COALESCE(MAX(id), 0) + 1 FROM episodes", [], |r| {
+                    r.get(0)
+                })
+                .map_err(self.sql_err())?,
+        };
+        self.conn
+            .execute(
+                "INSERT INTO episodes (id, started_at, place, environment, scenario, seed, reward_rule, notes) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
+                params![id, meta.started_at, meta.place, meta.environment, meta.scenario, meta.seed, meta.reward_rule, meta.notes],
+            )
+            .map_err(self.sql_err())?;
+        Ok(id)
+    }
+
+    /// Replaces an episode's notes.
+    pub fn set_episode_notes(&mut self, id: i64, notes: &str) -> Result<(), DataError> {
+        self.conn
+            .execute(
+                "UPDATE episodes SET notes = ?1 WHERE id = ?2",
+                params![notes, id],
+            )
+            .map_err(self.sql_err())?;
+        Ok(())
+    }
+
+    /// Records one step, its frames and the agent's view, as one transaction:
+    /// either all of it is stored or none of it.
+    pub fn record_step(&mut self, rec: &StepRecord) -> Result<(), DataError> {
+        for (name, frames) in [("gray", &rec.gray), ("depth", &rec.depth)] {
+            if !frames.is_empty() && frames.len() != 8 {
+                return Err(DataError::Invalid {
+                    path: self.path.clone(),
+                    message: format!(
+                        "step {}/{}: {} {name} frames, a step has 8 or none",
+                        rec.episode,
+                        rec.step,
+                        frames.len()
+                    ),
+                });
+            }
+        }
+        // Compress outside the transaction (and in parallel): the lock is
+        // held only for the inserts.
+        let codec = self.codec;
+        let encoded: Vec<(&str, usize, [u8; 32], &Frame, Vec<u8>)> = {
+            use rayon::prelude::*;
+            let all: Vec<(&str, usize, &Frame)> = rec
+                .gray
+                .iter()
+                .enumerate()
+                .map(|(i, f)| ("gray", i + 1, f))
+                .chain(
+                    rec.depth
+                        .iter()
+                        .enumerate()
+                        .map(|(i, f)| ("depth", i + 1, f)),
+                )
+                .collect();
+            all.into_par_iter()
+                .map(|(cam, i, f)| (cam, i, frame_hash(f), f, codec::encode(f, codec)))
+                .collect()
+        };
+        let path = self.path.clone();
+        let e = |source| DataError::Sqlite {
+            path: path.clone(),
+            source,
+        };
+        let json = |v: &Option<Vec<f32>>| {
+            v.as_ref()
+                .map(|q| serde_json::to_string(q).expect("floats"))
+        };
+        let tx = self.conn.transaction().map_err(e)?;
+        let d = rec.decision.as_ref();
+        tx.execute(
+            "INSERT INTO steps (episode, step, action, raw_reward, reward, terminal, started_at, ended_at, epsilon, greedy, q_gray, q_depth, q_fused) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13)",
+            params![
+                rec.episode,
+                rec.step,
+                rec.action,
+                rec.raw_reward,
+                rec.reward,
+                rec.terminal,
+                rec.started_at,
+                rec.ended_at,
+                d.map(|d| d.epsilon),
+                d.map(|d| d.greedy),
+                d.and_then(|d| json(&d.q_gray)),
+                d.and_then(|d| json(&d.q_depth)),
+                d.map(|d| serde_json::to_string(&d.q_fused).expect("floats")),
+            ],
+        )
+        .map_err(e)?;
+        {
+            let mut ins = tx
+                .prepare_cached("INSERT OR IGNORE INTO frames (hash, camera, width, height, bits, codec, data) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)")
+                .map_err(e)?;
+            let mut find = tx
+                .prepare_cached("SELECT id FROM frames WHERE hash = ?1")
+                .map_err(e)?;
+            let mut link = tx.prepare_cached("INSERT INTO step_frames (episode, step, camera, i, frame) VALUES (?1, ?2, ?3, ?4, ?5)").map_err(e)?;
+            for (cam, i, hash, f, data) in &encoded {
+                ins.execute(params![
+                    &hash[..],
+                    cam,
+                    f.width as i64,
+                    f.height as i64,
+                    f.bits,
+                    codec.name(),
+                    data
+                ])
+                .map_err(e)?;
+                let id: i64 = find.query_row([&hash[..]], |r| r.get(0)).map_err(e)?;
+                link.execute(params![rec.episode, rec.step, cam, *i as i64, id])
+                    .map_err(e)?;
+            }
+        }
+        tx.commit().map_err(e)
+    }
+
+    /// Episodes with their counts, in order.
+    pub fn episodes(&self) -> Result<Vec<EpisodeSummary>, DataError> {
+        let mut st = self
+            .conn
+            .prepare("SELECT id, started_at, place, environment, scenario, seed, reward_rule, notes FROM episodes ORDER BY id")
+            .map_err(self.sql_err())?;
+        let metas: Vec<(i64, EpisodeMeta)> = st
+            .query_map([], |r| {
+                Ok((
+                    r.get(0)?,
+                    EpisodeMeta {
+                        started_at: r.get(1)?,
+                        place: r.get(2)?,
+                        environment: r.get(3)?,
+                        scenario: r.get(4)?,
+                        seed: r.get(5)?,
+                        reward_rule: r.get(6)?,
+                        notes: r.get(7)?,
+                    },
+                ))
+            })
+            .map_err(self.sql_err())?
+            .collect::<Result<_, _>>()
+            .map_err(self.sql_err())?;
+        let mut out = Vec::new();
+        for (id, meta) in metas {
+            let mut s = EpisodeSummary {
+                id,
+                meta,
+                steps: 0,
+                actions: [0; 4],
+                successes: 0,
+                failures: 0,
+                reward_sum: 0.0,
+            };
+            let mut q = self
+                .conn
+                .prepare_cached("SELECT action, COUNT(*), SUM(reward > 0), SUM(reward < 0), TOTAL(reward) FROM steps WHERE episode = ?1 GROUP BY action")
+                .map_err(self.sql_err())?;
+            let rows = q
+                .query_map([id], |r| {
+                    Ok((
+                        r.get::<_, i64>(0)?,
+                        r.get::<_, i64>(1)?,
+                        r.get::<_, i64>(2)?,
+                        r.get::<_, i64>(3)?,
+                        r.get::<_, f64>(4)?,
+                    ))
+                })
+                .map_err(self.sql_err())?;
+            for row in rows {
+                let (a, n, succ, fail, sum) = row.map_err(self.sql_err())?;
+                s.steps += n;
+                s.actions[a as usize] += n;
+                s.successes += succ;
+                s.failures += fail;
+                s.reward_sum += sum;
+            }
+            out.push(s);
+        }
+        Ok(out)
+    }
+
+    /// The step numbers of an episode, in order.
+    pub fn steps_of(&self, episode: i64) -> Result<Vec<i64>, DataError> {
+        let mut st = self
+            .conn
+            .prepare_cached("SELECT step FROM steps WHERE episode = ?1 ORDER BY step")
+            .map_err(self.sql_err())?;
+        let v = st
+            .query_map([episode], |r| r.get(0))
+            .map_err(self.sql_err())?
+            .collect::<Result<_, _>>()
+            .map_err(self.sql_err())?;
+        Ok(v)
+    }
+
+    /// The last step number of an episode, if it has any.
+    pub fn last_step(&self, episode: i64) -> Result<Option<i64>, DataError> {
+        self.conn
+            .query_row(
+                "SELECT MAX(step) FROM steps WHERE episode = ?1",
+                [episode],
+                |r| r.get(0),
+            )
+            .optional()
+            .map(Option::flatten)
+            .map_err(self.sql_err())
+    }
+
+    /// Reads one step back, frames decoded.
+    pub fn load_step(&self, episode: i64, step: i64) -> Result<StepRecord, DataError> {
+        let parse = |s: Option<String>| -> Option<Vec<f32>> {
+            s.and_then(|s| serde_json::from_str(&s).ok())
+        };
+        let mut st = self
+            .conn
+            .prepare_cached("SELECT action, raw_reward, reward, terminal, started_at, ended_at, epsilon, greedy, q_gray, q_depth, q_fused FROM steps WHERE episode = ?1 AND step = ?2")
+            .map_err(self.sql_err())?;
+        let mut rec = st
+            .query_row([episode, step], |r| {
+                let fused: Option<String> = r.get(10)?;
+                let decision = match fused {
+                    Some(f) => Some(DecisionRecord {
+                        q_gray: parse(r.get(8)?),
+                        q_depth: parse(r.get(9)?),
+                        q_fused: serde_json::from_str(&f).unwrap_or_default(),
+                        epsilon: r.get::<_, Option<f64>>(6)?.unwrap_or(f64::NAN),
+                        greedy: r.get::<_, Option<bool>>(7)?.unwrap_or(false),
+                    }),
+                    None => None,
+                };
+                Ok(StepRecord {
+                    episode,
+                    step,
+                    gray: Vec::new(),
+                    depth: Vec::new(),
+                    action: r.get(0)?,
+                    raw_reward: r.get(1)?,
+                    reward: r.get(2)?,
+                    terminal: r.get(3)?,
+                    started_at: r.get(4)?,
+                    ended_at: r.get(5)?,
+                    decision,
+                })
+            })
+            .map_err(self.sql_err())?;
+        for (cam, out) in [("gray", &mut rec.gray), ("depth", &mut rec.depth)] {
+            *out = self.load_frames(episode, step, cam)?;
+        }
+        Ok(rec)
+    }
+
+    /// The decoded frames of one camera of a step, in order (empty if none).
+    pub fn load_frames(
+        &self,
+        episode: i64,
+        step: i64,
+        camera: &str,
+    ) -> Result<Vec<Frame>, DataError> {
+        let mut st = self
+            .conn
+            .prepare_cached(
+                "SELECT f.id, f.width, f.height, f.bits, f.codec, f.data FROM step_frames s JOIN frames f ON f.id = s.frame WHERE s.episode = ?1 AND s.step = ?2 AND s.camera = ?3 ORDER BY s.i",
+            )
+            .map_err(self.sql_err())?;
+        let rows: Vec<(i64, i64, i64, u8, String, Vec<u8>)> = st
+            .query_map(params![episode, step, camera], |r| {
+                Ok((
+                    r.get(0)?,
+                    r.get(1)?,
+                    r.get(2)?,
+                    r.get(3)?,
+                    r.get(4)?,
+                    r.get(5)?,
+                ))
+            })
+            .map_err(self.sql_err())?
+            .collect::<Result<_, _>>()
+            .map_err(self.sql_err())?;
+        rows.into_iter()
+            .map(|(id, w, h, bits, c, data)| {
+                let codec = Codec::from_name(&c).ok_or_else(|| DataError::Invalid {
+                    path: self.path.clone(),
+                    message: format!("frame {id} uses unknown codec {c:?}"),
+                })?;
+                codec::decode(&data, codec, w as usize, h as usize, bits).map_err(|err| DataError::Invalid {
+                    path: self.path.clone(),
+                    message: format!("frame {id} (episode {episode}, step {step}, {camera}) does not decode: {err}"),
+                })
+            })
+            .collect()
+    }
+
+    /// Counts: (distinct frames, their compressed bytes, frame references).
+    pub fn frame_counts(&self) -> Result<(i64, i64, i64), DataError> {
+        let (n, bytes): (i64, i64) = self
+            .conn
+            .query_row(
+                "SELECT COUNT(*), COALESCE(SUM(LENGTH(data)), 0) FROM frames",
+                [],
+                |r| Ok((r.get(0)?, r.get(1)?)),
+            )
+            .map_err(self.sql_err())?;
+        let refs: i64 = self
+            .conn
+            .query_row("SELECT COUNT(*) FROM step_frames", [], |r| r.get(0))
+            .map_err(self.sql_err())?;
+        Ok((n, bytes, refs))
+    }
+
+    /// Checks the whole dataset: SQLite's integrity check, every frame blob
+    /// decodes to its stated size and hash, every step has 0 or 8 frames per
+    /// camera, steps of an episode are numbered 1…n. Returns the problems
+    /// found (empty when the dataset is sound).
+    pub fn verify(&self) -> Result<Vec<String>, DataError> {
+        let mut problems = Vec::new();
+        let ic: String = self
+            .conn
+            .query_row("PRAGMA integrity_check", [], |r| r.get(0))
+            .map_err(self.sql_err())?;
+        if ic != "ok" {
+            problems.push(format!("SQLite integrity check: {ic}"));
+        }
+        let mut st = self
+            .conn
+            .prepare("SELECT id, hash, width, height, bits, codec, data FROM frames")
+            .map_err(self.sql_err())?;
+        let mut rows = st.query([]).map_err(self.sql_err())?;
+        while let Some(r) = rows.next().map_err(self.sql_err())? {
+            let (id, hash, w, h, bits, c, data): (i64, Vec<u8>, i64, i64, u8, String, Vec<u8>) = (
+                r.get(0).unwrap_or_default(),
+                r.get(1).unwrap_or_default(),
+                r.get(2).unwrap_or_default(),
+                r.get(3).unwrap_or_default(),
+                r.get(4).unwrap_or_default(),
+                r.get(5).unwrap_or_default(),
+                r.get(6).unwrap_or_default(),
+            );
+            match Codec::from_name(&c) {
+                None => problems.push(format!("frame {id}: unknown codec {c:?}")),
+                Some(codec) => match codec::decode(&data, codec, w as usize, h as usize, bits) {
+                    Err(e) => problems.push(format!("frame {id}: {e}")),
+                    Ok(f) if frame_hash(&f)[..] != hash[..] => {
+                        problems.push(format!("frame {id}: content does not match its hash"))
+                    }
+                    Ok(_) => {}
+                },
+            }
+        }
+        let mut st = self
+            .conn
+            .prepare("SELECT episode, step, camera, COUNT(*) FROM step_frames GROUP BY episode, step, camera HAVING COUNT(*) != 8")
+            .map_err(self.sql_err())?;
+        let bad = st
+            .query_map([], |r| {
+                Ok((
+                    r.get::<_, i64>(0)?,
+                    r.get::<_, i64>(1)?,
+                    r.get::<_, String>(2)?,
+                    r.get::<_, i64>(3)?,
+                ))
+            })
+            .map_err(self.sql_err())?;
+        for b in bad {
+            let (e, s, c, n) = b.map_err(self.sql_err())?;
+            problems.push(format!("episode {e} step {s}: {n} {c} frames instead of 8"));
+        }
+        for ep in self.episodes()? {
+            let steps = self.steps_of(ep.id)?;
+            if let Some((i, s)) = steps.iter().enumerate().find(|(i, s)| **s != *i as i64 + 1) {
+                problems.push(format!(
+                    "episode {}: step {} where step {} was expected",
+                    ep.id,
+                    s,
+                    i + 1
+                ));
+            }
+        }
+        Ok(problems)
+    }
+
+    /// Size of the database file and its WAL, in bytes.
+    pub fn file_bytes(&self) -> u64 {
+        let wal = PathBuf::from(format!("{}-wal", self.path.display()));
+        [self.path.clone(), wal]
+            .iter()
+            .filter_map(|p| std::fs::metadata(p).ok())
+            .map(|m| m.len())
+            .sum()
+    }
+}
+
+/// BLAKE3 of a frame's size, depth and pixels.
+pub fn frame_hash(f: &Frame) -> [u8; 32] {
+    let mut h = blake3::Hasher::new();
+    h.update(&(f.width as u64).to_le_bytes());
+    h.update(&(f.height as u64).to_le_bytes());
+    h.update(&[f.bits]);
+    let bytes: Vec<u8> = f.pixels.iter().flat_map(|p| p.to_le_bytes()).collect();
+    h.update(&bytes);
+    *h.finalize().as_bytes()
+}

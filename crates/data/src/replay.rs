@@ -1,0 +1,320 @@
+//! The replay memory of Algorithm 1.
+//!
+//! It holds the most recent steps, each state once: a step's state is its
+//! preprocessed frames (8-bit, 198×198, eight per camera), and the next state
+//! of a transition is the state of the following step. The last step of an
+//! episode is terminal (`day_end_terminal`, the paper's Algorithm 1); the
+//! original code never marked day ends, and with the switch off a day's last
+//! step bootstraps from the next day's first, as it did there.
+//!
+//! Sampling follows the paper: a minibuffer of distinct transitions drawn at
+//! random, then consumed in minibatches without replacement.
+
+use std::collections::VecDeque;
+
+use mdqn_frames::{preprocess_u8, DepthRange, Frame};
+use rand::seq::{index, SliceRandom};
+use rand::Rng;
+
+use crate::dataset::{DataError, Dataset};
+use crate::reward::RewardRule;
+
+/// Side of a preprocessed frame.
+pub const SIDE: usize = 198;
+/// Frames per state.
+pub const FRAMES: usize = 8;
+/// Bytes of one camera's preprocessed state.
+pub const STATE_BYTES: usize = FRAMES * SIDE * SIDE;
+
+/// Settings of the replay memory.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ReplayConfig {
+    /// Transitions kept (N).
+    pub capacity: usize,
+    /// Whether the last step of an episode is terminal (paper: yes; original: no).
+    pub day_end_terminal: bool,
+    /// How 16-bit depth becomes 8 bits.
+    pub depth_range: DepthRange,
+}
+
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        Self {
+            capacity: 30_000,
+            day_end_terminal: true,
+            depth_range: DepthRange::default(),
+        }
+    }
+}
+
+/// One stored step.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StoredStep {
+    /// Episode it belongs to.
+    pub episode: i64,
+    /// Grey state (`STATE_BYTES`), if recorded.
+    pub gray: Option<Box<[u8]>>,
+    /// Depth state (`STATE_BYTES`), if recorded.
+    pub depth: Option<Box<[u8]>>,
+    /// Action taken.
+    pub action: u8,
+    /// Learning reward.
+    pub reward: f32,
+    /// Whether this is the last step of its episode.
+    pub ends_episode: bool,
+}
+
+impl StoredStep {
+    /// A step from its raw frames, preprocessed.
+    pub fn from_frames(
+        episode: i64,
+        gray: &[Frame],
+        depth: &[Frame],
+        action: u8,
+        reward: f32,
+        ends_episode: bool,
+        range: &DepthRange,
+    ) -> StoredStep {
+        let prep =
+            |f: &[Frame]| (!f.is_empty()).then(|| preprocess_u8(f, SIDE, range).into_boxed_slice());
+        StoredStep {
+            episode,
+            gray: prep(gray),
+            depth: prep(depth),
+            action,
+            reward,
+            ends_episode,
+        }
+    }
+}
+
+/// Which camera's states a batch holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Camera {
+    /// Grey.
+    Gray,
+    /// Depth.
+    Depth,
+}
+
+/// A minibatch of one camera, as the network wants it: states in [0, 1],
+/// `[n, 8, 198, 198]` row-major.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Batch {
+    /// States s.
+    pub states: Vec<f32>,
+    /// Next states s′ (zeros where terminal).
+    pub next_states: Vec<f32>,
+    /// Actions.
+    pub actions: Vec<usize>,
+    /// Learning rewards.
+    pub rewards: Vec<f32>,
+    /// Terminal flags.
+    pub terminal: Vec<bool>,
+}
+
+/// Transitions drawn for one experience replay, consumed in minibatches.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Minibuffer {
+    /// Positions in the memory at the time of drawing.
+    pub positions: Vec<usize>,
+}
+
+impl Minibuffer {
+    /// Minibatches of `size` (the last may be smaller), without replacement.
+    pub fn minibatches(&self, size: usize) -> impl Iterator<Item = &[usize]> {
+        self.positions.chunks(size.max(1))
+    }
+}
+
+/// The replay memory.
+#[derive(Clone, Debug, Default)]
+pub struct ReplayMemory {
+    config: Option<ReplayConfig>,
+    steps: VecDeque<StoredStep>,
+}
+
+impl ReplayMemory {
+    /// An empty memory.
+    pub fn new(config: ReplayConfig) -> Self {
+        Self {
+            config: Some(config),
+            steps: VecDeque::new(),
+        }
+    }
+
+    fn cfg(&self) -> ReplayConfig {
+        self.config.unwrap_or_default()
+    }
+
+    /// Steps held.
+    pub fn len_steps(&self) -> usize {
+        self.steps.len()
+    }
+
+    /// Whether a step at `pos` forms a transition now.
+    fn valid(&self, pos: usize) -> bool {
+        let s = &self.steps[pos];
+        (s.ends_episode && self.cfg().day_end_terminal) || pos + 1 < self.steps.len()
+    }
+
+    /// Transitions that can be sampled.
+    pub fn len(&self) -> usize {
+        (0..self.steps.len()).filter(|&p| self.valid(p)).count()
+    }
+
+    /// Whether no transition can be sampled.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Adds a step; the oldest go once more than N transitions are held.
+    pub fn push(&mut self, step: StoredStep) {
+        self.steps.push_back(step);
+        // N transitions need at most N + 1 steps (the last one's next state).
+        while self.steps.len() > self.cfg().capacity + 1 {
+            self.steps.pop_front();
+        }
+    }
+
+    /// Draws a minibuffer of up to `size` distinct transitions, shuffled.
+    pub fn minibuffer(&self, size: usize, rng: &mut impl Rng) -> Minibuffer {
+        let valid: Vec<usize> = (0..self.steps.len()).filter(|&p| self.valid(p)).collect();
+        let k = size.min(valid.len());
+        let mut positions: Vec<usize> = index::sample(rng, valid.len(), k)
+            .into_iter()
+            .map(|i| valid[i])
+            .collect();
+        positions.shuffle(rng);
+        Minibuffer { positions }
+    }
+
+    /// Whether the transition at `pos` is terminal.
+    pub fn terminal(&self, pos: usize) -> bool {
+        let s = &self.steps[pos];
+        (s.ends_episode && self.cfg().day_end_terminal) || pos + 1 >= self.steps.len()
+    }
+
+    /// The stored step at a position.
+    pub fn step(&self, pos: usize) -> &StoredStep {
+        &self.steps[pos]
+    }
+
+    /// Whether every step holds a state of `camera`.
+    pub fn has(&self, camera: Camera) -> bool {
+        !self.steps.is_empty()
+            && self.steps.iter().all(|s| match camera {
+                Camera::Gray => s.gray.is_some(),
+                Camera::Depth => s.depth.is_some(),
+            })
+    }
+
+    /// Assembles a minibatch of one camera from positions, converting the
+    /// 8-bit states to [0, 1].
+    pub fn batch(&self, positions: &[usize], camera: Camera) -> Option<Batch> {
+        fn state(s: &StoredStep, camera: Camera) -> Option<&[u8]> {
+            match camera {
+                Camera::Gray => s.gray.as_deref(),
+                Camera::Depth => s.depth.as_deref(),
+            }
+        }
+        let n = positions.len();
+        let mut b = Batch {
+            states: vec![0.0; n * STATE_BYTES],
+            next_states: vec![0.0; n * STATE_BYTES],
+            actions: Vec::with_capacity(n),
+            rewards: Vec::with_capacity(n),
+            terminal: Vec::with_capacity(n),
+        };
+        const INV: f32 = 1.0 / 255.0;
+        for (i, &p) in positions.iter().enumerate() {
+            let s = &self.steps[p];
+            let term = self.terminal(p);
+            for (d, &v) in b.states[i * STATE_BYTES..(i + 1) * STATE_BYTES]
+                .iter_mut()
+                .zip(state(s, camera)?)
+            {
+                *d = v as f32 * INV;
+            }
+            if !term {
+                for (d, &v) in b.next_states[i * STATE_BYTES..(i + 1) * STATE_BYTES]
+                    .iter_mut()
+                    .zip(state(&self.steps[p + 1], camera)?)
+                {
+                    *d = v as f32 * INV;
+                }
+            }
+            b.actions.push(s.action as usize);
+            b.rewards.push(s.reward);
+            b.terminal.push(term);
+        }
+        Some(b)
+    }
+
+    /// Bytes held per transition (states and their bookkeeping).
+    pub fn bytes_per_transition(&self) -> f64 {
+        let n = self.steps.len().max(1);
+        let bytes: usize = self
+            .steps
+            .iter()
+            .map(|s| {
+                std::mem::size_of::<StoredStep>()
+                    + s.gray.as_ref().map_or(0, |g| g.len())
+                    + s.depth.as_ref().map_or(0, |d| d.len())
+            })
+            .sum();
+        bytes as f64 / n as f64
+    }
+
+    /// Loads every step of the given episodes (all when empty) of a dataset,
+    /// preprocessing in parallel; learning rewards recomputed with `rule`
+    /// where given, else as recorded.
+    pub fn load(
+        &mut self,
+        ds: &Dataset,
+        episodes: &[i64],
+        rule: Option<&RewardRule>,
+        mut progress: impl FnMut(usize),
+    ) -> Result<usize, DataError> {
+        use rayon::prelude::*;
+        let range = self.cfg().depth_range;
+        let ids: Vec<i64> = if episodes.is_empty() {
+            ds.episodes()?.iter().map(|e| e.id).collect()
+        } else {
+            episodes.to_vec()
+        };
+        let mut loaded = 0;
+        for ep in ids {
+            let steps = ds.steps_of(ep)?;
+            let last = steps.last().copied();
+            // Decode in chunks: SQLite reads are serial, preprocessing parallel.
+            for chunk in steps.chunks(64) {
+                let recs = chunk
+                    .iter()
+                    .map(|&s| ds.load_step(ep, s))
+                    .collect::<Result<Vec<_>, _>>()?;
+                let stored: Vec<StoredStep> = recs
+                    .par_iter()
+                    .map(|r| {
+                        let reward = rule.map_or(r.reward, |rule| rule.reward(r.raw_reward));
+                        StoredStep::from_frames(
+                            ep,
+                            &r.gray,
+                            &r.depth,
+                            r.action,
+                            reward as f32,
+                            Some(r.step) == last,
+                            &range,
+                        )
+                    })
+                    .collect();
+                loaded += stored.len();
+                for s in stored {
+                    self.push(s);
+                }
+                progress(loaded);
+            }
+        }
+        Ok(loaded)
+    }
+}

@@ -1,0 +1,212 @@
+//! Datasets on real files: round trip, frames stored once, a full disk, a
+//! read-only open, a corrupt file, and a recorder killed with SIGKILL 50 times.
+
+mod common;
+
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use mdqn_data::{Dataset, EpisodeMeta, RewardRule};
+
+fn meta() -> EpisodeMeta {
+    EpisodeMeta {
+        environment: "test".into(),
+        reward_rule: RewardRule::default().describe(),
+        place: Some("lab".into()),
+        ..EpisodeMeta::default()
+    }
+}
+
+#[test]
+fn steps_round_trip_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("d.sqlite");
+    let mut ds = Dataset::create(&p).unwrap();
+    ds.add_episode(Some(1), &meta()).unwrap();
+    for s in 1..=4 {
+        ds.record_step(&common::step(1, s, 320, 240)).unwrap();
+    }
+    drop(ds);
+    let ds = Dataset::open_read_only(&p).unwrap();
+    for s in 1..=4 {
+        assert_eq!(ds.load_step(1, s).unwrap(), common::step(1, s, 320, 240));
+    }
+    assert!(ds.verify().unwrap().is_empty());
+    let eps = ds.episodes().unwrap();
+    assert_eq!(eps[0].steps, 4);
+    assert_eq!(eps[0].actions, [1, 1, 1, 1]);
+    assert_eq!((eps[0].successes, eps[0].failures), (1, 0));
+    assert_eq!(eps[0].meta.place.as_deref(), Some("lab"));
+}
+
+#[test]
+fn frames_are_stored_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut ds = Dataset::create(&dir.path().join("d.sqlite")).unwrap();
+    ds.add_episode(Some(1), &meta()).unwrap();
+    let a = common::step(1, 1, 64, 48);
+    let mut b = a.clone();
+    b.step = 2;
+    b.depth = common::step(1, 2, 64, 48).depth;
+    ds.record_step(&a).unwrap();
+    ds.record_step(&b).unwrap();
+    let (distinct, _, refs) = ds.frame_counts().unwrap();
+    assert_eq!(
+        (distinct, refs),
+        (24, 32),
+        "grey frames shared by both steps are stored once"
+    );
+    assert_eq!(ds.load_step(1, 2).unwrap(), b);
+}
+
+#[test]
+fn a_full_disk_loses_nothing_committed() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("full.sqlite");
+    let mut ds = Dataset::create(&p).unwrap();
+    ds.add_episode(Some(1), &meta()).unwrap();
+    ds.limit_pages(400).unwrap();
+    let mut committed = 0;
+    let err = loop {
+        match ds.record_step(&common::step(1, committed + 1, 160, 120)) {
+            Ok(()) => committed += 1,
+            Err(e) => break e,
+        }
+        assert!(committed < 1000, "the page limit never hit");
+    };
+    let msg = err.to_string();
+    assert!(msg.contains("full.sqlite") && msg.contains("full"), "{msg}");
+    drop(ds);
+    let ds = Dataset::open(&p).unwrap();
+    assert_eq!(ds.steps_of(1).unwrap().len() as i64, committed);
+    for s in 1..=committed {
+        assert_eq!(ds.load_step(1, s).unwrap(), common::step(1, s, 160, 120));
+    }
+    assert!(ds.verify().unwrap().is_empty());
+}
+
+#[test]
+fn read_only_and_corrupt_files_give_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("ro.sqlite");
+    Dataset::create(&p)
+        .unwrap()
+        .add_episode(Some(1), &meta())
+        .unwrap();
+    let mut ro = Dataset::open_read_only(&p).unwrap();
+    let e = ro
+        .record_step(&common::step(1, 1, 32, 24))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("ro.sqlite") && e.contains("readonly"), "{e}");
+
+    let bad = dir.path().join("corrupt.sqlite");
+    std::fs::write(&bad, vec![0x5a; 8192]).unwrap();
+    let e = Dataset::open(&bad)
+        .err()
+        .expect("a corrupt file must not open")
+        .to_string();
+    assert!(
+        e.contains("corrupt.sqlite") && e.contains("not a database"),
+        "{e}"
+    );
+
+    let e = Dataset::open(&dir.path().join("absent.sqlite"))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("absent.sqlite"), "{e}");
+    assert!(Dataset::create(&p).is_err(), "create refuses to overwrite");
+}
+
+/// The child side of the kill test: records steps of episode 1 from where
+/// the dataset left off, until it is killed. Runs only inside the child.
+#[test]
+#[ignore = "entry point of the recorder child of recorder_killed_50_times_loses_at_most_the_step_in_flight"]
+fn recorder_child() {
+    let Ok(path) = std::env::var("MDQN_RECORDER_CHILD") else {
+        return;
+    };
+    let p = std::path::PathBuf::from(path);
+    let mut ds = Dataset::open_or_create(&p).unwrap();
+    if ds.episodes().unwrap().is_empty() {
+        ds.add_episode(Some(1), &meta()).unwrap();
+    }
+    let mut next = ds.last_step(1).unwrap().unwrap_or(0) + 1;
+    loop {
+        ds.record_step(&common::step(1, next, 320, 240)).unwrap();
+        next += 1;
+    }
+}
+
+#[test]
+fn recorder_killed_50_times_loses_at_most_the_step_in_flight() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("killed.sqlite");
+    let exe = std::env::current_exe().unwrap();
+    let mut rng_state = 0x1234_5678u64;
+    let mut rand = || {
+        rng_state ^= rng_state << 13;
+        rng_state ^= rng_state >> 7;
+        rng_state ^= rng_state << 17;
+        rng_state
+    };
+    let mut last = 0;
+    let mut grew = 0;
+    for kill in 0..50 {
+        let mut child = Command::new(&exe)
+            .args([
+                "--exact",
+                "recorder_child",
+                "--include-ignored",
+                "--nocapture",
+                "--test-threads",
+                "1",
+            ])
+            .env("MDQN_RECORDER_CHILD", &p)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        // Kill at a random moment: before it opens, while it writes, between steps.
+        let wait = Duration::from_millis(5 + rand() % 120);
+        let t = Instant::now();
+        while t.elapsed() < wait {
+            if let Ok(Some(status)) = child.try_wait() {
+                panic!("recorder exited by itself ({status}) before kill {kill}");
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        child.kill().unwrap(); // SIGKILL
+        child.wait().unwrap();
+        let ds = Dataset::open_read_only(&p).or_else(|_| Dataset::open_read_only(&p));
+        let Ok(ds) = ds else { continue }; // killed before the file existed
+        let steps = ds.steps_of(1).unwrap_or_default();
+        let n = steps.len() as i64;
+        assert_eq!(
+            steps,
+            (1..=n).collect::<Vec<_>>(),
+            "steps are contiguous after kill {kill}"
+        );
+        assert!(n >= last, "kill {kill} lost committed steps: {last} -> {n}");
+        if n > last {
+            grew += 1;
+        }
+        // Every committed step, bit for bit (only the new ones each time).
+        for s in last + 1..=n {
+            assert_eq!(
+                ds.load_step(1, s).unwrap(),
+                common::step(1, s, 320, 240),
+                "step {s} after kill {kill}"
+            );
+        }
+        last = n;
+    }
+    let ds = Dataset::open(&p).unwrap();
+    assert!(ds.verify().unwrap().is_empty());
+    assert!(
+        grew >= 10 && last >= 20,
+        "the recorder made too little progress to test anything ({last} steps, grew {grew} times)"
+    );
+    eprintln!("kill test: 50 kills, {last} steps committed and intact");
+}
