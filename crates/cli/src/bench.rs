@@ -37,6 +37,13 @@ pub struct BenchArgs {
     /// Print time per layer (forward and backward) of the training runs.
     #[arg(long)]
     layers: bool,
+    /// Also measure the replay memory: write this many synthetic 320×240
+    /// steps to a temporary dataset, load them, fill a minibuffer (0: skip).
+    #[arg(long, default_value_t = 0)]
+    replay: usize,
+    /// Skip the network figures (with --replay, to measure the memory alone).
+    #[arg(long)]
+    no_network: bool,
     /// Path of the reference script.
     #[arg(long, default_value = "bench/pytorch_reference.py")]
     reference: PathBuf,
@@ -89,6 +96,12 @@ impl Figure {
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
+    if args.replay > 0 {
+        replay_bench(args.replay)?;
+    }
+    if args.no_network {
+        return Ok(());
+    }
     let threads = rayon::current_num_threads();
     println!(
         "mdqn bench: engine kernels {}, {threads} threads, full two-stream DQN update (online forward and backward, target forward on s', centred RMSProp)",
@@ -268,4 +281,127 @@ fn compare(args: &BenchArgs, threads: usize, ours: &[Figure]) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// A synthetic camera frame: a lit wall gradient, a blob that moves with
+/// `t`, sensor noise. Grey frames 8-bit, depth frames 16-bit millimetres.
+fn synthetic_frame(t: u64, depth: bool, rng: &mut ChaCha8Rng) -> mdqn_frames::Frame {
+    let (w, h) = (320usize, 240usize);
+    let cx = 60.0 + (t % 200) as f32;
+    let pixels = (0..w * h)
+        .map(|p| {
+            let (x, y) = ((p % w) as f32, (p / w) as f32);
+            let blob = ((x - cx).powi(2) + (y - 120.0).powi(2)) < 1600.0;
+            if depth {
+                if blob {
+                    1500 + rng.random_range(0..12)
+                } else {
+                    3000 + (y * 3.0) as u16 + rng.random_range(0..20)
+                }
+            } else if blob {
+                200 + rng.random_range(0..10)
+            } else {
+                (60.0 + x * 0.2 + y * 0.1) as u16 + rng.random_range(0..6)
+            }
+        })
+        .collect();
+    mdqn_frames::Frame {
+        width: w,
+        height: h,
+        bits: if depth { 16 } else { 8 },
+        pixels,
+    }
+}
+
+fn replay_bench(steps: usize) -> Result<()> {
+    use mdqn_data::replay::{Camera, ReplayConfig, ReplayMemory, STATE_BYTES};
+    use mdqn_data::{Dataset, EpisodeMeta, StepRecord};
+    let dir = std::env::temp_dir().join(format!("mdqn-bench-replay-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let path = dir.join("bench.sqlite");
+    let result = (|| -> Result<()> {
+        let mut ds = Dataset::create(&path)?;
+        ds.add_episode(
+            Some(1),
+            &EpisodeMeta {
+                environment: "bench:synthetic".into(),
+                reward_rule: "synthetic".into(),
+                ..Default::default()
+            },
+        )?;
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let bar = ProgressBar::new(steps as u64).with_style(
+            ProgressStyle::with_template("writing {bar:40} {pos}/{len} {per_sec}")
+                .expect("template"),
+        );
+        let t = Instant::now();
+        for s in 1..=steps as i64 {
+            let gray = (0..8)
+                .map(|i| synthetic_frame(s as u64 * 8 + i, false, &mut rng))
+                .collect();
+            let depth = (0..8)
+                .map(|i| synthetic_frame(s as u64 * 8 + i, true, &mut rng))
+                .collect();
+            ds.record_step(&StepRecord {
+                episode: 1,
+                step: s,
+                gray,
+                depth,
+                action: (s % 4) as u8,
+                raw_reward: 0.0,
+                reward: 0.0,
+                terminal: s == steps as i64,
+                started_at: None,
+                ended_at: None,
+                decision: None,
+            })?;
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
+        let write_rate = steps as f64 / t.elapsed().as_secs_f64();
+        let mut mem = ReplayMemory::new(ReplayConfig::default());
+        let t = Instant::now();
+        mem.load(&ds, &[], None, |_| {})?;
+        let load_rate = steps as f64 / t.elapsed().as_secs_f64();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let t = Instant::now();
+        let mb = mem.minibuffer(2000, &mut rng);
+        let draw = t.elapsed().as_secs_f64();
+        // Filling the minibuffer: every minibatch of both cameras as the
+        // network takes it (s and s′ in [0, 1]).
+        let t = Instant::now();
+        let mut n = 0;
+        for batch in mb.minibatches(25) {
+            for cam in [Camera::Gray, Camera::Depth] {
+                n += mem.batch(batch, cam).map_or(0, |b| b.actions.len());
+            }
+        }
+        let fill = t.elapsed().as_secs_f64();
+        let per = mem.bytes_per_transition();
+        println!("replay write (dataset, zstd, fsync per step): {write_rate:.1} steps/s");
+        println!("replay load (decode + scale to 198x198): {load_rate:.1} steps/s");
+        println!(
+            "replay minibuffer draw ({} transitions): {:.3} ms",
+            mb.positions.len(),
+            draw * 1e3
+        );
+        println!(
+            "replay minibuffer fill ({} minibatches of 25, both cameras, {n} states): {:.3} s",
+            mb.positions.len().div_ceil(25),
+            fill
+        );
+        println!(
+            "replay memory: {per:.0} bytes/transition ({:.4}x one preprocessed state pair of {} bytes); 30000 transitions: {:.2} GiB",
+            per / (2 * STATE_BYTES) as f64,
+            2 * STATE_BYTES,
+            per * 30000.0 / (1u64 << 30) as f64
+        );
+        println!(
+            "dataset on disk: {:.0} bytes/step",
+            ds.file_bytes() as f64 / steps as f64
+        );
+        Ok(())
+    })();
+    let _ = std::fs::remove_dir_all(&dir);
+    result
 }

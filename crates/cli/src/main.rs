@@ -13,6 +13,7 @@ use mdqn_model::{
 };
 
 mod bench;
+mod dataset;
 
 // Large activation buffers are allocated and freed at every minibatch;
 // mimalloc keeps them mapped instead of returning them to the kernel each time.
@@ -69,6 +70,11 @@ enum Command {
     },
     /// Measure training throughput, decision latency and memory.
     Bench(bench::BenchArgs),
+    /// Interaction datasets: info, verify, import, export, codecs.
+    Dataset {
+        #[command(subcommand)]
+        what: dataset::DatasetCommand,
+    },
 }
 
 #[derive(Subcommand)]
@@ -132,6 +138,7 @@ fn main() -> Result<()> {
                 },
         } => import_torch7(&file, stream, &into, seed)?,
         Command::Bench(args) => bench::run(args)?,
+        Command::Dataset { what } => dataset::run(what)?,
     }
     Ok(())
 }

@@ -44,24 +44,30 @@ impl Codec {
 pub struct CodecError(pub String);
 
 fn prefilter(f: &Frame) -> Vec<u8> {
-    let (w, n) = (f.width, f.pixels.len());
-    let delta = |i: usize| -> u16 {
-        if i % w == 0 {
-            f.pixels[i]
-        } else {
-            f.pixels[i].wrapping_sub(f.pixels[i - 1])
-        }
-    };
+    let (w, n) = (f.width.max(1), f.pixels.len());
     if f.bits == 16 {
         let mut out = vec![0u8; 2 * n];
-        for i in 0..n {
-            let d = delta(i);
-            out[i] = d as u8;
-            out[n + i] = (d >> 8) as u8;
+        let (lo, hi) = out.split_at_mut(n);
+        for (r, row) in f.pixels.chunks(w).enumerate() {
+            let mut prev = 0u16;
+            for (x, &p) in row.iter().enumerate() {
+                let d = p.wrapping_sub(prev);
+                lo[r * w + x] = d as u8;
+                hi[r * w + x] = (d >> 8) as u8;
+                prev = p;
+            }
         }
         out
     } else {
-        (0..n).map(|i| delta(i) as u8).collect()
+        let mut out = vec![0u8; n];
+        for (r, row) in f.pixels.chunks(w).enumerate() {
+            let mut prev = 0u8;
+            for (x, &p) in row.iter().enumerate() {
+                out[r * w + x] = (p as u8).wrapping_sub(prev);
+                prev = p as u8;
+            }
+        }
+        out
     }
 }
 
@@ -75,19 +81,27 @@ fn unfilter(bytes: &[u8], w: usize, h: usize, bits: u8) -> Result<Vec<u16>, Code
         )));
     }
     let mut px = vec![0u16; n];
-    for i in 0..n {
-        let d = if bits == 16 {
-            bytes[i] as u16 | (bytes[n + i] as u16) << 8
-        } else {
-            bytes[i] as u16
-        };
-        px[i] = if i % w == 0 {
-            d
-        } else if bits == 16 {
-            px[i - 1].wrapping_add(d)
-        } else {
-            (px[i - 1] as u8).wrapping_add(d as u8) as u16
-        };
+    if n == 0 {
+        return Ok(px);
+    }
+    // A running sum along each row undoes the left-neighbour difference.
+    if bits == 16 {
+        let (lo, hi) = bytes.split_at(n);
+        for ((row, l), hh) in px.chunks_mut(w).zip(lo.chunks(w)).zip(hi.chunks(w)) {
+            let mut acc = 0u16;
+            for ((p, &a), &b) in row.iter_mut().zip(l).zip(hh) {
+                acc = acc.wrapping_add(a as u16 | (b as u16) << 8);
+                *p = acc;
+            }
+        }
+    } else {
+        for (row, d) in px.chunks_mut(w).zip(bytes.chunks(w)) {
+            let mut acc = 0u8;
+            for (p, &v) in row.iter_mut().zip(d) {
+                acc = acc.wrapping_add(v);
+                *p = acc as u16;
+            }
+        }
     }
     Ok(px)
 }

@@ -362,7 +362,9 @@ impl Dataset {
         // Compress outside the transaction (and in parallel): the lock is
         // held only for the inserts.
         let codec = self.codec;
-        let encoded: Vec<(&str, usize, [u8; 32], &Frame, Vec<u8>)> = {
+        // (camera, index 1…8, hash, frame, compressed bytes)
+        type Encoded<'a> = (&'a str, usize, [u8; 32], &'a Frame, Vec<u8>);
+        let encoded: Vec<Encoded> = {
             use rayon::prelude::*;
             let all: Vec<(&str, usize, &Frame)> = rec
                 .gray
@@ -529,6 +531,14 @@ impl Dataset {
 
     /// Reads one step back, frames decoded.
     pub fn load_step(&self, episode: i64, step: i64) -> Result<StepRecord, DataError> {
+        let mut rec = self.step_row(episode, step)?;
+        for (cam, out) in [("gray", &mut rec.gray), ("depth", &mut rec.depth)] {
+            *out = self.load_frames(episode, step, cam)?;
+        }
+        Ok(rec)
+    }
+
+    fn step_row(&self, episode: i64, step: i64) -> Result<StepRecord, DataError> {
         let parse = |s: Option<String>| -> Option<Vec<f32>> {
             s.and_then(|s| serde_json::from_str(&s).ok())
         };
@@ -536,7 +546,7 @@ impl Dataset {
             .conn
             .prepare_cached("SELECT action, raw_reward, reward, terminal, started_at, ended_at, epsilon, greedy, q_gray, q_depth, q_fused FROM steps WHERE episode = ?1 AND step = ?2")
             .map_err(self.sql_err())?;
-        let mut rec = st
+        let rec = st
             .query_row([episode, step], |r| {
                 let fused: Option<String> = r.get(10)?;
                 let decision = match fused {
@@ -564,9 +574,6 @@ impl Dataset {
                 })
             })
             .map_err(self.sql_err())?;
-        for (cam, out) in [("gray", &mut rec.gray), ("depth", &mut rec.depth)] {
-            *out = self.load_frames(episode, step, cam)?;
-        }
         Ok(rec)
     }
 
@@ -577,38 +584,47 @@ impl Dataset {
         step: i64,
         camera: &str,
     ) -> Result<Vec<Frame>, DataError> {
+        self.load_encoded(episode, step, camera)?
+            .iter()
+            .map(|e| e.decode(&self.path))
+            .collect()
+    }
+
+    /// The stored (compressed) frames of one camera of a step, in order.
+    pub fn load_encoded(
+        &self,
+        episode: i64,
+        step: i64,
+        camera: &str,
+    ) -> Result<Vec<EncodedFrame>, DataError> {
         let mut st = self
             .conn
             .prepare_cached(
                 "SELECT f.id, f.width, f.height, f.bits, f.codec, f.data FROM step_frames s JOIN frames f ON f.id = s.frame WHERE s.episode = ?1 AND s.step = ?2 AND s.camera = ?3 ORDER BY s.i",
             )
             .map_err(self.sql_err())?;
-        let rows: Vec<(i64, i64, i64, u8, String, Vec<u8>)> = st
+        let rows = st
             .query_map(params![episode, step, camera], |r| {
-                Ok((
-                    r.get(0)?,
-                    r.get(1)?,
-                    r.get(2)?,
-                    r.get(3)?,
-                    r.get(4)?,
-                    r.get(5)?,
-                ))
+                Ok(EncodedFrame {
+                    id: r.get(0)?,
+                    width: r.get::<_, i64>(1)? as usize,
+                    height: r.get::<_, i64>(2)? as usize,
+                    bits: r.get(3)?,
+                    codec: r.get(4)?,
+                    data: r.get(5)?,
+                    location: format!("episode {episode}, step {step}, {camera}"),
+                })
             })
             .map_err(self.sql_err())?
             .collect::<Result<_, _>>()
             .map_err(self.sql_err())?;
-        rows.into_iter()
-            .map(|(id, w, h, bits, c, data)| {
-                let codec = Codec::from_name(&c).ok_or_else(|| DataError::Invalid {
-                    path: self.path.clone(),
-                    message: format!("frame {id} uses unknown codec {c:?}"),
-                })?;
-                codec::decode(&data, codec, w as usize, h as usize, bits).map_err(|err| DataError::Invalid {
-                    path: self.path.clone(),
-                    message: format!("frame {id} (episode {episode}, step {step}, {camera}) does not decode: {err}"),
-                })
-            })
-            .collect()
+        Ok(rows)
+    }
+
+    /// A step without its frames (fast), for callers that decode the frames
+    /// themselves (in parallel) from [`Dataset::load_encoded`].
+    pub fn load_step_logs(&self, episode: i64, step: i64) -> Result<StepRecord, DataError> {
+        self.step_row(episode, step)
     }
 
     /// Counts: (distinct frames, their compressed bytes, frame references).
@@ -719,4 +735,42 @@ pub fn frame_hash(f: &Frame) -> [u8; 32] {
     let bytes: Vec<u8> = f.pixels.iter().flat_map(|p| p.to_le_bytes()).collect();
     h.update(&bytes);
     *h.finalize().as_bytes()
+}
+
+/// A frame as stored: compressed, with what is needed to decode it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EncodedFrame {
+    /// Row id in `frames`.
+    pub id: i64,
+    /// Width.
+    pub width: usize,
+    /// Height.
+    pub height: usize,
+    /// Bits per sample.
+    pub bits: u8,
+    /// Codec name.
+    pub codec: String,
+    /// Compressed bytes.
+    pub data: Vec<u8>,
+    /// Where it is used (for error messages).
+    pub location: String,
+}
+
+impl EncodedFrame {
+    /// Decodes it; `path` names the dataset in errors.
+    pub fn decode(&self, path: &Path) -> Result<Frame, DataError> {
+        let codec = Codec::from_name(&self.codec).ok_or_else(|| DataError::Invalid {
+            path: path.to_path_buf(),
+            message: format!("frame {} uses unknown codec {:?}", self.id, self.codec),
+        })?;
+        codec::decode(&self.data, codec, self.width, self.height, self.bits).map_err(|err| {
+            DataError::Invalid {
+                path: path.to_path_buf(),
+                message: format!(
+                    "frame {} ({}) does not decode: {err}",
+                    self.id, self.location
+                ),
+            }
+        })
+    }
 }

@@ -15,5 +15,7 @@ pub mod deephri;
 pub mod replay;
 pub mod reward;
 
-pub use dataset::{DataError, Dataset, DecisionRecord, EpisodeMeta, EpisodeSummary, StepRecord};
+pub use dataset::{
+    DataError, Dataset, DecisionRecord, EncodedFrame, EpisodeMeta, EpisodeSummary, StepRecord,
+};
 pub use reward::RewardRule;

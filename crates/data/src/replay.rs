@@ -287,27 +287,40 @@ impl ReplayMemory {
         for ep in ids {
             let steps = ds.steps_of(ep)?;
             let last = steps.last().copied();
-            // Decode in chunks: SQLite reads are serial, preprocessing parallel.
+            // SQLite reads are serial; decoding and preprocessing parallel.
             for chunk in steps.chunks(64) {
-                let recs = chunk
-                    .iter()
-                    .map(|&s| ds.load_step(ep, s))
-                    .collect::<Result<Vec<_>, _>>()?;
-                let stored: Vec<StoredStep> = recs
+                let mut raw = Vec::with_capacity(chunk.len());
+                for &s in chunk {
+                    raw.push((
+                        ds.load_step_logs(ep, s)?,
+                        ds.load_encoded(ep, s, "gray")?,
+                        ds.load_encoded(ep, s, "depth")?,
+                    ));
+                }
+                let path = ds.path();
+                let stored: Vec<StoredStep> = raw
                     .par_iter()
-                    .map(|r| {
+                    .map(|(r, g, d)| -> Result<StoredStep, DataError> {
+                        let g = g
+                            .iter()
+                            .map(|f| f.decode(path))
+                            .collect::<Result<Vec<_>, _>>()?;
+                        let d = d
+                            .iter()
+                            .map(|f| f.decode(path))
+                            .collect::<Result<Vec<_>, _>>()?;
                         let reward = rule.map_or(r.reward, |rule| rule.reward(r.raw_reward));
-                        StoredStep::from_frames(
+                        Ok(StoredStep::from_frames(
                             ep,
-                            &r.gray,
-                            &r.depth,
+                            &g,
+                            &d,
                             r.action,
                             reward as f32,
                             Some(r.step) == last,
                             &range,
-                        )
+                        ))
                     })
-                    .collect();
+                    .collect::<Result<_, _>>()?;
                 loaded += stored.len();
                 for s in stored {
                     self.push(s);

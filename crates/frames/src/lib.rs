@@ -202,37 +202,113 @@ impl LinePlan {
     }
 }
 
+/// A reusable scaler from `w×h` to `dw×dh` (Torch7's bilinear mode): the
+/// per-line plans are computed once.
+pub struct Scaler {
+    w: usize,
+    h: usize,
+    dw: usize,
+    dh: usize,
+    /// Row pass: for each output column, `TAPS` (input index, weight) pairs
+    /// padded with zero weights, and the divisor.
+    rows: Vec<([(usize, f32); TAPS], f32)>,
+    cols: LinePlan,
+    /// Whether every row output fits in `TAPS` taps (else the general path).
+    rows_fit: bool,
+    rows_plan: LinePlan,
+}
+
+/// Taps of the fast row pass: enough for any shrink by up to 2.5×, and for
+/// every enlargement.
+const TAPS: usize = 4;
+
+impl Scaler {
+    /// A scaler between two sizes.
+    pub fn new(w: usize, h: usize, dw: usize, dh: usize) -> Scaler {
+        let rows_plan = LinePlan::new(w, dw);
+        let rows_fit = rows_plan.taps.iter().all(|(_, wts, _)| wts.len() <= TAPS);
+        let rows = rows_plan
+            .taps
+            .iter()
+            .map(|(start, wts, n)| {
+                let mut t = [(*start, 0.0f32); TAPS];
+                for (k, &wt) in wts.iter().enumerate().take(TAPS) {
+                    t[k] = (start + k, wt);
+                }
+                (t, *n)
+            })
+            .collect();
+        Scaler {
+            w,
+            h,
+            dw,
+            dh,
+            rows,
+            cols: LinePlan::new(h, dh),
+            rows_fit,
+            rows_plan,
+        }
+    }
+
+    /// Scales one image (`w·h` values, row-major) into `out` (`dw·dh`).
+    pub fn scale_into(&self, src: &[f32], out: &mut [f32]) {
+        assert_eq!(src.len(), self.w * self.h, "image size");
+        self.scale_rows_with(
+            |r, row| row.copy_from_slice(&src[r * self.w..(r + 1) * self.w]),
+            out,
+        );
+    }
+
+    /// Scales an image whose rows `row(r, buf)` writes into `buf` (`w`
+    /// values), so that callers can convert samples a row at a time.
+    pub fn scale_rows_with(&self, mut row: impl FnMut(usize, &mut [f32]), out: &mut [f32]) {
+        let (w, h, dw) = (self.w, self.h, self.dw);
+        assert_eq!(out.len(), dw * self.dh, "output size");
+        let mut tmp = vec![0.0; dw * h];
+        let mut s = vec![0.0f32; w];
+        for r in 0..h {
+            row(r, &mut s);
+            let d = &mut tmp[r * dw..(r + 1) * dw];
+            if self.rows_fit {
+                // Padding taps add 0·x = +0, so the sum is Torch7's exactly.
+                for (o, (t, n)) in d.iter_mut().zip(&self.rows) {
+                    let mut acc = t[0].1 * s[t[0].0];
+                    for &(i, wt) in &t[1..] {
+                        acc += wt * s[i];
+                    }
+                    *o = acc / n;
+                }
+            } else {
+                for (o, (start, wts, n)) in d.iter_mut().zip(&self.rows_plan.taps) {
+                    let mut acc = wts[0] * s[*start];
+                    for (k, &wt) in wts.iter().enumerate().skip(1) {
+                        acc += wt * s[start + k];
+                    }
+                    *o = acc / n;
+                }
+            }
+        }
+        // Columns: whole rows at a time, so that the inner loop runs along
+        // memory; each output keeps Torch7's order of terms.
+        for (orow, (start, wts, n)) in out.chunks_exact_mut(dw).zip(&self.cols.taps) {
+            for (k, &wt) in wts.iter().enumerate() {
+                let trow = &tmp[(start + k) * dw..(start + k + 1) * dw];
+                if k == 0 {
+                    orow.iter_mut().zip(trow).for_each(|(o, &t)| *o = wt * t);
+                } else {
+                    orow.iter_mut().zip(trow).for_each(|(o, &t)| *o += wt * t);
+                }
+            }
+            orow.iter_mut().for_each(|o| *o /= n);
+        }
+    }
+}
+
 /// Scales a `w×h` image to `dw×dh` as Torch7's `image.scale(src, dw, dh,
 /// 'bilinear')`: rows first, then columns, in f32.
 pub fn scale_bilinear_torch(src: &[f32], w: usize, h: usize, dw: usize, dh: usize) -> Vec<f32> {
-    assert_eq!(src.len(), w * h, "image size");
-    let (rows, cols) = (LinePlan::new(w, dw), LinePlan::new(h, dh));
-    let mut tmp = vec![0.0; dw * h];
-    for r in 0..h {
-        let (s, d) = (&src[r * w..(r + 1) * w], &mut tmp[r * dw..(r + 1) * dw]);
-        for (o, (start, wts, n)) in d.iter_mut().zip(&rows.taps) {
-            let mut acc = 0.0f32;
-            for (k, &wt) in wts.iter().enumerate() {
-                let v = wt * s[start + k];
-                acc = if k == 0 { v } else { acc + v };
-            }
-            *o = acc / n;
-        }
-    }
-    // Columns: whole rows at a time, so that the inner loop runs along
-    // memory; each output keeps Torch7's order of terms.
     let mut out = vec![0.0; dw * dh];
-    for (orow, (start, wts, n)) in out.chunks_exact_mut(dw).zip(&cols.taps) {
-        for (k, &wt) in wts.iter().enumerate() {
-            let trow = &tmp[(start + k) * dw..(start + k + 1) * dw];
-            if k == 0 {
-                orow.iter_mut().zip(trow).for_each(|(o, &t)| *o = wt * t);
-            } else {
-                orow.iter_mut().zip(trow).for_each(|(o, &t)| *o += wt * t);
-            }
-        }
-        orow.iter_mut().for_each(|o| *o /= n);
-    }
+    Scaler::new(w, h, dw, dh).scale_into(src, &mut out);
     out
 }
 

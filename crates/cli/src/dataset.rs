@@ -1,0 +1,286 @@
+//! `mdqn dataset …`: inspect, check, import and export interaction datasets.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Result};
+use clap::{Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use mdqn_data::codec::{self, Codec};
+use mdqn_data::{deephri, Dataset, RewardRule};
+
+/// Dataset layouts on disk other than mdqn's own.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum Layout {
+    /// The authors' published layout: dataset/{RGB,Depth}/ep<N>/… and files/*_history.dat.
+    Deephri,
+}
+
+/// `mdqn dataset` subcommands.
+#[derive(Subcommand)]
+pub enum DatasetCommand {
+    /// Episodes, steps, actions and rewards per day, and sizes.
+    Info {
+        /// The dataset.
+        dataset: PathBuf,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Check that every frame decodes and every count agrees.
+    Verify {
+        /// The dataset.
+        dataset: PathBuf,
+    },
+    /// Write a dataset in another layout.
+    Export {
+        /// The dataset.
+        dataset: PathBuf,
+        /// Layout to write.
+        #[arg(long, value_enum, default_value = "deephri")]
+        layout: Layout,
+        /// Directory to write into.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Import data in another layout into a new or existing dataset.
+    Import {
+        /// Root of the data (for deephri: the folder holding dataset/ and files/,
+        /// or holding the two history files).
+        source: PathBuf,
+        /// Layout of the source.
+        #[arg(long, value_enum, default_value = "deephri")]
+        layout: Layout,
+        /// Dataset to create.
+        #[arg(long)]
+        into: PathBuf,
+        /// Import the action and reward logs only, not the frames.
+        #[arg(long)]
+        logs_only: bool,
+        /// Learning reward of a failed handshake.
+        #[arg(long, default_value_t = -0.1, allow_negative_numbers = true)]
+        penalty: f64,
+    },
+    /// Compare the frame codecs (size, speed) on a dataset's frames.
+    Codecs {
+        /// The dataset whose frames to use.
+        dataset: PathBuf,
+        /// At most this many steps.
+        #[arg(long, default_value_t = 50)]
+        steps: usize,
+    },
+}
+
+fn bar(len: u64, what: &str) -> ProgressBar {
+    ProgressBar::new(len).with_style(
+        ProgressStyle::with_template(&format!(
+            "{what} {{bar:40}} {{pos}}/{{len}} {{per_sec}} eta {{eta}}"
+        ))
+        .expect("template"),
+    )
+}
+
+pub fn run(cmd: DatasetCommand) -> Result<()> {
+    match cmd {
+        DatasetCommand::Info { dataset, json } => info(&dataset, json),
+        DatasetCommand::Verify { dataset } => {
+            let ds = Dataset::open_read_only(&dataset)?;
+            let problems = ds.verify()?;
+            let (frames, _, refs) = ds.frame_counts()?;
+            let steps: i64 = ds.episodes()?.iter().map(|e| e.steps).sum();
+            if problems.is_empty() {
+                println!("{}: sound ({steps} steps, {frames} distinct frames for {refs} frame slots, every blob decodes)", dataset.display());
+                Ok(())
+            } else {
+                for p in &problems {
+                    println!("{}: {p}", dataset.display());
+                }
+                bail!("{}: {} problems", dataset.display(), problems.len())
+            }
+        }
+        DatasetCommand::Export {
+            dataset,
+            layout: Layout::Deephri,
+            out,
+        } => {
+            let ds = Dataset::open_read_only(&dataset)?;
+            let total: i64 = ds.episodes()?.iter().map(|e| e.steps).sum();
+            let pb = bar(total as u64, "export");
+            deephri::export(&ds, &out, |d, _| pb.set_position(d as u64))?;
+            pb.finish_and_clear();
+            println!(
+                "wrote {total} steps of {} in the deephri layout under {}",
+                dataset.display(),
+                out.display()
+            );
+            Ok(())
+        }
+        DatasetCommand::Import {
+            source,
+            layout: Layout::Deephri,
+            into,
+            logs_only,
+            penalty,
+        } => {
+            let mut ds = Dataset::create(&into)?;
+            let pb = bar(0, "import");
+            let reports = deephri::import(
+                &source,
+                &mut ds,
+                &RewardRule::with_penalty(penalty),
+                logs_only,
+                |d, t| {
+                    pb.set_length(t as u64);
+                    pb.set_position(d as u64);
+                },
+            )?;
+            pb.finish_and_clear();
+            println!(
+                "{:>4} {:>8} {:>8} {:>9} {:>11} {:>10}",
+                "day", "actions", "rewards", "imported", "with depth", "with grey"
+            );
+            for r in &reports {
+                println!(
+                    "{:>4} {:>8} {:>8} {:>9} {:>11} {:>10}",
+                    r.day, r.actions, r.rewards, r.imported, r.with_depth, r.with_gray
+                );
+            }
+            for r in &reports {
+                for p in &r.problems {
+                    println!("note: {p}");
+                }
+            }
+            println!("imported into {}", into.display());
+            Ok(())
+        }
+        DatasetCommand::Codecs { dataset, steps } => codecs(&dataset, steps),
+    }
+}
+
+fn info(path: &PathBuf, json: bool) -> Result<()> {
+    let ds = Dataset::open_read_only(path)?;
+    let eps = ds.episodes()?;
+    let (frames, frame_bytes, refs) = ds.frame_counts()?;
+    if json {
+        let days: Vec<_> = eps
+            .iter()
+            .map(|e| {
+                serde_json::json!({
+                    "episode": e.id, "steps": e.steps,
+                    "actions": {"wait": e.actions[0], "look": e.actions[1], "wave": e.actions[2], "handshake": e.actions[3]},
+                    "successes": e.successes, "failures": e.failures, "reward_sum": e.reward_sum,
+                    "environment": e.meta.environment, "place": e.meta.place, "scenario": e.meta.scenario, "seed": e.meta.seed,
+                    "reward_rule": e.meta.reward_rule,
+                })
+            })
+            .collect();
+        let out = serde_json::json!({"dataset": path, "file_bytes": ds.file_bytes(), "frames": frames, "frame_bytes": frame_bytes, "frame_slots": refs, "episodes": days});
+        println!("{}", serde_json::to_string_pretty(&out)?);
+        return Ok(());
+    }
+    println!(
+        "{}: {} episodes, {} steps, {:.1} MiB on disk ({} distinct frames, {:.1} MiB compressed, {} frame slots)",
+        path.display(),
+        eps.len(),
+        eps.iter().map(|e| e.steps).sum::<i64>(),
+        ds.file_bytes() as f64 / 1048576.0,
+        frames,
+        frame_bytes as f64 / 1048576.0,
+        refs
+    );
+    println!(
+        "{:>4} {:>6} {:>6} {:>6} {:>6} {:>9} {:>8} {:>8} {:>9}  environment",
+        "day", "steps", "wait", "look", "wave", "handshake", "success", "failure", "reward"
+    );
+    for e in &eps {
+        println!(
+            "{:>4} {:>6} {:>6} {:>6} {:>6} {:>9} {:>8} {:>8} {:>9.2}  {}{}",
+            e.id,
+            e.steps,
+            e.actions[0],
+            e.actions[1],
+            e.actions[2],
+            e.actions[3],
+            e.successes,
+            e.failures,
+            e.reward_sum,
+            e.meta.environment,
+            e.meta
+                .place
+                .as_ref()
+                .map(|p| format!(" ({p})"))
+                .unwrap_or_default()
+        );
+    }
+    let t = |f: fn(&mdqn_data::EpisodeSummary) -> i64| eps.iter().map(f).sum::<i64>();
+    println!(
+        " all {:>6} {:>6} {:>6} {:>6} {:>9} {:>8} {:>8} {:>9.2}",
+        t(|e| e.steps),
+        t(|e| e.actions[0]),
+        t(|e| e.actions[1]),
+        t(|e| e.actions[2]),
+        t(|e| e.actions[3]),
+        t(|e| e.successes),
+        t(|e| e.failures),
+        eps.iter().map(|e| e.reward_sum).sum::<f64>()
+    );
+    Ok(())
+}
+
+fn codecs(path: &PathBuf, max_steps: usize) -> Result<()> {
+    let ds = Dataset::open_read_only(path)?;
+    let mut frames = Vec::new();
+    'outer: for e in ds.episodes()? {
+        for s in ds.steps_of(e.id)? {
+            let r = ds.load_step(e.id, s)?;
+            frames.extend(r.gray.into_iter().map(|f| ("gray", f)));
+            frames.extend(r.depth.into_iter().map(|f| ("depth", f)));
+            if frames.len() >= max_steps * 16 {
+                break 'outer;
+            }
+        }
+    }
+    if frames.is_empty() {
+        bail!("{} holds no frames", path.display());
+    }
+    println!(
+        "{:<6} {:<11} {:>7} {:>12} {:>13} {:>13}",
+        "camera", "codec", "frames", "bytes/frame", "encode MB/s", "decode MB/s"
+    );
+    for cam in ["gray", "depth"] {
+        let fs: Vec<_> = frames
+            .iter()
+            .filter(|(c, _)| *c == cam)
+            .map(|(_, f)| f)
+            .collect();
+        if fs.is_empty() {
+            continue;
+        }
+        let raw: usize = fs
+            .iter()
+            .map(|f| f.pixels.len() * if f.bits == 16 { 2 } else { 1 })
+            .sum();
+        for c in Codec::ALL {
+            let t = Instant::now();
+            let enc: Vec<Vec<u8>> = fs.iter().map(|f| codec::encode(f, c)).collect();
+            let te = t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            for (b, f) in enc.iter().zip(&fs) {
+                let d = codec::decode(b, c, f.width, f.height, f.bits)?;
+                assert_eq!(&d, *f, "lossless");
+            }
+            let td = t.elapsed().as_secs_f64();
+            let bytes: usize = enc.iter().map(Vec::len).sum();
+            println!(
+                "{cam:<6} {:<11} {:>7} {:>12.0} {:>13.0} {:>13.0}   ({:.1}% of raw)",
+                c.name(),
+                fs.len(),
+                bytes as f64 / fs.len() as f64,
+                raw as f64 / te / 1e6,
+                raw as f64 / td / 1e6,
+                100.0 * bytes as f64 / raw as f64
+            );
+        }
+    }
+    Ok(())
+}

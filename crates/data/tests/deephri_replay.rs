@@ -1,0 +1,221 @@
+//! The authors' layout (the real logs where present; export and import of
+//! our own), and the replay memory.
+
+mod common;
+
+use std::path::PathBuf;
+
+use mdqn_data::replay::{Camera, ReplayConfig, ReplayMemory, StoredStep, STATE_BYTES};
+use mdqn_data::{deephri, Dataset, EpisodeMeta, RewardRule};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+fn fixtures() -> Option<PathBuf> {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/deephri");
+    if p.join("action_history.dat").exists() {
+        Some(p)
+    } else {
+        eprintln!(
+            "skipping: {} is absent (the shared fixtures are not here)",
+            p.display()
+        );
+        None
+    }
+}
+
+#[test]
+fn the_real_logs_import_with_their_per_day_counts() {
+    let Some(root) = fixtures() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let mut ds = Dataset::create(&dir.path().join("logs.sqlite")).unwrap();
+    let reports = deephri::import(&root, &mut ds, &RewardRule::default(), true, |_, _| {}).unwrap();
+    assert_eq!(reports.len(), 14);
+    let actions = deephri::read_history(&root.join("action_history.dat")).unwrap();
+    let rewards = deephri::read_history(&root.join("reward_history.dat")).unwrap();
+    let eps = ds.episodes().unwrap();
+    for (d, rep) in reports.iter().enumerate() {
+        assert_eq!(rep.actions, actions[d].len());
+        assert_eq!(rep.rewards, rewards[d].len());
+        assert_eq!(eps[d].steps as usize, rep.imported);
+        // Disagreeing days are reported, and their extra values kept.
+        if actions[d].len() != rewards[d].len() {
+            assert!(!rep.problems.is_empty());
+            let notes: serde_json::Value = serde_json::from_str(&eps[d].meta.notes).unwrap();
+            let kept = notes["unmatched"]["actions"].as_array().unwrap().len()
+                + notes["unmatched"]["rewards"].as_array().unwrap().len();
+            assert_eq!(kept, actions[d].len().abs_diff(rewards[d].len()));
+        }
+    }
+    let total: i64 = eps.iter().map(|e| e.steps).sum();
+    // The paper: 13 938 steps over 14 days.
+    assert!((13_000..=14_500).contains(&total), "{total} steps");
+    assert!(ds.verify().unwrap().is_empty());
+}
+
+#[test]
+fn export_to_the_authors_layout_and_import_back_identical() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut ds = Dataset::create(&dir.path().join("a.sqlite")).unwrap();
+    let rule = RewardRule::default();
+    for ep in 1..=2 {
+        ds.add_episode(
+            Some(ep),
+            &EpisodeMeta {
+                environment: "test".into(),
+                reward_rule: rule.describe(),
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        for s in 1..=3 {
+            let mut st = common::step(ep, s, 80, 60);
+            st.decision = None;
+            st.started_at = None;
+            st.ended_at = None;
+            st.terminal = s == 3;
+            ds.record_step(&st).unwrap();
+        }
+    }
+    let out = dir.path().join("export");
+    deephri::export(&ds, &out, |_, _| {}).unwrap();
+    assert!(out.join("dataset/Depth/ep2/depth_3_8.png").exists());
+    assert!(out.join("dataset/RGB/ep1/image_1_1.png").exists());
+    let mut back = Dataset::create(&dir.path().join("b.sqlite")).unwrap();
+    let reports = deephri::import(&out, &mut back, &rule, false, |_, _| {}).unwrap();
+    assert!(reports
+        .iter()
+        .all(|r| r.problems.is_empty() && r.with_depth == 3 && r.with_gray == 3));
+    for ep in 1..=2 {
+        for s in 1..=3 {
+            assert_eq!(back.load_step(ep, s).unwrap(), ds.load_step(ep, s).unwrap());
+        }
+    }
+}
+
+fn stored(episode: i64, action: u8, ends: bool, fill: u8) -> StoredStep {
+    StoredStep {
+        episode,
+        gray: Some(vec![fill; STATE_BYTES].into_boxed_slice()),
+        depth: Some(vec![fill / 2; STATE_BYTES].into_boxed_slice()),
+        action,
+        reward: fill as f32,
+        ends_episode: ends,
+    }
+}
+
+#[test]
+fn replay_memory_links_states_and_evicts_the_oldest() {
+    let cfg = ReplayConfig {
+        capacity: 5,
+        ..ReplayConfig::default()
+    };
+    let mut m = ReplayMemory::new(cfg);
+    // Two episodes of three steps.
+    for (i, (ep, ends)) in [
+        (1, false),
+        (1, false),
+        (1, true),
+        (2, false),
+        (2, false),
+        (2, true),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        m.push(stored(ep, (i % 4) as u8, ends, i as u8 * 10));
+    }
+    assert_eq!(m.len_steps(), 6);
+    assert_eq!(m.len(), 6, "day ends are terminal transitions");
+    let b = m.batch(&[0, 2], Camera::Gray).unwrap();
+    // Transition 0's next state is step 1's state; step 2 ends its day.
+    assert_eq!(b.next_states[0], 10.0 / 255.0);
+    assert!(b.terminal[1] && b.next_states[STATE_BYTES..].iter().all(|&v| v == 0.0));
+    assert_eq!(b.rewards, vec![0.0, 20.0]);
+    m.push(stored(3, 0, false, 60));
+    assert_eq!(m.len_steps(), 6, "N + 1 steps kept for N transitions");
+    assert_eq!(m.step(0).reward, 10.0, "the oldest step went first");
+    assert_eq!(m.len(), 5, "the newest step has no next state yet");
+    // The original's switch: day ends bootstrap from the next day's first step.
+    let mut o = ReplayMemory::new(ReplayConfig {
+        day_end_terminal: false,
+        ..cfg
+    });
+    for (ep, ends) in [(1, false), (1, true), (2, false)] {
+        o.push(stored(ep, 0, ends, ep as u8));
+    }
+    assert!(!o.terminal(1));
+    assert_eq!(
+        o.batch(&[1], Camera::Depth).unwrap().next_states[0],
+        1.0 / 255.0
+    );
+    // Memory per transition stays within 1.1× one state pair.
+    assert!(m.bytes_per_transition() <= 1.1 * (2 * STATE_BYTES) as f64);
+}
+
+#[test]
+fn minibuffers_are_distinct_reproducible_and_consumed_without_replacement() {
+    let mut m = ReplayMemory::new(ReplayConfig {
+        capacity: 100,
+        ..ReplayConfig::default()
+    });
+    for i in 0..100 {
+        m.push(StoredStep {
+            episode: 1,
+            gray: None,
+            depth: None,
+            action: 0,
+            reward: i as f32,
+            ends_episode: i == 99,
+        });
+    }
+    let a = m.minibuffer(40, &mut ChaCha8Rng::seed_from_u64(3));
+    let b = m.minibuffer(40, &mut ChaCha8Rng::seed_from_u64(3));
+    assert_eq!(a, b);
+    let mut seen = a.positions.clone();
+    seen.sort_unstable();
+    seen.dedup();
+    assert_eq!(seen.len(), 40);
+    let batches: Vec<&[usize]> = a.minibatches(25).collect();
+    assert_eq!(
+        batches.iter().map(|b| b.len()).collect::<Vec<_>>(),
+        vec![25, 15]
+    );
+    // More than the memory holds: everything once.
+    assert_eq!(
+        m.minibuffer(2000, &mut ChaCha8Rng::seed_from_u64(1))
+            .positions
+            .len(),
+        100
+    );
+}
+
+#[test]
+fn replay_loads_a_dataset_with_preprocessed_states() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut ds = Dataset::create(&dir.path().join("r.sqlite")).unwrap();
+    ds.add_episode(
+        Some(1),
+        &EpisodeMeta {
+            environment: "test".into(),
+            reward_rule: "x".into(),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    for s in 1..=5 {
+        ds.record_step(&common::step(1, s, 320, 240)).unwrap();
+    }
+    let mut m = ReplayMemory::new(ReplayConfig::default());
+    let n = m
+        .load(&ds, &[], Some(&RewardRule::with_penalty(-0.5)), |_| {})
+        .unwrap();
+    assert_eq!(n, 5);
+    assert!(m.has(Camera::Gray) && m.has(Camera::Depth));
+    assert!(m.step(4).ends_episode);
+    assert_eq!(m.step(2).reward, 1.0); // raw 55 at step 3: a success
+    assert_eq!(m.step(1).reward, 0.0);
+    // States are Torch7-scaled frames, quantised.
+    let want =
+        mdqn_frames::preprocess_u8(&common::step(1, 2, 320, 240).gray, 198, &Default::default());
+    assert_eq!(&m.step(1).gray.as_deref().unwrap()[..], &want[..]);
+}
