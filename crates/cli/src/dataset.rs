@@ -157,7 +157,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
     }
 }
 
-fn info(path: &PathBuf, json: bool) -> Result<()> {
+fn info(path: &std::path::Path, json: bool) -> Result<()> {
     let ds = Dataset::open_read_only(path)?;
     let eps = ds.episodes()?;
     let (frames, frame_bytes, refs) = ds.frame_counts()?;
@@ -227,7 +227,7 @@ fn info(path: &PathBuf, json: bool) -> Result<()> {
     Ok(())
 }
 
-fn codecs(path: &PathBuf, max_steps: usize) -> Result<()> {
+fn codecs(path: &std::path::Path, max_steps: usize) -> Result<()> {
     let ds = Dataset::open_read_only(path)?;
     let mut frames = Vec::new();
     'outer: for e in ds.episodes()? {
