@@ -14,6 +14,7 @@ use mdqn_model::{
 
 mod bench;
 mod dataset;
+mod sim;
 
 // Large activation buffers are allocated and freed at every minibatch;
 // mimalloc keeps them mapped instead of returning them to the kernel each time.
@@ -70,6 +71,11 @@ enum Command {
     },
     /// Measure training throughput, decision latency and memory.
     Bench(bench::BenchArgs),
+    /// The social simulator: list and render scenarios, time a step.
+    Sim {
+        #[command(subcommand)]
+        what: sim::SimCommand,
+    },
     /// Interaction datasets: info, verify, import, export, codecs.
     Dataset {
         #[command(subcommand)]
@@ -139,6 +145,7 @@ fn main() -> Result<()> {
         } => import_torch7(&file, stream, &into, seed)?,
         Command::Bench(args) => bench::run(args)?,
         Command::Dataset { what } => dataset::run(what)?,
+        Command::Sim { what } => sim::run(what)?,
     }
     Ok(())
 }

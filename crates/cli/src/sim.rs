@@ -1,0 +1,237 @@
+//! `mdqn sim …`: the simulator's scenarios, as pictures a person can look at.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::Subcommand;
+use mdqn_env::{Action, Environment, GroundTruth, Observation};
+use mdqn_frames::{frame_path, write_png, Camera, Frame};
+use mdqn_sim::{scenario, SimConfig, Simulator};
+
+/// `mdqn sim` subcommands.
+#[derive(Subcommand)]
+pub enum SimCommand {
+    /// List the scenario catalogue.
+    List,
+    /// Render a scenario's steps as PNG frames, false-coloured depth, an
+    /// animated image of each eight-frame state, and the ground truth.
+    Render {
+        /// Scenario name (see `mdqn sim list`), or `day` for an ordinary day.
+        #[arg(long)]
+        scenario: String,
+        /// Seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Directory to write into.
+        #[arg(long)]
+        out: PathBuf,
+        /// Steps to render (default: the scenario's length; 6 for a day).
+        #[arg(long)]
+        steps: Option<usize>,
+        /// Behaviour file (default: the built-in one).
+        #[arg(long)]
+        behaviour: Option<PathBuf>,
+    },
+    /// Time simulator steps (eight grey and eight depth frames each).
+    Bench {
+        /// Steps to time.
+        #[arg(long, default_value_t = 200)]
+        steps: usize,
+    },
+}
+
+/// A simulator for a scenario name (`day` for ordinary days).
+pub fn simulator(
+    scenario: &str,
+    seed: u64,
+    behaviour: Option<&Path>,
+    steps_per_episode: usize,
+) -> Result<Simulator> {
+    let behaviour = match behaviour {
+        Some(p) => mdqn_sim::Behaviour::from_file(p)?,
+        None => mdqn_sim::Behaviour::default(),
+    };
+    let cfg = SimConfig {
+        behaviour,
+        steps_per_episode,
+        scenario: (scenario != "day").then(|| scenario.to_string()),
+        seed,
+    };
+    Ok(Simulator::new(cfg)?)
+}
+
+pub fn run(cmd: SimCommand) -> Result<()> {
+    match cmd {
+        SimCommand::List => {
+            println!(
+                "{:<20} {:<28} {:<12} {:>5}  what happens",
+                "scenario", "paper", "place", "steps"
+            );
+            for s in scenario::CATALOGUE {
+                println!(
+                    "{:<20} {:<28} {:<12} {:>5}  {}",
+                    s.name,
+                    s.paper,
+                    s.place.name(),
+                    s.steps,
+                    s.description
+                );
+            }
+            println!("{:<20} {:<28} {:<12} {:>5}  an ordinary day: people arrive, pass, work, approach (the training default)", "day", "§V.D", "any", 2000);
+            Ok(())
+        }
+        SimCommand::Render {
+            scenario,
+            seed,
+            out,
+            steps,
+            behaviour,
+        } => render(&scenario, seed, &out, steps, behaviour.as_deref()),
+        SimCommand::Bench { steps } => bench(steps),
+    }
+}
+
+/// Depth in mm as a colour (near red → far blue, black for no reading).
+fn false_colour(f: &Frame) -> Vec<u8> {
+    let mut rgb = Vec::with_capacity(f.pixels.len() * 3);
+    for &d in &f.pixels {
+        if d == 0 {
+            rgb.extend([0, 0, 0]);
+            continue;
+        }
+        let t = ((d as f32 - 500.0) / 3500.0).clamp(0.0, 1.0);
+        let r = (255.0 * (1.0 - t).powf(0.8)) as u8;
+        let g = (255.0 * (1.0 - (2.0 * t - 1.0).abs())) as u8;
+        let b = (255.0 * t.powf(0.8)) as u8;
+        rgb.extend([r, g, b]);
+    }
+    rgb
+}
+
+fn write_rgb(path: &Path, w: usize, h: usize, rgb: &[u8]) -> Result<()> {
+    let file =
+        std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), w as u32, h as u32);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    let mut wr = enc.write_header()?;
+    wr.write_image_data(rgb)?;
+    Ok(())
+}
+
+/// The eight frames of a state as an animation: grey left, depth right.
+fn write_gif(path: &Path, obs: &Observation) -> Result<()> {
+    let (w, h) = (obs.gray[0].width, obs.gray[0].height);
+    let file =
+        std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    let mut enc = gif::Encoder::new(std::io::BufWriter::new(file), (2 * w) as u16, h as u16, &[])?;
+    enc.set_repeat(gif::Repeat::Infinite)?;
+    for (g, d) in obs.gray.iter().zip(&obs.depth) {
+        let dc = false_colour(d);
+        let mut rgb = Vec::with_capacity(2 * w * h * 3);
+        for y in 0..h {
+            for x in 0..w {
+                let v = g.pixels[y * w + x] as u8;
+                rgb.extend([v, v, v]);
+            }
+            rgb.extend_from_slice(&dc[y * w * 3..(y + 1) * w * 3]);
+        }
+        let mut frame = gif::Frame::from_rgb_speed((2 * w) as u16, h as u16, &rgb, 10);
+        frame.delay = 10; // 10 fps
+        enc.write_frame(&frame)?;
+    }
+    Ok(())
+}
+
+fn write_state(out: &Path, step: u64, obs: &Observation) -> Result<()> {
+    for (i, (g, d)) in obs.gray.iter().zip(&obs.depth).enumerate() {
+        write_png(&frame_path(out, Camera::Gray, step, i + 1), g)?;
+        write_png(&frame_path(out, Camera::Depth, step, i + 1), d)?;
+        write_rgb(
+            &out.join(format!("depthvis_{step}_{}.png", i + 1)),
+            d.width,
+            d.height,
+            &false_colour(d),
+        )?;
+    }
+    write_gif(&out.join(format!("state_{step}.gif")), obs)
+}
+
+fn render(
+    name: &str,
+    seed: u64,
+    out: &Path,
+    steps: Option<usize>,
+    behaviour: Option<&Path>,
+) -> Result<()> {
+    let mut sim = simulator(name, seed, behaviour, steps.unwrap_or(6))?;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let (obs, truth) = sim.reset(0)?;
+    let info = sim.info();
+    let n = steps.unwrap_or_else(|| scenario::find(name).map_or(6, |s| s.steps));
+    let mut log = Vec::new();
+    let mut record = |step: u64,
+                      obs: &Observation,
+                      truth: &Option<GroundTruth>,
+                      action: Option<Action>,
+                      raw: f64|
+     -> Result<()> {
+        write_state(out, step, obs)?;
+        let t = truth.as_ref().expect("the simulator knows");
+        log.push(serde_json::json!({
+            "step": step,
+            "appropriate": t.appropriate.actions().iter().map(|a| a.name()).collect::<Vec<_>>(),
+            "letters": t.appropriate.letters(),
+            "reason": t.reason,
+            "action_before": action.map(|a| a.name()),
+            "raw_reward": raw,
+        }));
+        println!(
+            "step {step}: appropriate {:<4} ({}){}",
+            t.appropriate.letters(),
+            t.reason,
+            action
+                .map(|a| format!(", after {} (raw reward {raw})", a.name()))
+                .unwrap_or_default()
+        );
+        Ok(())
+    };
+    record(0, &obs, &truth, None, 0.0)?;
+    for step in 1..=n as u64 {
+        let action = sim
+            .scripted_action()
+            .unwrap_or(Action::ALL[(step as usize - 1) % 4]);
+        let o = sim.step(action)?;
+        record(step, &o.observation, &o.truth, Some(action), o.raw_reward)?;
+        if o.episode_end {
+            break;
+        }
+    }
+    let meta = serde_json::json!({"scenario": name, "seed": seed, "place": info.place, "time_of_day": info.started_at, "steps": log});
+    let p = out.join("truth.json");
+    std::fs::File::create(&p)?.write_all(serde_json::to_string_pretty(&meta)?.as_bytes())?;
+    println!("wrote {} (image_/depth_<step>_<i>.png raw, depthvis_ false colour, state_<step>.gif, truth.json)", out.display());
+    Ok(())
+}
+
+fn bench(steps: usize) -> Result<()> {
+    // One core, as the figure is defined.
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+    pool.install(|| -> Result<()> {
+        let mut sim = simulator("day", 3, None, steps + 10)?;
+        sim.reset(0)?;
+        let t = Instant::now();
+        for i in 0..steps {
+            sim.step(Action::ALL[i % 4])?;
+        }
+        let per = t.elapsed().as_secs_f64() / steps as f64;
+        println!(
+            "sim step (8 grey + 8 depth frames, 320x240, one core): {:.2} ms",
+            per * 1e3
+        );
+        println!("sim day of 2000 steps: {:.1} s", per * 2000.0);
+        Ok(())
+    })
+}

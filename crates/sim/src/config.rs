@@ -1,0 +1,125 @@
+//! The behaviour model's parameters, from `config/behaviour.toml` (built in)
+//! or a user's file.
+
+use serde::Deserialize;
+
+/// The built-in behaviour file.
+pub const DEFAULT_BEHAVIOUR: &str = include_str!("../config/behaviour.toml");
+
+macro_rules! section {
+    ($name:ident { $($field:ident : $ty:ty),* $(,)? }) => {
+        #[derive(Clone, Debug, Deserialize, PartialEq)]
+        #[serde(deny_unknown_fields)]
+        #[allow(missing_docs)]
+        /// A section of the behaviour file (see `config/behaviour.toml`).
+        pub struct $name { $(pub $field: $ty),* }
+    };
+}
+
+section!(Arrivals {
+    rate_per_min: f64,
+    group_chance: f64,
+    max_people: usize
+});
+section!(Intentions {
+    pass_by: f64,
+    approach: f64,
+    work_laptop: f64,
+    carry: f64,
+    phone: f64,
+    photo: f64,
+    talk: f64
+});
+section!(Motion {
+    walk_speed: f64,
+    approach_speed: f64,
+    stop_distance_min: f64,
+    stop_distance_max: f64,
+    turn_rate: f64
+});
+section!(Attention {
+    initial_approach: f64,
+    initial_other: f64,
+    decay: f64,
+    look_gain: f64,
+    look_range: f64,
+    wave_gain: f64,
+    wave_range: f64,
+    engage_threshold: f64,
+    patience_min: f64,
+    patience_max: f64,
+    leaving_ignore_distance: f64,
+    busy_factor: f64,
+});
+section!(Handshake {
+    take_chance: f64,
+    reach: f64,
+    facing_deg: f64,
+    casual_take_chance: f64,
+    touch_min: f64,
+    touch_max: f64
+});
+section!(ActionTimes {
+    wait: f64,
+    look: f64,
+    wave: f64,
+    handshake: f64
+});
+
+/// All behaviour parameters.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Behaviour {
+    /// How people arrive.
+    pub arrivals: Arrivals,
+    /// What they come for.
+    pub intentions: Intentions,
+    /// How they move.
+    pub motion: Motion,
+    /// How their attention to the robot evolves.
+    pub attention: Attention,
+    /// When a handshake succeeds.
+    pub handshake: Handshake,
+    /// How long actions take.
+    pub actions: ActionTimes,
+}
+
+impl Default for Behaviour {
+    fn default() -> Self {
+        toml::from_str(DEFAULT_BEHAVIOUR).expect("the built-in behaviour file parses")
+    }
+}
+
+/// A behaviour file that does not parse.
+#[derive(Debug, thiserror::Error)]
+#[error("behaviour file {path}: {message}")]
+pub struct BehaviourError {
+    /// The file.
+    pub path: String,
+    /// What is wrong.
+    pub message: String,
+}
+
+impl Behaviour {
+    /// Reads a behaviour file; keys it lacks keep the built-in values.
+    pub fn from_file(path: &std::path::Path) -> Result<Behaviour, BehaviourError> {
+        let err = |message: String| BehaviourError {
+            path: path.display().to_string(),
+            message,
+        };
+        let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
+        let mut base: toml::Table = toml::from_str(DEFAULT_BEHAVIOUR).expect("built-in file");
+        let user: toml::Table = toml::from_str(&text).map_err(|e| err(e.to_string()))?;
+        for (k, v) in user {
+            match (base.get_mut(&k), v) {
+                (Some(toml::Value::Table(b)), toml::Value::Table(u)) => b.extend(u),
+                (_, v) => {
+                    base.insert(k, v);
+                }
+            }
+        }
+        toml::Value::Table(base)
+            .try_into()
+            .map_err(|e: toml::de::Error| err(e.to_string()))
+    }
+}

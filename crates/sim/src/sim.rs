@@ -1,0 +1,232 @@
+//! The simulator as an [`Environment`]: days in places, or catalogued
+//! scenarios.
+
+use mdqn_env::{
+    Action, EnvError, Environment, EpisodeInfo, GroundTruth, Observation, Outcome, FRAMES_PER_STEP,
+};
+use mdqn_frames::Frame;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use crate::config::Behaviour;
+use crate::person::Person;
+use crate::place::{Place, PlaceKind};
+use crate::render::{render, Scene};
+use crate::scenario::{self, Scenario};
+use crate::truth::ground_truth;
+use crate::world::{World, DT};
+
+/// What the simulator runs.
+#[derive(Clone, Debug)]
+pub struct SimConfig {
+    /// Behaviour parameters.
+    pub behaviour: Behaviour,
+    /// Steps per episode (day), T.
+    pub steps_per_episode: usize,
+    /// A catalogued scenario instead of ordinary days.
+    pub scenario: Option<String>,
+    /// Seed; each episode derives its own.
+    pub seed: u64,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self {
+            behaviour: Behaviour::default(),
+            steps_per_episode: 2000,
+            scenario: None,
+            seed: 1,
+        }
+    }
+}
+
+/// The social simulator.
+pub struct Simulator {
+    cfg: SimConfig,
+    scenario: Option<&'static Scenario>,
+    world: World,
+    rng: ChaCha8Rng,
+    episode: u64,
+    episode_seed: u64,
+    step: usize,
+}
+
+fn mix(a: u64, b: u64) -> u64 {
+    let mut x = a ^ b.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    x ^ (x >> 31)
+}
+
+impl Simulator {
+    /// A simulator; fails for an unknown scenario.
+    pub fn new(cfg: SimConfig) -> Result<Simulator, EnvError> {
+        let scenario = match &cfg.scenario {
+            Some(n) => Some(scenario::find(n).ok_or_else(|| {
+                let names: Vec<&str> = scenario::CATALOGUE.iter().map(|s| s.name).collect();
+                EnvError::Other(format!(
+                    "unknown scenario {n:?}; the catalogue has: {}",
+                    names.join(", ")
+                ))
+            })?),
+            None => None,
+        };
+        Ok(Simulator {
+            world: World::new(Place::new(PlaceKind::Cafeteria), 12.0),
+            rng: ChaCha8Rng::seed_from_u64(cfg.seed),
+            cfg,
+            scenario,
+            episode: 0,
+            episode_seed: 0,
+            step: 0,
+        })
+    }
+
+    /// The world, for inspection (tests, pictures).
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+
+    /// The world, mutable (tests).
+    pub fn world_mut(&mut self) -> &mut World {
+        &mut self.world
+    }
+
+    /// The scenario's scripted action for the next step, if a scenario runs.
+    pub fn scripted_action(&self) -> Option<Action> {
+        self.scenario.map(|s| s.action(self.step + 1))
+    }
+
+    /// The ground truth of the current state.
+    pub fn truth(&self) -> GroundTruth {
+        ground_truth(&self.world, &self.cfg.behaviour)
+    }
+
+    /// Runs `seconds` with the robot doing `action`; renders the last eight
+    /// tenths. Returns the frames and the handshake's raw reward, if any.
+    fn run(&mut self, action: Action, seconds: f64) -> (Vec<Frame>, Vec<Frame>, f64) {
+        let b = self.cfg.behaviour.clone();
+        self.world.start_action(action, &mut self.rng);
+        let ticks = ((seconds / DT as f64).round() as usize).max(FRAMES_PER_STEP);
+        let resolve_at = ticks * 6 / 10;
+        let mut raw = 0.0;
+        let mut snapshots: Vec<(Vec<Person>, [f32; 2], f32)> = Vec::with_capacity(FRAMES_PER_STEP);
+        for t in 0..ticks {
+            self.world.tick(&mut self.rng, &b);
+            if action == Action::Handshake && t == resolve_at {
+                raw = self.world.resolve_handshake(&mut self.rng, &b);
+            }
+            if t + FRAMES_PER_STEP >= ticks {
+                snapshots.push((
+                    self.world.people.clone(),
+                    [self.world.robot.yaw, self.world.robot.pitch],
+                    self.world.light(),
+                ));
+            }
+        }
+        let place = &self.world.place;
+        let base = mix(self.episode_seed, self.step as u64);
+        let frames: Vec<(Frame, Frame)> = snapshots
+            .par_iter()
+            .enumerate()
+            .map(|(i, (people, head, light))| {
+                render(
+                    &Scene {
+                        place,
+                        people,
+                        head: *head,
+                        light: *light,
+                    },
+                    mix(base, i as u64),
+                )
+            })
+            .collect();
+        let (gray, depth) = frames.into_iter().unzip();
+        (gray, depth, raw)
+    }
+
+    fn action_seconds(&self, a: Action) -> f64 {
+        let t = &self.cfg.behaviour.actions;
+        match a {
+            Action::Wait => t.wait,
+            Action::Look => t.look,
+            Action::Wave => t.wave,
+            Action::Handshake => t.handshake,
+        }
+    }
+}
+
+impl Environment for Simulator {
+    fn reset(&mut self, episode: u64) -> Result<(Observation, Option<GroundTruth>), EnvError> {
+        self.episode = episode;
+        self.episode_seed = mix(self.cfg.seed, episode);
+        self.rng = ChaCha8Rng::seed_from_u64(self.episode_seed);
+        self.step = 0;
+        let b = self.cfg.behaviour.clone();
+        match self.scenario {
+            Some(s) => {
+                self.world = World::new(scenario::place_of(s), self.rng.random_range(9.0..18.0));
+                s.setup(&mut self.world, &mut self.rng, &b);
+            }
+            None => {
+                // Days go round the places, at a time of day of their own.
+                let kind = PlaceKind::ALL[(mix(self.cfg.seed, episode) % 3) as usize];
+                self.world = World::new(Place::new(kind), self.rng.random_range(9.0..18.0));
+                // A minute of life before the robot starts.
+                for _ in 0..600 {
+                    self.world.tick(&mut self.rng, &b);
+                }
+            }
+        }
+        let (gray, depth, _) = self.run(Action::Wait, 1.0);
+        let obs = Observation {
+            gray,
+            depth,
+            time: self.world.time as f64,
+        };
+        Ok((obs, Some(self.truth())))
+    }
+
+    fn step(&mut self, action: Action) -> Result<Outcome, EnvError> {
+        let b = self.cfg.behaviour.clone();
+        if let Some(s) = self.scenario {
+            s.before_step(self.step + 1, &mut self.world, &mut self.rng, &b);
+        }
+        let secs = self.action_seconds(action);
+        let (gray, depth, raw) = self.run(action, secs);
+        self.step += 1;
+        let limit = self
+            .scenario
+            .map_or(self.cfg.steps_per_episode, |s| s.steps);
+        Ok(Outcome {
+            observation: Observation {
+                gray,
+                depth,
+                time: self.world.time as f64,
+            },
+            raw_reward: if action == Action::Handshake {
+                raw
+            } else {
+                0.0
+            },
+            episode_end: self.step >= limit,
+            truth: Some(self.truth()),
+        })
+    }
+
+    fn info(&self) -> EpisodeInfo {
+        let h = self.world.hour;
+        EpisodeInfo {
+            environment: "simulator".into(),
+            place: Some(self.world.place.kind.name().to_string()),
+            scenario: self.scenario.map(|s| s.name.to_string()),
+            seed: Some(self.episode_seed as i64),
+            started_at: Some(format!(
+                "{:02}:{:02}",
+                h as u32,
+                ((h.fract()) * 60.0) as u32
+            )),
+        }
+    }
+}
