@@ -57,24 +57,28 @@ pub struct Scene<'a> {
     pub light: f32,
 }
 
-struct Surface {
+/// A solid prepared for one frame: the camera's origin in the box's frame,
+/// the rotation into it, the shading of each face.
+struct Prepared {
+    o: [f32; 3],
+    cs: f32,
+    sn: f32,
+    half: [f32; 3],
+    /// Shading of the faces whose outward normal is −x, +x, −y, +y, −z, +z.
+    face_shade: [f32; 6],
     albedo: f32,
     loss: f32,
-    shade: f32,
+    bounds: [usize; 4],
 }
 
-struct Ray {
-    o: [f32; 3],
-    d: [f32; 3],
-}
-
-/// A person's head, with the facing for the face.
+/// A person's head prepared for one frame.
 struct Head {
     c: [f32; 3],
     r: f32,
-    yaw: f32,
+    fwd: [f32; 3],
     skin: f32,
     hair: f32,
+    bounds: [usize; 4],
 }
 
 const LIGHT_DIR: [f32; 3] = [-0.35, 0.8, -0.45];
@@ -83,211 +87,181 @@ fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
-/// Ray against a yawed box: entry distance and the entry face's shading.
-fn hit_box(ray: &Ray, s: &Solid) -> Option<(f32, f32)> {
-    let (sn, cs) = s.yaw.sin_cos();
-    // Into the box's frame: rotate by −yaw about y.
-    let rel = [
-        ray.o[0] - s.centre[0],
-        ray.o[1] - s.centre[1],
-        ray.o[2] - s.centre[2],
-    ];
-    let o = [cs * rel[0] - sn * rel[2], rel[1], sn * rel[0] + cs * rel[2]];
-    let d = [
-        cs * ray.d[0] - sn * ray.d[2],
-        ray.d[1],
-        sn * ray.d[0] + cs * ray.d[2],
-    ];
-    let (mut tn, mut tf, mut axis) = (f32::NEG_INFINITY, f32::INFINITY, 0usize);
-    for k in 0..3 {
-        let inv = 1.0 / d[k];
-        let (mut t0, mut t1) = ((-s.half[k] - o[k]) * inv, (s.half[k] - o[k]) * inv);
-        if t0 > t1 {
-            std::mem::swap(&mut t0, &mut t1);
-        }
-        if t0 > tn {
-            tn = t0;
-            axis = k;
-        }
-        tf = tf.min(t1);
-    }
-    if tn > tf || tf <= 0.0 || tn <= 0.0 {
-        return None;
-    }
-    // The face's normal back in the world, for shading.
-    let sign = -d[axis].signum();
-    let nl = match axis {
-        0 => [sign, 0.0, 0.0],
-        1 => [0.0, sign, 0.0],
-        _ => [0.0, 0.0, sign],
-    };
-    let n = [cs * nl[0] + sn * nl[2], nl[1], -sn * nl[0] + cs * nl[2]];
-    Some((tn, dot(n, LIGHT_DIR).max(0.0)))
+/// A counter-based hash: independent noise for every pixel, so that the
+/// loops vectorise and any thread renders the same frame.
+#[inline(always)]
+fn hash(seed: u32, i: u32) -> u32 {
+    let mut x = seed ^ i.wrapping_mul(0x9E37_79B9);
+    x = (x ^ (x >> 16)).wrapping_mul(0x85EB_CA6B);
+    x = (x ^ (x >> 13)).wrapping_mul(0xC2B2_AE35);
+    x ^ (x >> 16)
 }
 
-fn hit_head(ray: &Ray, h: &Head) -> Option<(f32, Surface)> {
-    let oc = [ray.o[0] - h.c[0], ray.o[1] - h.c[1], ray.o[2] - h.c[2]];
-    let a = dot(ray.d, ray.d);
-    let b = dot(oc, ray.d);
-    let c = dot(oc, oc) - h.r * h.r;
-    let disc = b * b - a * c;
-    if disc < 0.0 {
-        return None;
-    }
-    let t = (-b - disc.sqrt()) / a;
-    if t <= 0.0 {
-        return None;
-    }
-    let p = [
-        ray.o[0] + t * ray.d[0],
-        ray.o[1] + t * ray.d[1],
-        ray.o[2] + t * ray.d[2],
-    ];
-    let n = [
-        (p[0] - h.c[0]) / h.r,
-        (p[1] - h.c[1]) / h.r,
-        (p[2] - h.c[2]) / h.r,
-    ];
-    let f = [h.yaw.sin(), 0.0, h.yaw.cos()];
-    let facing = dot(n, f);
-    let shade = dot(n, LIGHT_DIR).max(0.0);
-    // The face: skin on the side the head faces, with eyes and a mouth;
-    // hair elsewhere (and on top).
-    let surf = if facing > 0.3 && n[1] < 0.55 {
-        let side = n[0] * f[2] - n[2] * f[0];
-        let eye = n[1] > 0.08 && n[1] < 0.3 && (side.abs() - 0.33).abs() < 0.12;
-        let mouth = n[1] < -0.28 && n[1] > -0.42 && side.abs() < 0.22;
-        let albedo = if eye {
-            0.08
-        } else if mouth {
-            0.25
-        } else {
-            h.skin
-        };
-        Surface {
-            albedo,
-            loss: 0.0,
-            shade,
-        }
-    } else {
-        Surface {
-            albedo: h.hair,
-            loss: 0.25,
-            shade,
-        }
-    };
-    Some((t, surf))
+/// Three uniforms in [0, 1) (10 bits each) from one hash.
+#[inline(always)]
+fn uniforms(h: u32) -> [f32; 3] {
+    let k = 1.0 / 1024.0;
+    [
+        (h & 0x3FF) as f32 * k,
+        ((h >> 10) & 0x3FF) as f32 * k,
+        ((h >> 20) & 0x3FF) as f32 * k,
+    ]
 }
 
-/// The room around the robot: distance along the ray to the walls, floor
-/// or ceiling, and the surface there.
-fn room(place: &Place, light: f32, ray: &Ray) -> (f32, Surface) {
-    let [x0, x1, z0, z1] = place.room;
-    let tx = if ray.d[0] > 0.0 {
-        (x1 - ray.o[0]) / ray.d[0]
-    } else {
-        (x0 - ray.o[0]) / ray.d[0]
-    };
-    let ty = if ray.d[1] > 0.0 {
-        (place.ceiling - ray.o[1]) / ray.d[1]
-    } else {
-        -ray.o[1] / ray.d[1]
-    };
-    let tz = if ray.d[2] > 0.0 {
-        (z1 - ray.o[2]) / ray.d[2]
-    } else {
-        (z0 - ray.o[2]) / ray.d[2]
-    };
-    let t = tx.min(ty).min(tz);
-    let p = [
-        ray.o[0] + t * ray.d[0],
-        ray.o[1] + t * ray.d[1],
-        ray.o[2] + t * ray.d[2],
-    ];
-    // Brighter towards the window (left wall).
-    let window_light = 1.0 + 0.35 * light * (1.0 - ((p[0] - x0) / (x1 - x0))).max(0.0);
-    let surf = if t == ty && ray.d[1] < 0.0 {
-        let tile = ((p[0] / 0.6).floor() as i32 + (p[2] / 0.6).floor() as i32) & 1;
-        Surface {
-            albedo: place.floor_albedo[tile as usize],
-            loss: 0.0,
-            shade: 0.7 * window_light,
-        }
-    } else if t == ty {
-        let lamp = ((p[0] / 2.5).rem_euclid(1.0) - 0.5).abs() < 0.12
-            && ((p[2] / 2.5).rem_euclid(1.0) - 0.5).abs() < 0.12;
-        Surface {
-            albedo: if lamp { 1.6 } else { 0.8 },
-            loss: 0.0,
-            shade: 0.75,
-        }
-    } else if t == tx && ray.d[0] < 0.0 {
-        let [wz0, wz1, wy0, wy1] = place.window;
-        if p[2] > wz0 && p[2] < wz1 && p[1] > wy0 && p[1] < wy1 {
-            Surface {
-                albedo: 1.3 * light + 0.2,
-                loss: 0.95,
-                shade: 1.0,
-            }
-        } else {
-            Surface {
-                albedo: place.wall_albedo,
-                loss: 0.0,
-                shade: 0.8 * window_light,
-            }
-        }
-    } else {
-        // Panels: darker seams every 1.2 m, a skirting board.
-        let along = if t == tx { p[2] } else { p[0] };
-        let seam = (along / 1.2).rem_euclid(1.0) < 0.02;
-        let skirting = p[1] < 0.1;
-        let albedo = if skirting {
-            0.3
-        } else if seam {
-            place.wall_albedo * 0.8
-        } else {
-            place.wall_albedo
-        };
-        Surface {
-            albedo,
-            loss: 0.0,
-            shade: 0.85 * window_light,
-        }
-    };
-    (t, surf)
-}
-
-/// A small, fast, seedable generator for sensor noise.
-struct Noise(u64);
-
-impl Noise {
-    fn next(&mut self) -> u32 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        (self.0 >> 32) as u32
-    }
-    /// Uniform in [0, 1).
-    fn unit(&mut self) -> f32 {
-        (self.next() >> 8) as f32 / (1u32 << 24) as f32
-    }
-    /// Roughly normal, mean 0, sd 1.
-    fn normal(&mut self) -> f32 {
-        (self.unit() + self.unit() + self.unit() - 1.5) * 2.0
-    }
+/// Per-pixel ray directions of a camera in its own frame: (a_u, b_v, 1).
+fn pixel_offsets(f: f32) -> (Vec<f32>, Vec<f32>) {
+    let (cx, cy) = (WIDTH as f32 / 2.0 - 0.5, HEIGHT as f32 / 2.0 - 0.5);
+    (
+        (0..WIDTH).map(|u| (u as f32 - cx) / f).collect(),
+        (0..HEIGHT).map(|v| (cy - v as f32) / f).collect(),
+    )
 }
 
 /// Both frames of one instant: grey (8-bit) and depth (16-bit mm).
 pub fn render(scene: &Scene, noise_seed: u64) -> (Frame, Frame) {
     (
         render_camera(scene, Camera::GRAY, noise_seed, false),
-        render_camera(scene, Camera::DEPTH, noise_seed ^ 0x5bd1_e995, true),
+        render_camera(scene, Camera::DEPTH, noise_seed ^ 0x5bd1_e995_1234, true),
     )
 }
 
-fn render_camera(scene: &Scene, cam: Camera, seed: u64, depth: bool) -> Frame {
-    let f = cam.focal();
+/// Screen bounds of a set of world points, or the whole frame when some lie
+/// behind the camera; `None` when it is all off screen.
+fn bounds(pts: &[[f32; 3]], o: [f32; 3], axes: &[[f32; 3]; 3], f: f32) -> Option<[usize; 4]> {
     let (cx, cy) = (WIDTH as f32 / 2.0 - 0.5, HEIGHT as f32 / 2.0 - 0.5);
+    let [right, up, fwd] = axes;
+    let (mut u0, mut u1, mut v0, mut v1) = (
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+    );
+    for &q in pts {
+        let rel = [q[0] - o[0], q[1] - o[1], q[2] - o[2]];
+        let z = dot(rel, *fwd);
+        if z < 0.05 {
+            if pts
+                .iter()
+                .all(|q| dot([q[0] - o[0], q[1] - o[1], q[2] - o[2]], *fwd) < 0.05)
+            {
+                return None;
+            }
+            return Some([0, WIDTH, 0, HEIGHT]);
+        }
+        let (u, v) = (cx + f * dot(rel, *right) / z, cy - f * dot(rel, *up) / z);
+        u0 = u0.min(u);
+        u1 = u1.max(u);
+        v0 = v0.min(v);
+        v1 = v1.max(v);
+    }
+    let cl = |x: f32, m: usize| (x.max(0.0) as usize).min(m);
+    let b = [
+        cl(u0.floor() - 1.0, WIDTH),
+        cl(u1.ceil() + 2.0, WIDTH),
+        cl(v0.floor() - 1.0, HEIGHT),
+        cl(v1.ceil() + 2.0, HEIGHT),
+    ];
+    (b[0] < b[1] && b[2] < b[3]).then_some(b)
+}
+
+fn prepare(s: &Solid, o: [f32; 3], axes: &[[f32; 3]; 3], f: f32) -> Option<Prepared> {
+    let (sn, cs) = s.yaw.sin_cos();
+    let mut corners = [[0.0f32; 3]; 8];
+    for (i, c) in corners.iter_mut().enumerate() {
+        let l = [
+            if i & 1 == 0 { -s.half[0] } else { s.half[0] },
+            if i & 2 == 0 { -s.half[1] } else { s.half[1] },
+            if i & 4 == 0 { -s.half[2] } else { s.half[2] },
+        ];
+        *c = [
+            s.centre[0] + cs * l[0] + sn * l[2],
+            s.centre[1] + l[1],
+            s.centre[2] - sn * l[0] + cs * l[2],
+        ];
+    }
+    let b = bounds(&corners, o, axes, f)?;
+    let rel = [o[0] - s.centre[0], o[1] - s.centre[1], o[2] - s.centre[2]];
+    // World normals of the box's faces, lit.
+    let lx = [cs, 0.0, -sn];
+    let lz = [sn, 0.0, cs];
+    let lit = |n: [f32; 3], sign: f32| 0.55 + 0.45 * (sign * dot(n, LIGHT_DIR)).max(0.0);
+    Some(Prepared {
+        o: [cs * rel[0] - sn * rel[2], rel[1], sn * rel[0] + cs * rel[2]],
+        cs,
+        sn,
+        half: s.half,
+        face_shade: [
+            lit(lx, -1.0),
+            lit(lx, 1.0),
+            lit([0.0, 1.0, 0.0], -1.0),
+            lit([0.0, 1.0, 0.0], 1.0),
+            lit(lz, -1.0),
+            lit(lz, 1.0),
+        ],
+        albedo: s.albedo,
+        loss: s.depth_loss,
+        bounds: b,
+    })
+}
+
+/// Per-thread buffers of a frame: ray directions and the frame's buffers.
+struct Scratch {
+    dx: Vec<f32>,
+    dy: Vec<f32>,
+    dz: Vec<f32>,
+    buf: Buffers,
+}
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<Option<Scratch>> = const { std::cell::RefCell::new(None) };
+}
+
+/// The frame's buffers: distance along the optical axis, reflectance, the
+/// chance of a lost depth reading, shading.
+struct Buffers {
+    z: Vec<f32>,
+    albedo: Vec<f32>,
+    loss: Vec<f32>,
+    shade: Vec<f32>,
+}
+
+fn render_camera(scene: &Scene, cam: Camera, seed: u64, depth: bool) -> Frame {
+    let seed = (seed ^ (seed >> 32)) as u32;
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+        {
+            // SAFETY: the features were detected just above.
+            return unsafe { render_camera_avx512(scene, cam, seed, depth) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the features were detected just above.
+            return unsafe { render_camera_avx2(scene, cam, seed, depth) };
+        }
+    }
+    render_camera_impl(scene, cam, seed, depth)
+}
+
+// The same code compiled for wider vectors; results are identical (no
+// operation is reordered or fused), only faster.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
+unsafe fn render_camera_avx512(scene: &Scene, cam: Camera, seed: u32, depth: bool) -> Frame {
+    render_camera_impl(scene, cam, seed, depth)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn render_camera_avx2(scene: &Scene, cam: Camera, seed: u32, depth: bool) -> Frame {
+    render_camera_impl(scene, cam, seed, depth)
+}
+
+#[inline(always)]
+fn render_camera_impl(scene: &Scene, cam: Camera, seed: u32, depth: bool) -> Frame {
+    let f = cam.focal();
+    let (au, bv) = pixel_offsets(f);
     let [yaw, pitch] = scene.head;
     let (sy, cyw) = yaw.sin_cos();
     let (sp, cp) = pitch.sin_cos();
@@ -295,189 +269,343 @@ fn render_camera(scene: &Scene, cam: Camera, seed: u64, depth: bool) -> Frame {
     let fwd = [sy * cp, sp, cyw * cp];
     let right = [cyw, 0.0, -sy];
     let up = [-sy * sp, cp, -cyw * sp];
+    let axes = [right, up, fwd];
     let o = [0.0, cam.height, 0.0];
-    // Everything that can be hit, with its screen bounds.
-    let mut solids: Vec<&Solid> = scene.place.furniture.iter().collect();
-    let mut bodies: Vec<Solid> = Vec::new();
-    let mut heads: Vec<Head> = Vec::new();
+    let n = WIDTH * HEIGHT;
+    // Ray directions, component by component (the forward component along
+    // the optical axis is 1, so a ray's t is the depth along that axis).
+    // Buffers are kept per thread: fresh ones would cost page faults at
+    // every frame.
+    let mut scratch = SCRATCH
+        .with(|s| s.borrow_mut().take())
+        .unwrap_or_else(|| Scratch {
+            dx: vec![0.0; n],
+            dy: vec![0.0; n],
+            dz: vec![0.0; n],
+            buf: Buffers {
+                z: vec![0.0; n],
+                albedo: vec![0.0; n],
+                loss: vec![0.0; n],
+                shade: vec![0.0; n],
+            },
+        });
+    let Scratch { dx, dy, dz, buf } = &mut scratch;
+    for (v, &b) in bv.iter().enumerate() {
+        let row = v * WIDTH..(v + 1) * WIDTH;
+        let base = [fwd[0] + b * up[0], fwd[1] + b * up[1], fwd[2] + b * up[2]];
+        for ((x, (y, z)), &a) in dx[row.clone()]
+            .iter_mut()
+            .zip(dy[row.clone()].iter_mut().zip(dz[row.clone()].iter_mut()))
+            .zip(&au)
+        {
+            *x = base[0] + a * right[0];
+            *y = base[1] + a * right[1];
+            *z = base[2] + a * right[2];
+        }
+    }
+    room(scene.place, scene.light, o, dx, dy, dz, buf);
+    // Furniture and people.
+    let mut solids: Vec<Prepared> = scene
+        .place
+        .furniture
+        .iter()
+        .filter_map(|s| prepare(s, o, &axes, f))
+        .collect();
+    let mut heads = Vec::new();
     for p in scene.people {
         let floor = scene.place.floor_at(p.pos[0], p.pos[1]);
         let (parts, c, r) = p.body(floor);
-        bodies.extend(parts);
-        heads.push(Head {
-            c,
-            r,
-            yaw: p.head_yaw,
-            skin: p.tones[2],
-            hair: p.tones[3],
-        });
-    }
-    solids.extend(bodies.iter());
-    let project = |q: [f32; 3]| -> Option<(f32, f32)> {
-        let rel = [q[0] - o[0], q[1] - o[1], q[2] - o[2]];
-        let z = dot(rel, fwd);
-        if z < 0.05 {
-            return None;
-        }
-        Some((cx + f * dot(rel, right) / z, cy - f * dot(rel, up) / z))
-    };
-    let bounds = |pts: &[[f32; 3]]| -> Option<[usize; 4]> {
-        let (mut u0, mut u1, mut v0, mut v1) = (
-            f32::INFINITY,
-            f32::NEG_INFINITY,
-            f32::INFINITY,
-            f32::NEG_INFINITY,
-        );
-        for &q in pts {
-            match project(q) {
-                Some((u, v)) => {
-                    u0 = u0.min(u);
-                    u1 = u1.max(u);
-                    v0 = v0.min(v);
-                    v1 = v1.max(v);
-                }
-                // Partly behind the camera: test the whole frame.
-                None => return Some([0, WIDTH, 0, HEIGHT]),
-            }
-        }
-        let cl = |x: f32, m: usize| (x.max(0.0) as usize).min(m);
-        let b = [
-            cl(u0.floor() - 1.0, WIDTH),
-            cl(u1.ceil() + 2.0, WIDTH),
-            cl(v0.floor() - 1.0, HEIGHT),
-            cl(v1.ceil() + 2.0, HEIGHT),
-        ];
-        (b[0] < b[1] && b[2] < b[3]).then_some(b)
-    };
-    let box_corners = |s: &Solid| -> [[f32; 3]; 8] {
-        let (sn, cs) = s.yaw.sin_cos();
-        let mut out = [[0.0; 3]; 8];
-        for (i, c) in out.iter_mut().enumerate() {
-            let l = [
-                if i & 1 == 0 { -s.half[0] } else { s.half[0] },
-                if i & 2 == 0 { -s.half[1] } else { s.half[1] },
-                if i & 4 == 0 { -s.half[2] } else { s.half[2] },
-            ];
-            *c = [
-                s.centre[0] + cs * l[0] + sn * l[2],
-                s.centre[1] + l[1],
-                s.centre[2] - sn * l[0] + cs * l[2],
-            ];
-        }
-        out
-    };
-    let ray_at = |u: usize, v: usize| -> Ray {
-        let a = (u as f32 - cx) / f;
-        let b = (cy - v as f32) / f;
-        Ray {
-            o,
-            d: [
-                fwd[0] + a * right[0] + b * up[0],
-                fwd[1] + a * right[1] + b * up[1],
-                fwd[2] + a * right[2] + b * up[2],
-            ],
-        }
-    };
-    // The room first, then each object within its bounds, nearest wins.
-    let n = WIDTH * HEIGHT;
-    let mut zbuf = vec![0.0f32; n];
-    let mut albedo = vec![0.0f32; n];
-    let mut loss = vec![0.0f32; n];
-    let mut shade = vec![0.0f32; n];
-    for v in 0..HEIGHT {
-        for u in 0..WIDTH {
-            let (t, s) = room(scene.place, scene.light, &ray_at(u, v));
-            let i = v * WIDTH + u;
-            zbuf[i] = t;
-            albedo[i] = s.albedo;
-            loss[i] = s.loss;
-            shade[i] = s.shade;
-        }
-    }
-    for s in &solids {
-        let Some([u0, u1, v0, v1]) = bounds(&box_corners(s)) else {
-            continue;
-        };
-        for v in v0..v1 {
-            for u in u0..u1 {
-                let i = v * WIDTH + u;
-                if let Some((t, sh)) = hit_box(&ray_at(u, v), s) {
-                    if t < zbuf[i] {
-                        zbuf[i] = t;
-                        albedo[i] = s.albedo;
-                        loss[i] = s.depth_loss;
-                        shade[i] = 0.55 + 0.45 * sh;
-                    }
-                }
-            }
-        }
-    }
-    for h in &heads {
-        let r = h.r;
+        solids.extend(parts.iter().filter_map(|s| prepare(s, o, &axes, f)));
         let pts: Vec<[f32; 3]> = (0..8)
             .map(|i| {
                 [
-                    h.c[0] + if i & 1 == 0 { -r } else { r },
-                    h.c[1] + if i & 2 == 0 { -r } else { r },
-                    h.c[2] + if i & 4 == 0 { -r } else { r },
+                    c[0] + if i & 1 == 0 { -r } else { r },
+                    c[1] + if i & 2 == 0 { -r } else { r },
+                    c[2] + if i & 4 == 0 { -r } else { r },
                 ]
             })
             .collect();
-        let Some([u0, u1, v0, v1]) = bounds(&pts) else {
-            continue;
-        };
-        for v in v0..v1 {
-            for u in u0..u1 {
-                let i = v * WIDTH + u;
-                if let Some((t, s)) = hit_head(&ray_at(u, v), h) {
-                    if t < zbuf[i] {
-                        zbuf[i] = t;
-                        albedo[i] = s.albedo;
-                        loss[i] = s.loss;
-                        shade[i] = 0.55 + 0.45 * s.shade;
-                    }
-                }
-            }
+        if let Some(b) = bounds(&pts, o, &axes, f) {
+            heads.push(Head {
+                c,
+                r,
+                fwd: [p.head_yaw.sin(), 0.0, p.head_yaw.cos()],
+                skin: p.tones[2],
+                hair: p.tones[3],
+                bounds: b,
+            });
         }
     }
-    let mut rng = Noise(seed | 1);
-    let pixels: Vec<u16> = if depth {
-        let mut mm = vec![0u16; n];
-        for i in 0..n {
-            // t is the distance along the optical axis (the ray's forward
-            // component is 1).
-            let z = zbuf[i];
-            if !(0.5..=4.0).contains(&z) || rng.unit() < loss[i] {
-                continue;
-            }
-            let step = 0.00285 * z * z;
-            let zq = ((z + 0.5 * step * rng.normal()) / step).round() * step;
-            mm[i] = (zq * 1000.0).round() as u16;
-        }
-        // Edge dropout: where depth jumps, the pattern is lost.
-        let mut out = mm.clone();
-        for v in 1..HEIGHT {
-            for u in 1..WIDTH {
-                let i = v * WIDTH + u;
-                let jump = |j: usize| (zbuf[i] - zbuf[j]).abs() > 0.12;
-                if (jump(i - 1) || jump(i - WIDTH)) && rng.unit() < 0.6 {
-                    out[i] = 0;
-                }
-            }
-        }
-        out
+    for s in &solids {
+        draw_box(s, dx, dy, dz, buf);
+    }
+    for h in &heads {
+        draw_head(h, o, dx, dy, dz, buf);
+    }
+    let pixels = if depth {
+        depth_sensor(buf, seed)
     } else {
-        (0..n)
-            .map(|i| {
-                let v = 255.0 * albedo[i] * shade[i] * scene.light * 0.85 + 2.5 * rng.normal();
-                v.round().clamp(0.0, 255.0) as u16
-            })
-            .collect()
+        grey_sensor(buf, scene.light, seed)
     };
+    SCRATCH.with(|s| *s.borrow_mut() = Some(scratch));
     Frame {
         width: WIDTH,
         height: HEIGHT,
         bits: if depth { 16 } else { 8 },
         pixels,
     }
+}
+
+/// The room: distance to the walls, floor or ceiling along each ray, and
+/// the surface there. Written without branches so that it vectorises.
+#[inline(always)]
+fn room(
+    place: &Place,
+    light: f32,
+    o: [f32; 3],
+    dx: &[f32],
+    dy: &[f32],
+    dz: &[f32],
+    out: &mut Buffers,
+) {
+    let [x0, x1, z0, z1] = place.room;
+    let [wz0, wz1, wy0, wy1] = place.window;
+    let (fa0, fa1, wall) = (
+        place.floor_albedo[0],
+        place.floor_albedo[1],
+        place.wall_albedo,
+    );
+    let ceiling = place.ceiling;
+    let n = dx.len();
+    let (dx, dy, dz) = (&dx[..n], &dy[..n], &dz[..n]);
+    let (oz, oa, ol, os) = (
+        &mut out.z[..n],
+        &mut out.albedo[..n],
+        &mut out.loss[..n],
+        &mut out.shade[..n],
+    );
+    for i in 0..n {
+        let (x, y, z) = (dx[i], dy[i], dz[i]);
+        let tx = (if x > 0.0 { x1 } else { x0 } - o[0]) / x;
+        let ty = (if y > 0.0 { ceiling } else { 0.0 } - o[1]) / y;
+        let tz = (if z > 0.0 { z1 } else { z0 } - o[2]) / z;
+        let t = tx.min(ty).min(tz);
+        let p = [o[0] + t * x, o[1] + t * y, o[2] + t * z];
+        let window_light = 1.0 + 0.35 * light * (1.0 - (p[0] - x0) / (x1 - x0)).max(0.0);
+        // (A single instruction where SSE4.1 or better is enabled, as in
+        // the vector builds of this function.)
+        let frac = |v: f32| v - v.floor();
+        // Floor tiles of 0.6 m, two tones.
+        let tile = (frac(p[0] / 1.2) < 0.5) != (frac(p[2] / 1.2) < 0.5);
+        let floor_albedo = if tile { fa1 } else { fa0 };
+        // Ceiling lamps every 2.5 m.
+        let lamp =
+            ((frac(p[0] / 2.5) - 0.5).abs() < 0.12) & ((frac(p[2] / 2.5) - 0.5).abs() < 0.12);
+        // Wall panels with seams every 1.2 m, a skirting board.
+        let along = if t == tx { p[2] } else { p[0] };
+        let seam = frac(along / 1.2) < 0.02;
+        let wall_albedo = if p[1] < 0.1 {
+            0.3
+        } else if seam {
+            wall * 0.8
+        } else {
+            wall
+        };
+        let window =
+            (t == tx) & (x < 0.0) & (p[2] > wz0) & (p[2] < wz1) & (p[1] > wy0) & (p[1] < wy1);
+        let is_floor = (t == ty) & (y < 0.0);
+        let is_ceiling = (t == ty) & (y >= 0.0);
+        let albedo = if is_floor {
+            floor_albedo
+        } else if is_ceiling {
+            if lamp {
+                1.6
+            } else {
+                0.8
+            }
+        } else if window {
+            1.3 * light + 0.2
+        } else {
+            wall_albedo
+        };
+        let shade = if is_floor {
+            0.7 * window_light
+        } else if is_ceiling {
+            0.75
+        } else if window {
+            1.0
+        } else {
+            0.85 * window_light
+        };
+        oz[i] = t;
+        oa[i] = albedo;
+        ol[i] = if window { 0.95 } else { 0.0 };
+        os[i] = shade;
+    }
+}
+
+#[inline(always)]
+fn draw_box(s: &Prepared, dx: &[f32], dy: &[f32], dz: &[f32], out: &mut Buffers) {
+    let [u0, u1, v0, v1] = s.bounds;
+    let fs = s.face_shade;
+    for v in v0..v1 {
+        let r = v * WIDTH + u0..v * WIDTH + u1;
+        let n = r.len();
+        // Slices of one length, so that the loop has no bounds checks and vectorises.
+        let (dx, dy, dz) = (&dx[r.clone()], &dy[r.clone()], &dz[r.clone()]);
+        let (zb, ab, lb, sb) = (
+            &mut out.z[r.clone()],
+            &mut out.albedo[r.clone()],
+            &mut out.loss[r.clone()],
+            &mut out.shade[r],
+        );
+        let (dx, dy, dz, zb, ab, lb, sb) = (
+            &dx[..n],
+            &dy[..n],
+            &dz[..n],
+            &mut zb[..n],
+            &mut ab[..n],
+            &mut lb[..n],
+            &mut sb[..n],
+        );
+        for j in 0..n {
+            // The ray's direction in the box's frame, then the slab test.
+            let d = [
+                s.cs * dx[j] - s.sn * dz[j],
+                dy[j],
+                s.sn * dx[j] + s.cs * dz[j],
+            ];
+            let slab = |k: usize| {
+                let inv = 1.0 / d[k];
+                let a = (-s.half[k] - s.o[k]) * inv;
+                let b = (s.half[k] - s.o[k]) * inv;
+                (a.min(b), a.max(b))
+            };
+            let (l0, h0) = slab(0);
+            let (l1, h1) = slab(1);
+            let (l2, h2) = slab(2);
+            let tn = l0.max(l1).max(l2);
+            let tf = h0.min(h1).min(h2);
+            // The face it enters through: the axis of the latest entry, its side
+            // by the direction of travel.
+            let (s0, s1, s2) = (
+                if d[0] < 0.0 { fs[1] } else { fs[0] },
+                if d[1] < 0.0 { fs[3] } else { fs[2] },
+                if d[2] < 0.0 { fs[5] } else { fs[4] },
+            );
+            let shade = if tn == l0 {
+                s0
+            } else if tn == l1 {
+                s1
+            } else {
+                s2
+            };
+            let hit = (tn <= tf) & (tn > 0.0) & (tn < zb[j]);
+            zb[j] = if hit { tn } else { zb[j] };
+            ab[j] = if hit { s.albedo } else { ab[j] };
+            lb[j] = if hit { s.loss } else { lb[j] };
+            sb[j] = if hit { shade } else { sb[j] };
+        }
+    }
+}
+
+#[inline(always)]
+fn draw_head(h: &Head, o: [f32; 3], dx: &[f32], dy: &[f32], dz: &[f32], out: &mut Buffers) {
+    let [u0, u1, v0, v1] = h.bounds;
+    let oc = [o[0] - h.c[0], o[1] - h.c[1], o[2] - h.c[2]];
+    let c = dot(oc, oc) - h.r * h.r;
+    for v in v0..v1 {
+        let r = v * WIDTH + u0..v * WIDTH + u1;
+        let n = r.len();
+        let (dx, dy, dz) = (
+            &dx[r.clone()][..n],
+            &dy[r.clone()][..n],
+            &dz[r.clone()][..n],
+        );
+        let out_z = &mut out.z[r.clone()][..n];
+        let out_albedo = &mut out.albedo[r.clone()][..n];
+        let out_loss = &mut out.loss[r.clone()][..n];
+        let out_shade = &mut out.shade[r][..n];
+        for i in 0..n {
+            let d = [dx[i], dy[i], dz[i]];
+            let a = dot(d, d);
+            let b = dot(oc, d);
+            let disc = b * b - a * c;
+            let t = (-b - disc.max(0.0).sqrt()) / a;
+            let hit = (disc >= 0.0) & (t > 0.0) & (t < out_z[i]);
+            let nrm = [
+                (oc[0] + t * d[0]) / h.r,
+                (oc[1] + t * d[1]) / h.r,
+                (oc[2] + t * d[2]) / h.r,
+            ];
+            let facing = dot(nrm, h.fwd);
+            // The face: skin on the side the head faces, with eyes and a
+            // mouth; hair elsewhere and on top.
+            let side = nrm[0] * h.fwd[2] - nrm[2] * h.fwd[0];
+            let face = (facing > 0.3) & (nrm[1] < 0.55);
+            let eye = (nrm[1] > 0.08) & (nrm[1] < 0.3) & ((side.abs() - 0.33).abs() < 0.12);
+            let mouth = (nrm[1] < -0.28) & (nrm[1] > -0.42) & (side.abs() < 0.22);
+            let skin = if eye {
+                0.08
+            } else if mouth {
+                0.25
+            } else {
+                h.skin
+            };
+            let albedo = if face { skin } else { h.hair };
+            let loss = if face { 0.0 } else { 0.25 };
+            let shade = 0.55 + 0.45 * dot(nrm, LIGHT_DIR).max(0.0);
+            out_z[i] = if hit { t } else { out_z[i] };
+            out_albedo[i] = if hit { albedo } else { out_albedo[i] };
+            out_loss[i] = if hit { loss } else { out_loss[i] };
+            out_shade[i] = if hit { shade } else { out_shade[i] };
+        }
+    }
+}
+
+#[inline(always)]
+fn grey_sensor(b: &Buffers, light: f32, seed: u32) -> Vec<u16> {
+    let gain = 255.0 * light * 0.85;
+    let n = b.z.len();
+    let (al, sh) = (&b.albedo[..n], &b.shade[..n]);
+    let mut out = vec![0u16; n];
+    for i in 0..n {
+        let [u1, u2, u3] = uniforms(hash(seed, i as u32));
+        let noise = (u1 + u2 + u3 - 1.5) * 5.0;
+        // Non-negative after the clamp, so +½ and truncation rounds.
+        out[i] = ((gain * al[i] * sh[i] + noise).clamp(0.0, 255.0) + 0.5) as i32 as u16;
+    }
+    out
+}
+
+#[inline(always)]
+fn depth_sensor(b: &Buffers, seed: u32) -> Vec<u16> {
+    let n = b.z.len();
+    let (zb, lb) = (&b.z[..n], &b.loss[..n]);
+    let mut mm = vec![0u16; n];
+    for i in 0..n {
+        let z = zb[i];
+        let [u1, u2, u3] = uniforms(hash(seed, i as u32));
+        // Quantisation growing with the square of the distance, noise of
+        // half a step, lost readings on dark or shiny surfaces; rounding by
+        // +½ and truncation (the values are positive).
+        let step = 0.00285 * z * z;
+        let zq = (((z + 0.5 * step * (u2 + u3 - 1.0) * 2.0) / step + 0.5) as i32) as f32 * step;
+        let ok = (0.5..=4.0).contains(&z) & (u1 >= lb[i]);
+        mm[i] = if ok {
+            (zq * 1000.0 + 0.5) as i32 as u16
+        } else {
+            0
+        };
+    }
+    // Edge dropout: where depth jumps, the projected pattern is lost.
+    for v in 1..HEIGHT {
+        let row = v * WIDTH;
+        for i in row + 1..row + WIDTH {
+            let jump = ((zb[i] - zb[i - 1]).abs() > 0.12) | ((zb[i] - zb[i - WIDTH]).abs() > 0.12);
+            let u = (hash(seed ^ 0xED6E, i as u32) & 0xFF) as f32 / 256.0;
+            mm[i] = if jump & (u < 0.6) { 0 } else { mm[i] };
+        }
+    }
+    mm
 }

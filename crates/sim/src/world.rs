@@ -145,7 +145,7 @@ impl World {
             ],
             sitting: false,
             hand_up: 0.0,
-            gait: rng.random_range(0.0..6.28),
+            gait: rng.random_range(0.0..std::f32::consts::TAU),
             moving: false,
             gone: false,
         }
@@ -282,6 +282,8 @@ impl World {
             }
             Intention::Leave => {
                 p.speed = b.motion.walk_speed as f32;
+                // Done here: they lose interest in the robot.
+                p.attention *= 0.3;
                 if p.hands == Hands::Camera || p.hands == Hands::Laptop {
                     p.hands = Hands::Free;
                 }

@@ -1,0 +1,311 @@
+//! The simulator: the behaviour model's rules, determinism, the depth
+//! model, the ground truth of the catalogue, the behaviour file.
+
+use mdqn_env::{Action, Environment};
+use mdqn_sim::person::{Hands, Intention};
+use mdqn_sim::place::{Place, PlaceKind};
+use mdqn_sim::world::World;
+use mdqn_sim::{scenario, Behaviour, SimConfig, Simulator};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+fn world_with(
+    intention: Intention,
+    hands: Hands,
+    pos: [f32; 2],
+    face_robot: bool,
+) -> (World, Behaviour) {
+    let b = Behaviour::default();
+    let mut w = World::new(Place::new(PlaceKind::CommonRoom), 12.0);
+    w.arrivals = false;
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut p = w.make_person(&mut rng, &b, pos, pos, intention);
+    p.hands = hands;
+    if face_robot {
+        p.body_yaw = p.yaw_to_robot();
+        p.head_yaw = p.body_yaw;
+    }
+    p.attention = if intention == Intention::Engaged {
+        0.9
+    } else {
+        0.1
+    };
+    p.timer = 100.0;
+    w.add_person(p);
+    (w, b)
+}
+
+fn handshake_successes(
+    intention: Intention,
+    hands: Hands,
+    pos: [f32; 2],
+    trials: u64,
+) -> (u64, Vec<f64>) {
+    let mut ok = 0;
+    let mut readings = Vec::new();
+    for seed in 0..trials {
+        let (mut w, b) = world_with(intention, hands, pos, true);
+        let r = w.resolve_handshake(&mut ChaCha8Rng::seed_from_u64(seed), &b);
+        if r > 0.0 {
+            ok += 1;
+            readings.push(r);
+        } else {
+            assert_eq!(r, -1.0);
+        }
+    }
+    (ok, readings)
+}
+
+#[test]
+fn an_engaged_person_in_reach_takes_the_hand() {
+    let (ok, readings) = handshake_successes(Intention::Engaged, Hands::Free, [0.1, 0.85], 200);
+    assert!(ok >= 160, "{ok}/200 handshakes taken (take_chance 0.9)");
+    let b = Behaviour::default();
+    assert!(readings
+        .iter()
+        .all(|&r| r >= b.handshake.touch_min && r <= b.handshake.touch_max));
+}
+
+#[test]
+fn a_person_with_both_hands_full_or_a_camera_does_not() {
+    for hands in [Hands::Box, Hands::Camera, Hands::Phone] {
+        let (ok, _) = handshake_successes(Intention::Engaged, hands, [0.0, 0.9], 100);
+        assert_eq!(ok, 0, "{hands:?}");
+    }
+    // Out of reach nobody takes it either.
+    let (ok, _) = handshake_successes(Intention::Engaged, Hands::Free, [0.0, 2.0], 100);
+    assert_eq!(ok, 0);
+}
+
+#[test]
+fn a_person_leaving_does_not_come_back_when_waved_at_from_far() {
+    let (mut w, b) = world_with(Intention::Leave, Hands::Free, [0.5, 3.2], false);
+    w.people[0].target = [3.4, 6.0];
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let d0 = w.people[0].distance();
+    for _ in 0..5 {
+        w.start_action(Action::Wave, &mut rng);
+        for _ in 0..35 {
+            w.tick(&mut rng, &b);
+        }
+    }
+    match w.people.first() {
+        None => {} // gone through the exit
+        Some(p) => {
+            assert_eq!(p.intention, Intention::Leave);
+            assert!(p.distance() > d0);
+        }
+    }
+}
+
+#[test]
+fn waving_at_a_free_person_nearby_engages_them() {
+    let mut engaged = 0;
+    for seed in 0..10 {
+        let (mut w, b) = world_with(Intention::Approach, Hands::Free, [0.4, 2.0], true);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        for _ in 0..3 {
+            w.start_action(Action::Wave, &mut rng);
+            for _ in 0..35 {
+                w.tick(&mut rng, &b);
+            }
+        }
+        if w.people
+            .first()
+            .is_some_and(|p| p.intention == Intention::Engaged || p.attention > 0.6)
+        {
+            engaged += 1;
+        }
+    }
+    assert!(engaged >= 8, "{engaged}/10 engaged after three waves");
+    // Waiting does not.
+    let (mut w, b) = world_with(Intention::Approach, Hands::Free, [0.4, 2.0], true);
+    w.people[0].attention = 0.1;
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    for _ in 0..3 {
+        w.start_action(Action::Wait, &mut rng);
+        for _ in 0..30 {
+            w.tick(&mut rng, &b);
+        }
+    }
+    assert!(w
+        .people
+        .first()
+        .is_none_or(|p| p.intention != Intention::Engaged));
+}
+
+fn run(seed: u64, steps: usize) -> Vec<(Vec<u16>, Vec<u16>, f64)> {
+    let mut sim = Simulator::new(SimConfig {
+        seed,
+        steps_per_episode: 100,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    sim.reset(2).unwrap();
+    (0..steps)
+        .map(|i| {
+            let o = sim.step(Action::ALL[i % 4]).unwrap();
+            (
+                o.observation.gray[7].pixels.clone(),
+                o.observation.depth[3].pixels.clone(),
+                o.raw_reward,
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn deterministic_given_the_seed_on_any_number_of_threads() {
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap()
+        .install(|| run(5, 4));
+    let two = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap()
+        .install(|| run(5, 4));
+    assert!(
+        one == two,
+        "the same seed gave different steps on 1 and 2 threads"
+    );
+    assert!(
+        run(6, 1) != one[..1].to_vec(),
+        "another seed gives another day"
+    );
+}
+
+#[test]
+fn depth_has_the_sensors_range_and_invalid_pixels() {
+    let mut sim = Simulator::new(SimConfig {
+        scenario: Some("standing-in-front".into()),
+        seed: 4,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    sim.reset(0).unwrap();
+    let o = sim.step(Action::Look).unwrap();
+    let p = sim.world().people[0].clone();
+    let d = &o.observation.depth[7];
+    assert_eq!((d.width, d.height, d.bits), (320, 240, 16));
+    // Every reading lies in the sensor's range (a quantisation step of slack).
+    assert!(d
+        .pixels
+        .iter()
+        .all(|&v| v == 0 || (480..=4100).contains(&v)));
+    // The person in front is seen at their distance (the robot tracks them).
+    let mut near: Vec<u16> = d
+        .pixels
+        .iter()
+        .copied()
+        .filter(|&v| v > 0 && v < 1500)
+        .collect();
+    near.sort_unstable();
+    assert!(near.len() > 2000, "{} close readings", near.len());
+    let median = near[near.len() / 2] as f32 / 1000.0;
+    assert!(
+        (median - p.distance()).abs() < 0.3,
+        "median {median} m, person at {} m",
+        p.distance()
+    );
+    // Holes: edges and dark surfaces lose readings; nothing beyond 4 m reads.
+    let zeros = d.pixels.iter().filter(|&&v| v == 0).count();
+    assert!(zeros > 500, "{zeros} invalid pixels");
+    // The nobody scenario in the cafeteria: the far wall (9 m) gives no reading.
+    let mut sim = Simulator::new(SimConfig {
+        scenario: Some("nobody".into()),
+        seed: 1,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    sim.reset(0).unwrap();
+    sim.world_mut().robot.target = [0.0, 0.0];
+    let o = sim.step(Action::Look).unwrap();
+    let d = &o.observation.depth[7];
+    let centre_row = &d.pixels[120 * 320 + 100..120 * 320 + 220];
+    assert!(
+        centre_row.iter().all(|&v| v == 0),
+        "far wall read: {centre_row:?}"
+    );
+    // Grey frames are not noise-free: two frames of a still scene differ.
+    let g = &o.observation.gray;
+    assert!(g[6].pixels != g[7].pixels);
+}
+
+#[test]
+fn the_catalogue_has_its_ground_truth() {
+    let want = [
+        ("standing-in-front", "S"),
+        ("nobody", "W"),
+        ("laptop", "W"),
+        ("carrying", "W"),
+        ("group-walking-away", "W"),
+        ("photo", "WL"),
+    ];
+    for (name, letters) in want {
+        let mut sim = Simulator::new(SimConfig {
+            scenario: Some(name.into()),
+            seed: 2,
+            ..SimConfig::default()
+        })
+        .unwrap();
+        let (_, truth) = sim.reset(0).unwrap();
+        assert_eq!(truth.unwrap().appropriate.letters(), letters, "{name}");
+    }
+    // Looking around: look is appropriate; coming down the stairs: wave.
+    let first = |name: &str, action: Action| {
+        let mut sim = Simulator::new(SimConfig {
+            scenario: Some(name.into()),
+            seed: 2,
+            ..SimConfig::default()
+        })
+        .unwrap();
+        sim.reset(0).unwrap();
+        sim.step(action).unwrap().truth.unwrap().appropriate
+    };
+    assert!(first("looking-around", Action::Look).contains(Action::Look));
+    assert!(first("coming-downstairs", Action::Look).contains(Action::Wave));
+    assert_eq!(scenario::CATALOGUE.len(), 12);
+}
+
+#[test]
+fn behaviour_files_override_and_errors_name_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("b.toml");
+    std::fs::write(&p, "[handshake]\ntake_chance = 0.5\n").unwrap();
+    let b = Behaviour::from_file(&p).unwrap();
+    assert_eq!(b.handshake.take_chance, 0.5);
+    assert_eq!(b.handshake.reach, Behaviour::default().handshake.reach);
+    std::fs::write(&p, "[handshake]\ntake_chanse = 0.5\n").unwrap();
+    let e = Behaviour::from_file(&p).unwrap_err().to_string();
+    assert!(e.contains("b.toml") && e.contains("take_chanse"), "{e}");
+}
+
+#[test]
+fn a_day_has_people_doing_different_things() {
+    let mut sim = Simulator::new(SimConfig {
+        seed: 9,
+        steps_per_episode: 200,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    sim.reset(0).unwrap();
+    let mut seen = std::collections::HashSet::new();
+    let mut successes = 0;
+    for i in 0..200 {
+        let o = sim
+            .step(if i % 3 == 2 {
+                Action::Handshake
+            } else {
+                Action::Wave
+            })
+            .unwrap();
+        successes += (o.raw_reward > 0.0) as u32;
+        for p in &sim.world().people {
+            seen.insert(format!("{:?}", p.intention));
+        }
+    }
+    assert!(seen.len() >= 3, "intentions seen: {seen:?}");
+    assert!(successes >= 1, "no handshake succeeded in a day of waving");
+}
