@@ -146,13 +146,14 @@ pub static CATALOGUE: &[Scenario] = &[
         description: "a group of three walks away from the robot",
         place: PlaceKind::Cafeteria,
         steps: 4,
-        actions: &[W, L, H, W],
+        actions: &[L, L, H, L],
         setup: |w, rng, b| {
             for k in 0..3 {
                 let x = -0.6 + 0.6 * k as f32;
-                let i = person_at(w, rng, b, [x, 1.4 + 0.2 * k as f32], Intention::Leave);
+                let i = person_at(w, rng, b, [x, 0.9 + 0.25 * k as f32], Intention::Leave);
                 let p = &mut w.people[i];
                 p.target = [x - 3.0, 8.6];
+                p.speed = 0.6;
                 p.group = Some(1);
                 p.body_yaw = yaw_towards(p.pos, p.target);
                 p.head_yaw = p.body_yaw;
@@ -185,7 +186,7 @@ pub static CATALOGUE: &[Scenario] = &[
         description: "a free person stands at a few metres with the head turned away from the robot",
         place: PlaceKind::Reception,
         steps: 4,
-        actions: &[W, L, L, H],
+        actions: &[W, W, L, H],
         setup: |w, rng, b| {
             let pos = [rng.random_range(-0.6..0.6), rng.random_range(2.0..2.8)];
             let i = person_at(w, rng, b, pos, Intention::Approach);
@@ -244,12 +245,15 @@ pub static CATALOGUE: &[Scenario] = &[
             }
             6 => {
                 // E: the head turns away.
+                // They turn to each other and talk: heads away from the robot.
                 for p in &mut w.people {
                     p.attention = 0.0;
-                    p.intention = Intention::Approach;
+                    p.intention = Intention::Talk;
+                    p.group = Some(99);
                     p.target = p.pos;
                     p.timer = 30.0;
-                    p.head_yaw = p.yaw_to_robot() + 1.3;
+                    p.body_yaw = p.yaw_to_robot() + 1.2;
+                    p.head_yaw = p.body_yaw;
                 }
             }
             _ => {}
@@ -261,12 +265,13 @@ pub static CATALOGUE: &[Scenario] = &[
         description: "people walk across the room without paying attention",
         place: PlaceKind::Cafeteria,
         steps: 4,
-        actions: &[W, L, H, W],
+        actions: &[L, L, W, L],
         setup: |w, rng, b| {
             for k in 0..2 {
                 let z = 2.5 + 1.5 * k as f32;
-                let i = person_at(w, rng, b, [-4.0 + k as f32, z], Intention::PassBy);
+                let i = person_at(w, rng, b, [-2.5 + k as f32, z], Intention::PassBy);
                 let p = &mut w.people[i];
+                p.speed = 0.9;
                 p.target = [4.6, z + 0.5];
                 p.body_yaw = yaw_towards(p.pos, p.target);
                 p.head_yaw = p.body_yaw;

@@ -3,10 +3,11 @@
 //! paper's three judges, who were allowed to accept more than one action.
 //!
 //! The rules, over the people the robot can see (within the depth camera's
-//! view, widened by 8°, and 5 m) and anyone within 1.5 m:
+//! view, widened by 8°, and 8 m) and anyone within 1.5 m:
 //! 1. Nobody → **wait**.
-//! 2. Someone engaged or attentive (attention > 0.5), within reach, facing
-//!    the robot, with a free hand and not leaving → **handshake**.
+//! 2. Someone engaged, within reach, facing the robot, with a free hand and
+//!    not leaving → **handshake**; someone merely attentive (attention >
+//!    0.5) there → **handshake** or **wave**.
 //! 3. Otherwise, for free people (hands free, not busy) who are not leaving
 //!    or walking away, within 4 m:
 //!    - head towards the robot (or attentive), beyond reach or not facing →
@@ -27,7 +28,7 @@ use crate::world::World;
 fn visible(w: &World, p: &Person) -> bool {
     let bearing = p.pos[0].atan2(p.pos[1]);
     let d = p.distance();
-    d < 1.5 || (d < 5.0 && angle_diff(bearing, w.robot.yaw).abs() < Camera::DEPTH.hfov / 2.0 + 0.14)
+    d < 1.5 || (d < 8.0 && angle_diff(bearing, w.robot.yaw).abs() < Camera::DEPTH.hfov / 2.0 + 0.14)
 }
 
 /// The appropriate actions now.
