@@ -16,40 +16,9 @@ pub const STATE_DIMS: [usize; 3] = [FRAMES, SIDE, SIDE];
 /// Values in one stream's state.
 pub const STATE_LEN: usize = FRAMES * SIDE * SIDE;
 
-/// The robot's actions, in the order of the network's outputs (the
-/// original's 1…4).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum Action {
-    /// Wait: random head motion, no attempt to engage.
-    Wait = 0,
-    /// Look towards a human: turn to and track the nearest person.
-    Look = 1,
-    /// Wave the hand and greet.
-    Wave = 2,
-    /// Offer a handshake.
-    Handshake = 3,
-}
-
-impl Action {
-    /// All actions in output order.
-    pub const ALL: [Action; ACTIONS] =
-        [Action::Wait, Action::Look, Action::Wave, Action::Handshake];
-
-    /// The action with output index `i`.
-    pub fn from_index(i: usize) -> Option<Action> {
-        Self::ALL.get(i).copied()
-    }
-
-    /// Lower-case name (`wait`, `look`, `wave`, `handshake`).
-    pub fn name(self) -> &'static str {
-        match self {
-            Action::Wait => "wait",
-            Action::Look => "look",
-            Action::Wave => "wave",
-            Action::Handshake => "handshake",
-        }
-    }
-}
+/// The robot's actions, in the order of the network's outputs (shared with
+/// the environments).
+pub use mdqn_env::Action;
 
 /// One stream's Q-network, freshly built with zero weights:
 /// C1 16@9×9/3 pad 1 → pool → C2 32@5×5 → pool → C3 64@5×5 → pool →
