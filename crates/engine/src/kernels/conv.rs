@@ -100,26 +100,18 @@ pub(crate) fn weight_grad(isa: Isa, g: &Geom, x: &[f32], dy: &[f32], dw: &mut [f
     assert_eq!(dy.len(), g.n * g.out_sample());
     assert_eq!(dw.len(), g.k * g.kc() * g.cout);
     let slab = g.kc() * g.cout;
-    // One task per (sample, kernel row); each rayon split folds into its own
-    // accumulator, which are summed at the end.
-    let total = (0..g.n * g.k)
-        .into_par_iter()
-        .fold(
-            || vec![0.0f32; dw.len()],
-            |mut acc, task| {
-                let (n, kh) = (task / g.k, task % g.k);
-                let xs = &x[n * g.in_sample()..(n + 1) * g.in_sample()];
-                let dys = &dy[n * g.out_sample()..(n + 1) * g.out_sample()];
-                weight_grad_row(isa, g, xs, dys, kh, &mut acc[kh * slab..(kh + 1) * slab]);
-                acc
-            },
-        )
-        .reduce_with(|mut a, b| {
-            a.iter_mut().zip(&b).for_each(|(a, b)| *a += b);
-            a
-        });
-    if let Some(total) = total {
-        dw.iter_mut().zip(&total).for_each(|(d, t)| *d += t);
+    // One task per (sample, kernel row), each into its own slab, summed in
+    // sample order afterwards: the result does not depend on how the work
+    // was split between threads, so runs are reproducible bit for bit.
+    let mut partial = vec![0.0f32; g.n * dw.len()];
+    partial.par_chunks_mut(slab).enumerate().for_each(|(task, acc)| {
+        let (n, kh) = (task / g.k, task % g.k);
+        let xs = &x[n * g.in_sample()..(n + 1) * g.in_sample()];
+        let dys = &dy[n * g.out_sample()..(n + 1) * g.out_sample()];
+        weight_grad_row(isa, g, xs, dys, kh, acc);
+    });
+    for p in partial.chunks_exact(dw.len()) {
+        dw.iter_mut().zip(p).for_each(|(d, v)| *d += v);
     }
 }
 
