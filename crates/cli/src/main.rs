@@ -15,6 +15,7 @@ use mdqn_model::{
 mod bench;
 mod dataset;
 mod sim;
+mod train;
 
 // Large activation buffers are allocated and freed at every minibatch;
 // mimalloc keeps them mapped instead of returning them to the kernel each time.
@@ -71,6 +72,12 @@ enum Command {
     },
     /// Measure training throughput, decision latency and memory.
     Bench(bench::BenchArgs),
+    /// Run (or resume) an experiment: Algorithm 1 in the simulator (the default).
+    Train(train::TrainArgs),
+    /// Table I of a checkpoint on a held-out test set, or a run's curve (Fig. 4).
+    Eval(train::EvalArgs),
+    /// One agent per failure penalty, and the true positive rate against it (Fig. 8).
+    Sweep(train::SweepArgs),
     /// The social simulator: list and render scenarios, time a step.
     Sim {
         #[command(subcommand)]
@@ -146,6 +153,9 @@ fn main() -> Result<()> {
         Command::Bench(args) => bench::run(args)?,
         Command::Dataset { what } => dataset::run(what)?,
         Command::Sim { what } => sim::run(what)?,
+        Command::Train(args) => train::train(args)?,
+        Command::Eval(args) => train::eval(args)?,
+        Command::Sweep(args) => train::sweep(args)?,
     }
     Ok(())
 }

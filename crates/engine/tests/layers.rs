@@ -452,16 +452,20 @@ fn sequential_whole_stream_gradient_check() {
 #[test]
 fn gradients_are_identical_on_any_number_of_threads() {
     let grads = |threads: usize| {
-        rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap().install(|| {
-            let mut rng = ChaCha8Rng::seed_from_u64(4);
-            let mut conv = Conv2d::new(8, 16, 9, 3, 1, true).with_nchw_input();
-            randomise(&mut conv, &mut rng);
-            let x = random(&mut rng, &[5, 8, 60, 60], 1.0);
-            let y = conv.forward(&x);
-            let gy = random(&mut rng, y.dims(), 1.0);
-            conv.backward(&x, &y, &gy, false);
-            conv.params()[0].grad.clone()
-        })
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| {
+                let mut rng = ChaCha8Rng::seed_from_u64(4);
+                let mut conv = Conv2d::new(8, 16, 9, 3, 1, true).with_nchw_input();
+                randomise(&mut conv, &mut rng);
+                let x = random(&mut rng, &[5, 8, 60, 60], 1.0);
+                let y = conv.forward(&x);
+                let gy = random(&mut rng, y.dims(), 1.0);
+                conv.backward(&x, &y, &gy, false);
+                conv.params()[0].grad.clone()
+            })
     };
     assert_eq!(grads(1), grads(2));
     assert_eq!(grads(2), grads(3));

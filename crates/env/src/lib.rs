@@ -159,4 +159,17 @@ pub trait Environment {
 
     /// Where and what the current episode is.
     fn info(&self) -> EpisodeInfo;
+
+    /// Continues episode `episode` after `done` actions were already taken
+    /// (a run resumed after a stop) and returns the current state. A real
+    /// robot cannot go back in time, so the default starts the episode
+    /// afresh; a simulator replays the actions to reach the same state.
+    fn resume(
+        &mut self,
+        episode: u64,
+        done: &[Action],
+    ) -> Result<(Observation, Option<GroundTruth>), EnvError> {
+        let _ = done;
+        self.reset(episode)
+    }
 }

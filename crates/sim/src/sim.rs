@@ -106,6 +106,15 @@ impl Simulator {
     /// Runs `seconds` with the robot doing `action`; renders the last eight
     /// tenths. Returns the frames and the handshake's raw reward, if any.
     fn run(&mut self, action: Action, seconds: f64) -> (Vec<Frame>, Vec<Frame>, f64) {
+        self.run_with(action, seconds, true)
+    }
+
+    fn run_with(
+        &mut self,
+        action: Action,
+        seconds: f64,
+        render_frames: bool,
+    ) -> (Vec<Frame>, Vec<Frame>, f64) {
         let b = self.cfg.behaviour.clone();
         self.world.start_action(action, &mut self.rng);
         let ticks = ((seconds / DT as f64).round() as usize).max(FRAMES_PER_STEP);
@@ -117,7 +126,7 @@ impl Simulator {
             if action == Action::Handshake && t == resolve_at {
                 raw = self.world.resolve_handshake(&mut self.rng, &b);
             }
-            if t + FRAMES_PER_STEP >= ticks {
+            if render_frames && t + FRAMES_PER_STEP >= ticks {
                 snapshots.push((
                     self.world.people.clone(),
                     [self.world.robot.yaw, self.world.robot.pitch],
@@ -213,6 +222,30 @@ impl Environment for Simulator {
             episode_end: self.step >= limit,
             truth: Some(self.truth()),
         })
+    }
+
+    fn resume(
+        &mut self,
+        episode: u64,
+        done: &[Action],
+    ) -> Result<(Observation, Option<GroundTruth>), EnvError> {
+        let first = self.reset(episode)?;
+        let b = self.cfg.behaviour.clone();
+        let Some((last, rest)) = done.split_last() else {
+            return Ok(first);
+        };
+        // The world is deterministic given the seed and the actions: replay
+        // them without drawing, then draw the last step's frames.
+        for &a in rest {
+            if let Some(s) = self.scenario {
+                s.before_step(self.step + 1, &mut self.world, &mut self.rng, &b);
+            }
+            let secs = self.action_seconds(a);
+            self.run_with(a, secs, false);
+            self.step += 1;
+        }
+        let o = self.step(*last)?;
+        Ok((o.observation, o.truth))
     }
 
     fn info(&self) -> EpisodeInfo {

@@ -104,12 +104,15 @@ pub(crate) fn weight_grad(isa: Isa, g: &Geom, x: &[f32], dy: &[f32], dw: &mut [f
     // sample order afterwards: the result does not depend on how the work
     // was split between threads, so runs are reproducible bit for bit.
     let mut partial = vec![0.0f32; g.n * dw.len()];
-    partial.par_chunks_mut(slab).enumerate().for_each(|(task, acc)| {
-        let (n, kh) = (task / g.k, task % g.k);
-        let xs = &x[n * g.in_sample()..(n + 1) * g.in_sample()];
-        let dys = &dy[n * g.out_sample()..(n + 1) * g.out_sample()];
-        weight_grad_row(isa, g, xs, dys, kh, acc);
-    });
+    partial
+        .par_chunks_mut(slab)
+        .enumerate()
+        .for_each(|(task, acc)| {
+            let (n, kh) = (task / g.k, task % g.k);
+            let xs = &x[n * g.in_sample()..(n + 1) * g.in_sample()];
+            let dys = &dy[n * g.out_sample()..(n + 1) * g.out_sample()];
+            weight_grad_row(isa, g, xs, dys, kh, acc);
+        });
     for p in partial.chunks_exact(dw.len()) {
         dw.iter_mut().zip(p).for_each(|(d, v)| *d += v);
     }

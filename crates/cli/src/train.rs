@@ -1,0 +1,413 @@
+//! `mdqn train`, `mdqn eval` and `mdqn sweep`: the experiment.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use mdqn_frames::DepthRange;
+use mdqn_learn::eval::{self, Evaluation};
+use mdqn_learn::{ExperimentConfig, Run};
+use mdqn_model::checkpoint;
+use mdqn_model::fusion::Normalisation;
+
+/// Options of `mdqn train`.
+#[derive(Args)]
+pub struct TrainArgs {
+    /// Experiment file (default: the paper's protocol).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Run directory: created, or resumed where it stopped.
+    #[arg(long, default_value = "runs/default")]
+    run: PathBuf,
+    /// Where the robot acts: `simulator` (the default).
+    #[arg(long, default_value = "simulator")]
+    env: String,
+    /// Episodes (days), M.
+    #[arg(long)]
+    episodes: Option<u64>,
+    /// Steps of each data-generation phase, T.
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Seed.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Failure penalty of the reward function.
+    #[arg(long, allow_negative_numbers = true)]
+    penalty: Option<f64>,
+    /// Any other setting, as section.key=value (repeatable).
+    #[arg(long = "set")]
+    sets: Vec<String>,
+}
+
+impl TrainArgs {
+    fn config(&self) -> Result<ExperimentConfig> {
+        let mut cfg = match &self.config {
+            Some(p) => ExperimentConfig::from_file(p)?,
+            None => ExperimentConfig::default(),
+        };
+        let mut sets = self.sets.clone();
+        if let Some(v) = self.episodes {
+            sets.push(format!("experiment.episodes={v}"));
+        }
+        if let Some(v) = self.steps {
+            sets.push(format!("experiment.steps_per_episode={v}"));
+        }
+        if let Some(v) = self.seed {
+            sets.push(format!("experiment.seed={v}"));
+        }
+        if let Some(v) = self.penalty {
+            sets.push(format!("reward.penalty={v:?}"));
+        }
+        for s in &sets {
+            cfg.set(s).map_err(anyhow::Error::msg)?;
+        }
+        Ok(cfg)
+    }
+}
+
+fn environment(cfg: &ExperimentConfig, env: &str) -> Result<mdqn_sim::Simulator> {
+    if env != "simulator" {
+        bail!("environment {env:?} is not available in this build; use --env simulator");
+    }
+    let e = &cfg.environment;
+    let behaviour = (!e.behaviour.is_empty()).then(|| PathBuf::from(&e.behaviour));
+    crate::sim::simulator(
+        &e.scenario,
+        cfg.experiment.seed,
+        behaviour.as_deref(),
+        cfg.experiment.steps_per_episode as usize,
+    )
+}
+
+/// Runs (or resumes) an experiment; Ctrl-C stops it cleanly between steps.
+pub fn train(args: TrainArgs) -> Result<()> {
+    let cfg = args.config()?;
+    let mut run = Run::open(&args.run, cfg)
+        .with_context(|| format!("opening the run in {}", args.run.display()))?;
+    let cfg = ExperimentConfig::from_file(&args.run.join("config.toml"))?;
+    let mut env = environment(&cfg, &args.env)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        let _ = ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst));
+    }
+    println!(
+        "run {}: {} episodes of {} steps in the {} ({}), from episode {} ({:?})",
+        args.run.display(),
+        cfg.experiment.episodes,
+        cfg.experiment.steps_per_episode,
+        args.env,
+        cfg.environment.scenario,
+        run.progress().episode,
+        run.progress().phase
+    );
+    let figures = run.run(&mut env, &|| stop.load(Ordering::SeqCst))?;
+    for f in &figures {
+        println!(
+            "episode {:>3}: {:>5} steps, handshakes {:>4} ok {:>4} failed, reward {:>7.2}, ε {:.3}, {} updates, |TD| {:.4}/{:.4}, max Q {:.3}/{:.3}, {:.0}+{:.0} s",
+            f.episode, f.steps, f.successes, f.failures, f.reward, f.epsilon, f.updates, f.td_error[0], f.td_error[1], f.max_q[0], f.max_q[1], f.generation_seconds, f.training_seconds
+        );
+    }
+    if stop.load(Ordering::SeqCst) {
+        println!(
+            "stopped; run the same command again to continue from episode {} ({:?})",
+            run.progress().episode,
+            run.progress().phase
+        );
+    } else {
+        println!(
+            "done: checkpoints in {}",
+            args.run.join("checkpoints").display()
+        );
+    }
+    Ok(())
+}
+
+/// Options of `mdqn eval`.
+#[derive(Args)]
+pub struct EvalArgs {
+    /// Checkpoint to evaluate.
+    #[arg(long, required_unless_present = "curve")]
+    checkpoint: Option<PathBuf>,
+    /// Evaluate every episode's checkpoint of a run (the paper's Fig. 4).
+    #[arg(long)]
+    curve: Option<PathBuf>,
+    /// Test set: `sim` (the scenario catalogue with held-out seeds).
+    #[arg(long, default_value = "sim")]
+    test: String,
+    /// Held-out seeds per scenario.
+    #[arg(long, default_value_t = 10)]
+    seeds: u64,
+    /// Fusion normalisation.
+    #[arg(long, default_value = "softmax")]
+    fusion: Normalisation,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+fn test_set(test: &str, seeds: u64) -> Result<Vec<eval::TestState>> {
+    if test != "sim" {
+        bail!("test set {test:?} is not known; use --test sim");
+    }
+    Ok(eval::simulator_test_set(seeds, &DepthRange::default())?)
+}
+
+fn episode_checkpoints(run: &Path) -> Result<Vec<(u64, PathBuf)>> {
+    let dir = run.join("checkpoints");
+    let mut v: Vec<(u64, PathBuf)> = std::fs::read_dir(&dir)
+        .with_context(|| format!("reading {}", dir.display()))?
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let k = name
+                .strip_prefix("episode_")?
+                .strip_suffix(".safetensors")?
+                .parse()
+                .ok()?;
+            Some((k, e.path()))
+        })
+        .collect();
+    v.sort();
+    if v.is_empty() {
+        bail!("{} holds no episode checkpoints", dir.display());
+    }
+    Ok(v)
+}
+
+pub fn eval(args: EvalArgs) -> Result<()> {
+    let set = test_set(&args.test, args.seeds)?;
+    if let Some(run) = &args.curve {
+        let mut rows = Vec::new();
+        for (k, p) in episode_checkpoints(run)? {
+            let mut m = checkpoint::load(&p)?.model;
+            let e = eval::evaluate(&mut m, &set, args.fusion)?;
+            println!(
+                "episode {k:>3}: accuracy MDQN {:.1}%  grey {:.1}%  depth {:.1}%",
+                100.0 * e.fused.accuracy,
+                100.0 * e.gray.accuracy,
+                100.0 * e.depth.accuracy
+            );
+            rows.push((k, e));
+        }
+        let csv: String = std::iter::once("episode,mdqn,grey,depth\n".to_string())
+            .chain(rows.iter().map(|(k, e)| {
+                format!(
+                    "{k},{:.4},{:.4},{:.4}\n",
+                    e.fused.accuracy, e.gray.accuracy, e.depth.accuracy
+                )
+            }))
+            .collect();
+        std::fs::write(run.join("curve.csv"), csv)?;
+        let pts: Vec<(f64, [f64; 3])> = rows
+            .iter()
+            .map(|(k, e)| {
+                (
+                    *k as f64,
+                    [e.fused.accuracy, e.gray.accuracy, e.depth.accuracy],
+                )
+            })
+            .collect();
+        std::fs::write(
+            run.join("curve.svg"),
+            svg_plot(
+                "MDQN performance on the test set over episodes (Fig. 4)",
+                "episode",
+                "accuracy (%)",
+                &pts,
+                &["MDQN", "grey", "depth"],
+            ),
+        )?;
+        println!(
+            "wrote {} and {}",
+            run.join("curve.csv").display(),
+            run.join("curve.svg").display()
+        );
+        return Ok(());
+    }
+    let path = args.checkpoint.expect("required unless --curve");
+    let mut m = checkpoint::load(&path)?.model;
+    let e = eval::evaluate(&mut m, &set, args.fusion)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&e)?);
+    } else {
+        print!("{}", eval::table(&e));
+        print_details(&e);
+    }
+    Ok(())
+}
+
+fn print_details(e: &Evaluation) {
+    println!("confusion (MDQN; rows: decision W L H S, columns: first appropriate W L H S):");
+    for (i, row) in e.fused.confusion.iter().enumerate() {
+        println!("  {} {:?}", ['W', 'L', 'H', 'S'][i], row);
+    }
+    println!("accuracy per scenario (MDQN / grey / depth):");
+    for (k, v) in &e.fused.per_scenario {
+        println!(
+            "  {k:<20} {:>5.1}% {:>5.1}% {:>5.1}%",
+            100.0 * v,
+            100.0 * e.gray.per_scenario[k],
+            100.0 * e.depth.per_scenario[k]
+        );
+    }
+}
+
+/// A line chart as SVG: x, and one y per series in [0, 1].
+pub fn svg_plot(
+    title: &str,
+    xlabel: &str,
+    ylabel: &str,
+    pts: &[(f64, [f64; 3])],
+    names: &[&str],
+) -> String {
+    let (w, h, l, b) = (640.0, 400.0, 60.0, 50.0);
+    let xmin = pts.iter().map(|p| p.0).fold(f64::INFINITY, f64::min);
+    let xmax = pts
+        .iter()
+        .map(|p| p.0)
+        .fold(f64::NEG_INFINITY, f64::max)
+        .max(xmin + 1e-9);
+    let sx = |x: f64| l + (x - xmin) / (xmax - xmin) * (w - l - 20.0);
+    let sy = |y: f64| h - b - y * (h - b - 30.0);
+    let colours = ["#1f77b4", "#d62728", "#2ca02c"];
+    let mut s = format!(
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="12"><rect width="100%" height="100%" fill="white"/><text x="{}" y="18" text-anchor="middle" font-size="14">{title}</text>"#,
+        w / 2.0
+    );
+    for i in 0..=5 {
+        let y = i as f64 / 5.0;
+        let (x2, yy, tx, ty, label) = (w - 20.0, sy(y), l - 5.0, sy(y) + 4.0, (y * 100.0) as i32);
+        s += &format!(
+            r##"<line x1="{l}" x2="{x2}" y1="{yy}" y2="{yy}" stroke="#ddd"/><text x="{tx}" y="{ty}" text-anchor="end">{label}</text>"##
+        );
+    }
+    for p in pts {
+        s += &format!(
+            r#"<text x="{}" y="{}" text-anchor="middle">{}</text>"#,
+            sx(p.0),
+            h - b + 16.0,
+            p.0
+        );
+    }
+    s += &format!(
+        r#"<text x="{}" y="{}" text-anchor="middle">{xlabel}</text><text x="14" y="{}" transform="rotate(-90 14 {})" text-anchor="middle">{ylabel}</text>"#,
+        w / 2.0,
+        h - 10.0,
+        h / 2.0,
+        h / 2.0
+    );
+    for (k, name) in names.iter().enumerate() {
+        let d: Vec<String> = pts
+            .iter()
+            .map(|p| format!("{:.1},{:.1}", sx(p.0), sy(p.1[k])))
+            .collect();
+        s += &format!(
+            r#"<polyline fill="none" stroke="{}" stroke-width="2" points="{}"/>"#,
+            colours[k],
+            d.join(" ")
+        );
+        for p in pts {
+            s += &format!(
+                r#"<circle cx="{:.1}" cy="{:.1}" r="3" fill="{}"/>"#,
+                sx(p.0),
+                sy(p.1[k]),
+                colours[k]
+            );
+        }
+        s += &format!(
+            r#"<text x="{}" y="{}" fill="{}">{name}</text>"#,
+            w - 120.0,
+            40.0 + 16.0 * k as f64,
+            colours[k]
+        );
+    }
+    s + "</svg>\n"
+}
+
+/// Options of `mdqn sweep`.
+#[derive(Args)]
+pub struct SweepArgs {
+    /// Failure penalties, one agent each.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_negative_numbers = true,
+        default_value = "0,-0.1,-0.2,-0.5,-1"
+    )]
+    penalty: Vec<f64>,
+    /// Everything else of the experiment (as `mdqn train`).
+    #[command(flatten)]
+    train: TrainArgs,
+    /// Held-out seeds per scenario for the evaluation.
+    #[arg(long, default_value_t = 10)]
+    seeds: u64,
+}
+
+/// Trains one agent per failure penalty, everything else equal, and plots
+/// the true positive rate against the penalty (the paper's Fig. 8).
+pub fn sweep(args: SweepArgs) -> Result<()> {
+    let base = args.train.run.clone();
+    let set = test_set("sim", args.seeds)?;
+    let mut rows = Vec::new();
+    for &p in &args.penalty {
+        let dir = base.join(format!("penalty_{p}"));
+        let mut cfg = args.train.config()?;
+        cfg.set(&format!("reward.penalty={p:?}"))
+            .map_err(anyhow::Error::msg)?;
+        println!("== penalty {p}: {}", dir.display());
+        let mut run = Run::open(&dir, cfg)?;
+        let cfg = ExperimentConfig::from_file(&dir.join("config.toml"))?;
+        let mut env = environment(&cfg, &args.train.env)?;
+        run.run(&mut env, &|| false)?;
+        let mut m = checkpoint::load(&dir.join("checkpoints/latest.safetensors"))?.model;
+        let e = eval::evaluate(&mut m, &set, Normalisation::Softmax)?;
+        println!(
+            "penalty {p}: TPR {:.1}%, accuracy {:.1}%",
+            100.0 * e.fused.true_positive_rate,
+            100.0 * e.fused.accuracy
+        );
+        rows.push((p, e));
+    }
+    let csv: String = std::iter::once("penalty,tpr,accuracy,fpr\n".to_string())
+        .chain(rows.iter().map(|(p, e)| {
+            format!(
+                "{p},{:.4},{:.4},{:.4}\n",
+                e.fused.true_positive_rate, e.fused.accuracy, e.fused.false_positive_rate
+            )
+        }))
+        .collect();
+    std::fs::create_dir_all(&base)?;
+    std::fs::write(base.join("sweep.csv"), csv)?;
+    let pts: Vec<(f64, [f64; 3])> = rows
+        .iter()
+        .map(|(p, e)| {
+            (
+                *p,
+                [
+                    e.fused.true_positive_rate,
+                    e.fused.accuracy,
+                    e.fused.false_positive_rate,
+                ],
+            )
+        })
+        .collect();
+    std::fs::write(
+        base.join("sweep.svg"),
+        svg_plot(
+            "Effect of the failure penalty (Fig. 8)",
+            "penalty on a failed handshake",
+            "rate (%)",
+            &pts,
+            &["true positive rate", "accuracy", "false positive rate"],
+        ),
+    )?;
+    println!(
+        "wrote {} and {}",
+        base.join("sweep.csv").display(),
+        base.join("sweep.svg").display()
+    );
+    Ok(())
+}

@@ -1,0 +1,209 @@
+//! The experiment file: every parameter of the paper, with its value as
+//! the default (`config/paper.toml`, built in).
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+/// The built-in experiment (the paper's protocol).
+pub const PAPER: &str = include_str!("../config/paper.toml");
+
+macro_rules! section {
+    ($name:ident { $($field:ident : $ty:ty),* $(,)? }) => {
+        /// A section of the experiment file (see `config/paper.toml`).
+        #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+        #[serde(deny_unknown_fields)]
+        #[allow(missing_docs)]
+        pub struct $name { $(pub $field: $ty),* }
+    };
+}
+
+section!(Experiment {
+    episodes: u64,
+    steps_per_episode: u64,
+    seed: u64,
+    streams: String
+});
+section!(Policy {
+    epsilon_start: f64,
+    epsilon_end: f64,
+    epsilon_steps: u64,
+    random_actions: String,
+    fusion: String
+});
+section!(Training {
+    experience_replays: u64,
+    minibuffer: usize,
+    minibatch: usize,
+    target_sync_episodes: u64,
+    gamma: f32,
+    td_clip: f32,
+    gradient: String,
+    optimizer: String,
+    learning_rate: f32,
+    decay: f32,
+    rms_epsilon: f32,
+    precompute_targets: bool,
+    checkpoint_every_minibatches: u64,
+});
+section!(Memory {
+    capacity: usize,
+    day_end_terminal: bool,
+    depth_near_mm: f32,
+    depth_far_mm: f32
+});
+section!(Reward {
+    threshold: f64,
+    success: f64,
+    penalty: f64
+});
+section!(EnvironmentConfig {
+    kind: String,
+    scenario: String,
+    behaviour: String
+});
+
+/// A whole experiment.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ExperimentConfig {
+    /// Episodes, steps, seed, streams.
+    pub experiment: Experiment,
+    /// Acting.
+    pub policy: Policy,
+    /// The training phase.
+    pub training: Training,
+    /// The replay memory.
+    pub memory: Memory,
+    /// The reward function.
+    pub reward: Reward,
+    /// Where the robot acts.
+    pub environment: EnvironmentConfig,
+}
+
+impl Default for ExperimentConfig {
+    fn default() -> Self {
+        toml::from_str(PAPER).expect("the built-in experiment parses")
+    }
+}
+
+/// An experiment file that does not parse or has a wrong value.
+#[derive(Debug, thiserror::Error)]
+#[error("experiment file {path}: {message}")]
+pub struct ConfigError {
+    /// The file.
+    pub path: String,
+    /// What is wrong.
+    pub message: String,
+}
+
+impl ExperimentConfig {
+    /// Reads a file; sections and keys it lacks keep the paper's values.
+    pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
+        let err = |message: String| ConfigError {
+            path: path.display().to_string(),
+            message,
+        };
+        let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
+        Self::from_toml(&text).map_err(err)
+    }
+
+    /// Parses TOML over the paper's values.
+    pub fn from_toml(text: &str) -> Result<Self, String> {
+        let mut base: toml::Table = toml::from_str(PAPER).expect("built-in file");
+        let user: toml::Table = toml::from_str(text).map_err(|e| e.to_string())?;
+        for (k, v) in user {
+            match (base.get_mut(&k), v) {
+                (Some(toml::Value::Table(b)), toml::Value::Table(u)) => b.extend(u),
+                (_, v) => {
+                    base.insert(k, v);
+                }
+            }
+        }
+        let cfg: ExperimentConfig = toml::Value::Table(base)
+            .try_into()
+            .map_err(|e: toml::de::Error| e.to_string())?;
+        cfg.check()?;
+        Ok(cfg)
+    }
+
+    /// Sets one value by `section.key = value` (TOML syntax for the value).
+    pub fn set(&mut self, assignment: &str) -> Result<(), String> {
+        let (key, value) = assignment
+            .split_once('=')
+            .ok_or_else(|| format!("{assignment:?}: expected section.key=value"))?;
+        let (section, field) = key
+            .trim()
+            .split_once('.')
+            .ok_or_else(|| format!("{key:?}: expected section.key"))?;
+        let text = format!("[{section}]\n{field} = {}\n", value.trim());
+        let current = toml::to_string(self).map_err(|e| e.to_string())?;
+        let mut base: toml::Table = toml::from_str(&current).map_err(|e| e.to_string())?;
+        let user: toml::Table =
+            toml::from_str(&text).map_err(|e| format!("{assignment:?}: {e}"))?;
+        for (k, v) in user {
+            if let (Some(toml::Value::Table(b)), toml::Value::Table(u)) = (base.get_mut(&k), v) {
+                for (f, val) in u {
+                    if !b.contains_key(&f) {
+                        return Err(format!("no setting {k}.{f}"));
+                    }
+                    b.insert(f, val);
+                }
+            } else {
+                return Err(format!("no section [{k}]"));
+            }
+        }
+        *self = toml::Value::Table(base)
+            .try_into()
+            .map_err(|e: toml::de::Error| format!("{assignment:?}: {e}"))?;
+        self.check()
+    }
+
+    fn check(&self) -> Result<(), String> {
+        let one_of = |what: &str, v: &str, allowed: &[&str]| {
+            if allowed.contains(&v) {
+                Ok(())
+            } else {
+                Err(format!("{what} = {v:?}; use one of {allowed:?}"))
+            }
+        };
+        one_of(
+            "experiment.streams",
+            &self.experiment.streams,
+            &["both", "gray", "depth"],
+        )?;
+        one_of(
+            "policy.random_actions",
+            &self.policy.random_actions,
+            &["uniform", "permutation"],
+        )?;
+        one_of(
+            "policy.fusion",
+            &self.policy.fusion,
+            &["softmax", "sum-ratio"],
+        )?;
+        one_of(
+            "training.gradient",
+            &self.training.gradient,
+            &["sum", "mean"],
+        )?;
+        one_of(
+            "training.optimizer",
+            &self.training.optimizer,
+            &["centred-rmsprop", "rmsprop"],
+        )?;
+        one_of("environment.kind", &self.environment.kind, &["simulator"])?;
+        if self.training.minibatch == 0
+            || self.training.minibuffer == 0
+            || self.memory.capacity == 0
+        {
+            return Err("minibatch, minibuffer and capacity must be positive".into());
+        }
+        Ok(())
+    }
+
+    /// The TOML text of this configuration.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("serialisable")
+    }
+}

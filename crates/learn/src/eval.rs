@@ -1,0 +1,226 @@
+//! The paper's evaluation (§V.E, §VI): decisions of the grey stream, the
+//! depth stream and their fusion on held-out states, judged against the
+//! states' ground truth (the simulator's stand-in for the three judges):
+//! accuracy, true positive rate, false positive rate and misclassification
+//! rate with handshake as the positive class (Table I), the confusion
+//! matrix, and accuracy per scenario.
+
+use std::collections::BTreeMap;
+
+use mdqn_data::replay::StoredStep;
+use mdqn_engine::Tensor;
+use mdqn_env::{Action, ActionSet, Environment};
+use mdqn_frames::DepthRange;
+use mdqn_model::fusion::Normalisation;
+use mdqn_model::{Mdqn, FRAMES, SIDE};
+use mdqn_sim::{scenario, SimConfig, Simulator};
+use serde::Serialize;
+
+/// First seed of held-out test sets: training never uses these.
+pub const TEST_SEED_BASE: u64 = 1_000_000;
+
+/// One judged state.
+#[derive(Clone, Debug)]
+pub struct TestState {
+    /// Scenario it comes from.
+    pub scenario: String,
+    /// Grey state (8-bit, 8×198×198).
+    pub gray: Box<[u8]>,
+    /// Depth state.
+    pub depth: Box<[u8]>,
+    /// Appropriate actions.
+    pub truth: ActionSet,
+}
+
+/// Builds the simulator test set: every catalogued scenario played with its
+/// script for `seeds` held-out seeds, every state of it judged. With ten
+/// seeds it has about the size of the paper's (560 states of 8 frames).
+pub fn simulator_test_set(
+    seeds: u64,
+    range: &DepthRange,
+) -> Result<Vec<TestState>, mdqn_env::EnvError> {
+    let mut out = Vec::new();
+    for sc in scenario::CATALOGUE {
+        for k in 0..seeds {
+            let mut sim = Simulator::new(SimConfig {
+                scenario: Some(sc.name.to_string()),
+                seed: TEST_SEED_BASE + k,
+                ..SimConfig::default()
+            })?;
+            let (mut obs, mut truth) = sim.reset(0)?;
+            for step in 1..=sc.steps + 1 {
+                let s = StoredStep::from_frames(0, &obs.gray, &obs.depth, 0, 0.0, false, range);
+                out.push(TestState {
+                    scenario: sc.name.to_string(),
+                    gray: s.gray.expect("grey frames"),
+                    depth: s.depth.expect("depth frames"),
+                    truth: truth.expect("the simulator knows").appropriate,
+                });
+                if step > sc.steps {
+                    break;
+                }
+                let o = sim.step(sc.action(step))?;
+                obs = o.observation;
+                truth = o.truth;
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Table I's measures for one network.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct Measures {
+    /// States judged.
+    pub states: usize,
+    /// Decisions among the appropriate actions.
+    pub accuracy: f64,
+    /// Handshake chosen where it was appropriate / states where it was.
+    pub true_positive_rate: f64,
+    /// Handshake chosen where it was not / states where it was not.
+    pub false_positive_rate: f64,
+    /// 1 − accuracy.
+    pub misclassification_rate: f64,
+    /// Rows: the decision; columns: the first appropriate action.
+    pub confusion: [[usize; 4]; 4],
+    /// Accuracy per scenario.
+    pub per_scenario: BTreeMap<String, f64>,
+}
+
+/// The three networks' measures.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct Evaluation {
+    /// The fusion (MDQN).
+    pub fused: Measures,
+    /// The grey stream alone.
+    pub gray: Measures,
+    /// The depth stream alone.
+    pub depth: Measures,
+}
+
+fn measures(decisions: &[(usize, &TestState)]) -> Measures {
+    let mut m = Measures {
+        states: decisions.len(),
+        ..Default::default()
+    };
+    let (mut correct, mut tp, mut pos, mut fp, mut neg) = (0, 0, 0, 0, 0);
+    let mut per: BTreeMap<String, (usize, usize)> = BTreeMap::new();
+    for &(d, s) in decisions {
+        let a = Action::from_index(d).expect("0..4");
+        let ok = s.truth.contains(a);
+        correct += ok as usize;
+        let e = per.entry(s.scenario.clone()).or_default();
+        e.0 += ok as usize;
+        e.1 += 1;
+        let positive = s.truth.contains(Action::Handshake);
+        if positive {
+            pos += 1;
+            tp += (a == Action::Handshake) as usize;
+        } else {
+            neg += 1;
+            fp += (a == Action::Handshake) as usize;
+        }
+        let col = s.truth.actions().first().map_or(0, |a| a.index());
+        m.confusion[d][col] += 1;
+    }
+    let ratio = |a: usize, b: usize| if b == 0 { 0.0 } else { a as f64 / b as f64 };
+    m.accuracy = ratio(correct, decisions.len());
+    m.true_positive_rate = ratio(tp, pos);
+    m.false_positive_rate = ratio(fp, neg);
+    m.misclassification_rate = 1.0 - m.accuracy;
+    m.per_scenario = per
+        .into_iter()
+        .map(|(k, (c, n))| (k, ratio(c, n)))
+        .collect();
+    m
+}
+
+/// Evaluates a model on a test set (the streams' decisions and the fusion's).
+pub fn evaluate(
+    model: &mut Mdqn,
+    set: &[TestState],
+    rule: Normalisation,
+) -> Result<Evaluation, mdqn_engine::EngineError> {
+    let (mut g, mut d, mut f) = (Vec::new(), Vec::new(), Vec::new());
+    let tensor = |b: &[u8]| {
+        Tensor::from_vec(
+            &[1, FRAMES, SIDE, SIDE],
+            b.iter().map(|&v| v as f32 / 255.0).collect(),
+        )
+    };
+    for s in set {
+        let dec = model.decide(Some(tensor(&s.gray)?), Some(tensor(&s.depth)?), rule)?;
+        g.push((
+            mdqn_model::fusion::argmax(dec.gray.as_deref().expect("grey")),
+            s,
+        ));
+        d.push((
+            mdqn_model::fusion::argmax(dec.depth.as_deref().expect("depth")),
+            s,
+        ));
+        f.push((dec.action(), s));
+    }
+    Ok(Evaluation {
+        fused: measures(&f),
+        gray: measures(&g),
+        depth: measures(&d),
+    })
+}
+
+/// Table I as text, next to the paper's numbers.
+pub fn table(e: &Evaluation) -> String {
+    let paper = [
+        [95.3, 85.9, 82.6],
+        [90.7, 71.8, 66.2],
+        [3.09, 9.4, 11.3],
+        [4.6, 14.9, 16.9],
+    ];
+    let rows = [
+        (
+            "Accuracy (%)",
+            [e.fused.accuracy, e.gray.accuracy, e.depth.accuracy],
+        ),
+        (
+            "True positive rate (%)",
+            [
+                e.fused.true_positive_rate,
+                e.gray.true_positive_rate,
+                e.depth.true_positive_rate,
+            ],
+        ),
+        (
+            "False positive rate (%)",
+            [
+                e.fused.false_positive_rate,
+                e.gray.false_positive_rate,
+                e.depth.false_positive_rate,
+            ],
+        ),
+        (
+            "Misclassification rate (%)",
+            [
+                e.fused.misclassification_rate,
+                e.gray.misclassification_rate,
+                e.depth.misclassification_rate,
+            ],
+        ),
+    ];
+    let mut s = format!(
+        "{:<28} {:>8} {:>8} {:>8}   | paper: {:>6} {:>6} {:>6}\n",
+        "measure", "MDQN", "grey", "depth", "MDQN", "grey", "depth"
+    );
+    for ((name, v), p) in rows.iter().zip(paper) {
+        s += &format!(
+            "{:<28} {:>8.1} {:>8.1} {:>8.1}   |        {:>6} {:>6} {:>6}\n",
+            name,
+            100.0 * v[0],
+            100.0 * v[1],
+            100.0 * v[2],
+            p[0],
+            p[1],
+            p[2]
+        );
+    }
+    s += &format!("({} test states)\n", e.fused.states);
+    s
+}

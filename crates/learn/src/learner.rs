@@ -1,0 +1,757 @@
+//! Algorithm 1: for each episode (day), a data-generation phase acting
+//! ε-greedily on the fused Q-values, then an offline training phase of
+//! experience replays over minibuffers and minibatches; target networks
+//! synced every C episodes. Resumable after any stop.
+//!
+//! A run lives in a directory: `config.toml` (the experiment),
+//! `dataset.sqlite` (every step, committed one by one), `checkpoints/`
+//! (`latest.safetensors`, whose metadata says where the run stands, and
+//! `episode_<k>.safetensors` after each episode, `episode_0` being the
+//! random initial network), and `episodes.jsonl` (each episode's figures).
+//!
+//! Resuming needs nothing else: all randomness is drawn from generators
+//! seeded by the run's seed and the position (episode, step, replay), the
+//! weights change only in the training phase and are checkpointed there,
+//! and the engine's arithmetic does not depend on thread scheduling. A run
+//! stopped at any moment and started again reaches the same weights as one
+//! that never stopped; it redoes at most the step or the minibatches since
+//! the last checkpoint.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use indicatif::{ProgressBar, ProgressStyle};
+use mdqn_data::replay::{Camera, ReplayConfig, ReplayMemory, StoredStep, STATE_BYTES};
+use mdqn_data::{Dataset, DecisionRecord, EpisodeMeta, RewardRule, StepRecord};
+use mdqn_engine::Tensor;
+use mdqn_env::{Action, Environment, Observation};
+use mdqn_frames::DepthRange;
+use mdqn_model::checkpoint;
+use mdqn_model::fusion::{fuse, Normalisation};
+use mdqn_model::policy::LinearEpsilon;
+use mdqn_model::{
+    DqnConfig, GradReduction, Mdqn, Minibatch, NextValues, RmsPropConfig, RmsPropKind, StreamKind,
+    FRAMES, SIDE,
+};
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::config::ExperimentConfig;
+
+/// What can stop a run.
+#[derive(Debug, thiserror::Error)]
+pub enum LearnError {
+    /// A dataset problem.
+    #[error(transparent)]
+    Data(#[from] mdqn_data::DataError),
+    /// A checkpoint problem.
+    #[error(transparent)]
+    Checkpoint(#[from] checkpoint::CheckpointError),
+    /// The environment failed.
+    #[error(transparent)]
+    Env(#[from] mdqn_env::EnvError),
+    /// The engine refused.
+    #[error(transparent)]
+    Engine(#[from] mdqn_engine::EngineError),
+    /// The run directory is not usable.
+    #[error("{path}: {message}")]
+    Run {
+        /// The directory or file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+/// Where a run stands (saved in the latest checkpoint's metadata).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Phase {
+    /// The data-generation phase of the episode (its steps are in the dataset).
+    Generate,
+    /// The training phase, at experience replay `replay`, minibatch `minibatch`.
+    Train {
+        /// Experience replay, from 0.
+        replay: u64,
+        /// Minibatch within it, from 0.
+        minibatch: u64,
+    },
+    /// Every episode is done.
+    Done,
+}
+
+/// The run's position.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Progress {
+    /// The current episode, from 1.
+    pub episode: u64,
+    /// Its phase.
+    pub phase: Phase,
+}
+
+/// One episode's figures, as logged to `episodes.jsonl`.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+pub struct EpisodeFigures {
+    /// Episode.
+    pub episode: u64,
+    /// Steps taken.
+    pub steps: u64,
+    /// Successful handshakes.
+    pub successes: u64,
+    /// Failed handshakes.
+    pub failures: u64,
+    /// Sum of learning rewards.
+    pub reward: f64,
+    /// ε at the episode's end.
+    pub epsilon: f64,
+    /// Steps per action (wait, look, wave, handshake).
+    pub actions: [u64; 4],
+    /// Minibatch updates of the training phase.
+    pub updates: u64,
+    /// Mean |TD error| over the phase, per stream (grey, depth).
+    pub td_error: [f64; 2],
+    /// Mean of max Q over the phase, per stream.
+    pub max_q: [f64; 2],
+    /// Seconds of the data-generation phase.
+    pub generation_seconds: f64,
+    /// Seconds of the training phase.
+    pub training_seconds: f64,
+    /// Of which computing max Q̂(s′) once per state.
+    pub target_seconds: f64,
+}
+
+/// A run of Algorithm 1.
+pub struct Run {
+    dir: PathBuf,
+    cfg: ExperimentConfig,
+    model: Mdqn,
+    memory: ReplayMemory,
+    dataset: Dataset,
+    progress: Progress,
+    show_progress: bool,
+}
+
+fn mix(a: u64, b: u64) -> u64 {
+    let mut x = a ^ b.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    x ^ (x >> 31)
+}
+
+impl Run {
+    fn rmsprop(cfg: &ExperimentConfig) -> RmsPropConfig {
+        let t = &cfg.training;
+        RmsPropConfig {
+            kind: if t.optimizer == "rmsprop" {
+                RmsPropKind::Plain
+            } else {
+                RmsPropKind::Centred
+            },
+            lr: t.learning_rate,
+            decay: t.decay,
+            eps: t.rms_epsilon,
+        }
+    }
+
+    /// The reward rule of the experiment.
+    pub fn reward_rule(cfg: &ExperimentConfig) -> RewardRule {
+        RewardRule {
+            threshold: cfg.reward.threshold,
+            success: cfg.reward.success,
+            penalty: cfg.reward.penalty,
+        }
+    }
+
+    fn replay_config(cfg: &ExperimentConfig) -> ReplayConfig {
+        ReplayConfig {
+            capacity: cfg.memory.capacity,
+            day_end_terminal: cfg.memory.day_end_terminal,
+            depth_range: DepthRange {
+                near_mm: cfg.memory.depth_near_mm,
+                far_mm: cfg.memory.depth_far_mm,
+            },
+        }
+    }
+
+    fn ckpt_dir(dir: &Path) -> PathBuf {
+        dir.join("checkpoints")
+    }
+
+    /// Opens the run in `dir`: a new one with `cfg`, or the one there, which
+    /// continues where it stopped (its own configuration is kept).
+    pub fn open(dir: &Path, cfg: ExperimentConfig) -> Result<Run, LearnError> {
+        let run_err = |path: &Path, message: String| LearnError::Run {
+            path: path.to_path_buf(),
+            message,
+        };
+        std::fs::create_dir_all(Self::ckpt_dir(dir)).map_err(|e| run_err(dir, e.to_string()))?;
+        let cfg_path = dir.join("config.toml");
+        let latest = Self::ckpt_dir(dir).join("latest.safetensors");
+        let cfg = if cfg_path.exists() {
+            crate::config::ExperimentConfig::from_file(&cfg_path)
+                .map_err(|e| run_err(&cfg_path, e.message))?
+        } else {
+            let text = format!(
+                "# The experiment of this run (written by mdqn train).\n{}",
+                cfg.to_toml()
+            );
+            std::fs::write(&cfg_path, text).map_err(|e| run_err(&cfg_path, e.to_string()))?;
+            cfg
+        };
+        let dataset = Dataset::open_or_create(&dir.join("dataset.sqlite"))?;
+        let (model, progress) = if latest.exists() {
+            let l = checkpoint::load(&latest)?;
+            let progress: Progress = l
+                .metadata
+                .get("progress")
+                .and_then(|p| serde_json::from_str(p).ok())
+                .ok_or_else(|| {
+                    run_err(
+                        &latest,
+                        "has no progress entry; it is not a run's checkpoint".into(),
+                    )
+                })?;
+            (l.model, progress)
+        } else {
+            let model = Mdqn::new(cfg.experiment.seed, Self::rmsprop(&cfg));
+            (
+                model,
+                Progress {
+                    episode: 1,
+                    phase: Phase::Generate,
+                },
+            )
+        };
+        let mut run = Run {
+            dir: dir.to_path_buf(),
+            memory: ReplayMemory::new(Self::replay_config(&cfg)),
+            cfg,
+            model,
+            dataset,
+            progress,
+            show_progress: true,
+        };
+        if !latest.exists() {
+            run.save("episode_0")?;
+            run.save("latest")?;
+        }
+        // The replay memory is what the dataset holds (the last N transitions).
+        let loaded = run.memory.load(
+            &run.dataset,
+            &[],
+            Some(&Self::reward_rule(&run.cfg)),
+            |_| {},
+        )?;
+        if loaded > 0 {
+            tracing::info!(
+                "resumed {}: episode {} ({:?}), {} steps replayed into memory",
+                dir.display(),
+                run.progress.episode,
+                run.progress.phase,
+                loaded
+            );
+        }
+        Ok(run)
+    }
+
+    /// Switches the progress bars off (tests, logs).
+    pub fn quiet(mut self) -> Self {
+        self.show_progress = false;
+        self
+    }
+
+    /// The model.
+    pub fn model(&self) -> &Mdqn {
+        &self.model
+    }
+
+    /// The dataset.
+    pub fn dataset(&self) -> &Dataset {
+        &self.dataset
+    }
+
+    /// Where it stands.
+    pub fn progress(&self) -> Progress {
+        self.progress
+    }
+
+    fn save(&self, name: &str) -> Result<(), LearnError> {
+        let mut notes = BTreeMap::new();
+        notes.insert(
+            "progress".to_string(),
+            serde_json::to_string(&self.progress).expect("serialisable"),
+        );
+        notes.insert("experiment".to_string(), self.cfg.to_toml());
+        checkpoint::save(
+            &self.model,
+            &Self::ckpt_dir(&self.dir).join(format!("{name}.safetensors")),
+            &notes,
+        )?;
+        Ok(())
+    }
+
+    fn streams(&self) -> (bool, bool) {
+        match self.cfg.experiment.streams.as_str() {
+            "gray" => (true, false),
+            "depth" => (false, true),
+            _ => (true, true),
+        }
+    }
+
+    fn epsilon(&self) -> LinearEpsilon {
+        LinearEpsilon {
+            start: self.cfg.policy.epsilon_start,
+            end: self.cfg.policy.epsilon_end,
+            steps: self.cfg.policy.epsilon_steps,
+        }
+    }
+
+    fn fusion(&self) -> Normalisation {
+        if self.cfg.policy.fusion == "sum-ratio" {
+            Normalisation::SumRatio
+        } else {
+            Normalisation::Softmax
+        }
+    }
+
+    /// Runs until every episode is done (or `stop` says so between steps
+    /// and minibatches).
+    pub fn run(
+        &mut self,
+        env: &mut dyn Environment,
+        stop: &dyn Fn() -> bool,
+    ) -> Result<Vec<EpisodeFigures>, LearnError> {
+        let mut all = Vec::new();
+        while self.progress.phase != Phase::Done {
+            if stop() {
+                break;
+            }
+            let e = self.progress.episode;
+            let mut figures = EpisodeFigures {
+                episode: e,
+                ..Default::default()
+            };
+            if self.progress.phase == Phase::Generate {
+                let t = Instant::now();
+                if !self.generation_phase(env, &mut figures, stop)? {
+                    break;
+                }
+                figures.generation_seconds = t.elapsed().as_secs_f64();
+                self.progress.phase = Phase::Train {
+                    replay: 0,
+                    minibatch: 0,
+                };
+                self.save("latest")?;
+            }
+            let t = Instant::now();
+            if !self.training_phase(&mut figures, stop)? {
+                break;
+            }
+            figures.training_seconds = t.elapsed().as_secs_f64();
+            if e.is_multiple_of(self.cfg.training.target_sync_episodes.max(1)) {
+                self.model.sync_targets();
+            }
+            self.model.counters.episodes = e;
+            self.progress = if e >= self.cfg.experiment.episodes {
+                Progress {
+                    episode: e,
+                    phase: Phase::Done,
+                }
+            } else {
+                Progress {
+                    episode: e + 1,
+                    phase: Phase::Generate,
+                }
+            };
+            self.save(&format!("episode_{e}"))?;
+            self.save("latest")?;
+            self.fill_episode_counts(&mut figures)?;
+            let line = serde_json::to_string(&figures).expect("serialisable");
+            use std::io::Write;
+            let log = self.dir.join("episodes.jsonl");
+            let mut f = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&log)
+                .map_err(|e| LearnError::Run {
+                    path: log.clone(),
+                    message: e.to_string(),
+                })?;
+            writeln!(f, "{line}").map_err(|e| LearnError::Run {
+                path: log.clone(),
+                message: e.to_string(),
+            })?;
+            all.push(figures);
+        }
+        Ok(all)
+    }
+
+    fn fill_episode_counts(&self, f: &mut EpisodeFigures) -> Result<(), LearnError> {
+        if let Some(ep) = self
+            .dataset
+            .episodes()?
+            .into_iter()
+            .find(|s| s.id == f.episode as i64)
+        {
+            f.steps = ep.steps as u64;
+            f.successes = ep.successes as u64;
+            f.failures = ep.failures as u64;
+            f.reward = ep.reward_sum;
+            f.actions = ep.actions.map(|a| a as u64);
+        }
+        f.epsilon = self.epsilon().at(self.model.counters.steps);
+        Ok(())
+    }
+
+    /// The network's view of an observation: preprocessed as the replay
+    /// memory holds it, so that acting and learning see the same input.
+    fn state_tensors(&self, obs: &Observation) -> (Option<Tensor>, Option<Tensor>, StoredStep) {
+        let range = Self::replay_config(&self.cfg).depth_range;
+        let (use_g, use_d) = self.streams();
+        let g: &[mdqn_frames::Frame] = if use_g { &obs.gray } else { &[] };
+        let d: &[mdqn_frames::Frame] = if use_d { &obs.depth } else { &[] };
+        let stored = StoredStep::from_frames(0, g, d, 0, 0.0, false, &range);
+        let t = |s: &Option<Box<[u8]>>| {
+            s.as_ref().map(|b| {
+                Tensor::from_vec(
+                    &[1, FRAMES, SIDE, SIDE],
+                    b.iter().map(|&v| v as f32 / 255.0).collect(),
+                )
+                .expect("state size")
+            })
+        };
+        (t(&stored.gray), t(&stored.depth), stored)
+    }
+
+    fn choose(
+        &mut self,
+        obs: &Observation,
+    ) -> Result<(Action, DecisionRecord, StoredStep), LearnError> {
+        let (g, d, stored) = self.state_tensors(obs);
+        let decision = self.model.decide(g, d, self.fusion())?;
+        let step = self.model.counters.steps;
+        let eps = self.epsilon().at(step);
+        let mut rng = ChaCha8Rng::seed_from_u64(mix(self.cfg.experiment.seed, mix(0xAC7, step)));
+        let random = rng.random::<f64>() < eps;
+        let action = if !random {
+            decision.action()
+        } else if self.cfg.policy.random_actions == "permutation" {
+            // The original: a fresh permutation of the four actions every four steps.
+            let mut perm = [0usize, 1, 2, 3];
+            perm.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(
+                self.cfg.experiment.seed,
+                mix(0x9E7, step / 4),
+            )));
+            perm[(step % 4) as usize]
+        } else {
+            rng.random_range(0..4)
+        };
+        let record = DecisionRecord {
+            q_gray: decision.gray.clone(),
+            q_depth: decision.depth.clone(),
+            q_fused: decision.fused.values.clone(),
+            epsilon: eps,
+            greedy: !random,
+        };
+        Ok((Action::from_index(action).expect("0..4"), record, stored))
+    }
+
+    /// The data-generation phase; false when stopped.
+    fn generation_phase(
+        &mut self,
+        env: &mut dyn Environment,
+        figures: &mut EpisodeFigures,
+        stop: &dyn Fn() -> bool,
+    ) -> Result<bool, LearnError> {
+        let e = self.progress.episode;
+        let t_max = self.cfg.experiment.steps_per_episode;
+        let rule = Self::reward_rule(&self.cfg);
+        // Steps already recorded (a resumed run): the environment catches up.
+        let done: Vec<i64> = self.dataset.steps_of(e as i64)?;
+        let actions: Vec<Action> = done
+            .iter()
+            .map(|&s| {
+                self.dataset
+                    .load_step_logs(e as i64, s)
+                    .map(|r| Action::from_index(r.action as usize).expect("0..4"))
+            })
+            .collect::<Result<_, _>>()?;
+        let (mut obs, _) = env.resume(e, &actions)?;
+        if done.is_empty() {
+            let info = env.info();
+            let meta = EpisodeMeta {
+                started_at: info.started_at,
+                place: info.place,
+                environment: info.environment,
+                scenario: info.scenario,
+                seed: info.seed,
+                reward_rule: rule.describe(),
+                notes: String::new(),
+            };
+            if !self.dataset.episodes()?.iter().any(|x| x.id == e as i64) {
+                self.dataset.add_episode(Some(e as i64), &meta)?;
+            }
+        }
+        // The global step counter (ε) counts every recorded step.
+        self.model.counters.steps = self
+            .dataset
+            .episodes()?
+            .iter()
+            .map(|x| x.steps as u64)
+            .sum();
+        let bar = self.bar(t_max, &format!("day {e} data generation"));
+        bar.set_position(done.len() as u64);
+        let (mut succ, mut fail) = (0u64, 0u64);
+        for step in done.len() as u64 + 1..=t_max {
+            if stop() {
+                bar.abandon();
+                return Ok(false);
+            }
+            let (action, decision, mut stored) = self.choose(&obs)?;
+            let started = unix_now();
+            let out = env.step(action)?;
+            let reward = rule.reward(out.raw_reward);
+            let terminal = out.episode_end || step == t_max;
+            let (use_g, use_d) = self.streams();
+            self.dataset.record_step(&StepRecord {
+                episode: e as i64,
+                step: step as i64,
+                gray: if use_g { obs.gray.clone() } else { Vec::new() },
+                depth: if use_d { obs.depth.clone() } else { Vec::new() },
+                action: action.index() as u8,
+                raw_reward: out.raw_reward,
+                reward,
+                terminal,
+                started_at: Some(started),
+                ended_at: Some(unix_now()),
+                decision: Some(decision.clone()),
+            })?;
+            stored.episode = e as i64;
+            stored.action = action.index() as u8;
+            stored.reward = reward as f32;
+            stored.ends_episode = terminal;
+            self.memory.push(stored);
+            self.model.counters.steps += 1;
+            succ += (reward > 0.0) as u64;
+            fail += (reward < 0.0) as u64;
+            bar.set_position(step);
+            bar.set_message(format!(
+                "ε {:.3}  handshakes {succ} ok / {fail} failed",
+                decision.epsilon
+            ));
+            obs = out.observation;
+            if terminal {
+                break;
+            }
+        }
+        bar.finish_and_clear();
+        let _ = figures;
+        Ok(true)
+    }
+
+    fn bar(&self, len: u64, what: &str) -> ProgressBar {
+        if !self.show_progress {
+            return ProgressBar::hidden();
+        }
+        ProgressBar::new(len).with_style(
+            ProgressStyle::with_template(&format!(
+                "{what} {{bar:30}} {{pos}}/{{len}} {{elapsed}}<{{eta}} {{msg}}"
+            ))
+            .expect("template"),
+        )
+    }
+
+    /// max Q̂(s′) of every state in memory that is a next state, computed
+    /// once (the target networks are frozen for the whole phase), in memory
+    /// order and fixed batches, so that the values do not depend on when a
+    /// run was resumed.
+    fn precompute_targets(&mut self, kind: StreamKind) -> Result<Vec<f32>, LearnError> {
+        let cam = if kind == StreamKind::Gray {
+            Camera::Gray
+        } else {
+            Camera::Depth
+        };
+        let n = self.memory.len_steps();
+        let mut out = vec![0.0f32; n];
+        let positions: Vec<usize> = (1..n).collect();
+        for chunk in positions.chunks(32) {
+            let mut data = Vec::with_capacity(chunk.len() * STATE_BYTES);
+            for &p in chunk {
+                let s = self.memory.step(p);
+                let st = match cam {
+                    Camera::Gray => s.gray.as_deref(),
+                    Camera::Depth => s.depth.as_deref(),
+                };
+                let Some(st) = st else { return Ok(out) };
+                data.extend(st.iter().map(|&v| v as f32 / 255.0));
+            }
+            let t = Tensor::from_vec(&[chunk.len(), FRAMES, SIDE, SIDE], data)?;
+            let q = self.model.stream_mut(kind).target_max_q(t)?;
+            for (&p, v) in chunk.iter().zip(q) {
+                out[p] = v;
+            }
+        }
+        Ok(out)
+    }
+
+    /// The training phase; false when stopped.
+    fn training_phase(
+        &mut self,
+        figures: &mut EpisodeFigures,
+        stop: &dyn Fn() -> bool,
+    ) -> Result<bool, LearnError> {
+        let Phase::Train {
+            replay: r0,
+            minibatch: b0,
+        } = self.progress.phase
+        else {
+            return Ok(true);
+        };
+        let e = self.progress.episode;
+        let tr = self.cfg.training.clone();
+        let (use_g, use_d) = self.streams();
+        let cfg = DqnConfig {
+            gamma: tr.gamma,
+            td_clip: (tr.td_clip > 0.0).then_some(tr.td_clip),
+            reduction: if tr.gradient == "mean" {
+                GradReduction::Mean
+            } else {
+                GradReduction::Sum
+            },
+            rmsprop: Self::rmsprop(&self.cfg),
+        };
+        if self.memory.is_empty() {
+            return Ok(true);
+        }
+        let t = Instant::now();
+        let (tg, td) = if tr.precompute_targets {
+            (
+                if use_g {
+                    Some(self.precompute_targets(StreamKind::Gray)?)
+                } else {
+                    None
+                },
+                if use_d {
+                    Some(self.precompute_targets(StreamKind::Depth)?)
+                } else {
+                    None
+                },
+            )
+        } else {
+            (None, None)
+        };
+        figures.target_seconds = t.elapsed().as_secs_f64();
+        let per_replay =
+            (tr.minibuffer.min(self.memory.len()) as u64).div_ceil(tr.minibatch as u64);
+        let bar = self.bar(
+            tr.experience_replays * per_replay,
+            &format!("day {e} training"),
+        );
+        bar.set_position(r0 * per_replay + b0);
+        let (mut td_sum, mut q_sum, mut n) = ([0.0f64; 2], [0.0f64; 2], 0u64);
+        for r in r0..tr.experience_replays {
+            let mut rng =
+                ChaCha8Rng::seed_from_u64(mix(self.cfg.experiment.seed, mix(e, 0x7E9 + r)));
+            let mb = self.memory.minibuffer(tr.minibuffer, &mut rng);
+            let start = if r == r0 { b0 } else { 0 };
+            for (b, positions) in mb
+                .minibatches(tr.minibatch)
+                .enumerate()
+                .skip(start as usize)
+            {
+                if stop() {
+                    bar.abandon();
+                    return Ok(false);
+                }
+                let make = |cam: Camera,
+                            pre: &Option<Vec<f32>>|
+                 -> Result<Option<Minibatch>, LearnError> {
+                    let Some(batch) = self.memory.batch(positions, cam) else {
+                        return Ok(None);
+                    };
+                    let k = batch.actions.len();
+                    let next = match pre {
+                        Some(v) => NextValues::MaxQ(
+                            positions
+                                .iter()
+                                .zip(&batch.terminal)
+                                .map(|(&p, &t)| if t { 0.0 } else { v[p + 1] })
+                                .collect(),
+                        ),
+                        None => NextValues::States(Tensor::from_vec(
+                            &[k, FRAMES, SIDE, SIDE],
+                            batch.next_states,
+                        )?),
+                    };
+                    Ok(Some(Minibatch {
+                        states: Tensor::from_vec(&[k, FRAMES, SIDE, SIDE], batch.states)?,
+                        actions: batch.actions,
+                        rewards: batch.rewards,
+                        terminal: batch.terminal,
+                        next,
+                    }))
+                };
+                let g = if use_g {
+                    make(Camera::Gray, &tg)?
+                } else {
+                    None
+                };
+                let d = if use_d {
+                    make(Camera::Depth, &td)?
+                } else {
+                    None
+                };
+                let stats = self.model.update(g, d, &cfg)?;
+                for (i, s) in stats.iter().enumerate() {
+                    if let Some(s) = s {
+                        td_sum[i] += s.mean_abs_td as f64;
+                        q_sum[i] += s.mean_max_q as f64;
+                    }
+                }
+                n += 1;
+                figures.updates += 1;
+                bar.inc(1);
+                bar.set_message(format!(
+                    "replay {}/{}  |TD| {:.4}/{:.4}  max Q {:.3}/{:.3}",
+                    r + 1,
+                    tr.experience_replays,
+                    td_sum[0] / n as f64,
+                    td_sum[1] / n as f64,
+                    q_sum[0] / n as f64,
+                    q_sum[1] / n as f64
+                ));
+                self.progress.phase = Phase::Train {
+                    replay: r,
+                    minibatch: b as u64 + 1,
+                };
+                if (b as u64 + 1).is_multiple_of(tr.checkpoint_every_minibatches.max(1)) {
+                    self.save("latest")?;
+                }
+            }
+            self.progress.phase = Phase::Train {
+                replay: r + 1,
+                minibatch: 0,
+            };
+            self.save("latest")?;
+        }
+        bar.finish_and_clear();
+        if n > 0 {
+            figures.td_error = [td_sum[0] / n as f64, td_sum[1] / n as f64];
+            figures.max_q = [q_sum[0] / n as f64, q_sum[1] / n as f64];
+        }
+        Ok(true)
+    }
+}
+
+fn unix_now() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
+
+/// The stream-level fusion used for acting, re-exported for evaluation.
+pub fn fused(q: &[&[f32]], rule: Normalisation) -> Vec<f32> {
+    fuse(q, rule).values
+}
