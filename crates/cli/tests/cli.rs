@@ -255,3 +255,69 @@ fn infer_matches_pytorch_loading_the_same_checkpoint() {
         }
     }
 }
+
+fn train_args(run: &Path) -> Vec<String> {
+    let mut v: Vec<String> = ["train", "--episodes", "3", "--steps", "8", "--seed", "3"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    for s in [
+        "training.minibuffer=10",
+        "training.minibatch=4",
+        "training.experience_replays=2",
+        "training.checkpoint_every_minibatches=1",
+        "policy.epsilon_steps=6",
+    ] {
+        v.push("--set".into());
+        v.push(s.into());
+    }
+    v.push("--run".into());
+    v.push(run.display().to_string());
+    v
+}
+
+#[test]
+fn train_killed_at_random_moments_resumes_to_the_same_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let straight = dir.path().join("straight");
+    run_ok(mdqn().args(train_args(&straight)));
+    let want =
+        mdqn_model::checkpoint::load(&straight.join("checkpoints/latest.safetensors")).unwrap();
+    let killed = dir.path().join("killed");
+    let mut x = 0x9E37_79B9u64;
+    for kill in 0..8 {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        let mut child = mdqn()
+            .args(train_args(&killed))
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(30 + x % 350));
+        if child.try_wait().unwrap().is_some() {
+            eprintln!("run finished before kill {kill}");
+            break;
+        }
+        child.kill().unwrap(); // SIGKILL
+        child.wait().unwrap();
+    }
+    run_ok(mdqn().args(train_args(&killed)));
+    let got = mdqn_model::checkpoint::load(&killed.join("checkpoints/latest.safetensors")).unwrap();
+    assert_eq!(got.model.counters, want.model.counters);
+    assert!(
+        mdqn_model::checkpoint::tensors_of(&got.model)
+            == mdqn_model::checkpoint::tensors_of(&want.model),
+        "weights differ after kills"
+    );
+    let eval = run_ok(
+        mdqn()
+            .args(["eval", "--seeds", "1", "--checkpoint"])
+            .arg(killed.join("checkpoints/latest.safetensors")),
+    );
+    assert!(
+        eval.contains("Accuracy (%)") && eval.contains("True positive rate"),
+        "{eval}"
+    );
+}

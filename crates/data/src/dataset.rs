@@ -217,6 +217,12 @@ impl Dataset {
                 message: "already exists; open it to add to it".into(),
             });
         }
+        Self::initialise(path)
+    }
+
+    /// Creates the schema in a new or empty file (one transaction: a file
+    /// left empty by a crash during creation is initialised again).
+    fn initialise(path: &Path) -> Result<Dataset, DataError> {
         let e = |source| DataError::Sqlite {
             path: path.to_path_buf(),
             source,
@@ -247,10 +253,26 @@ impl Dataset {
 
     /// Opens a dataset, creating it if absent.
     pub fn open_or_create(path: &Path) -> Result<Dataset, DataError> {
-        if path.exists() {
-            Self::open(path)
+        if !path.exists() {
+            return Self::create(path);
+        }
+        // A file whose creation was cut short holds no table yet.
+        let e = |source| DataError::Sqlite {
+            path: path.to_path_buf(),
+            source,
+        };
+        let empty = {
+            let conn =
+                Connection::open_with_flags(path, OpenFlags::SQLITE_OPEN_READ_WRITE).map_err(e)?;
+            let tables: i64 = conn
+                .query_row("SELECT COUNT(*) FROM sqlite_master", [], |r| r.get(0))
+                .map_err(e)?;
+            tables == 0
+        };
+        if empty {
+            Self::initialise(path)
         } else {
-            Self::create(path)
+            Self::open(path)
         }
     }
 

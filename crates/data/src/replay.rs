@@ -268,7 +268,8 @@ impl ReplayMemory {
 
     /// Loads every step of the given episodes (all when empty) of a dataset,
     /// preprocessing in parallel; learning rewards recomputed with `rule`
-    /// where given, else as recorded.
+    /// where given, else as recorded; a step ends its episode where the
+    /// dataset says it was terminal.
     pub fn load(
         &mut self,
         ds: &Dataset,
@@ -286,7 +287,6 @@ impl ReplayMemory {
         let mut loaded = 0;
         for ep in ids {
             let steps = ds.steps_of(ep)?;
-            let last = steps.last().copied();
             // SQLite reads are serial; decoding and preprocessing parallel.
             for chunk in steps.chunks(64) {
                 let mut raw = Vec::with_capacity(chunk.len());
@@ -316,7 +316,9 @@ impl ReplayMemory {
                             &d,
                             r.action,
                             reward as f32,
-                            Some(r.step) == last,
+                            // As recorded: a day still being recorded (a
+                            // run that stopped) has not ended yet.
+                            r.terminal,
                             &range,
                         ))
                     })

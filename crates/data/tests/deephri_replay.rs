@@ -203,7 +203,9 @@ fn replay_loads_a_dataset_with_preprocessed_states() {
     )
     .unwrap();
     for s in 1..=5 {
-        ds.record_step(&common::step(1, s, 320, 240)).unwrap();
+        let mut st = common::step(1, s, 320, 240);
+        st.terminal = s == 5;
+        ds.record_step(&st).unwrap();
     }
     let mut m = ReplayMemory::new(ReplayConfig::default());
     let n = m
@@ -211,7 +213,7 @@ fn replay_loads_a_dataset_with_preprocessed_states() {
         .unwrap();
     assert_eq!(n, 5);
     assert!(m.has(Camera::Gray) && m.has(Camera::Depth));
-    assert!(m.step(4).ends_episode);
+    assert!(m.step(4).ends_episode && !m.step(3).ends_episode);
     assert_eq!(m.step(2).reward, 1.0); // raw 55 at step 3: a success
     assert_eq!(m.step(1).reward, 0.0);
     // States are Torch7-scaled frames, quantised.

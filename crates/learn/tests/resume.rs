@@ -1,0 +1,125 @@
+//! A run stopped at random points and resumed reaches exactly the weights,
+//! optimiser state, counters and dataset of a run that never stopped.
+
+use std::cell::Cell;
+use std::path::Path;
+
+use mdqn_env::Environment;
+use mdqn_learn::{ExperimentConfig, Phase, Run};
+use mdqn_model::checkpoint;
+use mdqn_sim::{SimConfig, Simulator};
+
+fn small() -> ExperimentConfig {
+    let mut c = ExperimentConfig::default();
+    for s in [
+        "experiment.episodes=2",
+        "experiment.steps_per_episode=6",
+        "experiment.seed=7",
+        "training.minibuffer=10",
+        "training.minibatch=4",
+        "training.experience_replays=2",
+        "training.checkpoint_every_minibatches=2",
+        "memory.capacity=100",
+        "policy.epsilon_steps=8",
+    ] {
+        c.set(s).unwrap();
+    }
+    c
+}
+
+fn env(cfg: &ExperimentConfig) -> Simulator {
+    Simulator::new(SimConfig {
+        seed: cfg.experiment.seed,
+        steps_per_episode: cfg.experiment.steps_per_episode as usize,
+        ..SimConfig::default()
+    })
+    .unwrap()
+}
+
+fn finish(dir: &Path, stop_after: Option<u64>) -> bool {
+    let mut run = Run::open(dir, small()).unwrap().quiet();
+    let mut e: Box<dyn Environment> = Box::new(env(&small()));
+    let calls = Cell::new(0u64);
+    let stop = || {
+        calls.set(calls.get() + 1);
+        stop_after.is_some_and(|k| calls.get() > k)
+    };
+    run.run(e.as_mut(), &stop).unwrap();
+    run.progress().phase == Phase::Done
+}
+
+fn state(
+    dir: &Path,
+) -> (
+    std::collections::BTreeMap<String, (Vec<usize>, Vec<f32>)>,
+    mdqn_model::Counters,
+    Vec<(i64, i64, u8, f64)>,
+) {
+    let l = checkpoint::load(&dir.join("checkpoints/latest.safetensors")).unwrap();
+    let ds = mdqn_data::Dataset::open_read_only(&dir.join("dataset.sqlite")).unwrap();
+    let mut log = Vec::new();
+    for e in ds.episodes().unwrap() {
+        for s in ds.steps_of(e.id).unwrap() {
+            let r = ds.load_step_logs(e.id, s).unwrap();
+            log.push((e.id, s, r.action, r.raw_reward));
+        }
+    }
+    (checkpoint::tensors_of(&l.model), l.model.counters, log)
+}
+
+#[test]
+fn stopped_and_resumed_runs_equal_an_uninterrupted_one() {
+    let base = tempfile::tempdir().unwrap();
+    let straight = base.path().join("straight");
+    assert!(finish(&straight, None));
+    let want = state(&straight);
+    assert_eq!(want.2.len(), 12, "two days of six steps");
+    assert!(want.1.updates > 0);
+    // Stop after every number of checks from 1 to 30, resuming each time.
+    let mut rng = 0x2545_F491u64;
+    for trial in 0..3 {
+        let dir = base.path().join(format!("stopped_{trial}"));
+        let mut stops = 0;
+        loop {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            if finish(&dir, Some(1 + rng % 12)) {
+                break;
+            }
+            stops += 1;
+            assert!(stops < 200, "the run makes no progress");
+        }
+        let got = state(&dir);
+        assert!(stops >= 2, "trial {trial} stopped only {stops} times");
+        assert_eq!(got.2, want.2, "trial {trial}: the recorded steps differ");
+        assert_eq!(got.1, want.1, "trial {trial}: counters differ");
+        assert!(
+            got.0 == want.0,
+            "trial {trial}: weights or optimiser state differ after {stops} stops"
+        );
+    }
+}
+
+#[test]
+fn settings_are_checked_and_overridable() {
+    let mut c = ExperimentConfig::default();
+    assert_eq!(c.policy.epsilon_steps, 28_000);
+    assert_eq!(c.training.minibuffer, 2000);
+    assert_eq!(c.training.minibatch, 25);
+    assert_eq!(c.training.experience_replays, 10);
+    assert_eq!(c.reward.penalty, -0.1);
+    c.set("policy.epsilon_steps=30000").unwrap();
+    assert_eq!(c.policy.epsilon_steps, 30_000);
+    assert!(c
+        .set("policy.fusion=\"average\"")
+        .unwrap_err()
+        .contains("sum-ratio"));
+    assert!(c
+        .set("training.nonsense=1")
+        .unwrap_err()
+        .contains("no setting"));
+    let c = ExperimentConfig::from_toml("[memory]\nday_end_terminal = false\n").unwrap();
+    assert!(!c.memory.day_end_terminal);
+    assert_eq!(c.training.gamma, 0.99);
+}
