@@ -48,13 +48,14 @@ fn finish(dir: &Path, stop_after: Option<u64>) -> bool {
     run.progress().phase == Phase::Done
 }
 
-fn state(
-    dir: &Path,
-) -> (
+/// A run's end state: every tensor, the counters, and (episode, step, action, raw reward) of each step.
+type State = (
     std::collections::BTreeMap<String, (Vec<usize>, Vec<f32>)>,
     mdqn_model::Counters,
     Vec<(i64, i64, u8, f64)>,
-) {
+);
+
+fn state(dir: &Path) -> State {
     let l = checkpoint::load(&dir.join("checkpoints/latest.safetensors")).unwrap();
     let ds = mdqn_data::Dataset::open_read_only(&dir.join("dataset.sqlite")).unwrap();
     let mut log = Vec::new();
