@@ -240,7 +240,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
 }
 
 fn print_details(e: &Evaluation) {
-    println!("confusion (MDQN; rows: decision W L H S, columns: first appropriate W L H S):");
+    println!("confusion (MDQN; rows: decision W L H S; columns: the decision where appropriate, else the first appropriate action):");
     for (i, row) in e.fused.confusion.iter().enumerate() {
         println!("  {} {:?}", ['W', 'L', 'H', 'S'][i], row);
     }

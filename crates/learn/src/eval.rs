@@ -81,7 +81,8 @@ pub struct Measures {
     pub false_positive_rate: f64,
     /// 1 − accuracy.
     pub misclassification_rate: f64,
-    /// Rows: the decision; columns: the first appropriate action.
+    /// Rows: the decision; columns: the decision where it was appropriate,
+    /// else the first appropriate action (so the diagonal is what was right).
     pub confusion: [[usize; 4]; 4],
     /// Accuracy per scenario.
     pub per_scenario: BTreeMap<String, f64>,
@@ -120,7 +121,13 @@ fn measures(decisions: &[(usize, &TestState)]) -> Measures {
             neg += 1;
             fp += (a == Action::Handshake) as usize;
         }
-        let col = s.truth.actions().first().map_or(0, |a| a.index());
+        // The column is the decision itself when it was appropriate (the
+        // diagonal counts correct decisions), else the first appropriate one.
+        let col = if ok {
+            d
+        } else {
+            s.truth.actions().first().map_or(0, |a| a.index())
+        };
         m.confusion[d][col] += 1;
     }
     let ratio = |a: usize, b: usize| if b == 0 { 0.0 } else { a as f64 / b as f64 };

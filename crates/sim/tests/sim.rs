@@ -309,3 +309,30 @@ fn a_day_has_people_doing_different_things() {
     assert!(seen.len() >= 3, "intentions seen: {seen:?}");
     assert!(successes >= 1, "no handshake succeeded in a day of waving");
 }
+
+#[test]
+fn resume_reaches_the_state_of_an_uninterrupted_run() {
+    let actions = [Action::Look, Action::Wave, Action::Handshake, Action::Wait];
+    let mut a = Simulator::new(SimConfig {
+        seed: 12,
+        steps_per_episode: 50,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    a.reset(3).unwrap();
+    let mut last = None;
+    for &x in &actions {
+        last = Some(a.step(x).unwrap());
+    }
+    let mut b = Simulator::new(SimConfig {
+        seed: 12,
+        steps_per_episode: 50,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let (obs, truth) = b.resume(3, &actions).unwrap();
+    let last = last.unwrap();
+    assert!(obs == last.observation && truth == last.truth);
+    // And they go on identically.
+    assert!(a.step(Action::Wave).unwrap() == b.step(Action::Wave).unwrap());
+}
