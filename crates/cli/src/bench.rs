@@ -150,6 +150,26 @@ pub fn run(args: BenchArgs) -> Result<()> {
             unit: "samples/s",
         });
     }
+    // The learner computes max Q̂(s′) once per state and training phase;
+    // an update then needs no target forward pass.
+    if let Some(&b) = args.batches.first() {
+        let mut times = Vec::new();
+        for it in 0..=args.iters {
+            let (mut g, mut d) = (minibatch(&mut rng, b), minibatch(&mut rng, b));
+            g.next = NextValues::MaxQ(vec![0.5; b]);
+            d.next = NextValues::MaxQ(vec![0.5; b]);
+            let t = Instant::now();
+            model.update(Some(g), Some(d), &cfg)?;
+            if it > 0 {
+                times.push(t.elapsed().as_secs_f64());
+            }
+        }
+        figures.push(Figure {
+            key: format!("train batch={b} (max Q(s') precomputed)"),
+            value: b as f64 / median(times),
+            unit: "samples/s",
+        });
+    }
     // Decision: both streams on one state, network only.
     bar.set_message("decide");
     let (sg, sd) = (random_states(&mut rng, 1), random_states(&mut rng, 1));

@@ -97,17 +97,6 @@ fn hash(seed: u32, i: u32) -> u32 {
     x ^ (x >> 16)
 }
 
-/// Three uniforms in [0, 1) (10 bits each) from one hash.
-#[inline(always)]
-fn uniforms(h: u32) -> [f32; 3] {
-    let k = 1.0 / 1024.0;
-    [
-        (h & 0x3FF) as f32 * k,
-        ((h >> 10) & 0x3FF) as f32 * k,
-        ((h >> 20) & 0x3FF) as f32 * k,
-    ]
-}
-
 /// Per-pixel ray directions of a camera in its own frame: (a_u, b_v, 1).
 fn pixel_offsets(f: f32) -> (Vec<f32>, Vec<f32>) {
     let (cx, cy) = (WIDTH as f32 / 2.0 - 0.5, HEIGHT as f32 / 2.0 - 0.5);
@@ -563,15 +552,32 @@ fn draw_head(h: &Head, o: [f32; 3], dx: &[f32], dy: &[f32], dz: &[f32], out: &mu
     }
 }
 
+/// Sensor noise: a fixed table of uniforms in [0, 1), read from an offset
+/// that the frame's seed picks. Cheaper than hashing every pixel, and as
+/// reproducible.
+fn noise_table() -> &'static [f32] {
+    static TABLE: std::sync::OnceLock<Vec<f32>> = std::sync::OnceLock::new();
+    TABLE.get_or_init(|| (0..NOISE_LEN as u32 + 4 * (WIDTH * HEIGHT) as u32).map(|i| (hash(0x5EED, i) >> 8) as f32 / (1u32 << 24) as f32).collect())
+}
+
+const NOISE_LEN: usize = 1 << 20;
+
+/// A frame's window of the noise table for one use.
+fn noise(seed: u32, k: u32) -> &'static [f32] {
+    let off = (hash(seed, k) as usize) % NOISE_LEN;
+    &noise_table()[off..off + WIDTH * HEIGHT]
+}
+
 #[inline(always)]
 fn grey_sensor(b: &Buffers, light: f32, seed: u32) -> Vec<u16> {
     let gain = 255.0 * light * 0.85;
     let n = b.z.len();
     let (al, sh) = (&b.albedo[..n], &b.shade[..n]);
+    let (n1, n2) = (&noise(seed, 1)[..n], &noise(seed, 2)[..n]);
     let mut out = vec![0u16; n];
     for i in 0..n {
-        let [u1, u2, u3] = uniforms(hash(seed, i as u32));
-        let noise = (u1 + u2 + u3 - 1.5) * 5.0;
+        // Triangular noise of about ±2.5 levels.
+        let noise = (n1[i] + n2[i] - 1.0) * 5.0;
         // Non-negative after the clamp, so +½ and truncation rounds.
         out[i] = ((gain * al[i] * sh[i] + noise).clamp(0.0, 255.0) + 0.5) as i32 as u16;
     }
@@ -582,29 +588,25 @@ fn grey_sensor(b: &Buffers, light: f32, seed: u32) -> Vec<u16> {
 fn depth_sensor(b: &Buffers, seed: u32) -> Vec<u16> {
     let n = b.z.len();
     let (zb, lb) = (&b.z[..n], &b.loss[..n]);
+    let (n1, n2, n3) = (&noise(seed, 3)[..n], &noise(seed, 4)[..n], &noise(seed, 5)[..n]);
     let mut mm = vec![0u16; n];
     for i in 0..n {
         let z = zb[i];
-        let [u1, u2, u3] = uniforms(hash(seed, i as u32));
         // Quantisation growing with the square of the distance, noise of
         // half a step, lost readings on dark or shiny surfaces; rounding by
         // +½ and truncation (the values are positive).
         let step = 0.00285 * z * z;
-        let zq = (((z + 0.5 * step * (u2 + u3 - 1.0) * 2.0) / step + 0.5) as i32) as f32 * step;
-        let ok = (0.5..=4.0).contains(&z) & (u1 >= lb[i]);
-        mm[i] = if ok {
-            (zq * 1000.0 + 0.5) as i32 as u16
-        } else {
-            0
-        };
+        let zq = (((z + 0.5 * step * (n2[i] + n3[i] - 1.0) * 2.0) / step + 0.5) as i32) as f32 * step;
+        let ok = (0.5..=4.0).contains(&z) & (n1[i] >= lb[i]);
+        mm[i] = if ok { (zq * 1000.0 + 0.5) as i32 as u16 } else { 0 };
     }
     // Edge dropout: where depth jumps, the projected pattern is lost.
+    let drop = &noise(seed, 6)[..n];
     for v in 1..HEIGHT {
         let row = v * WIDTH;
         for i in row + 1..row + WIDTH {
             let jump = ((zb[i] - zb[i - 1]).abs() > 0.12) | ((zb[i] - zb[i - WIDTH]).abs() > 0.12);
-            let u = (hash(seed ^ 0xED6E, i as u32) & 0xFF) as f32 / 256.0;
-            mm[i] = if jump & (u < 0.6) { 0 } else { mm[i] };
+            mm[i] = if jump & (drop[i] < 0.6) { 0 } else { mm[i] };
         }
     }
     mm
