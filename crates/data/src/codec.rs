@@ -109,25 +109,7 @@ fn unfilter(bytes: &[u8], w: usize, h: usize, bits: u8) -> Result<Vec<u16>, Code
 /// Encodes a frame.
 pub fn encode(f: &Frame, codec: Codec) -> Vec<u8> {
     match codec {
-        Codec::Png => {
-            let mut out = Vec::new();
-            let mut enc = png::Encoder::new(&mut out, f.width as u32, f.height as u32);
-            enc.set_color(png::ColorType::Grayscale);
-            enc.set_depth(if f.bits == 16 {
-                png::BitDepth::Sixteen
-            } else {
-                png::BitDepth::Eight
-            });
-            let data: Vec<u8> = if f.bits == 16 {
-                f.pixels.iter().flat_map(|p| p.to_be_bytes()).collect()
-            } else {
-                f.pixels.iter().map(|&p| p as u8).collect()
-            };
-            let mut w = enc.write_header().expect("PNG header into memory");
-            w.write_image_data(&data).expect("PNG data into memory");
-            w.finish().expect("PNG end into memory");
-            out
-        }
+        Codec::Png => mdqn_frames::encode_png(f).expect("PNG into memory"),
         Codec::Zstd => zstd::bulk::compress(&prefilter(f), 3).expect("zstd into memory"),
         Codec::Lz4 => lz4_flex::compress_prepend_size(&prefilter(f)),
     }

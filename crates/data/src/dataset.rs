@@ -685,24 +685,23 @@ impl Dataset {
             .map_err(self.sql_err())?;
         let mut rows = st.query([]).map_err(self.sql_err())?;
         while let Some(r) = rows.next().map_err(self.sql_err())? {
-            let (id, hash, w, h, bits, c, data): (i64, Vec<u8>, i64, i64, u8, String, Vec<u8>) = (
-                r.get(0).unwrap_or_default(),
-                r.get(1).unwrap_or_default(),
-                r.get(2).unwrap_or_default(),
-                r.get(3).unwrap_or_default(),
-                r.get(4).unwrap_or_default(),
-                r.get(5).unwrap_or_default(),
-                r.get(6).unwrap_or_default(),
-            );
-            match Codec::from_name(&c) {
-                None => problems.push(format!("frame {id}: unknown codec {c:?}")),
-                Some(codec) => match codec::decode(&data, codec, w as usize, h as usize, bits) {
-                    Err(e) => problems.push(format!("frame {id}: {e}")),
-                    Ok(f) if frame_hash(&f)[..] != hash[..] => {
-                        problems.push(format!("frame {id}: content does not match its hash"))
-                    }
-                    Ok(_) => {}
-                },
+            let hash: Vec<u8> = r.get(1).unwrap_or_default();
+            let frame = EncodedFrame {
+                id: r.get(0).unwrap_or_default(),
+                width: r.get::<_, i64>(2).unwrap_or_default() as usize,
+                height: r.get::<_, i64>(3).unwrap_or_default() as usize,
+                bits: r.get(4).unwrap_or_default(),
+                codec: r.get(5).unwrap_or_default(),
+                data: r.get(6).unwrap_or_default(),
+                location: "stored".into(),
+            };
+            match frame.decode(&self.path) {
+                Err(e) => problems.push(e.to_string()),
+                Ok(f) if frame_hash(&f)[..] != hash[..] => problems.push(format!(
+                    "frame {}: content does not match its hash",
+                    frame.id
+                )),
+                Ok(_) => {}
             }
         }
         let mut st = self

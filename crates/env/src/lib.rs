@@ -173,3 +173,13 @@ pub trait Environment {
         self.reset(episode)
     }
 }
+
+/// Mixes two numbers into a seed (SplitMix64's finaliser): how every part
+/// of mdqn derives a generator's seed from a run's seed and a position
+/// (episode, step, replay), so that nothing random needs saving.
+pub fn mix_seed(a: u64, b: u64) -> u64 {
+    let mut x = a ^ b.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    x ^ (x >> 31)
+}

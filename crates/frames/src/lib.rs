@@ -113,17 +113,10 @@ pub fn read_png(path: &Path) -> Result<Frame, FrameError> {
     })
 }
 
-/// Writes a frame as a grey PNG of its bit depth.
-pub fn write_png(path: &Path, frame: &Frame) -> Result<(), FrameError> {
-    let file = fs::File::create(path).map_err(|source| FrameError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let mut enc = png::Encoder::new(
-        std::io::BufWriter::new(file),
-        frame.width as u32,
-        frame.height as u32,
-    );
+/// A frame as a grey PNG of its bit depth, in memory.
+pub fn encode_png(frame: &Frame) -> Result<Vec<u8>, String> {
+    let mut out = Vec::new();
+    let mut enc = png::Encoder::new(&mut out, frame.width as u32, frame.height as u32);
     enc.set_color(png::ColorType::Grayscale);
     enc.set_depth(if frame.bits == 16 {
         png::BitDepth::Sixteen
@@ -135,13 +128,22 @@ pub fn write_png(path: &Path, frame: &Frame) -> Result<(), FrameError> {
     } else {
         frame.pixels.iter().map(|&p| p as u8).collect()
     };
-    let derr = |e: png::EncodingError| FrameError::Decode {
+    let mut w = enc.write_header().map_err(|e| e.to_string())?;
+    w.write_image_data(&data).map_err(|e| e.to_string())?;
+    w.finish().map_err(|e| e.to_string())?;
+    Ok(out)
+}
+
+/// Writes a frame as a grey PNG of its bit depth.
+pub fn write_png(path: &Path, frame: &Frame) -> Result<(), FrameError> {
+    let bytes = encode_png(frame).map_err(|message| FrameError::Decode {
         path: path.to_path_buf(),
-        message: e.to_string(),
-    };
-    let mut w = enc.write_header().map_err(derr)?;
-    w.write_image_data(&data).map_err(derr)?;
-    w.finish().map_err(derr)
+        message,
+    })?;
+    fs::write(path, bytes).map_err(|source| FrameError::Io {
+        path: path.to_path_buf(),
+        source,
+    })
 }
 
 /// How each output of a resampled line is made from the input: a run of

@@ -110,16 +110,7 @@ impl ExperimentConfig {
 
     /// Parses TOML over the paper's values.
     pub fn from_toml(text: &str) -> Result<Self, String> {
-        let mut base: toml::Table = toml::from_str(PAPER).expect("built-in file");
-        let user: toml::Table = toml::from_str(text).map_err(|e| e.to_string())?;
-        for (k, v) in user {
-            match (base.get_mut(&k), v) {
-                (Some(toml::Value::Table(b)), toml::Value::Table(u)) => b.extend(u),
-                (_, v) => {
-                    base.insert(k, v);
-                }
-            }
-        }
+        let base = mdqn_sim::config::overlay(PAPER, text)?;
         let cfg: ExperimentConfig = toml::Value::Table(base)
             .try_into()
             .map_err(|e: toml::de::Error| e.to_string())?;

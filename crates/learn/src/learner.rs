@@ -25,7 +25,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use mdqn_data::replay::{Camera, ReplayConfig, ReplayMemory, StoredStep, STATE_BYTES};
 use mdqn_data::{Dataset, DecisionRecord, EpisodeMeta, RewardRule, StepRecord};
 use mdqn_engine::Tensor;
-use mdqn_env::{Action, Environment, Observation};
+use mdqn_env::{mix_seed as mix, Action, Environment, Observation};
 use mdqn_frames::DepthRange;
 use mdqn_model::checkpoint;
 use mdqn_model::fusion::{fuse, Normalisation};
@@ -131,13 +131,6 @@ pub struct Run {
     dataset: Dataset,
     progress: Progress,
     show_progress: bool,
-}
-
-fn mix(a: u64, b: u64) -> u64 {
-    let mut x = a ^ b.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    x ^ (x >> 31)
 }
 
 impl Run {

@@ -108,18 +108,25 @@ impl Behaviour {
             message,
         };
         let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
-        let mut base: toml::Table = toml::from_str(DEFAULT_BEHAVIOUR).expect("built-in file");
-        let user: toml::Table = toml::from_str(&text).map_err(|e| err(e.to_string()))?;
-        for (k, v) in user {
-            match (base.get_mut(&k), v) {
-                (Some(toml::Value::Table(b)), toml::Value::Table(u)) => b.extend(u),
-                (_, v) => {
-                    base.insert(k, v);
-                }
-            }
-        }
+        let base = overlay(DEFAULT_BEHAVIOUR, &text).map_err(err)?;
         toml::Value::Table(base)
             .try_into()
             .map_err(|e: toml::de::Error| err(e.to_string()))
     }
+}
+
+/// `user` TOML laid over `base` TOML, section by section: keys `user` lacks
+/// keep `base`'s values. (Shared by the behaviour and experiment files.)
+pub fn overlay(base: &str, user: &str) -> Result<toml::Table, String> {
+    let mut base: toml::Table = toml::from_str(base).map_err(|e| e.to_string())?;
+    let user: toml::Table = toml::from_str(user).map_err(|e| e.to_string())?;
+    for (k, v) in user {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(u)) => b.extend(u),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+    Ok(base)
 }

@@ -557,7 +557,11 @@ fn draw_head(h: &Head, o: [f32; 3], dx: &[f32], dy: &[f32], dz: &[f32], out: &mu
 /// reproducible.
 fn noise_table() -> &'static [f32] {
     static TABLE: std::sync::OnceLock<Vec<f32>> = std::sync::OnceLock::new();
-    TABLE.get_or_init(|| (0..NOISE_LEN as u32 + 4 * (WIDTH * HEIGHT) as u32).map(|i| (hash(0x5EED, i) >> 8) as f32 / (1u32 << 24) as f32).collect())
+    TABLE.get_or_init(|| {
+        (0..NOISE_LEN as u32 + 4 * (WIDTH * HEIGHT) as u32)
+            .map(|i| (hash(0x5EED, i) >> 8) as f32 / (1u32 << 24) as f32)
+            .collect()
+    })
 }
 
 const NOISE_LEN: usize = 1 << 20;
@@ -588,7 +592,11 @@ fn grey_sensor(b: &Buffers, light: f32, seed: u32) -> Vec<u16> {
 fn depth_sensor(b: &Buffers, seed: u32) -> Vec<u16> {
     let n = b.z.len();
     let (zb, lb) = (&b.z[..n], &b.loss[..n]);
-    let (n1, n2, n3) = (&noise(seed, 3)[..n], &noise(seed, 4)[..n], &noise(seed, 5)[..n]);
+    let (n1, n2, n3) = (
+        &noise(seed, 3)[..n],
+        &noise(seed, 4)[..n],
+        &noise(seed, 5)[..n],
+    );
     let mut mm = vec![0u16; n];
     for i in 0..n {
         let z = zb[i];
@@ -596,9 +604,14 @@ fn depth_sensor(b: &Buffers, seed: u32) -> Vec<u16> {
         // half a step, lost readings on dark or shiny surfaces; rounding by
         // +½ and truncation (the values are positive).
         let step = 0.00285 * z * z;
-        let zq = (((z + 0.5 * step * (n2[i] + n3[i] - 1.0) * 2.0) / step + 0.5) as i32) as f32 * step;
+        let zq =
+            (((z + 0.5 * step * (n2[i] + n3[i] - 1.0) * 2.0) / step + 0.5) as i32) as f32 * step;
         let ok = (0.5..=4.0).contains(&z) & (n1[i] >= lb[i]);
-        mm[i] = if ok { (zq * 1000.0 + 0.5) as i32 as u16 } else { 0 };
+        mm[i] = if ok {
+            (zq * 1000.0 + 0.5) as i32 as u16
+        } else {
+            0
+        };
     }
     // Edge dropout: where depth jumps, the projected pattern is lost.
     let drop = &noise(seed, 6)[..n];

@@ -2,7 +2,8 @@
 //! scenarios.
 
 use mdqn_env::{
-    Action, EnvError, Environment, EpisodeInfo, GroundTruth, Observation, Outcome, FRAMES_PER_STEP,
+    mix_seed as mix, Action, EnvError, Environment, EpisodeInfo, GroundTruth, Observation, Outcome,
+    FRAMES_PER_STEP,
 };
 use mdqn_frames::Frame;
 use rand::{Rng, SeedableRng};
@@ -50,13 +51,6 @@ pub struct Simulator {
     episode: u64,
     episode_seed: u64,
     step: usize,
-}
-
-fn mix(a: u64, b: u64) -> u64 {
-    let mut x = a ^ b.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    x ^ (x >> 31)
 }
 
 impl Simulator {
