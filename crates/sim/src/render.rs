@@ -193,12 +193,29 @@ fn prepare(s: &Solid, o: [f32; 3], axes: &[[f32; 3]; 3], f: f32) -> Option<Prepa
     })
 }
 
+impl Buffers {
+    fn copy_from(&mut self, o: &Buffers) {
+        self.z.copy_from_slice(&o.z);
+        self.albedo.copy_from_slice(&o.albedo);
+        self.loss.copy_from_slice(&o.loss);
+        self.shade.copy_from_slice(&o.shade);
+    }
+}
+
 /// Per-thread buffers of a frame: ray directions and the frame's buffers.
 struct Scratch {
     dx: Vec<f32>,
     dy: Vec<f32>,
     dz: Vec<f32>,
     buf: Buffers,
+    /// The room and furniture as last drawn for each camera, and what they
+    /// were drawn for: while the head is still (most of a step's last
+    /// frames), the background is copied rather than traced again.
+    background: [Option<([u32; 10], Buffers)>; 2],
+    /// The whole frame's geometry as last drawn for each camera, with the
+    /// background key and a hash of the people drawn: a still scene seen by
+    /// a still head is copied (the sensor noise is drawn afresh anyway).
+    full: [Option<([u32; 10], u64, Buffers)>; 2],
 }
 
 thread_local! {
@@ -207,6 +224,7 @@ thread_local! {
 
 /// The frame's buffers: distance along the optical axis, reflectance, the
 /// chance of a lost depth reading, shading.
+#[derive(Clone)]
 struct Buffers {
     z: Vec<f32>,
     albedo: Vec<f32>,
@@ -277,8 +295,17 @@ fn render_camera_impl(scene: &Scene, cam: Camera, seed: u32, depth: bool) -> Fra
                 loss: vec![0.0; n],
                 shade: vec![0.0; n],
             },
+            background: [None, None],
+            full: [None, None],
         });
-    let Scratch { dx, dy, dz, buf } = &mut scratch;
+    let Scratch {
+        dx,
+        dy,
+        dz,
+        buf,
+        background,
+        full,
+    } = &mut scratch;
     for (v, &b) in bv.iter().enumerate() {
         let row = v * WIDTH..(v + 1) * WIDTH;
         let base = [fwd[0] + b * up[0], fwd[1] + b * up[1], fwd[2] + b * up[2]];
@@ -292,14 +319,21 @@ fn render_camera_impl(scene: &Scene, cam: Camera, seed: u32, depth: bool) -> Fra
             *z = base[2] + a * right[2];
         }
     }
-    room(scene.place, scene.light, o, dx, dy, dz, buf);
-    // Furniture and people.
-    let mut solids: Vec<Prepared> = scene
-        .place
-        .furniture
-        .iter()
-        .filter_map(|s| prepare(s, o, &axes, f))
-        .collect();
+    let r = scene.place.room;
+    let key = [
+        cam.hfov.to_bits(),
+        cam.height.to_bits(),
+        yaw.to_bits(),
+        pitch.to_bits(),
+        scene.light.to_bits(),
+        scene.place.kind as u32,
+        r[0].to_bits(),
+        r[1].to_bits(),
+        r[2].to_bits(),
+        r[3].to_bits(),
+    ];
+    // People.
+    let mut solids: Vec<Prepared> = Vec::new();
     let mut heads = Vec::new();
     for p in scene.people {
         let floor = scene.place.floor_at(p.pos[0], p.pos[1]);
@@ -325,11 +359,57 @@ fn render_camera_impl(scene: &Scene, cam: Camera, seed: u32, depth: bool) -> Fra
             });
         }
     }
+    // What the people look like, hashed (FNV-1a over the parts' numbers).
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    let mut eat = |v: f32| {
+        h ^= v.to_bits() as u64;
+        h = h.wrapping_mul(0x100_0000_01b3);
+    };
     for s in &solids {
-        draw_box(s, dx, dy, dz, buf);
+        s.o.iter()
+            .chain(&s.half)
+            .chain(&[s.cs, s.sn, s.albedo, s.loss])
+            .chain(&s.face_shade)
+            .for_each(|&v| eat(v));
+        s.bounds.iter().for_each(|&b| eat(b as f32));
     }
-    for h in &heads {
-        draw_head(h, o, dx, dy, dz, buf);
+    for hd in &heads {
+        hd.c.iter()
+            .chain(&hd.fwd)
+            .chain(&[hd.r, hd.skin, hd.hair])
+            .for_each(|&v| eat(v));
+    }
+    let people_hash = h;
+    let full_slot = &mut full[depth as usize];
+    if let Some((_, _, fb)) = full_slot
+        .as_ref()
+        .filter(|(k, ph, _)| *k == key && *ph == people_hash)
+    {
+        buf.copy_from(fb);
+    } else {
+        let slot = &mut background[depth as usize];
+        match slot {
+            Some((k, bg)) if *k == key => buf.copy_from(bg),
+            _ => {
+                room(scene.place, scene.light, o, dx, dy, dz, buf);
+                for s in scene
+                    .place
+                    .furniture
+                    .iter()
+                    .filter_map(|s| prepare(s, o, &axes, f))
+                {
+                    draw_box(&s, dx, dy, dz, buf);
+                }
+                *slot = Some((key, buf.clone()));
+            }
+        }
+        for s in &solids {
+            draw_box(s, dx, dy, dz, buf);
+        }
+        for hd in &heads {
+            draw_head(hd, o, dx, dy, dz, buf);
+        }
+        *full_slot = Some((key, people_hash, buf.clone()));
     }
     let pixels = if depth {
         depth_sensor(buf, seed)
