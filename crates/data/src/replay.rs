@@ -212,6 +212,16 @@ impl ReplayMemory {
     /// Assembles a minibatch of one camera from positions, converting the
     /// 8-bit states to [0, 1].
     pub fn batch(&self, positions: &[usize], camera: Camera) -> Option<Batch> {
+        self.assemble(positions, camera, true)
+    }
+
+    /// The same without the next states (`next_states` left empty), for a
+    /// learner that has max Q̂(s′) of every state already.
+    pub fn batch_without_next(&self, positions: &[usize], camera: Camera) -> Option<Batch> {
+        self.assemble(positions, camera, false)
+    }
+
+    fn assemble(&self, positions: &[usize], camera: Camera, with_next: bool) -> Option<Batch> {
         fn state(s: &StoredStep, camera: Camera) -> Option<&[u8]> {
             match camera {
                 Camera::Gray => s.gray.as_deref(),
@@ -221,7 +231,11 @@ impl ReplayMemory {
         let n = positions.len();
         let mut b = Batch {
             states: vec![0.0; n * STATE_BYTES],
-            next_states: vec![0.0; n * STATE_BYTES],
+            next_states: if with_next {
+                vec![0.0; n * STATE_BYTES]
+            } else {
+                Vec::new()
+            },
             actions: Vec::with_capacity(n),
             rewards: Vec::with_capacity(n),
             terminal: Vec::with_capacity(n),
@@ -236,7 +250,7 @@ impl ReplayMemory {
             {
                 *d = v as f32 * INV;
             }
-            if !term {
+            if with_next && !term {
                 for (d, &v) in b.next_states[i * STATE_BYTES..(i + 1) * STATE_BYTES]
                     .iter_mut()
                     .zip(state(&self.steps[p + 1], camera)?)

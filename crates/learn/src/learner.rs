@@ -328,7 +328,7 @@ impl Run {
             };
             if self.progress.phase == Phase::Generate {
                 let t = Instant::now();
-                if !self.generation_phase(env, &mut figures, stop)? {
+                if !self.generation_phase(env, stop)? {
                     break;
                 }
                 figures.generation_seconds = t.elapsed().as_secs_f64();
@@ -455,7 +455,6 @@ impl Run {
     fn generation_phase(
         &mut self,
         env: &mut dyn Environment,
-        figures: &mut EpisodeFigures,
         stop: &dyn Fn() -> bool,
     ) -> Result<bool, LearnError> {
         let e = self.progress.episode;
@@ -540,7 +539,6 @@ impl Run {
             }
         }
         bar.finish_and_clear();
-        let _ = figures;
         Ok(true)
     }
 
@@ -661,7 +659,13 @@ impl Run {
                 let make = |cam: Camera,
                             pre: &Option<Vec<f32>>|
                  -> Result<Option<Minibatch>, LearnError> {
-                    let Some(batch) = self.memory.batch(positions, cam) else {
+                    // With max Q̂(s′) precomputed the next states are not needed.
+                    let batch = if pre.is_some() {
+                        self.memory.batch_without_next(positions, cam)
+                    } else {
+                        self.memory.batch(positions, cam)
+                    };
+                    let Some(batch) = batch else {
                         return Ok(None);
                     };
                     let k = batch.actions.len();
