@@ -192,15 +192,6 @@ pub fn eval(args: EvalArgs) -> Result<()> {
             );
             rows.push((k, e));
         }
-        let csv: String = std::iter::once("episode,mdqn,grey,depth\n".to_string())
-            .chain(rows.iter().map(|(k, e)| {
-                format!(
-                    "{k},{:.4},{:.4},{:.4}\n",
-                    e.fused.accuracy, e.gray.accuracy, e.depth.accuracy
-                )
-            }))
-            .collect();
-        std::fs::write(run.join("curve.csv"), csv)?;
         let pts: Vec<(f64, [f64; 3])> = rows
             .iter()
             .map(|(k, e)| {
@@ -210,21 +201,13 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                 )
             })
             .collect();
-        std::fs::write(
-            run.join("curve.svg"),
-            svg_plot(
-                "MDQN performance on the test set over episodes (Fig. 4)",
-                "episode",
-                "accuracy (%)",
-                &pts,
-                &["MDQN", "grey", "depth"],
-            ),
-        )?;
-        println!(
-            "wrote {} and {}",
-            run.join("curve.csv").display(),
-            run.join("curve.svg").display()
-        );
+        let figure = Figure {
+            title: "MDQN performance on the test set over episodes (Fig. 4)",
+            x: ("episode", "episode"),
+            y: "accuracy (%)",
+            series: [("mdqn", "MDQN"), ("grey", "grey"), ("depth", "depth")],
+        };
+        figure.write(run, "curve", &pts)?;
         return Ok(());
     }
     let path = args.checkpoint.expect("required unless --curve");
@@ -252,6 +235,41 @@ fn print_details(e: &Evaluation) {
             100.0 * e.gray.per_scenario[k],
             100.0 * e.depth.per_scenario[k]
         );
+    }
+}
+
+/// A figure of three series over x, written as `<stem>.csv` and `<stem>.svg`.
+struct Figure {
+    title: &'static str,
+    /// CSV column name and axis label of x.
+    x: (&'static str, &'static str),
+    /// Axis label of y.
+    y: &'static str,
+    /// CSV column name and legend of each series.
+    series: [(&'static str, &'static str); 3],
+}
+
+impl Figure {
+    fn write(&self, dir: &Path, stem: &str, pts: &[(f64, [f64; 3])]) -> Result<()> {
+        let mut csv = format!(
+            "{},{},{},{}\n",
+            self.x.0, self.series[0].0, self.series[1].0, self.series[2].0
+        );
+        for (x, y) in pts {
+            csv += &format!("{x},{:.4},{:.4},{:.4}\n", y[0], y[1], y[2]);
+        }
+        let (csv_path, svg_path) = (
+            dir.join(format!("{stem}.csv")),
+            dir.join(format!("{stem}.svg")),
+        );
+        std::fs::write(&csv_path, csv)?;
+        let names = self.series.map(|s| s.1);
+        std::fs::write(
+            &svg_path,
+            svg_plot(self.title, self.x.1, self.y, pts, &names),
+        )?;
+        println!("wrote {} and {}", csv_path.display(), svg_path.display());
+        Ok(())
     }
 }
 
@@ -371,16 +389,6 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
         );
         rows.push((p, e));
     }
-    let csv: String = std::iter::once("penalty,tpr,accuracy,fpr\n".to_string())
-        .chain(rows.iter().map(|(p, e)| {
-            format!(
-                "{p},{:.4},{:.4},{:.4}\n",
-                e.fused.true_positive_rate, e.fused.accuracy, e.fused.false_positive_rate
-            )
-        }))
-        .collect();
-    std::fs::create_dir_all(&base)?;
-    std::fs::write(base.join("sweep.csv"), csv)?;
     let pts: Vec<(f64, [f64; 3])> = rows
         .iter()
         .map(|(p, e)| {
@@ -394,20 +402,17 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
             )
         })
         .collect();
-    std::fs::write(
-        base.join("sweep.svg"),
-        svg_plot(
-            "Effect of the failure penalty (Fig. 8)",
-            "penalty on a failed handshake",
-            "rate (%)",
-            &pts,
-            &["true positive rate", "accuracy", "false positive rate"],
-        ),
-    )?;
-    println!(
-        "wrote {} and {}",
-        base.join("sweep.csv").display(),
-        base.join("sweep.svg").display()
-    );
+    let figure = Figure {
+        title: "Effect of the failure penalty (Fig. 8)",
+        x: ("penalty", "penalty on a failed handshake"),
+        y: "rate (%)",
+        series: [
+            ("tpr", "true positive rate"),
+            ("accuracy", "accuracy"),
+            ("fpr", "false positive rate"),
+        ],
+    };
+    std::fs::create_dir_all(&base)?;
+    figure.write(&base, "sweep", &pts)?;
     Ok(())
 }
