@@ -379,6 +379,16 @@ fn replay_bench(steps: usize) -> Result<()> {
         }
         bar.finish_and_clear();
         let write_rate = steps as f64 / t.elapsed().as_secs_f64();
+        let frames_bytes = ds.file_bytes();
+        let t = Instant::now();
+        let mut from_frames = ReplayMemory::new(ReplayConfig::default());
+        from_frames.load(&ds, &[], None, |_| {})?;
+        let frames_rate = steps as f64 / t.elapsed().as_secs_f64();
+        drop(from_frames);
+        let t = Instant::now();
+        mdqn_data::replay::prepare_states(&mut ds, &ReplayConfig::default(), |_, _| {})?;
+        let prepare_rate = steps as f64 / t.elapsed().as_secs_f64();
+        let (_, state_bytes) = ds.state_counts()?;
         let mut mem = ReplayMemory::new(ReplayConfig::default());
         let t = Instant::now();
         mem.load(&ds, &[], None, |_| {})?;
@@ -399,7 +409,15 @@ fn replay_bench(steps: usize) -> Result<()> {
         let fill = t.elapsed().as_secs_f64();
         let per = mem.bytes_per_transition();
         println!("replay write (dataset, zstd, fsync per step): {write_rate:.1} steps/s");
-        println!("replay load (decode + scale to 198x198): {load_rate:.1} steps/s");
+        println!(
+            "replay load from native frames (decode + scale to 198x198): {frames_rate:.1} steps/s"
+        );
+        println!(
+            "replay prepare (store each step's preprocessed state): {prepare_rate:.1} steps/s, {:.0} bytes/step ({:.1} % more disk)",
+            state_bytes as f64 / steps as f64,
+            100.0 * state_bytes as f64 / frames_bytes as f64
+        );
+        println!("replay load from prepared states: {load_rate:.1} steps/s");
         println!(
             "replay minibuffer draw ({} transitions): {:.3} ms",
             mb.positions.len(),

@@ -61,6 +61,19 @@ pub enum DatasetCommand {
         #[arg(long, default_value_t = -0.1, allow_negative_numbers = true)]
         penalty: f64,
     },
+    /// Store every step's preprocessed state (the replay memory's view) in
+    /// the dataset, so that loading it for training skips decoding and
+    /// scaling the native frames.
+    Prepare {
+        /// The dataset.
+        dataset: PathBuf,
+        /// Depth mapped onto 1…255 from this distance (mm)…
+        #[arg(long, default_value_t = 400.0)]
+        depth_near_mm: f32,
+        /// …to this one (mm); as the experiment's `memory` section.
+        #[arg(long, default_value_t = 4500.0)]
+        depth_far_mm: f32,
+    },
     /// Compare the frame codecs (size, speed) on a dataset's frames.
     Codecs {
         /// The dataset whose frames to use.
@@ -154,6 +167,36 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             Ok(())
         }
         DatasetCommand::Codecs { dataset, steps } => codecs(&dataset, steps),
+        DatasetCommand::Prepare {
+            dataset,
+            depth_near_mm,
+            depth_far_mm,
+        } => {
+            let mut ds = Dataset::open(&dataset)?;
+            let cfg = mdqn_data::replay::ReplayConfig {
+                depth_range: mdqn_frames::DepthRange {
+                    near_mm: depth_near_mm,
+                    far_mm: depth_far_mm,
+                },
+                ..Default::default()
+            };
+            let pb = bar(0, "preparing");
+            let t = std::time::Instant::now();
+            let n = mdqn_data::replay::prepare_states(&mut ds, &cfg, |done, all| {
+                pb.set_length(all as u64);
+                pb.set_position(done as u64);
+            })?;
+            pb.finish_and_clear();
+            let (steps, bytes) = ds.state_counts()?;
+            println!(
+                "{}: {n} steps prepared in {:.1} s ({}); {steps} steps have a prepared state, {:.1} MiB",
+                dataset.display(),
+                t.elapsed().as_secs_f64(),
+                cfg.preprocessing(),
+                bytes as f64 / 1048576.0
+            );
+            Ok(())
+        }
     }
 }
 
@@ -161,6 +204,7 @@ fn info(path: &std::path::Path, json: bool) -> Result<()> {
     let ds = Dataset::open_read_only(path)?;
     let eps = ds.episodes()?;
     let (frames, frame_bytes, refs) = ds.frame_counts()?;
+    let (state_steps, state_bytes) = ds.state_counts()?;
     if json {
         let days: Vec<_> = eps
             .iter()
@@ -174,7 +218,7 @@ fn info(path: &std::path::Path, json: bool) -> Result<()> {
                 })
             })
             .collect();
-        let out = serde_json::json!({"dataset": path, "file_bytes": ds.file_bytes(), "frames": frames, "frame_bytes": frame_bytes, "frame_slots": refs, "episodes": days});
+        let out = serde_json::json!({"dataset": path, "file_bytes": ds.file_bytes(), "frames": frames, "frame_bytes": frame_bytes, "frame_slots": refs, "prepared_steps": state_steps, "prepared_bytes": state_bytes, "episodes": days});
         println!("{}", serde_json::to_string_pretty(&out)?);
         return Ok(());
     }
@@ -188,6 +232,12 @@ fn info(path: &std::path::Path, json: bool) -> Result<()> {
         frame_bytes as f64 / 1048576.0,
         refs
     );
+    if state_steps > 0 {
+        println!(
+            "prepared states (the replay memory's view) of {state_steps} steps, {:.1} MiB",
+            state_bytes as f64 / 1048576.0
+        );
+    }
     println!(
         "{:>4} {:>6} {:>6} {:>6} {:>6} {:>9} {:>8} {:>8} {:>9}  environment",
         "day", "steps", "wait", "look", "wave", "handshake", "success", "failure", "reward"

@@ -115,6 +115,41 @@ pub fn encode(f: &Frame, codec: Codec) -> Vec<u8> {
     }
 }
 
+/// Compresses an 8-bit plane of rows `width` wide (the replay memory's
+/// preprocessed states): the left-neighbour prefilter, then zstd level 3.
+pub fn encode_plane(plane: &[u8], width: usize) -> Vec<u8> {
+    let mut delta = vec![0u8; plane.len()];
+    for (d, row) in delta
+        .chunks_mut(width.max(1))
+        .zip(plane.chunks(width.max(1)))
+    {
+        let mut prev = 0u8;
+        for (o, &p) in d.iter_mut().zip(row) {
+            *o = p.wrapping_sub(prev);
+            prev = p;
+        }
+    }
+    zstd::bulk::compress(&delta, 3).expect("zstd into memory")
+}
+
+/// Undoes [`encode_plane`]: exactly `len` bytes, rows `width` wide.
+pub fn decode_plane(bytes: &[u8], width: usize, len: usize) -> Result<Vec<u8>, CodecError> {
+    let mut plane = vec![0u8; len];
+    let n = zstd::bulk::decompress_to_buffer(bytes, &mut plane[..])
+        .map_err(|e| CodecError(format!("zstd: {e}")))?;
+    if n != len {
+        return Err(CodecError(format!("{n} bytes where {len} were expected")));
+    }
+    for row in plane.chunks_mut(width.max(1)) {
+        let mut acc = 0u8;
+        for p in row {
+            acc = acc.wrapping_add(*p);
+            *p = acc;
+        }
+    }
+    Ok(plane)
+}
+
 /// Decodes a frame of known size and depth.
 pub fn decode(
     bytes: &[u8],

@@ -1,6 +1,6 @@
 //! Interaction datasets: one SQLite file per dataset, one transaction per step.
 //!
-//! Schema version 1 (`PRAGMA user_version = 1`; the same text is in
+//! Schema version 2 (`PRAGMA user_version = 2`; the same text is in
 //! [`SCHEMA`]):
 //!
 //! - `meta(key, value)`: `schema_version`, `created_by`.
@@ -18,6 +18,13 @@
 //!   compressed by `codec`.
 //! - `step_frames(episode, step, camera, i, frame)`: frame `i` (1…8) of a
 //!   step's `camera` (`gray` or `depth`).
+//! - `states(episode, step, camera, preprocessing, side, codec, data)`: a
+//!   derived cache, the step's preprocessed state as the replay memory holds
+//!   it (eight `side`×`side` 8-bit frames stacked, `preprocessing` naming how
+//!   they were made), so that a night's training loads a dataset without
+//!   decoding and scaling every native frame. It can always be rebuilt from
+//!   the frames (`mdqn dataset prepare`); version 1 files (without it) are
+//!   upgraded when opened for writing and read as they are otherwise.
 //!
 //! From Python: `pandas.read_sql("select * from steps", sqlite3.connect(path))`.
 //!
@@ -32,11 +39,32 @@ use rusqlite::{params, Connection, OpenFlags, OptionalExtension};
 
 use crate::codec::{self, Codec};
 
+// The `states` table, in the full schema and in the upgrade from version 1.
+macro_rules! states_table {
+    () => {
+        "
+CREATE TABLE states (
+  id INTEGER PRIMARY KEY,
+  episode INTEGER NOT NULL,
+  step INTEGER NOT NULL,
+  camera TEXT NOT NULL CHECK (camera IN ('gray', 'depth')),
+  preprocessing TEXT NOT NULL,
+  side INTEGER NOT NULL,
+  codec TEXT NOT NULL,
+  data BLOB NOT NULL,
+  UNIQUE (episode, step, preprocessing, camera),
+  FOREIGN KEY (episode, step) REFERENCES steps(episode, step)
+);
+"
+    };
+}
+
 /// The schema this code writes and reads.
-pub const SCHEMA_VERSION: i64 = 1;
+pub const SCHEMA_VERSION: i64 = 2;
 
 /// The schema, as created.
-pub const SCHEMA: &str = "
+pub const SCHEMA: &str = concat!(
+    "
 CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE episodes (
   id INTEGER PRIMARY KEY,
@@ -83,7 +111,12 @@ CREATE TABLE step_frames (
   PRIMARY KEY (episode, step, camera, i),
   FOREIGN KEY (episode, step) REFERENCES steps(episode, step)
 ) WITHOUT ROWID;
-";
+",
+    states_table!()
+);
+
+/// The table schema version 2 added to version 1.
+const STATES_TABLE: &str = states_table!();
 
 /// What can go wrong with a dataset.
 #[derive(Debug, thiserror::Error)]
@@ -199,6 +232,72 @@ pub struct Dataset {
     conn: Connection,
     path: PathBuf,
     codec: Codec,
+    /// Whether the file has the `states` table (a version 1 file opened
+    /// read-only has not).
+    has_states: bool,
+}
+
+/// A step's preprocessed state, as the replay memory holds it, for the
+/// `states` cache.
+#[derive(Clone, Copy, Debug)]
+pub struct PreparedState<'a> {
+    /// How the frames were preprocessed (a name that changes with every
+    /// setting that changes the pixels).
+    pub preprocessing: &'a str,
+    /// Side of each square frame.
+    pub side: usize,
+    /// The grey state (eight frames stacked), if recorded.
+    pub gray: Option<&'a [u8]>,
+    /// The depth state, if recorded.
+    pub depth: Option<&'a [u8]>,
+}
+
+impl PreparedState<'_> {
+    /// (camera, compressed bytes) of each camera it holds.
+    fn encode(&self) -> Vec<(&'static str, Vec<u8>)> {
+        use rayon::prelude::*;
+        [("gray", self.gray), ("depth", self.depth)]
+            .into_par_iter()
+            .filter_map(|(cam, px)| px.map(|px| (cam, codec::encode_plane(px, self.side))))
+            .collect()
+    }
+}
+
+/// One camera's stored preprocessed state, still compressed.
+#[derive(Clone, Debug)]
+pub struct EncodedState {
+    /// `gray` or `depth`.
+    pub camera: String,
+    /// Side of each frame.
+    pub side: usize,
+    /// Codec name.
+    pub codec: String,
+    /// Compressed bytes.
+    pub data: Vec<u8>,
+    /// Where it is used (for error messages).
+    pub location: String,
+}
+
+/// The codec of the `states` table.
+const STATE_CODEC: &str = "zstd-delta";
+
+impl EncodedState {
+    /// Decodes it into `frames` stacked frames; `path` names the dataset in
+    /// errors.
+    pub fn decode(&self, path: &Path, frames: usize) -> Result<Vec<u8>, DataError> {
+        let invalid = |message: String| DataError::Invalid {
+            path: path.to_path_buf(),
+            message: format!(
+                "{}: preprocessed {} state: {message}",
+                self.location, self.camera
+            ),
+        };
+        if self.codec != STATE_CODEC {
+            return Err(invalid(format!("unknown codec {:?}", self.codec)));
+        }
+        codec::decode_plane(&self.data, self.side, frames * self.side * self.side)
+            .map_err(|err| invalid(err.0))
+    }
 }
 
 impl Dataset {
@@ -238,6 +337,7 @@ impl Dataset {
             conn,
             path: path.to_path_buf(),
             codec: Codec::Zstd,
+            has_states: true,
         })
     }
 
@@ -292,21 +392,29 @@ impl Dataset {
         let version: i64 = conn
             .query_row("PRAGMA user_version", [], |r| r.get(0))
             .map_err(e)?;
-        if version != SCHEMA_VERSION {
+        if !(1..=SCHEMA_VERSION).contains(&version) {
             return Err(DataError::Invalid {
                 path: path.to_path_buf(),
                 message: format!(
-                    "dataset schema version {version}; this mdqn reads version {SCHEMA_VERSION}"
+                    "dataset schema version {version}; this mdqn reads versions 1 to {SCHEMA_VERSION}"
                 ),
             });
         }
-        if !flags.contains(OpenFlags::SQLITE_OPEN_READ_ONLY) {
+        let writable = !flags.contains(OpenFlags::SQLITE_OPEN_READ_ONLY);
+        if writable {
             Self::configure(&conn).map_err(e)?;
+            if version == 1 {
+                conn.execute_batch(&format!(
+                    "BEGIN; {STATES_TABLE} UPDATE meta SET value = '{SCHEMA_VERSION}' WHERE key = 'schema_version'; PRAGMA user_version = {SCHEMA_VERSION}; COMMIT;"
+                ))
+                .map_err(e)?;
+            }
         }
         Ok(Dataset {
             conn,
             path: path.to_path_buf(),
             codec: Codec::Zstd,
+            has_states: writable || version >= 2,
         })
     }
 
@@ -368,6 +476,16 @@ impl Dataset {
     /// Records one step, its frames and the agent's view, as one transaction:
     /// either all of it is stored or none of it.
     pub fn record_step(&mut self, rec: &StepRecord) -> Result<(), DataError> {
+        self.record_step_prepared(rec, None)
+    }
+
+    /// [`Dataset::record_step`], with the step's preprocessed state in the
+    /// same transaction.
+    pub fn record_step_prepared(
+        &mut self,
+        rec: &StepRecord,
+        prepared: Option<&PreparedState>,
+    ) -> Result<(), DataError> {
         for (name, frames) in [("gray", &rec.gray), ("depth", &rec.depth)] {
             if !frames.is_empty() && frames.len() != 8 {
                 return Err(DataError::Invalid {
@@ -404,6 +522,7 @@ impl Dataset {
                 .map(|(cam, i, f)| (cam, i, frame_hash(f), f, codec::encode(f, codec)))
                 .collect()
         };
+        let states = prepared.map(|p| (p.preprocessing, p.side, p.encode()));
         let path = self.path.clone();
         let e = |source| DataError::Sqlite {
             path: path.clone(),
@@ -458,7 +577,97 @@ impl Dataset {
                     .map_err(e)?;
             }
         }
+        if let Some((prep, side, encoded)) = &states {
+            insert_states(&tx, rec.episode, rec.step, prep, *side, encoded).map_err(e)?;
+        }
         tx.commit().map_err(e)
+    }
+
+    /// Stores preprocessed states of steps already recorded (replacing any
+    /// of the same preprocessing), as one transaction.
+    pub fn add_states(&mut self, states: &[(i64, i64, PreparedState)]) -> Result<(), DataError> {
+        use rayon::prelude::*;
+        let encoded: Vec<_> = states.par_iter().map(|(_, _, p)| p.encode()).collect();
+        let path = self.path.clone();
+        let e = |source| DataError::Sqlite {
+            path: path.clone(),
+            source,
+        };
+        let tx = self.conn.transaction().map_err(e)?;
+        for ((episode, step, p), enc) in states.iter().zip(&encoded) {
+            insert_states(&tx, *episode, *step, p.preprocessing, p.side, enc).map_err(e)?;
+        }
+        tx.commit().map_err(e)
+    }
+
+    /// A step's preprocessed states of `preprocessing`, compressed (empty
+    /// when none is stored).
+    pub fn load_states(
+        &self,
+        episode: i64,
+        step: i64,
+        preprocessing: &str,
+    ) -> Result<Vec<EncodedState>, DataError> {
+        if !self.has_states {
+            return Ok(Vec::new());
+        }
+        let mut st = self
+            .conn
+            .prepare_cached(
+                "SELECT camera, side, codec, data FROM states WHERE episode = ?1 AND step = ?2 AND preprocessing = ?3 ORDER BY camera DESC",
+            )
+            .map_err(self.sql_err())?;
+        let rows = st
+            .query_map(params![episode, step, preprocessing], |r| {
+                Ok(EncodedState {
+                    camera: r.get(0)?,
+                    side: r.get::<_, i64>(1)? as usize,
+                    codec: r.get(2)?,
+                    data: r.get(3)?,
+                    location: format!("episode {episode}, step {step}"),
+                })
+            })
+            .map_err(self.sql_err())?
+            .collect::<Result<_, _>>()
+            .map_err(self.sql_err())?;
+        Ok(rows)
+    }
+
+    /// Steps of an episode without a preprocessed state of `preprocessing`.
+    pub fn steps_without_states(
+        &self,
+        episode: i64,
+        preprocessing: &str,
+    ) -> Result<Vec<i64>, DataError> {
+        if !self.has_states {
+            return self.steps_of(episode);
+        }
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT step FROM steps WHERE episode = ?1 AND step NOT IN (SELECT step FROM states WHERE episode = ?1 AND preprocessing = ?2) ORDER BY step",
+            )
+            .map_err(self.sql_err())?;
+        let rows = st
+            .query_map(params![episode, preprocessing], |r| r.get(0))
+            .map_err(self.sql_err())?
+            .collect::<Result<_, _>>()
+            .map_err(self.sql_err())?;
+        Ok(rows)
+    }
+
+    /// Steps with a stored preprocessed state, and those states' bytes.
+    pub fn state_counts(&self) -> Result<(i64, i64), DataError> {
+        if !self.has_states {
+            return Ok((0, 0));
+        }
+        self.conn
+            .query_row(
+                "SELECT COUNT(DISTINCT episode || '/' || step), COALESCE(SUM(LENGTH(data)), 0) FROM states",
+                [],
+                |r| Ok((r.get(0)?, r.get(1)?)),
+            )
+            .map_err(self.sql_err())
     }
 
     /// Episodes with their counts, in order.
@@ -733,6 +942,34 @@ impl Dataset {
                 ));
             }
         }
+        if self.has_states {
+            // Each cached state decodes to eight frames of its side.
+            let mut st = self
+                .conn
+                .prepare("SELECT episode, step, camera, side, codec, data FROM states")
+                .map_err(self.sql_err())?;
+            let rows = st
+                .query_map([], |r| {
+                    Ok(EncodedState {
+                        location: format!(
+                            "episode {}, step {}",
+                            r.get::<_, i64>(0)?,
+                            r.get::<_, i64>(1)?
+                        ),
+                        camera: r.get(2)?,
+                        side: r.get::<_, i64>(3)? as usize,
+                        codec: r.get(4)?,
+                        data: r.get(5)?,
+                    })
+                })
+                .map_err(self.sql_err())?;
+            for row in rows {
+                let state = row.map_err(self.sql_err())?;
+                if let Err(err) = state.decode(&self.path, 8) {
+                    problems.push(err.to_string());
+                }
+            }
+        }
         Ok(problems)
     }
 
@@ -794,4 +1031,29 @@ impl EncodedFrame {
             }
         })
     }
+}
+
+fn insert_states(
+    tx: &rusqlite::Transaction,
+    episode: i64,
+    step: i64,
+    preprocessing: &str,
+    side: usize,
+    encoded: &[(&str, Vec<u8>)],
+) -> rusqlite::Result<()> {
+    let mut ins = tx.prepare_cached(
+        "INSERT OR REPLACE INTO states (episode, step, camera, preprocessing, side, codec, data) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+    )?;
+    for (cam, data) in encoded {
+        ins.execute(params![
+            episode,
+            step,
+            cam,
+            preprocessing,
+            side as i64,
+            STATE_CODEC,
+            data
+        ])?;
+    }
+    Ok(())
 }

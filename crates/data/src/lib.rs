@@ -16,6 +16,7 @@ pub mod replay;
 pub mod reward;
 
 pub use dataset::{
-    DataError, Dataset, DecisionRecord, EncodedFrame, EpisodeMeta, EpisodeSummary, StepRecord,
+    DataError, Dataset, DecisionRecord, EncodedFrame, EncodedState, EpisodeMeta, EpisodeSummary,
+    PreparedState, StepRecord,
 };
 pub use reward::RewardRule;

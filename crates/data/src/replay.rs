@@ -16,7 +16,7 @@ use mdqn_frames::{preprocess_u8, DepthRange, Frame};
 use rand::seq::{index, SliceRandom};
 use rand::Rng;
 
-use crate::dataset::{DataError, Dataset};
+use crate::dataset::{DataError, Dataset, PreparedState};
 use crate::reward::RewardRule;
 
 /// Side of a preprocessed frame.
@@ -44,6 +44,17 @@ impl Default for ReplayConfig {
             day_end_terminal: true,
             depth_range: DepthRange::default(),
         }
+    }
+}
+
+impl ReplayConfig {
+    /// The name of this preprocessing in a dataset's `states` cache: it
+    /// changes with every setting that changes the pixels.
+    pub fn preprocessing(&self) -> String {
+        format!(
+            "torch7-bilinear {SIDE}x{SIDE} u8, depth {}-{} mm",
+            self.depth_range.near_mm, self.depth_range.far_mm
+        )
     }
 }
 
@@ -84,6 +95,18 @@ impl StoredStep {
             action,
             reward,
             ends_episode,
+        }
+    }
+}
+
+impl StoredStep {
+    /// Its states for a dataset's `states` cache.
+    pub fn prepared<'a>(&'a self, preprocessing: &'a str) -> PreparedState<'a> {
+        PreparedState {
+            preprocessing,
+            side: SIDE,
+            gray: self.gray.as_deref(),
+            depth: self.depth.as_deref(),
         }
     }
 }
@@ -291,59 +314,176 @@ impl ReplayMemory {
         rule: Option<&RewardRule>,
         mut progress: impl FnMut(usize),
     ) -> Result<usize, DataError> {
-        use rayon::prelude::*;
         let range = self.cfg().depth_range;
+        let prep = self.cfg().preprocessing();
         let ids: Vec<i64> = if episodes.is_empty() {
             ds.episodes()?.iter().map(|e| e.id).collect()
         } else {
             episodes.to_vec()
         };
-        let mut loaded = 0;
+        let mut all = Vec::new();
         for ep in ids {
-            let steps = ds.steps_of(ep)?;
-            // SQLite reads are serial; decoding and preprocessing parallel.
-            for chunk in steps.chunks(64) {
+            all.extend(ds.steps_of(ep)?.into_iter().map(|s| (ep, s)));
+        }
+        let path = ds.path();
+        let mut loaded = 0;
+        // SQLite reads are serial (one connection); while this thread reads
+        // a chunk, the previous one is decoded in parallel.
+        std::thread::scope(|scope| -> Result<(), DataError> {
+            let mut pending = None;
+            for chunk in all.chunks(64) {
                 let mut raw = Vec::with_capacity(chunk.len());
-                for &s in chunk {
-                    raw.push((
-                        ds.load_step_logs(ep, s)?,
-                        ds.load_encoded(ep, s, "gray")?,
-                        ds.load_encoded(ep, s, "depth")?,
-                    ));
+                for &(ep, s) in chunk {
+                    // The cached preprocessed state where there is one,
+                    // else the native frames.
+                    let states = ds.load_states(ep, s, &prep)?;
+                    let frames = if states.is_empty() {
+                        (
+                            ds.load_encoded(ep, s, "gray")?,
+                            ds.load_encoded(ep, s, "depth")?,
+                        )
+                    } else {
+                        (Vec::new(), Vec::new())
+                    };
+                    raw.push((ep, ds.load_step_logs(ep, s)?, states, frames));
                 }
-                let path = ds.path();
-                let stored: Vec<StoredStep> = raw
-                    .par_iter()
-                    .map(|(r, g, d)| -> Result<StoredStep, DataError> {
-                        let g = g
-                            .iter()
-                            .map(|f| f.decode(path))
-                            .collect::<Result<Vec<_>, _>>()?;
-                        let d = d
-                            .iter()
-                            .map(|f| f.decode(path))
-                            .collect::<Result<Vec<_>, _>>()?;
-                        let reward = rule.map_or(r.reward, |rule| rule.reward(r.raw_reward));
-                        Ok(StoredStep::from_frames(
-                            ep,
-                            &g,
-                            &d,
-                            r.action,
-                            reward as f32,
-                            // As recorded: a day still being recorded (a
-                            // run that stopped) has not ended yet.
-                            r.terminal,
-                            &range,
-                        ))
-                    })
-                    .collect::<Result<_, _>>()?;
-                loaded += stored.len();
-                for s in stored {
-                    self.push(s);
+                if let Some(h) = pending.take() {
+                    loaded += self.push_decoded(h)?;
+                    progress(loaded);
                 }
+                pending = Some(scope.spawn(move || decode_chunk(raw, path, rule, &range)));
+            }
+            if let Some(h) = pending.take() {
+                loaded += self.push_decoded(h)?;
                 progress(loaded);
             }
-        }
+            Ok(())
+        })?;
         Ok(loaded)
     }
+
+    fn push_decoded(
+        &mut self,
+        h: std::thread::ScopedJoinHandle<'_, Result<Vec<StoredStep>, DataError>>,
+    ) -> Result<usize, DataError> {
+        let stored = h.join().expect("a decoding thread panicked")?;
+        let n = stored.len();
+        for s in stored {
+            self.push(s);
+        }
+        Ok(n)
+    }
+}
+
+/// A step as read from the dataset: episode, logs, cached states, frames.
+type RawStep = (
+    i64,
+    crate::StepRecord,
+    Vec<crate::EncodedState>,
+    (Vec<crate::EncodedFrame>, Vec<crate::EncodedFrame>),
+);
+
+/// Decodes steps read from a dataset, in parallel.
+fn decode_chunk(
+    raw: Vec<RawStep>,
+    path: &std::path::Path,
+    rule: Option<&RewardRule>,
+    range: &DepthRange,
+) -> Result<Vec<StoredStep>, DataError> {
+    use rayon::prelude::*;
+    raw.par_iter()
+        .map(|(ep, r, states, (g, d))| -> Result<StoredStep, DataError> {
+            let reward = rule.map_or(r.reward, |rule| rule.reward(r.raw_reward));
+            let mut step = if states.is_empty() {
+                let decode = |fs: &Vec<crate::EncodedFrame>| {
+                    fs.iter()
+                        .map(|f| f.decode(path))
+                        .collect::<Result<Vec<_>, _>>()
+                };
+                StoredStep::from_frames(*ep, &decode(g)?, &decode(d)?, 0, 0.0, false, range)
+            } else {
+                let mut step = StoredStep {
+                    episode: *ep,
+                    gray: None,
+                    depth: None,
+                    action: 0,
+                    reward: 0.0,
+                    ends_episode: false,
+                };
+                for st in states {
+                    let px = Some(st.decode(path, FRAMES)?.into_boxed_slice());
+                    match st.camera.as_str() {
+                        "gray" => step.gray = px,
+                        _ => step.depth = px,
+                    }
+                }
+                step
+            };
+            step.action = r.action;
+            step.reward = reward as f32;
+            // As recorded: a day still being recorded (a run that stopped)
+            // has not ended yet.
+            step.ends_episode = r.terminal;
+            Ok(step)
+        })
+        .collect()
+}
+
+/// Fills a dataset's `states` cache for `config`'s preprocessing: every step
+/// without one is decoded, preprocessed and stored, a transaction per batch
+/// of steps. Returns the steps prepared.
+pub fn prepare_states(
+    ds: &mut Dataset,
+    config: &ReplayConfig,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<usize, DataError> {
+    use rayon::prelude::*;
+    let prep = config.preprocessing();
+    let mut todo = Vec::new();
+    for ep in ds.episodes()? {
+        todo.extend(
+            ds.steps_without_states(ep.id, &prep)?
+                .into_iter()
+                .map(|s| (ep.id, s)),
+        );
+    }
+    let mut done = 0;
+    for chunk in todo.chunks(64) {
+        let mut raw = Vec::with_capacity(chunk.len());
+        for &(ep, s) in chunk {
+            raw.push((
+                ds.load_encoded(ep, s, "gray")?,
+                ds.load_encoded(ep, s, "depth")?,
+            ));
+        }
+        let path = ds.path().to_path_buf();
+        let steps: Vec<StoredStep> = raw
+            .par_iter()
+            .map(|(g, d)| -> Result<StoredStep, DataError> {
+                let decode = |fs: &Vec<crate::EncodedFrame>| {
+                    fs.iter()
+                        .map(|f| f.decode(&path))
+                        .collect::<Result<Vec<_>, _>>()
+                };
+                Ok(StoredStep::from_frames(
+                    0,
+                    &decode(g)?,
+                    &decode(d)?,
+                    0,
+                    0.0,
+                    false,
+                    &config.depth_range,
+                ))
+            })
+            .collect::<Result<_, _>>()?;
+        let rows: Vec<_> = chunk
+            .iter()
+            .zip(&steps)
+            .map(|(&(ep, s), st)| (ep, s, st.prepared(&prep)))
+            .collect();
+        ds.add_states(&rows)?;
+        done += chunk.len();
+        progress(done, todo.len());
+    }
+    Ok(done)
 }

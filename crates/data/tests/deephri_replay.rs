@@ -221,3 +221,128 @@ fn replay_loads_a_dataset_with_preprocessed_states() {
         mdqn_frames::preprocess_u8(&common::step(1, 2, 320, 240).gray, 198, &Default::default());
     assert_eq!(m.step(1).gray.as_deref().unwrap(), &want[..]);
 }
+
+fn recorded(dir: &std::path::Path, steps: i64, prepared: bool) -> Dataset {
+    let mut ds = Dataset::create(&dir.join("s.sqlite")).unwrap();
+    ds.add_episode(
+        Some(1),
+        &EpisodeMeta {
+            environment: "test".into(),
+            reward_rule: "x".into(),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let cfg = ReplayConfig::default();
+    let prep = cfg.preprocessing();
+    for s in 1..=steps {
+        let mut st = common::step(1, s, 320, 240);
+        st.terminal = s == steps;
+        let stored =
+            StoredStep::from_frames(1, &st.gray, &st.depth, 0, 0.0, false, &cfg.depth_range);
+        let p = stored.prepared(&prep);
+        ds.record_step_prepared(&st, prepared.then_some(&p)).unwrap();
+    }
+    ds
+}
+
+fn loaded(ds: &Dataset, cfg: ReplayConfig) -> Vec<StoredStep> {
+    let mut m = ReplayMemory::new(cfg);
+    m.load(ds, &[], None, |_| {}).unwrap();
+    (0..m.len_steps()).map(|i| m.step(i).clone()).collect()
+}
+
+#[test]
+fn prepared_states_load_exactly_as_the_native_frames_do() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = recorded(dir.path(), 6, true);
+    assert_eq!(ds.state_counts().unwrap().0, 6);
+    let cached = loaded(&ds, ReplayConfig::default());
+    // Another depth range names another preprocessing: the cache is not
+    // used, the frames are decoded and scaled again.
+    let other = ReplayConfig {
+        depth_range: mdqn_frames::DepthRange {
+            near_mm: 500.0,
+            far_mm: 4000.0,
+        },
+        ..Default::default()
+    };
+    assert_ne!(other.preprocessing(), ReplayConfig::default().preprocessing());
+    std::fs::create_dir(dir.path().join("plain")).unwrap();
+    let plain = recorded(&dir.path().join("plain"), 6, false);
+    assert_eq!(plain.state_counts().unwrap().0, 0);
+    assert_eq!(cached, loaded(&plain, ReplayConfig::default()));
+    assert_ne!(cached, loaded(&ds, other));
+    assert!(ds.verify().unwrap().is_empty());
+}
+
+#[test]
+fn prepare_fills_the_cache_of_a_dataset_recorded_without_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut ds = recorded(dir.path(), 70, false);
+    let before = loaded(&ds, ReplayConfig::default());
+    let mut calls = Vec::new();
+    let n = mdqn_data::replay::prepare_states(&mut ds, &ReplayConfig::default(), |d, all| {
+        calls.push((d, all))
+    })
+    .unwrap();
+    assert_eq!(n, 70);
+    assert_eq!(calls, vec![(64, 70), (70, 70)]);
+    assert_eq!(ds.state_counts().unwrap().0, 70);
+    assert_eq!(before, loaded(&ds, ReplayConfig::default()));
+    // Nothing left to do the second time.
+    assert_eq!(
+        mdqn_data::replay::prepare_states(&mut ds, &ReplayConfig::default(), |_, _| {}).unwrap(),
+        0
+    );
+}
+
+#[test]
+fn a_version_1_dataset_reads_as_it_is_and_upgrades_when_opened_for_writing() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = {
+        let ds = recorded(dir.path(), 3, false);
+        ds.path().to_path_buf()
+    };
+    // What mdqn wrote before the states cache.
+    rusqlite::Connection::open(&path)
+        .unwrap()
+        .execute_batch("DROP TABLE states; PRAGMA user_version = 1;")
+        .unwrap();
+    let ro = Dataset::open_read_only(&path).unwrap();
+    assert_eq!(ro.state_counts().unwrap(), (0, 0));
+    assert_eq!(loaded(&ro, ReplayConfig::default()).len(), 3);
+    drop(ro);
+    let mut rw = Dataset::open(&path).unwrap();
+    assert_eq!(
+        mdqn_data::replay::prepare_states(&mut rw, &ReplayConfig::default(), |_, _| {}).unwrap(),
+        3
+    );
+    drop(rw);
+    let version: i64 = rusqlite::Connection::open(&path)
+        .unwrap()
+        .query_row("PRAGMA user_version", [], |r| r.get(0))
+        .unwrap();
+    assert_eq!(version, mdqn_data::dataset::SCHEMA_VERSION);
+}
+
+#[test]
+fn a_corrupt_prepared_state_is_reported_with_the_file_and_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = recorded(dir.path(), 3, true).path().to_path_buf();
+    rusqlite::Connection::open(&path)
+        .unwrap()
+        .execute(
+            "UPDATE states SET data = x'00010203' WHERE step = 2 AND camera = 'depth'",
+            [],
+        )
+        .unwrap();
+    let ds = Dataset::open_read_only(&path).unwrap();
+    let problems = ds.verify().unwrap();
+    assert_eq!(problems.len(), 1, "{problems:?}");
+    assert!(problems[0].contains("episode 1, step 2: preprocessed depth state"));
+    let mut m = ReplayMemory::new(ReplayConfig::default());
+    let err = m.load(&ds, &[], None, |_| {}).unwrap_err().to_string();
+    assert!(err.contains(&path.display().to_string()), "{err}");
+    assert!(err.contains("episode 1, step 2"), "{err}");
+}

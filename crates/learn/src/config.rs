@@ -50,7 +50,8 @@ section!(Memory {
     capacity: usize,
     day_end_terminal: bool,
     depth_near_mm: f32,
-    depth_far_mm: f32
+    depth_far_mm: f32,
+    record_states: bool
 });
 section!(Reward {
     threshold: f64,

@@ -507,19 +507,28 @@ impl Run {
             let reward = rule.reward(out.raw_reward);
             let terminal = out.episode_end || step == t_max;
             let (use_g, use_d) = self.streams();
-            self.dataset.record_step(&StepRecord {
-                episode: e as i64,
-                step: step as i64,
-                gray: if use_g { obs.gray.clone() } else { Vec::new() },
-                depth: if use_d { obs.depth.clone() } else { Vec::new() },
-                action: action.index() as u8,
-                raw_reward: out.raw_reward,
-                reward,
-                terminal,
-                started_at: Some(started),
-                ended_at: Some(unix_now()),
-                decision: Some(decision.clone()),
-            })?;
+            let prep = Self::replay_config(&self.cfg).preprocessing();
+            let prepared = self
+                .cfg
+                .memory
+                .record_states
+                .then(|| stored.prepared(&prep));
+            self.dataset.record_step_prepared(
+                &StepRecord {
+                    episode: e as i64,
+                    step: step as i64,
+                    gray: if use_g { obs.gray.clone() } else { Vec::new() },
+                    depth: if use_d { obs.depth.clone() } else { Vec::new() },
+                    action: action.index() as u8,
+                    raw_reward: out.raw_reward,
+                    reward,
+                    terminal,
+                    started_at: Some(started),
+                    ended_at: Some(unix_now()),
+                    decision: Some(decision.clone()),
+                },
+                prepared.as_ref(),
+            )?;
             stored.episode = e as i64;
             stored.action = action.index() as u8;
             stored.reward = reward as f32;
