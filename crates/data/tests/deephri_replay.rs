@@ -241,7 +241,8 @@ fn recorded(dir: &std::path::Path, steps: i64, prepared: bool) -> Dataset {
         let stored =
             StoredStep::from_frames(1, &st.gray, &st.depth, 0, 0.0, false, &cfg.depth_range);
         let p = stored.prepared(&prep);
-        ds.record_step_prepared(&st, prepared.then_some(&p)).unwrap();
+        ds.record_step_prepared(&st, prepared.then_some(&p))
+            .unwrap();
     }
     ds
 }
@@ -267,7 +268,10 @@ fn prepared_states_load_exactly_as_the_native_frames_do() {
         },
         ..Default::default()
     };
-    assert_ne!(other.preprocessing(), ReplayConfig::default().preprocessing());
+    assert_ne!(
+        other.preprocessing(),
+        ReplayConfig::default().preprocessing()
+    );
     std::fs::create_dir(dir.path().join("plain")).unwrap();
     let plain = recorded(&dir.path().join("plain"), 6, false);
     assert_eq!(plain.state_counts().unwrap().0, 0);
