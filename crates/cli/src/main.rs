@@ -14,6 +14,7 @@ use mdqn_model::{
 
 mod bench;
 mod dataset;
+mod robot;
 mod sim;
 mod train;
 
@@ -79,6 +80,11 @@ enum Command {
     /// One agent per failure penalty, and the true positive rate against it (Fig. 8).
     Sweep(train::SweepArgs),
     /// The social simulator: list and render scenarios, time a step.
+    /// A real robot: check that mdqn can drive it.
+    Robot {
+        #[command(subcommand)]
+        what: robot::RobotCommand,
+    },
     Sim {
         #[command(subcommand)]
         what: sim::SimCommand,
@@ -153,6 +159,7 @@ fn main() -> Result<()> {
         Command::Bench(args) => bench::run(args)?,
         Command::Dataset { what } => dataset::run(what)?,
         Command::Sim { what } => sim::run(what)?,
+        Command::Robot { what } => robot::run(what)?,
         Command::Train(args) => train::train(args)?,
         Command::Eval(args) => train::eval(args)?,
         Command::Sweep(args) => train::sweep(args)?,

@@ -21,9 +21,13 @@ pub struct TrainArgs {
     /// Run directory: created, or resumed where it stopped.
     #[arg(long, default_value = "runs/default")]
     run: PathBuf,
-    /// Where the robot acts: `simulator` (the default).
-    #[arg(long, default_value = "simulator")]
-    env: String,
+    /// Where the robot acts: `simulator` (the default) or `pepper`
+    /// (default: the experiment file's `environment.kind`).
+    #[arg(long)]
+    env: Option<String>,
+    /// The robot's address, e.g. `tcp://pepper.local:9559` (with `--env pepper`).
+    #[arg(long)]
+    url: Option<String>,
     /// Episodes (days), M.
     #[arg(long)]
     episodes: Option<u64>,
@@ -60,6 +64,12 @@ impl TrainArgs {
         if let Some(v) = self.penalty {
             sets.push(format!("reward.penalty={v:?}"));
         }
+        if let Some(v) = &self.env {
+            sets.push(format!("environment.kind={v:?}"));
+        }
+        if let Some(v) = &self.url {
+            sets.push(format!("pepper.url={v:?}"));
+        }
         for s in &sets {
             cfg.set(s).map_err(anyhow::Error::msg)?;
         }
@@ -67,10 +77,7 @@ impl TrainArgs {
     }
 }
 
-fn environment(cfg: &ExperimentConfig, env: &str) -> Result<mdqn_sim::Simulator> {
-    if env != "simulator" {
-        bail!("environment {env:?} is not available in this build; use --env simulator");
-    }
+fn simulator(cfg: &ExperimentConfig) -> Result<mdqn_sim::Simulator> {
     let e = &cfg.environment;
     let behaviour = (!e.behaviour.is_empty()).then(|| PathBuf::from(&e.behaviour));
     crate::sim::simulator(
@@ -81,29 +88,96 @@ fn environment(cfg: &ExperimentConfig, env: &str) -> Result<mdqn_sim::Simulator>
     )
 }
 
+/// The robot's settings from the experiment's `[pepper]` section.
+pub fn pepper_config(cfg: &ExperimentConfig) -> Result<mdqn_naoqi::pepper::PepperConfig> {
+    use mdqn_naoqi::pepper::{PepperConfig, TouchSensor};
+    use std::time::Duration;
+    let p = &cfg.pepper;
+    let secs = |v: f64, what: &str| {
+        Duration::try_from_secs_f64(v)
+            .with_context(|| format!("pepper.{what} = {v}: not a duration"))
+    };
+    Ok(PepperConfig {
+        url: p.url.clone(),
+        credentials: (!p.user.is_empty()).then(|| mdqn_naoqi::Credentials {
+            user: p.user.clone(),
+            token: p.password.clone(),
+        }),
+        sensor: match p.sensor.as_str() {
+            "hand" => TouchSensor::Hand,
+            "serial" => TouchSensor::Serial {
+                path: p.serial_port.clone(),
+                baud: p.serial_baud,
+            },
+            other => bail!("pepper.sensor = {other:?}: expected \"hand\" or \"serial\""),
+        },
+        frame_interval: secs(p.frame_interval_s, "frame_interval_s")?,
+        handshake_wait: secs(p.handshake_wait_s, "handshake_wait_s")?,
+        depth_colour_space: p.depth_colour_space,
+        call_timeout: secs(p.call_timeout_s, "call_timeout_s")?,
+        reconnect_for: secs(p.reconnect_for_s, "reconnect_for_s")?,
+    })
+}
+
+/// The environment the experiment names, and for a robot what stops it.
+fn environment(
+    cfg: &ExperimentConfig,
+) -> Result<(
+    Box<dyn mdqn_env::Environment>,
+    Option<mdqn_naoqi::pepper::Stopper>,
+)> {
+    match cfg.environment.kind.as_str() {
+        "simulator" => Ok((Box::new(simulator(cfg)?), None)),
+        "pepper" => {
+            let pc = pepper_config(cfg)?;
+            let url = pc.url.clone();
+            let robot = mdqn_naoqi::pepper::Pepper::connect(pc).with_context(|| {
+                format!(
+                    "connecting to Pepper at {url} (check it with `mdqn robot check --url {url}`)"
+                )
+            })?;
+            let stopper = robot.stopper();
+            Ok((Box::new(robot), Some(stopper)))
+        }
+        other => bail!("environment {other:?}: expected simulator or pepper"),
+    }
+}
+
 /// Runs (or resumes) an experiment; Ctrl-C stops it cleanly between steps.
 pub fn train(args: TrainArgs) -> Result<()> {
     let cfg = args.config()?;
     let mut run = Run::open(&args.run, cfg)
         .with_context(|| format!("opening the run in {}", args.run.display()))?;
     let cfg = ExperimentConfig::from_file(&args.run.join("config.toml"))?;
-    let mut env = environment(&cfg, &args.env)?;
+    let (mut env, stopper) = environment(&cfg)?;
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();
-        let _ = ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst));
+        // A robot stops moving at once; the run stops after the step.
+        let _ = ctrlc::set_handler(move || {
+            stop.store(true, Ordering::SeqCst);
+            if let Some(s) = &stopper {
+                if let Err(e) = s.stop() {
+                    eprintln!("could not stop the robot: {e}");
+                }
+            }
+        });
     }
     println!(
         "run {}: {} episodes of {} steps in the {} ({}), from episode {} ({:?})",
         args.run.display(),
         cfg.experiment.episodes,
         cfg.experiment.steps_per_episode,
-        args.env,
-        cfg.environment.scenario,
+        cfg.environment.kind,
+        if cfg.environment.kind == "simulator" {
+            cfg.environment.scenario.clone()
+        } else {
+            cfg.pepper.url.clone()
+        },
         run.progress().episode,
         run.progress().phase
     );
-    let figures = run.run(&mut env, &|| stop.load(Ordering::SeqCst))?;
+    let figures = run.run(env.as_mut(), &|| stop.load(Ordering::SeqCst))?;
     for f in &figures {
         println!(
             "episode {:>3}: {:>5} steps, handshakes {:>4} ok {:>4} failed, reward {:>7.2}, ε {:.3}, {} updates, |TD| {:.4}/{:.4}, max Q {:.3}/{:.3}, {:.0}+{:.0} s",
@@ -378,8 +452,8 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
         println!("== penalty {p}: {}", dir.display());
         let mut run = Run::open(&dir, cfg)?;
         let cfg = ExperimentConfig::from_file(&dir.join("config.toml"))?;
-        let mut env = environment(&cfg, &args.train.env)?;
-        run.run(&mut env, &|| false)?;
+        let (mut env, _) = environment(&cfg)?;
+        run.run(env.as_mut(), &|| false)?;
         let mut m = checkpoint::load(&dir.join("checkpoints/latest.safetensors"))?.model;
         let e = eval::evaluate(&mut m, &set, Normalisation::Softmax)?;
         println!(

@@ -63,6 +63,19 @@ section!(EnvironmentConfig {
     scenario: String,
     behaviour: String
 });
+section!(Pepper {
+    url: String,
+    user: String,
+    password: String,
+    sensor: String,
+    serial_port: String,
+    serial_baud: u32,
+    frame_interval_s: f64,
+    handshake_wait_s: f64,
+    depth_colour_space: i32,
+    call_timeout_s: f64,
+    reconnect_for_s: f64
+});
 
 /// A whole experiment.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
@@ -80,6 +93,8 @@ pub struct ExperimentConfig {
     pub reward: Reward,
     /// Where the robot acts.
     pub environment: EnvironmentConfig,
+    /// The robot, where `environment.kind` is `pepper`.
+    pub pepper: Pepper,
 }
 
 impl Default for ExperimentConfig {
@@ -184,7 +199,12 @@ impl ExperimentConfig {
             &self.training.optimizer,
             &["centred-rmsprop", "rmsprop"],
         )?;
-        one_of("environment.kind", &self.environment.kind, &["simulator"])?;
+        one_of(
+            "environment.kind",
+            &self.environment.kind,
+            &["simulator", "pepper"],
+        )?;
+        one_of("pepper.sensor", &self.pepper.sensor, &["hand", "serial"])?;
         if self.training.minibatch == 0
             || self.training.minibuffer == 0
             || self.memory.capacity == 0

@@ -386,13 +386,15 @@ impl Pepper {
     /// Stops any motion and returns the arm to rest (on Ctrl-C, and when
     /// the environment is dropped).
     pub fn stop(&self) -> Result<(), Error> {
-        if self.link.is_none() {
-            return Ok(());
+        self.stopper().stop()
+    }
+
+    /// A handle that stops the robot from another thread (a Ctrl-C
+    /// handler) while a step runs.
+    pub fn stopper(&self) -> Stopper {
+        Stopper {
+            motion: self.link.as_ref().map(|l| l.motion.clone()),
         }
-        if self.link().motion.has_method("stopMove") {
-            self.link().motion.call("stopMove", &[])?;
-        }
-        self.rest_arm()
     }
 
     /// Whether the right hand is touched now.
@@ -425,6 +427,8 @@ impl Pepper {
                         Ok(0.0)
                     }
                     Action::Look => {
+                        // Face the room, then let awareness find a person.
+                        me.joints(&["HeadYaw", "HeadPitch"], &[0.0, -0.1], 0.8)?;
                         if let Some(a) = &me.link().awareness {
                             a.call("setEngagementMode", &[Value::from("FullyEngaged")])?;
                             a.call("setTrackingMode", &[Value::from("Head")])?;
@@ -494,6 +498,55 @@ impl Pepper {
             }
             Ok((obs?, reward))
         })
+    }
+}
+
+fn joints(motion: &Service, names: &[&str], angles: &[f64], seconds: f64) -> Result<(), Error> {
+    let names = Value::List(names.iter().map(|&n| Value::from(n)).collect());
+    let angles = Value::List(angles.iter().map(|&a| Value::Float(a as f32)).collect());
+    let times = Value::List(vec![
+        Value::Float(seconds as f32);
+        angles.items().map_or(0, |a| a.len())
+    ]);
+    motion
+        .call(
+            "angleInterpolation",
+            &[names, angles, times, Value::Bool(true)],
+        )
+        .map(|_| ())
+}
+
+fn rest(motion: &Service) -> Result<(), Error> {
+    joints(
+        motion,
+        &[
+            "RShoulderPitch",
+            "RShoulderRoll",
+            "RElbowYaw",
+            "RElbowRoll",
+            "RWristYaw",
+        ],
+        &[1.55, -0.12, 1.22, 0.52, 0.0],
+        1.0,
+    )
+}
+
+/// Stops the robot's motion and rests its arm, from any thread.
+#[derive(Clone)]
+pub struct Stopper {
+    motion: Option<Service>,
+}
+
+impl Stopper {
+    /// Stops every move and returns the arm to rest.
+    pub fn stop(&self) -> Result<(), Error> {
+        let Some(m) = &self.motion else {
+            return Ok(());
+        };
+        if m.has_method("stopMove") {
+            m.call("stopMove", &[])?;
+        }
+        rest(m)
     }
 }
 

@@ -16,6 +16,9 @@ pub fn have_qi() -> bool {
         .status()
         .map(|s| s.success())
         .unwrap_or(false);
+    if !ok && std::env::var_os("MDQN_REQUIRE_QI").is_some() {
+        panic!("MDQN_REQUIRE_QI is set but python3 cannot import qi (pip install qi==3.1.5)");
+    }
     if !ok {
         eprintln!("skipped: python3 with the PyPI package `qi` (pip install qi==3.1.5) is needed for the fake NAOqi");
     }
@@ -59,12 +62,20 @@ pub struct Fake {
 
 impl Fake {
     pub fn start(dir: &Path, port: u16, extra: &[&str]) -> Fake {
-        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fake_naoqi.py");
+        // From this crate's tests, or from another crate's that include this.
+        let here = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let script = [
+            here.join("tests/fake_naoqi.py"),
+            here.join("../naoqi/tests/fake_naoqi.py"),
+        ]
+        .into_iter()
+        .find(|p| p.exists())
+        .expect("tests/fake_naoqi.py of mdqn-naoqi");
         let (log, frames) = (dir.join("log.txt"), dir);
         let mut child = Command::new("python3")
             .arg(&script)
             .arg(port.to_string())
-            .arg(&frames)
+            .arg(frames)
             .arg(&log)
             .args(extra)
             .stdout(Stdio::piped())
