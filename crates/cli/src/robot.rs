@@ -25,6 +25,9 @@ pub enum RobotCommand {
         /// Password.
         #[arg(long)]
         password: Option<String>,
+        /// tcps:// only: the SHA-256 fingerprint the robot's certificate must have.
+        #[arg(long)]
+        tls_fingerprint: Option<String>,
     },
 }
 
@@ -35,6 +38,7 @@ pub fn run(cmd: RobotCommand) -> Result<()> {
         config,
         user,
         password,
+        tls_fingerprint,
     } = cmd;
     let mut cfg = match config {
         Some(p) => ExperimentConfig::from_file(&p)?,
@@ -48,6 +52,9 @@ pub fn run(cmd: RobotCommand) -> Result<()> {
     }
     if let Some(p) = password {
         cfg.pepper.password = p;
+    }
+    if let Some(f) = tls_fingerprint {
+        cfg.pepper.tls_fingerprint = f;
     }
     let pc = crate::train::pepper_config(&cfg)?;
     let r = mdqn_naoqi::pepper::check(&pc)?;

@@ -116,6 +116,10 @@ pub fn pepper_config(cfg: &ExperimentConfig) -> Result<mdqn_naoqi::pepper::Peppe
         depth_colour_space: p.depth_colour_space,
         call_timeout: secs(p.call_timeout_s, "call_timeout_s")?,
         reconnect_for: secs(p.reconnect_for_s, "reconnect_for_s")?,
+        tls: mdqn_naoqi::TlsTrust {
+            fingerprint: (!p.tls_fingerprint.is_empty()).then(|| p.tls_fingerprint.clone()),
+            insecure: p.tls_insecure,
+        },
     })
 }
 

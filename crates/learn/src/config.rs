@@ -74,7 +74,9 @@ section!(Pepper {
     handshake_wait_s: f64,
     depth_colour_space: i32,
     call_timeout_s: f64,
-    reconnect_for_s: f64
+    reconnect_for_s: f64,
+    tls_fingerprint: String,
+    tls_insecure: bool
 });
 
 /// A whole experiment.

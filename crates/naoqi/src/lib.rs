@@ -9,9 +9,13 @@
 //! - [`pepper`]: the robot: cameras, the four actions, the touch reward.
 //! - [`fsr`]: the original's force sensor, read from a serial port.
 //!
-//! Covered: NAOqi 2.5 and libqi 2.x/3.x over `tcp://` (port 9559), with or
-//! without user/password authentication. Not covered: `tcps://` (TLS), and
-//! remote object references (`o` values), which mdqn does not need.
+//! - [`tls`]: `tcps://`, with the robot's certificate pinned.
+//!
+//! Covered: NAOqi 2.5 and libqi 2.x/3.x over `tcp://` (port 9559) and over
+//! `tcps://` (TLS 1.2/1.3, NAOqi 2.9's port 9503), with or without
+//! user/password authentication. Not covered: remote object references (`o`
+//! values), which mdqn does not need, and authentication challenges beyond
+//! user/password.
 
 #![warn(missing_docs)]
 
@@ -20,9 +24,10 @@ pub mod message;
 pub mod pepper;
 pub mod session;
 pub mod signature;
+pub mod tls;
 pub mod value;
 
-pub use session::{Credentials, Service, Session};
+pub use session::{ConnectOptions, Credentials, Service, Session, TlsTrust};
 pub use signature::Type;
 pub use value::Value;
 

@@ -182,6 +182,20 @@ impl Message {
         Ok((m, HEADER + size))
     }
 
+    /// Parses a message from the start of a buffer that may hold only part
+    /// of it: `None` until it is whole.
+    pub fn parse_partial(bytes: &[u8]) -> Result<Option<(Message, usize)>, Error> {
+        let Some(h) = bytes.get(..HEADER) else {
+            return Ok(None);
+        };
+        let (mut m, size) = Message::parse_header(h.try_into().expect("28 bytes"))?;
+        let Some(body) = bytes.get(HEADER..HEADER + size) else {
+            return Ok(None);
+        };
+        m.payload = body.to_vec();
+        Ok(Some((m, HEADER + size)))
+    }
+
     /// Reads one message from a stream.
     pub fn read_from(r: &mut impl Read) -> Result<Message, Error> {
         let mut h = [0u8; HEADER];

@@ -15,7 +15,7 @@ use mdqn_frames::Frame;
 use rand::{Rng, SeedableRng};
 
 use crate::fsr::ForceSensor;
-use crate::session::{Credentials, Service, Session};
+use crate::session::{ConnectOptions, Credentials, Service, Session, TlsTrust};
 use crate::{Error, Value};
 
 /// Where the handshake's reward comes from.
@@ -53,6 +53,19 @@ pub struct PepperConfig {
     pub call_timeout: Duration,
     /// How long to keep reconnecting before giving up.
     pub reconnect_for: Duration,
+    /// How a `tcps://` robot's certificate is trusted.
+    pub tls: TlsTrust,
+}
+
+impl PepperConfig {
+    /// The session's options.
+    pub fn connect_options(&self) -> ConnectOptions {
+        ConnectOptions {
+            credentials: self.credentials.clone(),
+            timeout: self.call_timeout,
+            tls: self.tls.clone(),
+        }
+    }
 }
 
 impl Default for PepperConfig {
@@ -66,6 +79,7 @@ impl Default for PepperConfig {
             depth_colour_space: 17,
             call_timeout: Duration::from_secs(10),
             reconnect_for: Duration::from_secs(120),
+            tls: TlsTrust::default(),
         }
     }
 }
@@ -286,8 +300,7 @@ impl Pepper {
         let session = if retry {
             Session::connect_with_backoff(
                 &self.cfg.url,
-                self.cfg.credentials.as_ref(),
-                self.cfg.call_timeout,
+                &self.cfg.connect_options(),
                 self.cfg.reconnect_for,
                 |n, e| tracing::warn!("{}: reconnecting (attempt {n}): {e}", self.cfg.url),
             )?
@@ -613,7 +626,7 @@ pub struct CheckReport {
 
 /// Connects, lists the services mdqn needs, grabs one frame of each camera.
 pub fn check(cfg: &PepperConfig) -> Result<CheckReport, Error> {
-    let session = Session::connect(&cfg.url, cfg.credentials.as_ref(), cfg.call_timeout)?;
+    let session = Session::connect_with(&cfg.url, &cfg.connect_options())?;
     let all = session.services()?;
     let mut r = CheckReport::default();
     for s in SERVICES {

@@ -7,7 +7,7 @@
 //! reconnect with [`Session::connect_with_backoff`].
 
 use std::collections::HashMap;
-use std::io::{BufReader, BufWriter};
+use std::io::{BufWriter, Read, Write};
 use std::net::{TcpStream, ToSocketAddrs};
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::sync::mpsc::{self, Receiver, Sender};
@@ -45,39 +45,38 @@ pub struct Credentials {
     pub token: String,
 }
 
-/// Where to connect: `tcp://host:port`.
+/// Where to connect: `tcp://host:port` or `tcps://host:port`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Endpoint {
     /// Host name or address.
     pub host: String,
     /// Port.
     pub port: u16,
+    /// Over TLS (`tcps://`, NAOqi 2.9).
+    pub tls: bool,
 }
 
 impl Endpoint {
-    /// Parses `tcp://host:port` (port 9559 if absent).
+    /// Parses `tcp://host:port` (port 9559 if absent) or `tcps://host:port`
+    /// (port 9503 if absent).
     pub fn parse(url: &str) -> Result<Endpoint, Error> {
         let bad = |m: &str| Error::Url(url.to_string(), m.to_string());
         let (scheme, rest) = url
             .split_once("://")
-            .ok_or_else(|| bad("expected tcp://host:port"))?;
-        match scheme {
-            "tcp" => {}
-            "tcps" => {
-                return Err(bad(
-                    "TLS (tcps://, NAOqi 2.9) is not supported by this build; use the robot's tcp:// endpoint (port 9559)",
-                ))
-            }
-            other => return Err(bad(&format!("unknown scheme {other:?}"))),
-        }
+            .ok_or_else(|| bad("expected tcp://host:port or tcps://host:port"))?;
+        let (tls, default_port) = match scheme {
+            "tcp" => (false, 9559),
+            "tcps" => (true, 9503),
+            other => return Err(bad(&format!("unknown scheme {other:?} (tcp or tcps)"))),
+        };
         let rest = rest.trim_end_matches('/');
-        let (host, port) = match rest.rsplit_once(':') {
+        let (host, port) = match rest.rsplit_once(':').filter(|(h, _)| !h.ends_with(':')) {
             Some((h, p)) => (
                 h,
                 p.parse::<u16>()
                     .map_err(|_| bad("the port is not a number"))?,
             ),
-            None => (rest, 9559),
+            None => (rest, default_port),
         };
         if host.is_empty() {
             return Err(bad("no host"));
@@ -85,14 +84,48 @@ impl Endpoint {
         Ok(Endpoint {
             host: host.trim_matches(|c| c == '[' || c == ']').to_string(),
             port,
+            tls,
         })
     }
 }
 
 impl std::fmt::Display for Endpoint {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "tcp://{}:{}", self.host, self.port)
+        let scheme = if self.tls { "tcps" } else { "tcp" };
+        write!(f, "{scheme}://{}:{}", self.host, self.port)
     }
+}
+
+/// How a session connects.
+#[derive(Clone, Debug)]
+pub struct ConnectOptions {
+    /// User and password, if the robot asks.
+    pub credentials: Option<Credentials>,
+    /// Bound on connecting and on every call.
+    pub timeout: Duration,
+    /// How a `tcps://` peer's certificate is trusted.
+    pub tls: TlsTrust,
+}
+
+impl Default for ConnectOptions {
+    fn default() -> Self {
+        ConnectOptions {
+            credentials: None,
+            timeout: Duration::from_secs(10),
+            tls: TlsTrust::default(),
+        }
+    }
+}
+
+/// How the certificate of a `tcps://` robot is trusted. Robots present
+/// self-signed certificates, so none is trusted by default: pin its SHA-256
+/// fingerprint (the error of a first connection shows it), or accept any.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct TlsTrust {
+    /// SHA-256 of the certificate (hex, colons allowed).
+    pub fingerprint: Option<String>,
+    /// Accept any certificate (the link is encrypted but not authenticated).
+    pub insecure: bool,
 }
 
 /// A method of a remote object.
@@ -180,13 +213,16 @@ impl MetaObject {
     }
 }
 
+/// The reading half of a transport, for the reader thread.
+type ReadFn = Box<dyn FnMut(&mut [u8]) -> std::io::Result<usize> + Send>;
+
 type Waiters = Mutex<HashMap<u32, Sender<Message>>>;
 type Subscribers = Mutex<HashMap<(u32, u32, u32), Sender<Value>>>;
 
 struct Inner {
     peer: String,
     stream: TcpStream,
-    writer: Mutex<BufWriter<TcpStream>>,
+    writer: Mutex<Box<dyn Write + Send>>,
     next_id: AtomicU32,
     pending: Waiters,
     subscribers: Subscribers,
@@ -258,8 +294,21 @@ impl Session {
         credentials: Option<&Credentials>,
         timeout: Duration,
     ) -> Result<Session, Error> {
+        Session::connect_with(
+            url,
+            &ConnectOptions {
+                credentials: credentials.cloned(),
+                timeout,
+                ..Default::default()
+            },
+        )
+    }
+
+    /// [`Session::connect`] with every option (TLS trust among them).
+    pub fn connect_with(url: &str, opts: &ConnectOptions) -> Result<Session, Error> {
         let ep = Endpoint::parse(url)?;
         let peer = ep.to_string();
+        let timeout = opts.timeout;
         let io = |e: std::io::Error| Error::Peer(peer.clone(), e.to_string());
         let addrs: Vec<_> = (ep.host.as_str(), ep.port)
             .to_socket_addrs()
@@ -280,10 +329,26 @@ impl Session {
             io(last.unwrap_or_else(|| std::io::Error::other("no address for the host")))
         })?;
         stream.set_nodelay(true).map_err(io)?;
+        let shutdown = stream.try_clone().map_err(io)?;
+        let (writer, reader): (Box<dyn Write + Send>, ReadFn) = if ep.tls {
+            let tls = crate::tls::connect(&ep, stream, &opts.tls, timeout)
+                .map_err(|m| Error::Peer(peer.clone(), m))?;
+            let r = tls.clone();
+            (
+                Box::new(crate::tls::Writer(tls)),
+                Box::new(move |buf: &mut [u8]| crate::tls::read(&r, buf)),
+            )
+        } else {
+            let mut r = stream.try_clone().map_err(io)?;
+            (
+                Box::new(BufWriter::new(stream)),
+                Box::new(move |buf: &mut [u8]| r.read(buf)),
+            )
+        };
         let inner = Arc::new(Inner {
             peer: peer.clone(),
-            writer: Mutex::new(BufWriter::new(stream.try_clone().map_err(io)?)),
-            stream: stream.try_clone().map_err(io)?,
+            writer: Mutex::new(writer),
+            stream: shutdown,
             next_id: AtomicU32::new(1),
             pending: Mutex::new(HashMap::new()),
             subscribers: Mutex::new(HashMap::new()),
@@ -291,16 +356,16 @@ impl Session {
             alive: AtomicBool::new(true),
             timeout,
         });
-        let reader = Arc::downgrade(&inner);
+        let weak = Arc::downgrade(&inner);
         std::thread::Builder::new()
             .name(format!("qi reader {peer}"))
-            .spawn(move || read_loop(stream, reader))
+            .spawn(move || read_loop(reader, weak))
             .map_err(io)?;
         let mut session = Session {
             inner,
             directory: Arc::new(MetaObject::default()),
         };
-        session.authenticate(credentials)?;
+        session.authenticate(opts.credentials.as_ref())?;
         session.directory = Arc::new(session.meta_object(SERVICE_DIRECTORY, MAIN_OBJECT)?);
         Ok(session)
     }
@@ -310,8 +375,7 @@ impl Session {
     /// failed attempt.
     pub fn connect_with_backoff(
         url: &str,
-        credentials: Option<&Credentials>,
-        timeout: Duration,
+        opts: &ConnectOptions,
         give_up: Duration,
         mut report: impl FnMut(u32, &Error),
     ) -> Result<Session, Error> {
@@ -320,7 +384,7 @@ impl Session {
         let mut attempt = 0;
         loop {
             attempt += 1;
-            match Session::connect(url, credentials, timeout) {
+            match Session::connect_with(url, opts) {
                 Ok(s) => return Ok(s),
                 // Wrong credentials or a wrong URL do not heal with time.
                 Err(e @ (Error::Auth(..) | Error::Url(..))) => return Err(e),
@@ -644,57 +708,86 @@ impl Service {
     }
 }
 
-fn read_loop(stream: TcpStream, inner: std::sync::Weak<Inner>) {
-    let mut r = BufReader::with_capacity(1 << 16, stream);
+/// Reads messages until the stream ends; `read` may time out (TLS polls),
+/// which only means nothing has come yet.
+fn read_loop(mut read: ReadFn, inner: std::sync::Weak<Inner>) {
+    let mut buf: Vec<u8> = Vec::with_capacity(1 << 16);
+    let mut chunk = vec![0u8; 1 << 16];
     loop {
-        let m = Message::read_from(&mut r);
+        let got = read(&mut chunk);
         let Some(inner) = inner.upgrade() else {
             return;
         };
-        let m = match m {
-            Ok(m) => m,
-            Err(e) => {
-                if inner.alive.swap(false, Ordering::SeqCst) {
-                    tracing::warn!("{}: connection lost: {e}", inner.peer);
-                }
-                // Dropping the senders wakes every waiting call.
-                inner.pending.lock().expect("lock").clear();
-                inner.subscribers.lock().expect("lock").clear();
-                return;
+        let fail = |why: String| {
+            if inner.alive.swap(false, Ordering::SeqCst) {
+                tracing::warn!("{}: connection lost: {why}", inner.peer);
             }
+            // Dropping the senders wakes every waiting call.
+            inner.pending.lock().expect("lock").clear();
+            inner.subscribers.lock().expect("lock").clear();
         };
-        match m.kind {
-            Kind::Reply | Kind::Error | Kind::Canceled => {
-                if let Some(tx) = inner.pending.lock().expect("lock").remove(&m.id) {
-                    let _ = tx.send(m);
-                }
+        match got {
+            Ok(0) => return fail("the peer closed the connection".into()),
+            Ok(n) => buf.extend_from_slice(&chunk[..n]),
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock
+                        | std::io::ErrorKind::TimedOut
+                        | std::io::ErrorKind::Interrupted
+                ) =>
+            {
+                continue
             }
-            Kind::Event => {
-                let key = (m.service, m.object, m.action);
-                let t = inner.signal_types.lock().expect("lock").get(&key).cloned();
-                if let Some(t) = t {
-                    let v = if m.flags & FLAG_DYNAMIC_PAYLOAD != 0 {
-                        value::decode(&Type::Dynamic, &m.payload)
-                    } else {
-                        value::decode(&t, &m.payload)
-                    };
-                    match v {
-                        Ok(v) => {
-                            if let Some(tx) = inner.subscribers.lock().expect("lock").get(&key) {
-                                let _ = tx.send(v);
-                            }
+            Err(e) => return fail(e.to_string()),
+        }
+        let mut used = 0;
+        loop {
+            match Message::parse_partial(&buf[used..]) {
+                Ok(Some((m, n))) => {
+                    used += n;
+                    dispatch(&inner, m);
+                }
+                Ok(None) => break,
+                Err(e) => return fail(e.to_string()),
+            }
+        }
+        buf.drain(..used);
+    }
+}
+
+fn dispatch(inner: &Inner, m: Message) {
+    match m.kind {
+        Kind::Reply | Kind::Error | Kind::Canceled => {
+            if let Some(tx) = inner.pending.lock().expect("lock").remove(&m.id) {
+                let _ = tx.send(m);
+            }
+        }
+        Kind::Event => {
+            let key = (m.service, m.object, m.action);
+            let t = inner.signal_types.lock().expect("lock").get(&key).cloned();
+            if let Some(t) = t {
+                let v = if m.flags & FLAG_DYNAMIC_PAYLOAD != 0 {
+                    value::decode(&Type::Dynamic, &m.payload)
+                } else {
+                    value::decode(&t, &m.payload)
+                };
+                match v {
+                    Ok(v) => {
+                        if let Some(tx) = inner.subscribers.lock().expect("lock").get(&key) {
+                            let _ = tx.send(v);
                         }
-                        Err(e) => {
-                            tracing::warn!("{}: an event that does not decode: {e}", inner.peer)
-                        }
+                    }
+                    Err(e) => {
+                        tracing::warn!("{}: an event that does not decode: {e}", inner.peer)
                     }
                 }
             }
-            Kind::Capability => tracing::debug!("{}: capabilities received", inner.peer),
-            k => tracing::debug!(
-                "{}: ignoring a {k:?} message (this client serves nothing)",
-                inner.peer
-            ),
         }
+        Kind::Capability => tracing::debug!("{}: capabilities received", inner.peer),
+        k => tracing::debug!(
+            "{}: ignoring a {k:?} message (this client serves nothing)",
+            inner.peer
+        ),
     }
 }

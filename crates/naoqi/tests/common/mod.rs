@@ -1,11 +1,11 @@
 //! A fake NAOqi (tests/fake_naoqi.py) served by the real libqi, with frames
-//! rendered by mdqn's simulator.
+//! rendered by mdqn's simulator. Each test binary uses part of it.
+#![allow(dead_code)]
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 
-use mdqn_env::Environment;
 use mdqn_frames::Frame;
 
 /// Whether python3 with the `qi` package is here; prints why not.
@@ -41,7 +41,7 @@ pub fn write_frames(dir: &Path) -> (Vec<Frame>, Vec<Frame>) {
         ..Default::default()
     })
     .unwrap();
-    let (obs, _) = sim.reset(1).unwrap();
+    let (obs, _) = mdqn_env::Environment::reset(&mut sim, 1).unwrap();
     for (i, f) in obs.gray.iter().enumerate() {
         let b: Vec<u8> = f.pixels.iter().map(|&p| p as u8).collect();
         std::fs::write(dir.join(format!("gray_{i}.raw")), b).unwrap();
@@ -117,7 +117,3 @@ impl Drop for Fake {
         let _ = self.child.wait();
     }
 }
-
-/// Keeps an environment type in use for the compiler.
-#[allow(dead_code)]
-pub fn is_env(_: &dyn Environment) {}
