@@ -440,6 +440,11 @@ pub struct SweepArgs {
     /// Held-out seeds per scenario for the evaluation.
     #[arg(long, default_value_t = 10)]
     seeds: u64,
+    /// Keep each finished agent's dataset (about 17 GB at the paper's
+    /// scale); by default it is removed once the agent is done, keeping its
+    /// checkpoints and episodes.jsonl, so that five agents fit on one disk.
+    #[arg(long)]
+    keep_datasets: bool,
 }
 
 /// Trains one agent per failure penalty, everything else equal, and plots
@@ -458,6 +463,21 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
         let cfg = ExperimentConfig::from_file(&dir.join("config.toml"))?;
         let (mut env, _) = environment(&cfg)?;
         run.run(env.as_mut(), &|| false)?;
+        if run.progress().phase == mdqn_learn::learner::Phase::Done && !args.keep_datasets {
+            drop(run);
+            let mut freed = 0;
+            for ext in ["", "-wal", "-shm"] {
+                let f = dir.join(format!("dataset.sqlite{ext}"));
+                freed += std::fs::metadata(&f).map_or(0, |m| m.len());
+                let _ = std::fs::remove_file(&f);
+            }
+            if freed > 1 << 20 {
+                println!(
+                    "penalty {p}: done; its dataset ({:.1} GB) removed (--keep-datasets keeps it)",
+                    freed as f64 / 1e9
+                );
+            }
+        }
         let mut m = checkpoint::load(&dir.join("checkpoints/latest.safetensors"))?.model;
         let e = eval::evaluate(&mut m, &set, Normalisation::Softmax)?;
         println!(
