@@ -14,6 +14,7 @@ use mdqn_model::{
 
 mod bench;
 mod dataset;
+mod report;
 mod robot;
 mod sim;
 mod train;
@@ -80,6 +81,9 @@ enum Command {
     /// One agent per failure penalty, and the true positive rate against it (Fig. 8).
     Sweep(train::SweepArgs),
     /// The social simulator: list and render scenarios, time a step.
+    /// One Markdown page of a run: Table I, the curve, the episodes, example
+    /// decisions (Fig. 5).
+    Report(report::ReportArgs),
     /// A real robot: check that mdqn can drive it.
     Robot {
         #[command(subcommand)]
@@ -160,6 +164,7 @@ fn main() -> Result<()> {
         Command::Dataset { what } => dataset::run(what)?,
         Command::Sim { what } => sim::run(what)?,
         Command::Robot { what } => robot::run(what)?,
+        Command::Report(args) => report::report(args)?,
         Command::Train(args) => train::train(args)?,
         Command::Eval(args) => train::eval(args)?,
         Command::Sweep(args) => train::sweep(args)?,

@@ -18,9 +18,14 @@ pub struct TrainArgs {
     /// Experiment file (default: the paper's protocol).
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Run directory: created, or resumed where it stopped.
-    #[arg(long, default_value = "runs/default")]
-    run: PathBuf,
+    /// Run directory: created, or resumed where it stopped (default:
+    /// runs/default, or runs/quick with --quick).
+    #[arg(long)]
+    run: Option<PathBuf>,
+    /// A short but real experiment on the paper's settings: 3 days of 400
+    /// steps, ε annealed over those 1200 steps (a few minutes on 2 cores).
+    #[arg(long)]
+    quick: bool,
     /// Where the robot acts: `simulator` (the default) or `pepper`
     /// (default: the experiment file's `environment.kind`).
     #[arg(long)]
@@ -43,15 +48,39 @@ pub struct TrainArgs {
     /// Any other setting, as section.key=value (repeatable).
     #[arg(long = "set")]
     sets: Vec<String>,
+    /// Held-out seeds per scenario of the closing Table I (0: none).
+    #[arg(long, default_value_t = 10)]
+    eval_seeds: u64,
 }
 
 impl TrainArgs {
+    fn run_dir(&self) -> PathBuf {
+        self.run.clone().unwrap_or_else(|| {
+            PathBuf::from(if self.quick {
+                "runs/quick"
+            } else {
+                "runs/default"
+            })
+        })
+    }
+
     fn config(&self) -> Result<ExperimentConfig> {
         let mut cfg = match &self.config {
             Some(p) => ExperimentConfig::from_file(p)?,
             None => ExperimentConfig::default(),
         };
-        let mut sets = self.sets.clone();
+        let mut sets = Vec::new();
+        if self.quick {
+            sets.extend(
+                [
+                    "experiment.episodes=3",
+                    "experiment.steps_per_episode=400",
+                    "policy.epsilon_steps=1200",
+                ]
+                .map(String::from),
+            );
+        }
+        sets.extend(self.sets.iter().cloned());
         if let Some(v) = self.episodes {
             sets.push(format!("experiment.episodes={v}"));
         }
@@ -149,10 +178,11 @@ fn environment(
 
 /// Runs (or resumes) an experiment; Ctrl-C stops it cleanly between steps.
 pub fn train(args: TrainArgs) -> Result<()> {
+    let dir = args.run_dir();
     let cfg = args.config()?;
-    let mut run = Run::open(&args.run, cfg)
-        .with_context(|| format!("opening the run in {}", args.run.display()))?;
-    let cfg = ExperimentConfig::from_file(&args.run.join("config.toml"))?;
+    let mut run =
+        Run::open(&dir, cfg).with_context(|| format!("opening the run in {}", dir.display()))?;
+    let cfg = ExperimentConfig::from_file(&dir.join("config.toml"))?;
     let (mut env, stopper) = environment(&cfg)?;
     let stop = Arc::new(AtomicBool::new(false));
     {
@@ -169,7 +199,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
     }
     println!(
         "run {}: {} episodes of {} steps in the {} ({}), from episode {} ({:?})",
-        args.run.display(),
+        dir.display(),
         cfg.experiment.episodes,
         cfg.experiment.steps_per_episode,
         cfg.environment.kind,
@@ -195,10 +225,15 @@ pub fn train(args: TrainArgs) -> Result<()> {
             run.progress().phase
         );
     } else {
-        println!(
-            "done: checkpoints in {}",
-            args.run.join("checkpoints").display()
-        );
+        println!("done: checkpoints in {}", dir.join("checkpoints").display());
+        if cfg.environment.kind == "simulator" && args.eval_seeds > 0 {
+            // Table I of the final agent on held-out simulator states.
+            let set = test_set("sim", args.eval_seeds)?;
+            let mut m = checkpoint::load(&dir.join("checkpoints/latest.safetensors"))?.model;
+            let e = eval::evaluate(&mut m, &set, Normalisation::Softmax)?;
+            println!("Table I on {} held-out simulator states:", set.len());
+            print!("{}", eval::table(&e));
+        }
     }
     Ok(())
 }
@@ -226,7 +261,7 @@ pub struct EvalArgs {
     json: bool,
 }
 
-fn test_set(test: &str, seeds: u64) -> Result<Vec<eval::TestState>> {
+pub fn test_set(test: &str, seeds: u64) -> Result<Vec<eval::TestState>> {
     if test != "sim" {
         bail!("test set {test:?} is not known; use --test sim");
     }
@@ -258,34 +293,7 @@ fn episode_checkpoints(run: &Path) -> Result<Vec<(u64, PathBuf)>> {
 pub fn eval(args: EvalArgs) -> Result<()> {
     let set = test_set(&args.test, args.seeds)?;
     if let Some(run) = &args.curve {
-        let mut rows = Vec::new();
-        for (k, p) in episode_checkpoints(run)? {
-            let mut m = checkpoint::load(&p)?.model;
-            let e = eval::evaluate(&mut m, &set, args.fusion)?;
-            println!(
-                "episode {k:>3}: accuracy MDQN {:.1}%  grey {:.1}%  depth {:.1}%",
-                100.0 * e.fused.accuracy,
-                100.0 * e.gray.accuracy,
-                100.0 * e.depth.accuracy
-            );
-            rows.push((k, e));
-        }
-        let pts: Vec<(f64, [f64; 3])> = rows
-            .iter()
-            .map(|(k, e)| {
-                (
-                    *k as f64,
-                    [e.fused.accuracy, e.gray.accuracy, e.depth.accuracy],
-                )
-            })
-            .collect();
-        let figure = Figure {
-            title: "MDQN performance on the test set over episodes (Fig. 4)",
-            x: ("episode", "episode"),
-            y: "accuracy (%)",
-            series: [("mdqn", "MDQN"), ("grey", "grey"), ("depth", "depth")],
-        };
-        figure.write(run, "curve", &pts)?;
+        curve(run, &set, args.fusion)?;
         return Ok(());
     }
     let path = args.checkpoint.expect("required unless --curve");
@@ -298,6 +306,44 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         print_details(&e);
     }
     Ok(())
+}
+
+/// Evaluates every episode's checkpoint of a run (the paper's Fig. 4) and
+/// writes `curve.csv` and `curve.svg` into it.
+pub fn curve(
+    run: &Path,
+    set: &[eval::TestState],
+    fusion: Normalisation,
+) -> Result<Vec<(u64, Evaluation)>> {
+    let mut rows = Vec::new();
+    for (k, p) in episode_checkpoints(run)? {
+        let mut m = checkpoint::load(&p)?.model;
+        let e = eval::evaluate(&mut m, set, fusion)?;
+        println!(
+            "episode {k:>3}: accuracy MDQN {:.1}%  grey {:.1}%  depth {:.1}%",
+            100.0 * e.fused.accuracy,
+            100.0 * e.gray.accuracy,
+            100.0 * e.depth.accuracy
+        );
+        rows.push((k, e));
+    }
+    let pts: Vec<(f64, [f64; 3])> = rows
+        .iter()
+        .map(|(k, e)| {
+            (
+                *k as f64,
+                [e.fused.accuracy, e.gray.accuracy, e.depth.accuracy],
+            )
+        })
+        .collect();
+    let figure = Figure {
+        title: "MDQN performance on the test set over episodes (Fig. 4)",
+        x: ("episode", "episode"),
+        y: "accuracy (%)",
+        series: [("mdqn", "MDQN"), ("grey", "grey"), ("depth", "depth")],
+    };
+    figure.write(run, "curve", &pts)?;
+    Ok(rows)
 }
 
 fn print_details(e: &Evaluation) {
@@ -450,7 +496,11 @@ pub struct SweepArgs {
 /// Trains one agent per failure penalty, everything else equal, and plots
 /// the true positive rate against the penalty (the paper's Fig. 8).
 pub fn sweep(args: SweepArgs) -> Result<()> {
-    let base = args.train.run.clone();
+    let base = args
+        .train
+        .run
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("runs/sweep"));
     let set = test_set("sim", args.seeds)?;
     let mut rows = Vec::new();
     for &p in &args.penalty {

@@ -257,10 +257,20 @@ fn infer_matches_pytorch_loading_the_same_checkpoint() {
 }
 
 fn train_args(run: &Path) -> Vec<String> {
-    let mut v: Vec<String> = ["train", "--episodes", "3", "--steps", "8", "--seed", "3"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
+    let mut v: Vec<String> = [
+        "train",
+        "--episodes",
+        "3",
+        "--steps",
+        "8",
+        "--seed",
+        "3",
+        "--eval-seeds",
+        "1",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
     for s in [
         "training.minibuffer=10",
         "training.minibatch=4",
@@ -280,7 +290,28 @@ fn train_args(run: &Path) -> Vec<String> {
 fn train_killed_at_random_moments_resumes_to_the_same_weights() {
     let dir = tempfile::tempdir().unwrap();
     let straight = dir.path().join("straight");
-    run_ok(mdqn().args(train_args(&straight)));
+    let out = run_ok(mdqn().args(train_args(&straight)));
+    assert!(
+        out.contains("Table I on 63 held-out simulator states"),
+        "{out}"
+    );
+    // The run's report: Table I, the curve, the episodes, example decisions.
+    run_ok(mdqn().args(["report", "--seeds", "1"]).arg(&straight));
+    let page = std::fs::read_to_string(straight.join("report/report.md")).unwrap();
+    for part in [
+        "## Table I (episode 3, 63",
+        "| Accuracy (%) |",
+        "(Fig. 4)",
+        "| 3 | 8 |",
+        "## Example decisions",
+    ] {
+        assert!(page.contains(part), "{part} missing from\n{page}");
+    }
+    let examples = std::fs::read_dir(straight.join("report/examples"))
+        .unwrap()
+        .count();
+    assert_eq!(examples, 12 * 5, "four frames and a bar chart per scenario");
+    assert!(straight.join("curve.csv").exists() && straight.join("report/curve.svg").exists());
     let want =
         mdqn_model::checkpoint::load(&straight.join("checkpoints/latest.safetensors")).unwrap();
     let killed = dir.path().join("killed");

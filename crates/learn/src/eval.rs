@@ -174,60 +174,64 @@ pub fn evaluate(
     })
 }
 
-/// Table I as text, next to the paper's numbers.
-pub fn table(e: &Evaluation) -> String {
-    let paper = [
-        [95.3, 85.9, 82.6],
-        [90.7, 71.8, 66.2],
-        [3.09, 9.4, 11.3],
-        [4.6, 14.9, 16.9],
-    ];
-    let rows = [
-        (
-            "Accuracy (%)",
-            [e.fused.accuracy, e.gray.accuracy, e.depth.accuracy],
-        ),
+/// The paper's Table I: MDQN, grey, depth.
+pub const PAPER_TABLE_I: [[f64; 3]; 4] = [
+    [95.3, 85.9, 82.6],
+    [90.7, 71.8, 66.2],
+    [3.09, 9.4, 11.3],
+    [4.6, 14.9, 16.9],
+];
+
+/// Table I's rows: the measure, its values (MDQN, grey, depth, in %) and
+/// the paper's.
+pub fn table_rows(e: &Evaluation) -> [(&'static str, [f64; 3], [f64; 3]); 4] {
+    let m = |f: fn(&Measures) -> f64| [f(&e.fused), f(&e.gray), f(&e.depth)].map(|v| 100.0 * v);
+    [
+        ("Accuracy (%)", m(|x| x.accuracy), PAPER_TABLE_I[0]),
         (
             "True positive rate (%)",
-            [
-                e.fused.true_positive_rate,
-                e.gray.true_positive_rate,
-                e.depth.true_positive_rate,
-            ],
+            m(|x| x.true_positive_rate),
+            PAPER_TABLE_I[1],
         ),
         (
             "False positive rate (%)",
-            [
-                e.fused.false_positive_rate,
-                e.gray.false_positive_rate,
-                e.depth.false_positive_rate,
-            ],
+            m(|x| x.false_positive_rate),
+            PAPER_TABLE_I[2],
         ),
         (
             "Misclassification rate (%)",
-            [
-                e.fused.misclassification_rate,
-                e.gray.misclassification_rate,
-                e.depth.misclassification_rate,
-            ],
+            m(|x| x.misclassification_rate),
+            PAPER_TABLE_I[3],
         ),
-    ];
+    ]
+}
+
+/// Table I as text, next to the paper's numbers.
+pub fn table(e: &Evaluation) -> String {
     let mut s = format!(
         "{:<28} {:>8} {:>8} {:>8}   | paper: {:>6} {:>6} {:>6}\n",
         "measure", "MDQN", "grey", "depth", "MDQN", "grey", "depth"
     );
-    for ((name, v), p) in rows.iter().zip(paper) {
+    for (name, v, p) in table_rows(e) {
         s += &format!(
             "{:<28} {:>8.1} {:>8.1} {:>8.1}   |        {:>6} {:>6} {:>6}\n",
-            name,
-            100.0 * v[0],
-            100.0 * v[1],
-            100.0 * v[2],
-            p[0],
-            p[1],
-            p[2]
+            name, v[0], v[1], v[2], p[0], p[1], p[2]
         );
     }
     s += &format!("({} test states)\n", e.fused.states);
+    s
+}
+
+/// Table I as a Markdown table.
+pub fn table_markdown(e: &Evaluation) -> String {
+    let mut s = String::from(
+        "| measure | MDQN | grey | depth | paper MDQN | paper grey | paper depth |\n|---|---:|---:|---:|---:|---:|---:|\n",
+    );
+    for (name, v, p) in table_rows(e) {
+        s += &format!(
+            "| {name} | {:.1} | {:.1} | {:.1} | {} | {} | {} |\n",
+            v[0], v[1], v[2], p[0], p[1], p[2]
+        );
+    }
     s
 }
