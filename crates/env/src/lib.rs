@@ -160,6 +160,14 @@ pub trait Environment {
     /// Where and what the current episode is.
     fn info(&self) -> EpisodeInfo;
 
+    /// Hears, just before [`Environment::step`], what the agent decided and
+    /// the fused values it decided on (empty where it acted at random), for
+    /// environments that publish decisions (a robot's graph, a log). The
+    /// values are opaque numbers here; the default ignores them.
+    fn decided(&mut self, action: Action, values: &[f32]) {
+        let _ = (action, values);
+    }
+
     /// Continues episode `episode` after `done` actions were already taken
     /// (a run resumed after a stop) and returns the current state. A real
     /// robot cannot go back in time, so the default starts the episode

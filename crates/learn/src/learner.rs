@@ -503,6 +503,12 @@ impl Run {
             }
             let (action, decision, mut stored) = self.choose(&obs)?;
             let started = unix_now();
+            let values: &[f32] = if decision.greedy {
+                &decision.q_fused
+            } else {
+                &[]
+            };
+            env.decided(action, values);
             let out = env.step(action)?;
             let reward = rule.reward(out.raw_reward);
             let terminal = out.episode_end || step == t_max;

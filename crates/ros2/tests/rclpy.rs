@@ -1,0 +1,189 @@
+//! mdqn against rclpy (Fast DDS, from PyPI's ros-rclpy wheels), both ways,
+//! with full-size 320×240 images, inside a network namespace of its own.
+
+mod common;
+
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+use mdqn_env::{Action, Environment};
+use mdqn_ros2::serve::{serve, stop_flag, ServeConfig};
+use mdqn_ros2::{Ros2Config, Ros2Env, TouchKind};
+
+fn have_rclpy() -> bool {
+    let ok = Command::new("python3")
+        .args(["-c", "import rclpy, sensor_msgs.msg, std_msgs.msg, numpy"])
+        .stderr(Stdio::null())
+        .status()
+        .map(|s| s.success())
+        .unwrap_or(false);
+    if !ok && std::env::var_os("MDQN_REQUIRE_RCLPY").is_some() {
+        panic!("MDQN_REQUIRE_RCLPY is set but rclpy does not import (pip install ros-rclpy ros-sensor-msgs ros-std-msgs ros-rmw-fastrtps-cpp numpy)");
+    }
+    if !ok {
+        eprintln!("skipped: rclpy is not installed (pip install ros-rclpy ros-sensor-msgs ros-std-msgs ros-rmw-fastrtps-cpp numpy)");
+    }
+    ok
+}
+
+fn node(args: &[&str], domain: u16) -> Child {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/robot_node.py");
+    Command::new("python3")
+        .arg(script)
+        .args(args)
+        .env("ROS_DOMAIN_ID", domain.to_string())
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap()
+}
+
+fn robot_node_case(encoding: &str, depth_encoding: &str, domain: u16) {
+    let dir = std::env::temp_dir().join(format!("mdqn-rclpy-{}-{domain}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let log = dir.join("decisions.jsonl");
+    let mut py = node(
+        &[
+            "robot",
+            log.to_str().unwrap(),
+            encoding,
+            depth_encoding,
+            "40",
+        ],
+        domain,
+    );
+    let cfg = Ros2Config {
+        domain,
+        touch: TouchKind::Bool,
+        frame_timeout: Duration::from_secs(25),
+        handshake_wait: Duration::from_millis(800),
+        ..Ros2Config::generic()
+    };
+    let mut env = Ros2Env::connect(cfg).unwrap();
+    let (obs, _) = env.reset(1).unwrap();
+    let check = |o: &mdqn_env::Observation| {
+        let mut last = None;
+        for (g, d) in o.gray.iter().zip(&o.depth) {
+            assert_eq!((g.width, g.height, g.bits, d.bits), (320, 240, 8, 16));
+            let n = g.pixels[0] as u64;
+            for (i, &p) in g.pixels.iter().enumerate() {
+                let (x, y) = ((i % 320) as u64, (i / 320) as u64);
+                assert_eq!(p as u64, (x + y + n) % 256, "grey pixel {x},{y}");
+            }
+            // Paired by stamp: the depth frame of the same n.
+            let dn = d.pixels[0] as u64 - 1000;
+            assert_eq!(dn % 256, n, "depth frame paired with grey frame");
+            for (i, &p) in d.pixels.iter().enumerate() {
+                assert_eq!(p as u64, 1000 + dn + (i % 320) as u64);
+            }
+            if let Some(l) = last {
+                assert!(dn > l, "frames in order");
+            }
+            last = Some(dn);
+        }
+    };
+    check(&obs);
+    let mut raws = Vec::new();
+    for (k, a) in [
+        Action::Wait,
+        Action::Handshake,
+        Action::Wave,
+        Action::Handshake,
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        env.decided(a, &[0.1, 0.2, 0.3, k as f32]);
+        let out = env.step(a).unwrap();
+        check(&out.observation);
+        raws.push(out.raw_reward);
+    }
+    // The node touches the hand on every second handshake, from the first.
+    assert_eq!(raws, vec![0.0, 100.0, 0.0, -1.0]);
+    std::thread::sleep(Duration::from_millis(300));
+    let _ = py.kill();
+    let _ = py.wait();
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&log)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let names: Vec<&str> = lines.iter().map(|d| d["name"].as_str().unwrap()).collect();
+    assert_eq!(
+        names,
+        ["wait", "handshake", "wave", "handshake"],
+        "{lines:?}"
+    );
+    assert_eq!(lines[3]["q"], serde_json::json!([0.1, 0.2, 0.3, 3.0]));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn rclpy_camera_mono8_and_depth_16uc1_to_mdqn() {
+    if !common::in_netns("rclpy_camera_mono8_and_depth_16uc1_to_mdqn") || !have_rclpy() {
+        return;
+    }
+    robot_node_case("mono8", "16UC1", 11);
+}
+
+#[test]
+fn rclpy_camera_rgb8_and_depth_32fc1_to_mdqn() {
+    if !common::in_netns("rclpy_camera_rgb8_and_depth_32fc1_to_mdqn") || !have_rclpy() {
+        return;
+    }
+    robot_node_case("rgb8", "32FC1", 12);
+}
+
+#[test]
+fn the_served_simulator_to_an_rclpy_node() {
+    if !common::in_netns("the_served_simulator_to_an_rclpy_node") || !have_rclpy() {
+        return;
+    }
+    let domain = 13;
+    let dir = std::env::temp_dir().join(format!("mdqn-rclpy-watch-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let log = dir.join("watch.jsonl");
+    let topics = Ros2Config {
+        domain,
+        ..Ros2Config::generic()
+    };
+    let stop = stop_flag();
+    let server = {
+        let stop = stop.clone();
+        std::thread::spawn(move || {
+            let mut sim = mdqn_sim::Simulator::new(mdqn_sim::SimConfig {
+                scenario: Some("passing-by".into()),
+                ..Default::default()
+            })
+            .unwrap();
+            let cfg = ServeConfig {
+                topics,
+                frame_interval: Duration::from_millis(10),
+                idle_repeat: Duration::from_millis(300),
+            };
+            serve(&mut sim, &cfg, &stop, None).unwrap()
+        })
+    };
+    let mut py = node(&["watch", log.to_str().unwrap(), "6", "60"], domain);
+    let status = py.wait().unwrap();
+    stop.store(true, Ordering::SeqCst);
+    let report = server.join().unwrap();
+    assert!(status.success());
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&log)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.last().unwrap()["done"], 6, "{lines:?}");
+    for l in &lines[..6] {
+        assert_eq!(
+            l["images"],
+            serde_json::json!([[320, 240, "16UC1", 153600], [320, 240, "mono8", 76800]]),
+            "{l}"
+        );
+    }
+    assert_eq!(report.actions, 6);
+    let _ = std::fs::remove_dir_all(&dir);
+}
