@@ -34,6 +34,30 @@ pub enum SimCommand {
         #[arg(long)]
         behaviour: Option<PathBuf>,
     },
+    /// Serve the simulator as a robot: `--ros2` joins a ROS 2 graph,
+    /// publishes its cameras (/camera/image_raw mono8, /camera/depth/image_raw
+    /// 16UC1) and touch sensor (/touch, std_msgs/Float32), and obeys the
+    /// decisions on /mdqn/action (`mdqn train --env ros2` against it).
+    Serve {
+        /// Join a ROS 2 graph (the only transport so far).
+        #[arg(long)]
+        ros2: bool,
+        /// ROS 2 domain.
+        #[arg(long, default_value_t = 0)]
+        domain: u16,
+        /// Scenario name, or `day`.
+        #[arg(long, default_value = "day")]
+        scenario: String,
+        /// Seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Time between the frames of a step, ms (a 10 fps camera: 100).
+        #[arg(long, default_value_t = 100)]
+        frame_interval_ms: u64,
+        /// Stop after this many actions (default: serve until Ctrl-C).
+        #[arg(long)]
+        actions: Option<u64>,
+    },
     /// Time simulator steps (eight grey and eight depth frames each).
     Bench {
         /// Steps to time.
@@ -64,6 +88,42 @@ pub fn simulator(
 
 pub fn run(cmd: SimCommand) -> Result<()> {
     match cmd {
+        SimCommand::Serve {
+            ros2,
+            domain,
+            scenario,
+            seed,
+            frame_interval_ms,
+            actions,
+        } => {
+            if !ros2 {
+                anyhow::bail!("say how to serve: --ros2");
+            }
+            let mut sim = simulator(&scenario, seed, None, 1_000_000)?;
+            let topics = mdqn_ros2::Ros2Config {
+                domain,
+                ..mdqn_ros2::Ros2Config::generic()
+            };
+            println!(
+                "serving the simulator ({scenario}, seed {seed}) on ROS 2 domain {domain}: {} and {} (mono8, 16UC1, 320x240), {} (std_msgs/Float32); obeying {}",
+                topics.camera_topic, topics.depth_topic, topics.touch_topic, topics.action_topic
+            );
+            let stop = mdqn_ros2::serve::stop_flag();
+            {
+                let stop = stop.clone();
+                let _ = ctrlc::set_handler(move || {
+                    stop.store(true, std::sync::atomic::Ordering::SeqCst)
+                });
+            }
+            let cfg = mdqn_ros2::serve::ServeConfig {
+                topics,
+                frame_interval: std::time::Duration::from_millis(frame_interval_ms),
+                idle_repeat: std::time::Duration::from_millis(500),
+            };
+            let r = mdqn_ros2::serve::serve(&mut sim, &cfg, &stop, actions)?;
+            println!("served {} actions, {} images", r.actions, r.images);
+            Ok(())
+        }
         SimCommand::List => {
             println!(
                 "{:<20} {:<28} {:<12} {:>5}  what happens",

@@ -26,7 +26,7 @@ pub struct TrainArgs {
     /// steps, ε annealed over those 1200 steps (a few minutes on 2 cores).
     #[arg(long)]
     quick: bool,
-    /// Where the robot acts: `simulator` (the default) or `pepper`
+    /// Where the robot acts: `simulator` (the default), `pepper` or `ros2`
     /// (default: the experiment file's `environment.kind`).
     #[arg(long)]
     env: Option<String>,
@@ -152,6 +152,40 @@ pub fn pepper_config(cfg: &ExperimentConfig) -> Result<mdqn_naoqi::pepper::Peppe
     })
 }
 
+/// The ROS 2 settings from the experiment's `[ros2]` section.
+pub fn ros2_config(cfg: &ExperimentConfig) -> Result<mdqn_ros2::Ros2Config> {
+    use std::time::Duration;
+    let r = &cfg.ros2;
+    let mut c = if r.preset == "pepper" {
+        mdqn_ros2::Ros2Config::pepper()
+    } else {
+        mdqn_ros2::Ros2Config::generic()
+    };
+    let set = |field: &mut String, v: &str| {
+        if !v.is_empty() {
+            *field = v.to_string();
+        }
+    };
+    set(&mut c.camera_topic, &r.camera_topic);
+    set(&mut c.depth_topic, &r.depth_topic);
+    set(&mut c.touch_topic, &r.touch_topic);
+    set(&mut c.action_topic, &r.action_topic);
+    if !r.touch.is_empty() {
+        c.touch = mdqn_ros2::TouchKind::parse(&r.touch)
+            .with_context(|| format!("ros2.touch = {:?}", r.touch))?;
+    }
+    c.domain = r.domain;
+    c.pepper_outputs = r.pepper_outputs || r.preset == "pepper";
+    let secs = |v: f64, what: &str| {
+        Duration::try_from_secs_f64(v).with_context(|| format!("ros2.{what} = {v}: not a duration"))
+    };
+    c.frame_timeout = secs(r.frame_timeout_s, "frame_timeout_s")?;
+    c.pair_tolerance = secs(r.pair_tolerance_s, "pair_tolerance_s")?;
+    c.handshake_wait = secs(r.handshake_wait_s, "handshake_wait_s")?;
+    c.reliable_cameras = r.reliable_cameras;
+    Ok(c)
+}
+
 /// The environment the experiment names, and for a robot what stops it.
 fn environment(
     cfg: &ExperimentConfig,
@@ -172,7 +206,14 @@ fn environment(
             let stopper = robot.stopper();
             Ok((Box::new(robot), Some(stopper)))
         }
-        other => bail!("environment {other:?}: expected simulator or pepper"),
+        "ros2" => {
+            let rc = ros2_config(cfg)?;
+            let what = format!("{} and {}", rc.camera_topic, rc.depth_topic);
+            let env = mdqn_ros2::Ros2Env::connect(rc)
+                .with_context(|| format!("joining the ROS 2 graph for {what}"))?;
+            Ok((Box::new(env), None))
+        }
+        other => bail!("environment {other:?}: expected simulator, pepper or ros2"),
     }
 }
 

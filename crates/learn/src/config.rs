@@ -63,6 +63,20 @@ section!(EnvironmentConfig {
     scenario: String,
     behaviour: String
 });
+section!(Ros2 {
+    preset: String,
+    domain: u16,
+    camera_topic: String,
+    depth_topic: String,
+    touch_topic: String,
+    touch: String,
+    action_topic: String,
+    pepper_outputs: bool,
+    frame_timeout_s: f64,
+    pair_tolerance_s: f64,
+    handshake_wait_s: f64,
+    reliable_cameras: bool
+});
 section!(Pepper {
     url: String,
     user: String,
@@ -97,6 +111,8 @@ pub struct ExperimentConfig {
     pub environment: EnvironmentConfig,
     /// The robot, where `environment.kind` is `pepper`.
     pub pepper: Pepper,
+    /// The ROS 2 graph, where `environment.kind` is `ros2`.
+    pub ros2: Ros2,
 }
 
 impl Default for ExperimentConfig {
@@ -204,7 +220,13 @@ impl ExperimentConfig {
         one_of(
             "environment.kind",
             &self.environment.kind,
-            &["simulator", "pepper"],
+            &["simulator", "pepper", "ros2"],
+        )?;
+        one_of("ros2.preset", &self.ros2.preset, &["generic", "pepper"])?;
+        one_of(
+            "ros2.touch",
+            &self.ros2.touch,
+            &["", "hand_touch", "bool", "float32"],
         )?;
         one_of("pepper.sensor", &self.pepper.sensor, &["hand", "serial"])?;
         if self.training.minibatch == 0

@@ -92,3 +92,57 @@ fn the_served_simulator_and_mdqn_exchange_full_size_frames_and_actions() {
     let [g, d, _] = env.received();
     assert!(g >= 48 && d >= 48, "{g} {d}");
 }
+
+#[test]
+fn a_silent_topic_and_a_wrong_encoding_are_reported_and_never_recorded() {
+    if !common::in_netns("a_silent_topic_and_a_wrong_encoding_are_reported_and_never_recorded") {
+        return;
+    }
+    use mdqn_ros2::graph::{reliable, Graph};
+    use mdqn_ros2::msgs::{Header, Image, Time};
+    let cfg = Ros2Config {
+        domain: 8,
+        frame_timeout: Duration::from_secs(8),
+        ..Ros2Config::generic()
+    };
+    let mut env = Ros2Env::connect(cfg).unwrap();
+    let e = env.reset(1).unwrap_err().to_string();
+    assert!(
+        e.contains("/camera/image_raw (0 fresh frames)") && e.contains("/camera/depth/image_raw"),
+        "{e}"
+    );
+    // A camera that sends YUV: the error names the topic and the encoding.
+    let mut g = Graph::join("bad_camera", 8).unwrap();
+    let p = g
+        .publisher::<Image>("/camera/image_raw", "sensor_msgs/Image", reliable(10))
+        .unwrap();
+    let bad = Image {
+        header: Header {
+            stamp: Time::now(),
+            frame_id: "c".into(),
+        },
+        height: 240,
+        width: 320,
+        encoding: "yuv422".into(),
+        is_bigendian: 0,
+        step: 640,
+        data: vec![0; 320 * 240 * 2],
+    };
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let sender = {
+        let stop = stop.clone();
+        std::thread::spawn(move || {
+            while !stop.load(Ordering::SeqCst) {
+                p.publish(bad.clone()).unwrap();
+                std::thread::sleep(Duration::from_millis(100));
+            }
+        })
+    };
+    let e = env.reset(1).unwrap_err().to_string();
+    stop.store(true, Ordering::SeqCst);
+    sender.join().unwrap();
+    assert!(
+        e.contains("/camera/image_raw") && e.contains("\"yuv422\""),
+        "{e}"
+    );
+}

@@ -29,10 +29,20 @@ fn have_rclpy() -> bool {
 }
 
 fn node(args: &[&str], domain: u16) -> Child {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/robot_node.py");
-    Command::new("python3")
-        .arg(script)
-        .args(args)
+    node_with(args, domain, false)
+}
+
+/// An rclpy node; `big_buffers` gives Fast DDS 4 MiB UDP socket buffers.
+fn node_with(args: &[&str], domain: u16, big_buffers: bool) -> Child {
+    let here = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut c = Command::new("python3");
+    c.arg(here.join("tests/robot_node.py"));
+    if big_buffers {
+        let xml = here.join("tests/fastdds_big_buffers.xml");
+        c.env("FASTRTPS_DEFAULT_PROFILES_FILE", &xml)
+            .env("FASTDDS_DEFAULT_PROFILES_FILE", &xml);
+    }
+    c.args(args)
         .env("ROS_DOMAIN_ID", domain.to_string())
         .stdout(Stdio::null())
         .stderr(Stdio::inherit())
@@ -186,4 +196,86 @@ fn the_served_simulator_to_an_rclpy_node() {
     }
     assert_eq!(report.actions, 6);
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Publishes `n` synthetic depth images of `w`×`h` at 10 Hz to an rclpy
+/// node; returns the numbers of those it received.
+fn delivered(w: usize, h: usize, n: usize, domain: u16, qos: &str, big: bool) -> Vec<u64> {
+    use mdqn_ros2::graph::{reliable, Graph};
+    use mdqn_ros2::msgs::{Header, Image, Time};
+    let dir = std::env::temp_dir().join(format!("mdqn-rclpy-count-{}-{w}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let log = dir.join("count.jsonl");
+    let secs = (n as f64 * 0.1 + 20.0).to_string();
+    let mut py = node_with(&["count", log.to_str().unwrap(), &secs, qos], domain, big);
+    let mut g = Graph::join("mdqn_probe", domain).unwrap();
+    let p = g
+        .publisher::<Image>("/camera/depth/image_raw", "sensor_msgs/Image", reliable(16))
+        .unwrap();
+    std::thread::sleep(Duration::from_secs(10)); // rclpy starts, discovery
+    for k in 0..n {
+        let frame = mdqn_frames::Frame {
+            width: w,
+            height: h,
+            bits: 16,
+            pixels: (0..w * h)
+                .map(|i| {
+                    if i == 0 {
+                        1000 + k as u16
+                    } else {
+                        (1000 + i % 3000) as u16
+                    }
+                })
+                .collect(),
+        };
+        p.publish(mdqn_ros2::image::image_of(
+            &frame,
+            Header {
+                stamp: Time::now(),
+                frame_id: "d".into(),
+            },
+        ))
+        .unwrap();
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    py.wait().unwrap();
+    let line = std::fs::read_to_string(&log).unwrap();
+    let v: serde_json::Value = serde_json::from_str(line.trim()).unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+    v["received"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|k| k.as_u64().unwrap())
+        .collect()
+}
+
+/// RustDDS sends an image as 1 KiB DATA_FRAGs in one burst (its
+/// `data_max_size_serialized`) and sets no socket buffer; Fast DDS's UDP
+/// receive buffer is the system default (208 KiB here), so a burst of 150
+/// (320×240 depth) or 600 (640×480) datagrams overflows it and the images
+/// are lost. With 4 MiB buffers (a Fast DDS XML profile, within
+/// `net.core.rmem_max`) every image arrives.
+#[test]
+fn image_sizes_from_rustdds_to_fast_dds() {
+    if !common::in_netns("image_sizes_from_rustdds_to_fast_dds") || !have_rclpy() {
+        return;
+    }
+    let n = 20;
+    let default_buffers = delivered(640, 480, n, 14, "best_effort", false);
+    let best_effort = delivered(640, 480, n, 15, "best_effort", true);
+    let reliable = delivered(640, 480, n, 16, "reliable", true);
+    println!(
+        "RustDDS to Fast DDS, {n} 640x480 16UC1 images (600 KB) at 10 Hz, numbers received: default buffers, best effort {default_buffers:?}; 4 MiB buffers, best effort {best_effort:?}; 4 MiB buffers, reliable {reliable:?}"
+    );
+    for (what, got) in [("best effort", &best_effort), ("reliable", &reliable)] {
+        let first = *got
+            .first()
+            .unwrap_or_else(|| panic!("{what}: no image arrived"));
+        assert_eq!(
+            got,
+            &(first..n as u64).collect::<Vec<_>>(),
+            "{what}: an image lost after the first"
+        );
+    }
 }

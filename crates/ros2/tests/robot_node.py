@@ -7,6 +7,9 @@ python3 robot_node.py robot LOG ENCODING DEPTH_ENCODING SECONDS
     handshake decision; logs the decisions on /mdqn/action to LOG.
     Pixel (x, y) of frame n: grey (x + y + n) % 256; depth 1000 + n + x mm.
 
+python3 robot_node.py count LOG SECONDS (best_effort|reliable)
+    counts the distinct images on /camera/depth/image_raw.
+
 python3 robot_node.py watch LOG STATES SECONDS
     drives a robot served by mdqn (`mdqn sim serve --ros2`): publishes a
     decision, waits for eight new image pairs, STATES times; logs each
@@ -66,6 +69,19 @@ if mode == "robot":
         t = Bool(); t.data = time.time() < state["touch_until"]; touch.publish(t)
         n += 1
         rclpy.spin_once(node, timeout_sec=0.05)
+elif mode == "count":
+    # Counts distinct images on /camera/depth/image_raw for SECONDS.
+    seconds = float(sys.argv[3])
+    seen = {}
+    def on_img(m):
+        # The image's number k is its first pixel minus 1000.
+        seen[(m.header.stamp.sec, m.header.stamp.nanosec)] = m.data[0] | (m.data[1] << 8)
+    qos = qos_profile_sensor_data if sys.argv[4] == "best_effort" else 10
+    node.create_subscription(Image, "/camera/depth/image_raw", on_img, qos)
+    end = time.time() + seconds
+    while time.time() < end:
+        rclpy.spin_once(node, timeout_sec=0.05)
+    log.write(json.dumps({"received": sorted(v - 1000 for v in seen.values())}) + "\n")
 else:
     states, seconds = int(sys.argv[3]), float(sys.argv[4])
     pub = node.create_publisher(String, "/mdqn/action", latched)
