@@ -84,3 +84,107 @@ fn train_on_the_simulator_served_over_ros2() {
         assert!(d["environment"].as_str().unwrap().starts_with("robot:ros2"));
     }
 }
+
+#[test]
+fn train_on_an_rclpy_robot_node() {
+    if !common::in_netns("train_on_an_rclpy_robot_node") {
+        return;
+    }
+    let ok = Command::new("python3")
+        .args(["-c", "import rclpy, sensor_msgs.msg, std_msgs.msg, numpy"])
+        .status()
+        .map(|s| s.success())
+        .unwrap_or(false);
+    if !ok {
+        assert!(
+            std::env::var_os("MDQN_REQUIRE_RCLPY").is_none(),
+            "rclpy is required here"
+        );
+        eprintln!("skipped: rclpy is not installed");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("decisions.jsonl");
+    let script =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../ros2/tests/robot_node.py");
+    let mut robot = Command::new("python3")
+        .arg(script)
+        .args(["robot", log.to_str().unwrap(), "bgr8", "16UC1", "90"])
+        .env("ROS_DOMAIN_ID", "22")
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let run = dir.path().join("run");
+    let out = mdqn()
+        .args([
+            "train",
+            "--env",
+            "ros2",
+            "--set",
+            "ros2.domain=22",
+            "--set",
+            "ros2.touch=\"bool\"",
+            "--run",
+        ])
+        .arg(&run)
+        .args([
+            "--episodes",
+            "1",
+            "--steps",
+            "8",
+            "--eval-seeds",
+            "0",
+            "--threads",
+            "2",
+        ])
+        .args([
+            "--set",
+            "ros2.frame_timeout_s=30.0",
+            "--set",
+            "ros2.handshake_wait_s=0.5",
+        ])
+        .args([
+            "--set",
+            "training.experience_replays=1",
+            "--set",
+            "training.minibuffer=8",
+            "--set",
+            "training.minibatch=4",
+        ])
+        .output()
+        .unwrap();
+    // A streaming robot's frames do not wait for its node to log the last
+    // decision: give it a moment.
+    let t = std::time::Instant::now();
+    while std::fs::read_to_string(&log).map_or(0, |s| s.lines().count()) < 8
+        && t.elapsed() < std::time::Duration::from_secs(10)
+    {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let _ = robot.kill();
+    let _ = robot.wait();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // The robot's node heard every decision, numbered, with its action.
+    let decisions: Vec<serde_json::Value> = std::fs::read_to_string(&log)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(decisions.len(), 8, "{decisions:?}");
+    for (k, d) in decisions.iter().enumerate() {
+        assert_eq!(d["step"], k as u64 + 1);
+        assert!(d["action"].as_u64().unwrap() < 4);
+    }
+    let out = mdqn()
+        .args(["dataset", "info", "--json"])
+        .arg(run.join("dataset.sqlite"))
+        .output()
+        .unwrap();
+    let info: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(info["episodes"][0]["steps"], 8);
+}
