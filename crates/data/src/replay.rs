@@ -150,11 +150,104 @@ impl Minibuffer {
     }
 }
 
+/// A stored step as the memory holds it (its states borrowed).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StepRef<'a> {
+    /// Episode it belongs to.
+    pub episode: i64,
+    /// Grey state (`STATE_BYTES`), if recorded.
+    pub gray: Option<&'a [u8]>,
+    /// Depth state, if recorded.
+    pub depth: Option<&'a [u8]>,
+    /// Action taken.
+    pub action: u8,
+    /// Learning reward.
+    pub reward: f32,
+    /// Whether this is the last step of its episode.
+    pub ends_episode: bool,
+}
+
+impl StepRef<'_> {
+    /// An owned copy.
+    pub fn to_owned(&self) -> StoredStep {
+        StoredStep {
+            episode: self.episode,
+            gray: self.gray.map(Box::from),
+            depth: self.depth.map(Box::from),
+            action: self.action,
+            reward: self.reward,
+            ends_episode: self.ends_episode,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Entry {
+    episode: i64,
+    action: u8,
+    reward: f32,
+    ends_episode: bool,
+    /// Its slot in the camera slabs.
+    slot: usize,
+    gray: bool,
+    depth: bool,
+}
+
+/// States in fixed slots of large chunks, allocated as first used: a state
+/// costs its bytes and nothing more (a 313 KB allocation each would cost
+/// an allocator's size-class rounding and fragmentation on top, 10–35 %).
+#[derive(Clone, Debug)]
+struct Slab {
+    chunks: Vec<Box<[u8]>>,
+    /// Slots per chunk.
+    per_chunk: usize,
+}
+
+/// Slots per chunk at most (a chunk is then 20 MB).
+const CHUNK_SLOTS: usize = 64;
+
+impl Default for Slab {
+    fn default() -> Slab {
+        Slab::new(CHUNK_SLOTS)
+    }
+}
+
+impl Slab {
+    fn new(slots: usize) -> Slab {
+        Slab {
+            chunks: Vec::new(),
+            per_chunk: slots.clamp(1, CHUNK_SLOTS),
+        }
+    }
+
+    fn get(&self, slot: usize) -> &[u8] {
+        let (c, i) = (slot / self.per_chunk, slot % self.per_chunk);
+        &self.chunks[c][i * STATE_BYTES..(i + 1) * STATE_BYTES]
+    }
+
+    fn put(&mut self, slot: usize, state: &[u8]) {
+        let (c, i) = (slot / self.per_chunk, slot % self.per_chunk);
+        while self.chunks.len() <= c {
+            self.chunks
+                .push(vec![0u8; self.per_chunk * STATE_BYTES].into_boxed_slice());
+        }
+        self.chunks[c][i * STATE_BYTES..(i + 1) * STATE_BYTES].copy_from_slice(state);
+    }
+
+    fn bytes(&self) -> usize {
+        self.chunks.iter().map(|c| c.len()).sum()
+    }
+}
+
 /// The replay memory.
 #[derive(Clone, Debug, Default)]
 pub struct ReplayMemory {
     config: Option<ReplayConfig>,
-    steps: VecDeque<StoredStep>,
+    steps: VecDeque<Entry>,
+    gray: Slab,
+    depth: Slab,
+    /// Steps ever pushed: the next step's slot is this modulo N + 1.
+    pushed: usize,
 }
 
 impl ReplayMemory {
@@ -162,7 +255,9 @@ impl ReplayMemory {
     pub fn new(config: ReplayConfig) -> Self {
         Self {
             config: Some(config),
-            steps: VecDeque::new(),
+            gray: Slab::new(config.capacity + 1),
+            depth: Slab::new(config.capacity + 1),
+            ..Default::default()
         }
     }
 
@@ -193,11 +288,29 @@ impl ReplayMemory {
 
     /// Adds a step; the oldest go once more than N transitions are held.
     pub fn push(&mut self, step: StoredStep) {
-        self.steps.push_back(step);
-        // N transitions need at most N + 1 steps (the last one's next state).
-        while self.steps.len() > self.cfg().capacity + 1 {
+        // N transitions need at most N + 1 steps (the last one's next state);
+        // the oldest step's slot is the one the new step takes.
+        let slots = self.cfg().capacity + 1;
+        let slot = self.pushed % slots;
+        self.pushed += 1;
+        while self.steps.len() >= slots {
             self.steps.pop_front();
         }
+        if let Some(g) = &step.gray {
+            self.gray.put(slot, g);
+        }
+        if let Some(d) = &step.depth {
+            self.depth.put(slot, d);
+        }
+        self.steps.push_back(Entry {
+            episode: step.episode,
+            action: step.action,
+            reward: step.reward,
+            ends_episode: step.ends_episode,
+            slot,
+            gray: step.gray.is_some(),
+            depth: step.depth.is_some(),
+        });
     }
 
     /// Draws a minibuffer of up to `size` distinct transitions, shuffled.
@@ -219,16 +332,33 @@ impl ReplayMemory {
     }
 
     /// The stored step at a position.
-    pub fn step(&self, pos: usize) -> &StoredStep {
-        &self.steps[pos]
+    pub fn step(&self, pos: usize) -> StepRef<'_> {
+        let e = &self.steps[pos];
+        StepRef {
+            episode: e.episode,
+            gray: e.gray.then(|| self.gray.get(e.slot)),
+            depth: e.depth.then(|| self.depth.get(e.slot)),
+            action: e.action,
+            reward: e.reward,
+            ends_episode: e.ends_episode,
+        }
+    }
+
+    /// One camera's state at a position.
+    pub fn state(&self, pos: usize, camera: Camera) -> Option<&[u8]> {
+        let e = &self.steps[pos];
+        match camera {
+            Camera::Gray => e.gray.then(|| self.gray.get(e.slot)),
+            Camera::Depth => e.depth.then(|| self.depth.get(e.slot)),
+        }
     }
 
     /// Whether every step holds a state of `camera`.
     pub fn has(&self, camera: Camera) -> bool {
         !self.steps.is_empty()
             && self.steps.iter().all(|s| match camera {
-                Camera::Gray => s.gray.is_some(),
-                Camera::Depth => s.depth.is_some(),
+                Camera::Gray => s.gray,
+                Camera::Depth => s.depth,
             })
     }
 
@@ -245,12 +375,6 @@ impl ReplayMemory {
     }
 
     fn assemble(&self, positions: &[usize], camera: Camera, with_next: bool) -> Option<Batch> {
-        fn state(s: &StoredStep, camera: Camera) -> Option<&[u8]> {
-            match camera {
-                Camera::Gray => s.gray.as_deref(),
-                Camera::Depth => s.depth.as_deref(),
-            }
-        }
         let n = positions.len();
         let mut b = Batch {
             states: vec![0.0; n * STATE_BYTES],
@@ -269,14 +393,14 @@ impl ReplayMemory {
             let term = self.terminal(p);
             for (d, &v) in b.states[i * STATE_BYTES..(i + 1) * STATE_BYTES]
                 .iter_mut()
-                .zip(state(s, camera)?)
+                .zip(self.state(p, camera)?)
             {
                 *d = v as f32 * INV;
             }
             if with_next && !term {
                 for (d, &v) in b.next_states[i * STATE_BYTES..(i + 1) * STATE_BYTES]
                     .iter_mut()
-                    .zip(state(&self.steps[p + 1], camera)?)
+                    .zip(self.state(p + 1, camera)?)
                 {
                     *d = v as f32 * INV;
                 }
@@ -288,18 +412,11 @@ impl ReplayMemory {
         Some(b)
     }
 
-    /// Bytes held per transition (states and their bookkeeping).
+    /// Bytes held per transition: the slabs' states (whole chunks, of the
+    /// slots in use once the memory is full) and each step's bookkeeping.
     pub fn bytes_per_transition(&self) -> f64 {
         let n = self.steps.len().max(1);
-        let bytes: usize = self
-            .steps
-            .iter()
-            .map(|s| {
-                std::mem::size_of::<StoredStep>()
-                    + s.gray.as_ref().map_or(0, |g| g.len())
-                    + s.depth.as_ref().map_or(0, |d| d.len())
-            })
-            .sum();
+        let bytes = self.gray.bytes() + self.depth.bytes() + n * std::mem::size_of::<Entry>();
         bytes as f64 / n as f64
     }
 

@@ -250,7 +250,7 @@ fn recorded(dir: &std::path::Path, steps: i64, prepared: bool) -> Dataset {
 fn loaded(ds: &Dataset, cfg: ReplayConfig) -> Vec<StoredStep> {
     let mut m = ReplayMemory::new(cfg);
     m.load(ds, &[], None, |_| {}).unwrap();
-    (0..m.len_steps()).map(|i| m.step(i).clone()).collect()
+    (0..m.len_steps()).map(|i| m.step(i).to_owned()).collect()
 }
 
 #[test]

@@ -212,7 +212,7 @@ impl Ros2Env {
                 move |m| reading(m.map(|m| m.data as f64), &t),
             )?,
         }
-        let decisions = graph.publisher(&cfg.action_topic, "std_msgs/String", latched(1))?;
+        let decisions = graph.publisher(&cfg.action_topic, "std_msgs/String", latched(10))?;
         let (speech, joints) = if cfg.pepper_outputs {
             (
                 Some(graph.publisher("/speech", "std_msgs/String", reliable(10))?),

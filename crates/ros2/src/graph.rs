@@ -23,7 +23,9 @@ pub fn reliable(depth: i32) -> QosPolicies {
 }
 
 /// Reliable, keeping the last `depth` for readers that join later (a
-/// robot node started after mdqn still hears the pending decision).
+/// robot node started after mdqn still hears the pending decision); a
+/// depth of one would let a decision replace the previous before a slow
+/// reader took it.
 pub fn latched(depth: i32) -> QosPolicies {
     QosPolicyBuilder::new()
         .history(policy::History::KeepLast { depth })
@@ -67,6 +69,64 @@ fn type_name(ty: &str) -> Result<MessageTypeName, Error> {
     Ok(MessageTypeName::new(pkg, name))
 }
 
+/// Receive buffer asked for every UDP socket of this process.
+pub const UDP_RECEIVE_BUFFER: i32 = 4 << 20;
+
+/// Raises the receive buffer of every UDP socket of this process to
+/// `bytes` (the kernel caps it at `net.core.rmem_max`, 4 MiB on common
+/// systems, without privileges) and returns how many it raised.
+///
+/// RustDDS leaves its sockets at the system default (208 KiB here) and
+/// sends an image as 1 KiB fragments in one burst: a 320×240 depth image is
+/// 150 datagrams, which a busy receiver's default buffer overflows, and the
+/// image is lost. Its sockets are not reachable through its API, hence the
+/// walk over this process's descriptors.
+#[cfg(target_os = "linux")]
+pub fn widen_udp_buffers(bytes: i32) -> usize {
+    let Ok(dir) = std::fs::read_dir("/proc/self/fd") else {
+        return 0;
+    };
+    let mut n = 0;
+    for e in dir.flatten() {
+        let Some(fd) = e.file_name().to_str().and_then(|s| s.parse::<i32>().ok()) else {
+            continue;
+        };
+        let mut ty: libc::c_int = 0;
+        let mut len = std::mem::size_of::<libc::c_int>() as libc::socklen_t;
+        // SAFETY: getsockopt and setsockopt only read and write the given
+        // int-sized buffers; a descriptor that is not a socket fails them.
+        let is_udp = unsafe {
+            libc::getsockopt(
+                fd,
+                libc::SOL_SOCKET,
+                libc::SO_TYPE,
+                (&mut ty as *mut libc::c_int).cast(),
+                &mut len,
+            )
+        } == 0
+            && ty == libc::SOCK_DGRAM;
+        if is_udp {
+            let ok = unsafe {
+                libc::setsockopt(
+                    fd,
+                    libc::SOL_SOCKET,
+                    libc::SO_RCVBUF,
+                    (&bytes as *const libc::c_int).cast(),
+                    std::mem::size_of::<libc::c_int>() as libc::socklen_t,
+                )
+            } == 0;
+            n += ok as usize;
+        }
+    }
+    n
+}
+
+/// Elsewhere the system's buffers stay as they are.
+#[cfg(not(target_os = "linux"))]
+pub fn widen_udp_buffers(_bytes: i32) -> usize {
+    0
+}
+
 impl Graph {
     /// Joins domain `domain` as node `name`.
     pub fn join(name: &str, domain: u16) -> Result<Graph, Error> {
@@ -78,6 +138,10 @@ impl Graph {
                 NodeOptions::new().enable_rosout(false),
             )
             .map_err(|e| Error::Dds(format!("creating node {name}: {e:?}")))?;
+        let widened = widen_udp_buffers(UDP_RECEIVE_BUFFER);
+        tracing::debug!(
+            "ROS 2: {widened} UDP sockets given {UDP_RECEIVE_BUFFER} B receive buffers"
+        );
         Ok(Graph {
             node,
             stop: Arc::new(AtomicBool::new(false)),

@@ -51,7 +51,7 @@ pub fn serve(
     let touch = graph.publisher::<Float32Msg>(&t.touch_topic, "std_msgs/Float32", reliable(10))?;
     let (tx, rx) = mpsc::channel::<Result<(u64, Action), String>>();
     let topic = t.action_topic.clone();
-    graph.subscribe::<StringMsg>(&t.action_topic, "std_msgs/String", latched(1), move |m| {
+    graph.subscribe::<StringMsg>(&t.action_topic, "std_msgs/String", latched(10), move |m| {
         let a = m.and_then(|m| {
             let d: Decision =
                 serde_json::from_str(&m.data).map_err(|e| format!("{topic}: {e}: {:?}", m.data))?;
@@ -71,7 +71,9 @@ pub fn serve(
      -> Result<(), Error> {
         let again = !stamps.is_empty();
         for (i, (g, d)) in obs.gray.iter().zip(&obs.depth).enumerate() {
-            if i > 0 && !again {
+            // Paced as a camera, repeats too: a burst of large images
+            // overflows a receiver's socket buffer.
+            if i > 0 {
                 std::thread::sleep(cfg.frame_interval);
             }
             if !again {

@@ -27,7 +27,7 @@ mode, log_path = sys.argv[1], sys.argv[2]
 log = open(log_path, "a", buffering=1)
 rclpy.init()
 node = Node("robot_" + mode)
-latched = QoSProfile(depth=1, reliability=QoSReliabilityPolicy.RELIABLE,
+latched = QoSProfile(depth=10, reliability=QoSReliabilityPolicy.RELIABLE,
                      durability=QoSDurabilityPolicy.TRANSIENT_LOCAL, history=QoSHistoryPolicy.KEEP_LAST)
 
 if mode == "robot":
