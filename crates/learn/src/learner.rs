@@ -585,12 +585,9 @@ impl Run {
         for chunk in positions.chunks(32) {
             let mut data = Vec::with_capacity(chunk.len() * STATE_BYTES);
             for &p in chunk {
-                let s = self.memory.step(p);
-                let st = match cam {
-                    Camera::Gray => s.gray.as_deref(),
-                    Camera::Depth => s.depth.as_deref(),
+                let Some(st) = self.memory.state(p, cam) else {
+                    return Ok(out);
                 };
-                let Some(st) = st else { return Ok(out) };
                 data.extend(st.iter().map(|&v| v as f32 / 255.0));
             }
             let t = Tensor::from_vec(&[chunk.len(), FRAMES, SIDE, SIDE], data)?;
