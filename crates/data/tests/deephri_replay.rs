@@ -219,7 +219,7 @@ fn replay_loads_a_dataset_with_preprocessed_states() {
     // States are Torch7-scaled frames, quantised.
     let want =
         mdqn_frames::preprocess_u8(&common::step(1, 2, 320, 240).gray, 198, &Default::default());
-    assert_eq!(m.step(1).gray.as_deref().unwrap(), &want[..]);
+    assert_eq!(m.step(1).gray.unwrap(), &want[..]);
 }
 
 fn recorded(dir: &std::path::Path, steps: i64, prepared: bool) -> Dataset {
