@@ -569,11 +569,14 @@ impl Run {
         )
     }
 
-    /// max Q̂(s′) of every state in memory that is a next state, computed
-    /// once (the target networks are frozen for the whole phase), in memory
-    /// order and fixed batches, so that the values do not depend on when a
-    /// run was resumed.
-    fn precompute_targets(&mut self, kind: StreamKind) -> Result<Vec<f32>, LearnError> {
+    /// max Q̂(s′) of the states at `positions` (the next states of the
+    /// phase's minibuffers, in memory order, in fixed batches), computed once:
+    /// the target networks are frozen for the whole phase.
+    fn precompute_targets(
+        &mut self,
+        kind: StreamKind,
+        positions: &[usize],
+    ) -> Result<Vec<f32>, LearnError> {
         let cam = if kind == StreamKind::Gray {
             Camera::Gray
         } else {
@@ -581,7 +584,6 @@ impl Run {
         };
         let n = self.memory.len_steps();
         let mut out = vec![0.0f32; n];
-        let positions: Vec<usize> = (1..n).collect();
         for chunk in positions.chunks(32) {
             let mut data = Vec::with_capacity(chunk.len() * STATE_BYTES);
             for &p in chunk {
@@ -628,16 +630,35 @@ impl Run {
         if self.memory.is_empty() {
             return Ok(true);
         }
+        // The phase's minibuffers, drawn from their own seeds: their next
+        // states are the only ones whose max Q̂(s′) is needed. All of them,
+        // also when resuming at replay r0, so that the values are computed
+        // in the same batches whenever the phase was interrupted.
+        let minibuffers: Vec<_> = (0..tr.experience_replays)
+            .map(|r| {
+                let mut rng =
+                    ChaCha8Rng::seed_from_u64(mix(self.cfg.experiment.seed, mix(e, 0x7E9 + r)));
+                self.memory.minibuffer(tr.minibuffer, &mut rng)
+            })
+            .collect();
         let t = Instant::now();
         let (tg, td) = if tr.precompute_targets {
+            let mut next: Vec<usize> = minibuffers
+                .iter()
+                .flat_map(|mb| mb.positions.iter())
+                .filter(|&&p| !self.memory.terminal(p))
+                .map(|&p| p + 1)
+                .collect();
+            next.sort_unstable();
+            next.dedup();
             (
                 if use_g {
-                    Some(self.precompute_targets(StreamKind::Gray)?)
+                    Some(self.precompute_targets(StreamKind::Gray, &next)?)
                 } else {
                     None
                 },
                 if use_d {
-                    Some(self.precompute_targets(StreamKind::Depth)?)
+                    Some(self.precompute_targets(StreamKind::Depth, &next)?)
                 } else {
                     None
                 },
@@ -654,10 +675,7 @@ impl Run {
         );
         bar.set_position(r0 * per_replay + b0);
         let (mut td_sum, mut q_sum, mut n) = ([0.0f64; 2], [0.0f64; 2], 0u64);
-        for r in r0..tr.experience_replays {
-            let mut rng =
-                ChaCha8Rng::seed_from_u64(mix(self.cfg.experiment.seed, mix(e, 0x7E9 + r)));
-            let mb = self.memory.minibuffer(tr.minibuffer, &mut rng);
+        for (r, mb) in (0..tr.experience_replays).zip(&minibuffers).skip(r0 as usize) {
             let start = if r == r0 { b0 } else { 0 };
             for (b, positions) in mb
                 .minibatches(tr.minibatch)
