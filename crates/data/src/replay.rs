@@ -228,8 +228,9 @@ impl Slab {
     fn put(&mut self, slot: usize, state: &[u8]) {
         let (c, i) = (slot / self.per_chunk, slot % self.per_chunk);
         while self.chunks.len() <= c {
-            self.chunks
-                .push(vec![0u8; self.per_chunk * STATE_BYTES].into_boxed_slice());
+            let mut chunk = vec![0u8; self.per_chunk * STATE_BYTES].into_boxed_slice();
+            huge_pages(&mut chunk);
+            self.chunks.push(chunk);
         }
         self.chunks[c][i * STATE_BYTES..(i + 1) * STATE_BYTES].copy_from_slice(state);
     }
@@ -238,6 +239,30 @@ impl Slab {
         self.chunks.iter().map(|c| c.len()).sum()
     }
 }
+
+/// Asks for transparent huge pages on a chunk: filling memory of many
+/// gigabytes costs hundreds of thousands of 4 KiB page faults otherwise.
+#[cfg(target_os = "linux")]
+fn huge_pages(chunk: &mut [u8]) {
+    const PAGE: usize = 4096;
+    let start = chunk.as_mut_ptr() as usize;
+    let aligned = start.next_multiple_of(PAGE);
+    let end = (start + chunk.len()) / PAGE * PAGE;
+    if end > aligned {
+        // SAFETY: advice on pages inside our own allocation; it changes no
+        // contents and a refusal (EINVAL where THP is off) is harmless.
+        unsafe {
+            libc::madvise(
+                aligned as *mut libc::c_void,
+                end - aligned,
+                libc::MADV_HUGEPAGE,
+            );
+        }
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn huge_pages(_chunk: &mut [u8]) {}
 
 /// The replay memory.
 #[derive(Clone, Debug, Default)]
@@ -442,53 +467,52 @@ impl ReplayMemory {
         for ep in ids {
             all.extend(ds.steps_of(ep)?.into_iter().map(|s| (ep, s)));
         }
-        let path = ds.path();
+        let path = ds.path().to_path_buf();
+        let chunks: Vec<&[(i64, i64)]> = all.chunks(32).collect();
+        // Three loaders, each with its own read-only connection, read and
+        // decode alternate chunks (reads overlap on a busy disk); they are
+        // pushed here in order.
+        let workers = chunks.len().clamp(1, 3);
         let mut loaded = 0;
-        // SQLite reads are serial (one connection); while this thread reads
-        // a chunk, the previous one is decoded in parallel.
         std::thread::scope(|scope| -> Result<(), DataError> {
-            let mut pending = None;
-            for chunk in all.chunks(64) {
-                let mut raw = Vec::with_capacity(chunk.len());
-                for &(ep, s) in chunk {
-                    // The cached preprocessed state where there is one,
-                    // else the native frames.
-                    let states = ds.load_states(ep, s, &prep)?;
-                    let frames = if states.is_empty() {
-                        (
-                            ds.load_encoded(ep, s, "gray")?,
-                            ds.load_encoded(ep, s, "depth")?,
-                        )
-                    } else {
-                        (Vec::new(), Vec::new())
+            let mut inboxes = Vec::new();
+            for w in 0..workers {
+                let (tx, rx) = std::sync::mpsc::sync_channel(2);
+                inboxes.push(rx);
+                let mine: Vec<&[(i64, i64)]> =
+                    chunks.iter().skip(w).step_by(workers).copied().collect();
+                let (path, prep, range) = (&path, &prep, &range);
+                scope.spawn(move || {
+                    let conn = match Dataset::open_read_only(path) {
+                        Ok(c) => c,
+                        Err(e) => {
+                            let _ = tx.send(Err(e));
+                            return;
+                        }
                     };
-                    raw.push((ep, ds.load_step_logs(ep, s)?, states, frames));
-                }
-                if let Some(h) = pending.take() {
-                    loaded += self.push_decoded(h)?;
-                    progress(loaded);
-                }
-                pending = Some(scope.spawn(move || decode_chunk(raw, path, rule, &range)));
+                    for chunk in mine {
+                        let r = read_chunk(&conn, chunk, prep)
+                            .and_then(|raw| decode_chunk(raw, path, rule, range));
+                        let failed = r.is_err();
+                        if tx.send(r).is_err() || failed {
+                            return;
+                        }
+                    }
+                });
             }
-            if let Some(h) = pending.take() {
-                loaded += self.push_decoded(h)?;
+            for i in 0..chunks.len() {
+                let stored = inboxes[i % workers]
+                    .recv()
+                    .expect("a loading thread ended early")?;
+                loaded += stored.len();
+                for s in stored {
+                    self.push(s);
+                }
                 progress(loaded);
             }
             Ok(())
         })?;
         Ok(loaded)
-    }
-
-    fn push_decoded(
-        &mut self,
-        h: std::thread::ScopedJoinHandle<'_, Result<Vec<StoredStep>, DataError>>,
-    ) -> Result<usize, DataError> {
-        let stored = h.join().expect("a decoding thread panicked")?;
-        let n = stored.len();
-        for s in stored {
-            self.push(s);
-        }
-        Ok(n)
     }
 }
 
@@ -499,6 +523,25 @@ type RawStep = (
     Vec<crate::EncodedState>,
     (Vec<crate::EncodedFrame>, Vec<crate::EncodedFrame>),
 );
+
+/// Reads steps of a dataset: the cached preprocessed state where there is
+/// one, else the native frames.
+fn read_chunk(ds: &Dataset, chunk: &[(i64, i64)], prep: &str) -> Result<Vec<RawStep>, DataError> {
+    let mut raw = Vec::with_capacity(chunk.len());
+    for &(ep, s) in chunk {
+        let states = ds.load_states(ep, s, prep)?;
+        let frames = if states.is_empty() {
+            (
+                ds.load_encoded(ep, s, "gray")?,
+                ds.load_encoded(ep, s, "depth")?,
+            )
+        } else {
+            (Vec::new(), Vec::new())
+        };
+        raw.push((ep, ds.load_step_logs(ep, s)?, states, frames));
+    }
+    Ok(raw)
+}
 
 /// Decodes steps read from a dataset, in parallel.
 fn decode_chunk(

@@ -675,7 +675,10 @@ impl Run {
         );
         bar.set_position(r0 * per_replay + b0);
         let (mut td_sum, mut q_sum, mut n) = ([0.0f64; 2], [0.0f64; 2], 0u64);
-        for (r, mb) in (0..tr.experience_replays).zip(&minibuffers).skip(r0 as usize) {
+        for (r, mb) in (0..tr.experience_replays)
+            .zip(&minibuffers)
+            .skip(r0 as usize)
+        {
             let start = if r == r0 { b0 } else { 0 };
             for (b, positions) in mb
                 .minibatches(tr.minibatch)
