@@ -242,8 +242,6 @@ pub struct Pepper {
     session: Option<Session>,
     link: Option<Link>,
     fsr: Option<ForceSensor>,
-    obs: Option<Observation>,
-    episode: u64,
     started: Option<String>,
     rng: rand::rngs::StdRng,
 }
@@ -286,8 +284,6 @@ impl Pepper {
             session: None,
             link: None,
             fsr,
-            obs: None,
-            episode: 0,
             started: None,
             rng: SeedableRng::from_os_rng(),
         };
@@ -579,17 +575,13 @@ fn unix_now() -> f64 {
 }
 
 impl Environment for Pepper {
-    fn reset(&mut self, episode: u64) -> Result<(Observation, Option<GroundTruth>), EnvError> {
-        self.episode = episode;
+    fn reset(&mut self, _episode: u64) -> Result<(Observation, Option<GroundTruth>), EnvError> {
         self.started = Some(format!("{:.0}", unix_now()));
-        let obs = self.with_retry(|p| p.capture())?;
-        self.obs = Some(obs.clone());
-        Ok((obs, None))
+        Ok((self.with_retry(|p| p.capture())?, None))
     }
 
     fn step(&mut self, action: Action) -> Result<Outcome, EnvError> {
         let (obs, raw) = self.with_retry(|p| p.act(action))?;
-        self.obs = Some(obs.clone());
         Ok(Outcome {
             observation: obs,
             raw_reward: raw,

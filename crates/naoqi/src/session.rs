@@ -29,9 +29,6 @@ const ACTION_UNREGISTER_EVENT: u32 = 1;
 const ACTION_META_OBJECT: u32 = 2;
 /// The server's authentication call (service 0, object 0).
 const ACTION_AUTHENTICATE: u32 = 8;
-/// Service directory methods.
-const SD_SERVICE: u32 = 100;
-const SD_SERVICES: u32 = 101;
 
 /// The signature of a MetaObject, as the protocol defines it.
 pub const META_OBJECT_SIGNATURE: &str = "({I(Issss[(ss)<MetaMethodParameter,name,description>]s)<MetaMethod,uid,returnSignature,name,parametersSignature,description,parameters,returnDescription>}{I(Iss)<MetaSignal,uid,name,signature>}{I(Iss)<MetaProperty,uid,name,signature>}s)<MetaObject,methods,signals,properties,description>";
@@ -556,7 +553,6 @@ impl Session {
 
     /// The names of the services on the robot.
     pub fn services(&self) -> Result<Vec<String>, Error> {
-        let _ = SD_SERVICES;
         let v = self.directory_call("services", &[])?;
         Ok(v.items()
             .unwrap_or_default()
@@ -567,7 +563,6 @@ impl Session {
 
     /// A service by name.
     pub fn service(&self, name: &str) -> Result<Service, Error> {
-        let _ = SD_SERVICE;
         let info = match self.directory_call("service", &[Value::from(name)]) {
             Err(Error::Remote(peer, m)) => {
                 return Err(Error::NoService(peer, name.to_string(), m));
