@@ -597,7 +597,6 @@ pub fn prepare_states(
     config: &ReplayConfig,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<usize, DataError> {
-    use rayon::prelude::*;
     let prep = config.preprocessing();
     let mut todo = Vec::new();
     for ep in ds.episodes()? {
@@ -608,34 +607,11 @@ pub fn prepare_states(
         );
     }
     let mut done = 0;
+    let path = ds.path().to_path_buf();
     for chunk in todo.chunks(64) {
-        let mut raw = Vec::with_capacity(chunk.len());
-        for &(ep, s) in chunk {
-            raw.push((
-                ds.load_encoded(ep, s, "gray")?,
-                ds.load_encoded(ep, s, "depth")?,
-            ));
-        }
-        let path = ds.path().to_path_buf();
-        let steps: Vec<StoredStep> = raw
-            .par_iter()
-            .map(|(g, d)| -> Result<StoredStep, DataError> {
-                let decode = |fs: &Vec<crate::EncodedFrame>| {
-                    fs.iter()
-                        .map(|f| f.decode(&path))
-                        .collect::<Result<Vec<_>, _>>()
-                };
-                Ok(StoredStep::from_frames(
-                    0,
-                    &decode(g)?,
-                    &decode(d)?,
-                    0,
-                    0.0,
-                    false,
-                    &config.depth_range,
-                ))
-            })
-            .collect::<Result<_, _>>()?;
+        // These steps have no cached state: reading them reads their frames.
+        let raw = read_chunk(ds, chunk, &prep)?;
+        let steps = decode_chunk(raw, &path, None, &config.depth_range)?;
         let rows: Vec<_> = chunk
             .iter()
             .zip(&steps)
