@@ -192,21 +192,7 @@ fn minibuffers_are_distinct_reproducible_and_consumed_without_replacement() {
 #[test]
 fn replay_loads_a_dataset_with_preprocessed_states() {
     let dir = tempfile::tempdir().unwrap();
-    let mut ds = Dataset::create(&dir.path().join("r.sqlite")).unwrap();
-    ds.add_episode(
-        Some(1),
-        &EpisodeMeta {
-            environment: "test".into(),
-            reward_rule: "x".into(),
-            ..Default::default()
-        },
-    )
-    .unwrap();
-    for s in 1..=5 {
-        let mut st = common::step(1, s, 320, 240);
-        st.terminal = s == 5;
-        ds.record_step(&st).unwrap();
-    }
+    let ds = recorded(dir.path(), 5, false);
     let mut m = ReplayMemory::new(ReplayConfig::default());
     let n = m
         .load(&ds, &[], Some(&RewardRule::with_penalty(-0.5)), |_| {})
