@@ -117,15 +117,17 @@ fn simulator(cfg: &ExperimentConfig) -> Result<mdqn_sim::Simulator> {
     )
 }
 
+/// A setting in seconds as a duration; `key` names it in the error.
+fn seconds(v: f64, key: &str) -> Result<std::time::Duration> {
+    std::time::Duration::try_from_secs_f64(v)
+        .with_context(|| format!("{key} = {v}: not a duration"))
+}
+
 /// The robot's settings from the experiment's `[pepper]` section.
 pub fn pepper_config(cfg: &ExperimentConfig) -> Result<mdqn_naoqi::pepper::PepperConfig> {
     use mdqn_naoqi::pepper::{PepperConfig, TouchSensor};
-    use std::time::Duration;
     let p = &cfg.pepper;
-    let secs = |v: f64, what: &str| {
-        Duration::try_from_secs_f64(v)
-            .with_context(|| format!("pepper.{what} = {v}: not a duration"))
-    };
+    let secs = |v, what: &str| seconds(v, &format!("pepper.{what}"));
     Ok(PepperConfig {
         url: p.url.clone(),
         credentials: (!p.user.is_empty()).then(|| mdqn_naoqi::Credentials {
@@ -154,7 +156,6 @@ pub fn pepper_config(cfg: &ExperimentConfig) -> Result<mdqn_naoqi::pepper::Peppe
 
 /// The ROS 2 settings from the experiment's `[ros2]` section.
 pub fn ros2_config(cfg: &ExperimentConfig) -> Result<mdqn_ros2::Ros2Config> {
-    use std::time::Duration;
     let r = &cfg.ros2;
     let mut c = if r.preset == "pepper" {
         mdqn_ros2::Ros2Config::pepper()
@@ -176,9 +177,7 @@ pub fn ros2_config(cfg: &ExperimentConfig) -> Result<mdqn_ros2::Ros2Config> {
     }
     c.domain = r.domain;
     c.pepper_outputs = r.pepper_outputs || r.preset == "pepper";
-    let secs = |v: f64, what: &str| {
-        Duration::try_from_secs_f64(v).with_context(|| format!("ros2.{what} = {v}: not a duration"))
-    };
+    let secs = |v, what: &str| seconds(v, &format!("ros2.{what}"));
     c.frame_timeout = secs(r.frame_timeout_s, "frame_timeout_s")?;
     c.pair_tolerance = secs(r.pair_tolerance_s, "pair_tolerance_s")?;
     c.handshake_wait = secs(r.handshake_wait_s, "handshake_wait_s")?;
