@@ -6,19 +6,9 @@ use std::process::Command;
 
 use mdqn_frames::{frame_path, write_png, Camera, Frame};
 
-fn mdqn() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_mdqn"))
-}
+mod support;
 
-fn run_ok(cmd: &mut Command) -> String {
-    let out = cmd.output().expect("run mdqn");
-    assert!(
-        out.status.success(),
-        "mdqn failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
-}
+use support::{mdqn, run_ok};
 
 fn repo_root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")

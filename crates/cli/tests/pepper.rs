@@ -3,14 +3,10 @@
 
 #[path = "../../naoqi/tests/common/mod.rs"]
 mod common;
-
-use std::process::Command;
+mod support;
 
 use common::{free_port, have_qi, write_frames, Fake};
-
-fn mdqn() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_mdqn"))
-}
+use support::{dataset_info, mdqn, run_ok};
 
 #[test]
 fn robot_check_and_a_short_experiment_on_the_fake_pepper() {
@@ -20,16 +16,7 @@ fn robot_check_and_a_short_experiment_on_the_fake_pepper() {
     let dir = tempfile::tempdir().unwrap();
     write_frames(dir.path());
     let fake = Fake::start(dir.path(), free_port(), &[]);
-    let out = mdqn()
-        .args(["robot", "check", "--url", &fake.url()])
-        .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{text}{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let text = run_ok(mdqn().args(["robot", "check", "--url", &fake.url()]));
     assert!(text.contains("service ALVideoDevice: present"), "{text}");
     assert!(
         text.contains("depth camera: one 320x240 16-bit frame"),
@@ -41,32 +28,21 @@ fn robot_check_and_a_short_experiment_on_the_fake_pepper() {
     );
 
     let run = dir.path().join("run");
-    let out = mdqn()
-        .args(["train", "--env", "pepper", "--url", &fake.url(), "--run"])
-        .arg(&run)
-        .args(["--episodes", "2", "--steps", "12", "--threads", "2"])
-        .args(["--set", "pepper.frame_interval_s=0.0"])
-        .args(["--set", "pepper.handshake_wait_s=0.3"])
-        .args(["--set", "training.experience_replays=1"])
-        .args(["--set", "training.minibuffer=10"])
-        .args(["--set", "training.minibatch=5"])
-        .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{text}{}",
-        String::from_utf8_lossy(&out.stderr)
+    let text = run_ok(
+        mdqn()
+            .args(["train", "--env", "pepper", "--url", &fake.url(), "--run"])
+            .arg(&run)
+            .args(["--episodes", "2", "--steps", "12", "--threads", "2"])
+            .args(["--set", "pepper.frame_interval_s=0.0"])
+            .args(["--set", "pepper.handshake_wait_s=0.3"])
+            .args(["--set", "training.experience_replays=1"])
+            .args(["--set", "training.minibuffer=10"])
+            .args(["--set", "training.minibatch=5"]),
     );
     assert!(text.contains("in the pepper (tcp://127.0.0.1:"), "{text}");
     assert!(text.contains("done: checkpoints"), "{text}");
     // Every step is in the dataset, recorded as the robot's.
-    let out = mdqn()
-        .args(["dataset", "info", "--json"])
-        .arg(run.join("dataset.sqlite"))
-        .output()
-        .unwrap();
-    let info: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let info = dataset_info(&run);
     let days = info["episodes"].as_array().unwrap();
     assert_eq!(days.len(), 2);
     for d in days {

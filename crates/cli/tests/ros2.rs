@@ -3,11 +3,41 @@
 
 #[path = "../../ros2/tests/common/mod.rs"]
 mod common;
+mod support;
 
+use std::path::Path;
 use std::process::{Command, Stdio};
 
-fn mdqn() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_mdqn"))
+use support::{dataset_info, mdqn, run_ok};
+
+/// `mdqn train --env ros2` on `domain` for a few short days, training on
+/// minibuffers of a day's steps.
+fn train(run: &Path, domain: u16, episodes: u32, steps: u32, sets: &[&str]) -> Command {
+    let mut c = mdqn();
+    c.args(["train", "--env", "ros2", "--run"]).arg(run);
+    c.args([
+        "--episodes",
+        &episodes.to_string(),
+        "--steps",
+        &steps.to_string(),
+    ]);
+    c.args(["--eval-seeds", "0", "--threads", "2"]);
+    let settings = [
+        format!("ros2.domain={domain}"),
+        "ros2.frame_timeout_s=30.0".into(),
+        "ros2.handshake_wait_s=0.5".into(),
+        "training.experience_replays=1".into(),
+        format!("training.minibuffer={steps}"),
+        format!("training.minibatch={}", steps / 2),
+    ];
+    for set in settings
+        .iter()
+        .map(String::as_str)
+        .chain(sets.iter().copied())
+    {
+        c.args(["--set", set]);
+    }
+    c
 }
 
 #[test]
@@ -32,53 +62,14 @@ fn train_on_the_simulator_served_over_ros2() {
         .spawn()
         .unwrap();
     let run = dir.path().join("run");
-    let out = mdqn()
-        .args(["train", "--env", "ros2", "--set", "ros2.domain=21", "--run"])
-        .arg(&run)
-        .args([
-            "--episodes",
-            "2",
-            "--steps",
-            "6",
-            "--eval-seeds",
-            "0",
-            "--threads",
-            "2",
-        ])
-        .args([
-            "--set",
-            "ros2.frame_timeout_s=30.0",
-            "--set",
-            "ros2.handshake_wait_s=0.5",
-        ])
-        .args([
-            "--set",
-            "training.experience_replays=1",
-            "--set",
-            "training.minibuffer=6",
-            "--set",
-            "training.minibatch=3",
-        ])
-        .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{text}{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let text = run_ok(&mut train(&run, 21, 2, 6, &[]));
     assert!(text.contains("done: checkpoints"), "{text}");
     let status = server.wait().unwrap();
     assert!(status.success());
     let mut served = String::new();
     std::io::Read::read_to_string(server.stdout.as_mut().unwrap(), &mut served).unwrap();
     assert!(served.contains("served 12 actions"), "{served}");
-    let out = mdqn()
-        .args(["dataset", "info", "--json"])
-        .arg(run.join("dataset.sqlite"))
-        .output()
-        .unwrap();
-    let info: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let info = dataset_info(&run);
     for d in info["episodes"].as_array().unwrap() {
         assert_eq!(d["steps"], 6);
         assert!(d["environment"].as_str().unwrap().starts_with("robot:ros2"));
@@ -115,42 +106,7 @@ fn train_on_an_rclpy_robot_node() {
         .spawn()
         .unwrap();
     let run = dir.path().join("run");
-    let out = mdqn()
-        .args([
-            "train",
-            "--env",
-            "ros2",
-            "--set",
-            "ros2.domain=22",
-            "--set",
-            "ros2.touch=\"bool\"",
-            "--run",
-        ])
-        .arg(&run)
-        .args([
-            "--episodes",
-            "1",
-            "--steps",
-            "8",
-            "--eval-seeds",
-            "0",
-            "--threads",
-            "2",
-        ])
-        .args([
-            "--set",
-            "ros2.frame_timeout_s=30.0",
-            "--set",
-            "ros2.handshake_wait_s=0.5",
-        ])
-        .args([
-            "--set",
-            "training.experience_replays=1",
-            "--set",
-            "training.minibuffer=8",
-            "--set",
-            "training.minibatch=4",
-        ])
+    let out = train(&run, 22, 1, 8, &["ros2.touch=\"bool\""])
         .output()
         .unwrap();
     // A streaming robot's frames do not wait for its node to log the last
@@ -180,11 +136,6 @@ fn train_on_an_rclpy_robot_node() {
         assert_eq!(d["step"], k as u64 + 1);
         assert!(d["action"].as_u64().unwrap() < 4);
     }
-    let out = mdqn()
-        .args(["dataset", "info", "--json"])
-        .arg(run.join("dataset.sqlite"))
-        .output()
-        .unwrap();
-    let info: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let info = dataset_info(&run);
     assert_eq!(info["episodes"][0]["steps"], 8);
 }
