@@ -460,6 +460,8 @@ impl Run {
         let e = self.progress.episode;
         let t_max = self.cfg.experiment.steps_per_episode;
         let rule = Self::reward_rule(&self.cfg);
+        // The name under which each step's preprocessed state is recorded.
+        let prep = Self::replay_config(&self.cfg).preprocessing();
         // Steps already recorded (a resumed run): the environment catches up.
         let done: Vec<i64> = self.dataset.steps_of(e as i64)?;
         let actions: Vec<Action> = done
@@ -513,7 +515,6 @@ impl Run {
             let reward = rule.reward(out.raw_reward);
             let terminal = out.episode_end || step == t_max;
             let (use_g, use_d) = self.streams();
-            let prep = Self::replay_config(&self.cfg).preprocessing();
             let prepared = self
                 .cfg
                 .memory
