@@ -212,7 +212,19 @@ fn delivered(w: usize, h: usize, n: usize, domain: u16, qos: &str, big: bool) ->
     let p = g
         .publisher::<Image>("/camera/depth/image_raw", "sensor_msgs/Image", reliable(16))
         .unwrap();
-    std::thread::sleep(Duration::from_secs(10)); // rclpy starts, discovery
+    // rclpy starts (slowly on a busy machine), then discovery.
+    let t = std::time::Instant::now();
+    while !std::fs::read_to_string(&log)
+        .unwrap_or_default()
+        .contains("ready")
+    {
+        assert!(
+            t.elapsed() < Duration::from_secs(60),
+            "the rclpy node did not start"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_secs(5));
     for k in 0..n {
         let frame = mdqn_frames::Frame {
             width: w,
@@ -239,8 +251,8 @@ fn delivered(w: usize, h: usize, n: usize, domain: u16, qos: &str, big: bool) ->
         std::thread::sleep(Duration::from_millis(100));
     }
     py.wait().unwrap();
-    let line = std::fs::read_to_string(&log).unwrap();
-    let v: serde_json::Value = serde_json::from_str(line.trim()).unwrap();
+    let text = std::fs::read_to_string(&log).unwrap();
+    let v: serde_json::Value = serde_json::from_str(text.lines().last().unwrap()).unwrap();
     let _ = std::fs::remove_dir_all(&dir);
     v["received"]
         .as_array()

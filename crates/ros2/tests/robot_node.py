@@ -78,6 +78,7 @@ elif mode == "count":
         seen[(m.header.stamp.sec, m.header.stamp.nanosec)] = m.data[0] | (m.data[1] << 8)
     qos = qos_profile_sensor_data if sys.argv[4] == "best_effort" else 10
     node.create_subscription(Image, "/camera/depth/image_raw", on_img, qos)
+    log.write(json.dumps({"ready": True}) + "\n")
     end = time.time() + seconds
     while time.time() < end:
         rclpy.spin_once(node, timeout_sec=0.05)
