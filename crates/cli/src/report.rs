@@ -85,10 +85,13 @@ pub fn report(args: ReportArgs) -> Result<()> {
             100.0 * e.depth.per_scenario[k]
         )?;
     }
-    std::fs::copy(args.run.join("curve.svg"), out.join("curve.svg"))?;
+    for f in ["curve.svg", "curve.png"] {
+        std::fs::copy(args.run.join(f), out.join(f))
+            .with_context(|| format!("copying {} into {}", f, out.display()))?;
+    }
     writeln!(
         md,
-        "\n## Accuracy per episode (Fig. 4)\n\n![accuracy per episode](curve.svg)\n"
+        "\n## Accuracy per episode (Fig. 4)\n\n![accuracy per episode](curve.png) ([SVG](curve.svg))\n"
     )?;
     writeln!(
         md,
@@ -138,15 +141,16 @@ pub fn report(args: ReportArgs) -> Result<()> {
             }
             cells.push(names.join(" "));
         }
-        let bars = format!("{stem}_q.svg");
-        std::fs::write(
-            out.join("examples").join(&bars),
-            q_bars(&d.fused.values, d.action(), s),
+        let bars = format!("{stem}_q");
+        mdqn_plot::write(
+            &q_bars(&d.fused.values, d.action(), s),
+            &out.join("examples"),
+            &bars,
         )?;
         let chosen = Action::from_index(d.action()).expect("0..4");
         writeln!(
             md,
-            "| {} | {} | {} | ![](examples/{bars}) | {} ({}) |",
+            "| {} | {} | {} | ![](examples/{bars}.png) | {} ({}) |",
             s.scenario,
             cells[0],
             cells[1],
@@ -170,18 +174,39 @@ fn episode_log(run: &Path) -> Result<String> {
     let Ok(text) = std::fs::read_to_string(&path) else {
         return Ok(String::new());
     };
-    let mut md = String::from("\n## Episodes\n\n| episode | steps | handshakes ok | failed | reward | ε | wait | look | wave | handshake | TD grey | TD depth | max Q grey | max Q depth | generation s | training s |\n|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+    let mut md = String::from("\n## Episodes\n\n| episode | steps | handshakes ok | failed | reward | ε | wait | look | wave | handshake | TD grey | TD depth | max Q grey | max Q depth | generation s | training s | of which targets s |\n|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+    let mut total = [0.0f64; 3];
+    let mut steps = 0;
     for line in text.lines().filter(|l| !l.trim().is_empty()) {
         let f: mdqn_learn::EpisodeFigures =
             serde_json::from_str(line).with_context(|| format!("{}: {line}", path.display()))?;
         let a = f.actions;
         writeln!(
             md,
-            "| {} | {} | {} | {} | {:.1} | {:.3} | {} | {} | {} | {} | {:.4} | {:.4} | {:.3} | {:.3} | {:.0} | {:.0} |",
+            "| {} | {} | {} | {} | {:.1} | {:.3} | {} | {} | {} | {} | {:.4} | {:.4} | {:.3} | {:.3} | {:.0} | {:.0} | {:.0} |",
             f.episode, f.steps, f.successes, f.failures, f.reward, f.epsilon, a[0], a[1], a[2], a[3],
-            f.td_error[0], f.td_error[1], f.max_q[0], f.max_q[1], f.generation_seconds, f.training_seconds
+            f.td_error[0], f.td_error[1], f.max_q[0], f.max_q[1], f.generation_seconds, f.training_seconds, f.target_seconds
         )?;
+        steps += f.steps;
+        for (t, v) in
+            total
+                .iter_mut()
+                .zip([f.generation_seconds, f.training_seconds, f.target_seconds])
+        {
+            *t += v;
+        }
     }
+    writeln!(
+        md,
+        "| **all** | {steps} | | | | | | | | | | | | | {:.0} | {:.0} | {:.0} |\n\nTime: {:.1} min in all, {:.1} min generating and {:.1} min training ({:.1} min of it computing max Q̂(s′) once per state). Times are of the process that ran each phase: a phase interrupted and resumed counts only from its resumption.",
+        total[0],
+        total[1],
+        total[2],
+        (total[0] + total[1]) / 60.0,
+        total[0] / 60.0,
+        total[1] / 60.0,
+        total[2] / 60.0
+    )?;
     Ok(md)
 }
 
@@ -209,25 +234,20 @@ fn write_plane(path: &Path, px: &[u8]) -> Result<()> {
     std::fs::write(path, png).with_context(|| format!("writing {}", path.display()))
 }
 
-/// Four bars of the fused Q-values, the chosen one filled.
-fn q_bars(values: &[f32], chosen: usize, s: &TestState) -> String {
-    let (w, h) = (220.0, 120.0);
-    let max = values.iter().cloned().fold(f32::MIN, f32::max).max(1e-6);
-    let mut svg = format!("<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"10\">");
-    for (i, (&v, a)) in values.iter().zip(Action::ALL).enumerate() {
-        let bh = 80.0 * (v / max).max(0.0);
-        let x = 10.0 + i as f32 * 52.0;
-        let fill = if i == chosen { "#1f77b4" } else { "#c6dbef" };
-        let _ = write!(
-            svg,
-            "<rect x=\"{x}\" y=\"{}\" width=\"40\" height=\"{bh}\" fill=\"{fill}\"/><text x=\"{}\" y=\"{}\" text-anchor=\"middle\">{v:.2}</text><text x=\"{}\" y=\"112\" text-anchor=\"middle\"{}>{}</text>",
-            95.0 - bh,
-            x + 20.0,
-            92.0 - bh,
-            x + 20.0,
-            if s.truth.contains(a) { " text-decoration=\"underline\" font-weight=\"bold\"" } else { "" },
-            a.name()
-        );
+/// Four bars of the fused Q-values, the chosen one filled, the appropriate
+/// ones ticked.
+fn q_bars(values: &[f32], chosen: usize, s: &TestState) -> mdqn_plot::Bars {
+    mdqn_plot::Bars {
+        bars: values
+            .iter()
+            .zip(Action::ALL)
+            .enumerate()
+            .map(|(i, (&v, a))| mdqn_plot::Bar {
+                label: a.name().into(),
+                value: v as f64,
+                chosen: i == chosen,
+                marked: s.truth.contains(a),
+            })
+            .collect(),
     }
-    svg + "</svg>"
 }

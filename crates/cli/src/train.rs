@@ -15,6 +15,21 @@ use mdqn_model::fusion::Normalisation;
 /// Options of `mdqn train`.
 #[derive(Args)]
 pub struct TrainArgs {
+    /// The experiment.
+    #[command(flatten)]
+    experiment: ExperimentArgs,
+    /// Failure penalty of the reward function.
+    #[arg(long, allow_negative_numbers = true)]
+    penalty: Option<f64>,
+    /// Held-out seeds per scenario of the closing Table I (0: none).
+    #[arg(long, default_value_t = 10)]
+    eval_seeds: u64,
+}
+
+/// Options that say which experiment to run and where (`mdqn train` and
+/// `mdqn sweep`).
+#[derive(Args)]
+pub struct ExperimentArgs {
     /// Experiment file (default: the paper's protocol).
     #[arg(long)]
     config: Option<PathBuf>,
@@ -42,18 +57,12 @@ pub struct TrainArgs {
     /// Seed.
     #[arg(long)]
     seed: Option<u64>,
-    /// Failure penalty of the reward function.
-    #[arg(long, allow_negative_numbers = true)]
-    penalty: Option<f64>,
     /// Any other setting, as section.key=value (repeatable).
     #[arg(long = "set")]
     sets: Vec<String>,
-    /// Held-out seeds per scenario of the closing Table I (0: none).
-    #[arg(long, default_value_t = 10)]
-    eval_seeds: u64,
 }
 
-impl TrainArgs {
+impl ExperimentArgs {
     fn run_dir(&self) -> PathBuf {
         self.run.clone().unwrap_or_else(|| {
             PathBuf::from(if self.quick {
@@ -64,7 +73,9 @@ impl TrainArgs {
         })
     }
 
-    fn config(&self) -> Result<ExperimentConfig> {
+    /// The experiment file with these options applied, and `penalty` as the
+    /// failure penalty where given.
+    fn config(&self, penalty: Option<f64>) -> Result<ExperimentConfig> {
         let mut cfg = match &self.config {
             Some(p) => ExperimentConfig::from_file(p)?,
             None => ExperimentConfig::default(),
@@ -90,7 +101,7 @@ impl TrainArgs {
         if let Some(v) = self.seed {
             sets.push(format!("experiment.seed={v}"));
         }
-        if let Some(v) = self.penalty {
+        if let Some(v) = penalty {
             sets.push(format!("reward.penalty={v:?}"));
         }
         if let Some(v) = &self.env {
@@ -218,8 +229,8 @@ fn environment(
 
 /// Runs (or resumes) an experiment; Ctrl-C stops it cleanly between steps.
 pub fn train(args: TrainArgs) -> Result<()> {
-    let dir = args.run_dir();
-    let cfg = args.config()?;
+    let dir = args.experiment.run_dir();
+    let cfg = args.experiment.config(args.penalty)?;
     let mut run =
         Run::open(&dir, cfg).with_context(|| format!("opening the run in {}", dir.display()))?;
     let cfg = ExperimentConfig::from_file(&dir.join("config.toml"))?;
@@ -349,7 +360,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
 }
 
 /// Evaluates every episode's checkpoint of a run (the paper's Fig. 4) and
-/// writes `curve.csv` and `curve.svg` into it.
+/// writes `curve.csv`, `curve.svg` and `curve.png` into it.
 pub fn curve(
     run: &Path,
     set: &[eval::TestState],
@@ -402,7 +413,8 @@ fn print_details(e: &Evaluation) {
     }
 }
 
-/// A figure of three series over x, written as `<stem>.csv` and `<stem>.svg`.
+/// A figure of three series over x, written as `<stem>.csv`, `<stem>.svg`
+/// and `<stem>.png`.
 struct Figure {
     title: &'static str,
     /// CSV column name and axis label of x.
@@ -414,6 +426,7 @@ struct Figure {
 }
 
 impl Figure {
+    /// `pts`: x and the three series' values, fractions in [0, 1].
     fn write(&self, dir: &Path, stem: &str, pts: &[(f64, [f64; 3])]) -> Result<()> {
         let mut csv = format!(
             "{},{},{},{}\n",
@@ -422,91 +435,31 @@ impl Figure {
         for (x, y) in pts {
             csv += &format!("{x},{:.4},{:.4},{:.4}\n", y[0], y[1], y[2]);
         }
-        let (csv_path, svg_path) = (
-            dir.join(format!("{stem}.csv")),
-            dir.join(format!("{stem}.svg")),
+        let csv_path = dir.join(format!("{stem}.csv"));
+        std::fs::write(&csv_path, csv)
+            .with_context(|| format!("writing {}", csv_path.display()))?;
+        let chart = mdqn_plot::LineChart {
+            title: self.title.into(),
+            x_label: self.x.1.into(),
+            y_label: self.y.into(),
+            y_range: (0.0, 1.0),
+            percent: true,
+            series: (0..3)
+                .map(|k| mdqn_plot::Series {
+                    name: self.series[k].1.into(),
+                    points: pts.iter().map(|p| (p.0, p.1[k])).collect(),
+                })
+                .collect(),
+        };
+        let [svg, png] = mdqn_plot::write(&chart, dir, stem)?;
+        println!(
+            "wrote {}, {} and {}",
+            csv_path.display(),
+            svg.display(),
+            png.display()
         );
-        std::fs::write(&csv_path, csv)?;
-        let names = self.series.map(|s| s.1);
-        std::fs::write(
-            &svg_path,
-            svg_plot(self.title, self.x.1, self.y, pts, &names),
-        )?;
-        println!("wrote {} and {}", csv_path.display(), svg_path.display());
         Ok(())
     }
-}
-
-/// A line chart as SVG: x, and one y per series in [0, 1].
-pub fn svg_plot(
-    title: &str,
-    xlabel: &str,
-    ylabel: &str,
-    pts: &[(f64, [f64; 3])],
-    names: &[&str],
-) -> String {
-    let (w, h, l, b) = (640.0, 400.0, 60.0, 50.0);
-    let xmin = pts.iter().map(|p| p.0).fold(f64::INFINITY, f64::min);
-    let xmax = pts
-        .iter()
-        .map(|p| p.0)
-        .fold(f64::NEG_INFINITY, f64::max)
-        .max(xmin + 1e-9);
-    let sx = |x: f64| l + (x - xmin) / (xmax - xmin) * (w - l - 20.0);
-    let sy = |y: f64| h - b - y * (h - b - 30.0);
-    let colours = ["#1f77b4", "#d62728", "#2ca02c"];
-    let mut s = format!(
-        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="12"><rect width="100%" height="100%" fill="white"/><text x="{}" y="18" text-anchor="middle" font-size="14">{title}</text>"#,
-        w / 2.0
-    );
-    for i in 0..=5 {
-        let y = i as f64 / 5.0;
-        let (x2, yy, tx, ty, label) = (w - 20.0, sy(y), l - 5.0, sy(y) + 4.0, (y * 100.0) as i32);
-        s += &format!(
-            r##"<line x1="{l}" x2="{x2}" y1="{yy}" y2="{yy}" stroke="#ddd"/><text x="{tx}" y="{ty}" text-anchor="end">{label}</text>"##
-        );
-    }
-    for p in pts {
-        s += &format!(
-            r#"<text x="{}" y="{}" text-anchor="middle">{}</text>"#,
-            sx(p.0),
-            h - b + 16.0,
-            p.0
-        );
-    }
-    s += &format!(
-        r#"<text x="{}" y="{}" text-anchor="middle">{xlabel}</text><text x="14" y="{}" transform="rotate(-90 14 {})" text-anchor="middle">{ylabel}</text>"#,
-        w / 2.0,
-        h - 10.0,
-        h / 2.0,
-        h / 2.0
-    );
-    for (k, name) in names.iter().enumerate() {
-        let d: Vec<String> = pts
-            .iter()
-            .map(|p| format!("{:.1},{:.1}", sx(p.0), sy(p.1[k])))
-            .collect();
-        s += &format!(
-            r#"<polyline fill="none" stroke="{}" stroke-width="2" points="{}"/>"#,
-            colours[k],
-            d.join(" ")
-        );
-        for p in pts {
-            s += &format!(
-                r#"<circle cx="{:.1}" cy="{:.1}" r="3" fill="{}"/>"#,
-                sx(p.0),
-                sy(p.1[k]),
-                colours[k]
-            );
-        }
-        s += &format!(
-            r#"<text x="{}" y="{}" fill="{}">{name}</text>"#,
-            w - 120.0,
-            40.0 + 16.0 * k as f64,
-            colours[k]
-        );
-    }
-    s + "</svg>\n"
 }
 
 /// Options of `mdqn sweep`.
@@ -522,7 +475,7 @@ pub struct SweepArgs {
     penalty: Vec<f64>,
     /// Everything else of the experiment (as `mdqn train`).
     #[command(flatten)]
-    train: TrainArgs,
+    experiment: ExperimentArgs,
     /// Held-out seeds per scenario for the evaluation.
     #[arg(long, default_value_t = 10)]
     seeds: u64,
@@ -537,7 +490,7 @@ pub struct SweepArgs {
 /// the true positive rate against the penalty (the paper's Fig. 8).
 pub fn sweep(args: SweepArgs) -> Result<()> {
     let base = args
-        .train
+        .experiment
         .run
         .clone()
         .unwrap_or_else(|| PathBuf::from("runs/sweep"));
@@ -545,9 +498,7 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
     let mut rows = Vec::new();
     for &p in &args.penalty {
         let dir = base.join(format!("penalty_{p}"));
-        let mut cfg = args.train.config()?;
-        cfg.set(&format!("reward.penalty={p:?}"))
-            .map_err(anyhow::Error::msg)?;
+        let cfg = args.experiment.config(Some(p))?;
         println!("== penalty {p}: {}", dir.display());
         let mut run = Run::open(&dir, cfg)?;
         let cfg = ExperimentConfig::from_file(&dir.join("config.toml"))?;
