@@ -295,3 +295,15 @@ fn infer(
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    /// clap's own consistency checks of every subcommand (a clash of two
+    /// options' names, say), which otherwise show only when that
+    /// subcommand is run from a debug build.
+    #[test]
+    fn the_command_line_is_consistent() {
+        use clap::CommandFactory;
+        super::Cli::command().debug_assert();
+    }
+}

@@ -300,8 +300,20 @@ fn train_killed_at_random_moments_resumes_to_the_same_weights() {
     let examples = std::fs::read_dir(straight.join("report/examples"))
         .unwrap()
         .count();
-    assert_eq!(examples, 12 * 5, "four frames and a bar chart per scenario");
-    assert!(straight.join("curve.csv").exists() && straight.join("report/curve.svg").exists());
+    assert_eq!(
+        examples,
+        12 * 6,
+        "four frames and a bar chart (SVG and PNG) per scenario"
+    );
+    for f in ["curve.csv", "report/curve.svg", "report/curve.png"] {
+        assert!(straight.join(f).exists(), "no {f}");
+    }
+    let png = std::fs::read(straight.join("report/curve.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+    assert!(
+        page.contains("| **all** | 24 |"),
+        "no time total in\n{page}"
+    );
     let want =
         mdqn_model::checkpoint::load(&straight.join("checkpoints/latest.safetensors")).unwrap();
     let killed = dir.path().join("killed");
@@ -341,4 +353,46 @@ fn train_killed_at_random_moments_resumes_to_the_same_weights() {
         eval.contains("Accuracy (%)") && eval.contains("True positive rate"),
         "{eval}"
     );
+}
+
+#[test]
+fn sweep_trains_one_agent_per_penalty_and_plots_fig_8() {
+    let dir = tempfile::tempdir().unwrap();
+    let base = dir.path().join("sweep");
+    let mut args = train_args(&base);
+    args[0] = "sweep".into();
+    // `--eval-seeds` is train's; the sweep evaluates with `--seeds`.
+    let at = args.iter().position(|a| a == "--eval-seeds").unwrap();
+    args.drain(at..at + 2);
+    args.extend(["--seeds", "1", "--penalty", "0,-1"].map(String::from));
+    let out = run_ok(mdqn().args(&args));
+    for p in ["0", "-1"] {
+        assert!(out.contains(&format!("penalty {p}: TPR")), "{out}");
+        let agent = base.join(format!("penalty_{p}"));
+        assert!(agent.join("checkpoints/latest.safetensors").exists());
+        assert!(!agent.join("dataset.sqlite").exists(), "dataset kept");
+        let cfg = std::fs::read_to_string(agent.join("config.toml")).unwrap();
+        assert!(cfg.contains(&format!("penalty = {p}.0")), "{cfg}");
+    }
+    let csv = std::fs::read_to_string(base.join("sweep.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().collect();
+    assert_eq!(rows[0], "penalty,tpr,accuracy,fpr");
+    assert_eq!(rows.len(), 3, "{csv}");
+    assert!(
+        rows[1].starts_with("0,") && rows[2].starts_with("-1,"),
+        "{csv}"
+    );
+    for r in &rows[1..] {
+        for v in r.split(',').skip(1) {
+            let v: f64 = v.parse().unwrap();
+            assert!((0.0..=1.0).contains(&v), "{r}");
+        }
+    }
+    assert_eq!(
+        &std::fs::read(base.join("sweep.png")).unwrap()[1..4],
+        b"PNG"
+    );
+    assert!(std::fs::read_to_string(base.join("sweep.svg"))
+        .unwrap()
+        .contains("Fig. 8"));
 }
