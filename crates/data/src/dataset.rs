@@ -1,6 +1,6 @@
 //! Interaction datasets: one SQLite file per dataset, one transaction per step.
 //!
-//! Schema version 2 (`PRAGMA user_version = 2`; the same text is in
+//! Schema version 3 (`PRAGMA user_version = 3`; the same text is in
 //! [`SCHEMA`]):
 //!
 //! - `meta(key, value)`: `schema_version`, `created_by`.
@@ -25,6 +25,12 @@
 //!   decoding and scaling every native frame. It can always be rebuilt from
 //!   the frames (`mdqn dataset prepare`); version 1 files (without it) are
 //!   upgraded when opened for writing and read as they are otherwise.
+//! - `judgements(episode, step, judge, appropriate, note)`: which actions a
+//!   judge found appropriate in a step's state (`appropriate` a bit mask,
+//!   bit i for action i), as the paper's three judges did. The simulator
+//!   records its ground truth here as the judge `simulator`; people add
+//!   theirs with `mdqn dataset judge`. Added by version 3; older files gain
+//!   it when opened for writing.
 //!
 //! From Python: `pandas.read_sql("select * from steps", sqlite3.connect(path))`.
 //!
@@ -59,8 +65,25 @@ CREATE TABLE states (
     };
 }
 
+// The `judgements` table, in the full schema and in the upgrade to version 3.
+macro_rules! judgements_table {
+    () => {
+        "
+CREATE TABLE judgements (
+  episode INTEGER NOT NULL,
+  step INTEGER NOT NULL,
+  judge TEXT NOT NULL,
+  appropriate INTEGER NOT NULL CHECK (appropriate BETWEEN 1 AND 15),
+  note TEXT NOT NULL DEFAULT '',
+  PRIMARY KEY (episode, step, judge),
+  FOREIGN KEY (episode, step) REFERENCES steps(episode, step)
+) WITHOUT ROWID;
+"
+    };
+}
+
 /// The schema this code writes and reads.
-pub const SCHEMA_VERSION: i64 = 2;
+pub const SCHEMA_VERSION: i64 = 3;
 
 /// The schema, as created.
 pub const SCHEMA: &str = concat!(
@@ -112,11 +135,15 @@ CREATE TABLE step_frames (
   FOREIGN KEY (episode, step) REFERENCES steps(episode, step)
 ) WITHOUT ROWID;
 ",
-    states_table!()
+    states_table!(),
+    judgements_table!()
 );
 
 /// The table schema version 2 added to version 1.
 const STATES_TABLE: &str = states_table!();
+
+/// The table schema version 3 added to version 2.
+const JUDGEMENTS_TABLE: &str = judgements_table!();
 
 /// What can go wrong with a dataset.
 #[derive(Debug, thiserror::Error)]
@@ -181,6 +208,19 @@ pub struct DecisionRecord {
     pub greedy: bool,
 }
 
+/// A judge's verdict on a step's state: which actions would have been
+/// appropriate in it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Judgement {
+    /// Who judged: a person's name, or `simulator` for its ground truth.
+    pub judge: String,
+    /// The appropriate actions, bit i for action i (wait, look, wave,
+    /// handshake); at least one.
+    pub appropriate: u8,
+    /// Why, in the judge's words (the simulator gives its rule).
+    pub note: String,
+}
+
 /// One recorded step.
 #[derive(Clone, Debug, PartialEq)]
 pub struct StepRecord {
@@ -235,6 +275,8 @@ pub struct Dataset {
     /// Whether the file has the `states` table (a version 1 file opened
     /// read-only has not).
     has_states: bool,
+    /// Whether the file has the `judgements` table (version 3, or writable).
+    has_judgements: bool,
 }
 
 /// A step's preprocessed state, as the replay memory holds it, for the
@@ -338,6 +380,7 @@ impl Dataset {
             path: path.to_path_buf(),
             codec: Codec::Zstd,
             has_states: true,
+            has_judgements: true,
         })
     }
 
@@ -403,9 +446,13 @@ impl Dataset {
         let writable = !flags.contains(OpenFlags::SQLITE_OPEN_READ_ONLY);
         if writable {
             Self::configure(&conn).map_err(e)?;
-            if version == 1 {
+            if version < SCHEMA_VERSION {
+                let added = match version {
+                    1 => format!("{STATES_TABLE}{JUDGEMENTS_TABLE}"),
+                    _ => JUDGEMENTS_TABLE.to_string(),
+                };
                 conn.execute_batch(&format!(
-                    "BEGIN; {STATES_TABLE} UPDATE meta SET value = '{SCHEMA_VERSION}' WHERE key = 'schema_version'; PRAGMA user_version = {SCHEMA_VERSION}; COMMIT;"
+                    "BEGIN; {added} UPDATE meta SET value = '{SCHEMA_VERSION}' WHERE key = 'schema_version'; PRAGMA user_version = {SCHEMA_VERSION}; COMMIT;"
                 ))
                 .map_err(e)?;
             }
@@ -415,6 +462,7 @@ impl Dataset {
             path: path.to_path_buf(),
             codec: Codec::Zstd,
             has_states: writable || version >= 2,
+            has_judgements: writable || version >= 3,
         })
     }
 
@@ -476,16 +524,20 @@ impl Dataset {
     /// Records one step, its frames and the agent's view, as one transaction:
     /// either all of it is stored or none of it.
     pub fn record_step(&mut self, rec: &StepRecord) -> Result<(), DataError> {
-        self.record_step_prepared(rec, None)
+        self.record_step_prepared(rec, None, None)
     }
 
-    /// [`Dataset::record_step`], with the step's preprocessed state in the
-    /// same transaction.
+    /// [`Dataset::record_step`], with the step's preprocessed state and a
+    /// judgement of its state in the same transaction.
     pub fn record_step_prepared(
         &mut self,
         rec: &StepRecord,
         prepared: Option<&PreparedState>,
+        judgement: Option<&Judgement>,
     ) -> Result<(), DataError> {
+        if let Some(j) = judgement {
+            self.check_judgement(rec.episode, rec.step, j)?;
+        }
         for (name, frames) in [("gray", &rec.gray), ("depth", &rec.depth)] {
             if !frames.is_empty() && frames.len() != 8 {
                 return Err(DataError::Invalid {
@@ -580,7 +632,97 @@ impl Dataset {
         if let Some((prep, side, encoded)) = &states {
             insert_states(&tx, rec.episode, rec.step, prep, *side, encoded).map_err(e)?;
         }
+        if let Some(j) = judgement {
+            insert_judgement(&tx, rec.episode, rec.step, j).map_err(e)?;
+        }
         tx.commit().map_err(e)
+    }
+
+    fn check_judgement(&self, episode: i64, step: i64, j: &Judgement) -> Result<(), DataError> {
+        let problem = if !(1..=15).contains(&j.appropriate) {
+            Some(format!(
+                "appropriate actions {:#06b}: name one to four of wait, look, wave, handshake",
+                j.appropriate
+            ))
+        } else if j.judge.trim().is_empty() {
+            Some("a judgement needs the judge's name".to_string())
+        } else {
+            None
+        };
+        match problem {
+            Some(p) => Err(DataError::Invalid {
+                path: self.path.clone(),
+                message: format!("step {episode}/{step}: {p}"),
+            }),
+            None => Ok(()),
+        }
+    }
+
+    /// Stores judgements of steps already recorded, as one transaction (all
+    /// or none); a judge's new verdict on a step replaces their old one.
+    pub fn add_judgements(&mut self, judged: &[(i64, i64, Judgement)]) -> Result<(), DataError> {
+        for (episode, step, j) in judged {
+            self.check_judgement(*episode, *step, j)?;
+        }
+        let path = self.path.clone();
+        let tx = self
+            .conn
+            .transaction()
+            .map_err(|source| DataError::Sqlite {
+                path: path.clone(),
+                source,
+            })?;
+        for (episode, step, j) in judged {
+            let known: bool = tx
+                .query_row(
+                    "SELECT EXISTS (SELECT 1 FROM steps WHERE episode = ?1 AND step = ?2)",
+                    params![episode, step],
+                    |r| r.get(0),
+                )
+                .map_err(|source| DataError::Sqlite {
+                    path: path.clone(),
+                    source,
+                })?;
+            if !known {
+                return Err(DataError::Invalid {
+                    path: path.clone(),
+                    message: format!("no step {episode}/{step} to judge; nothing was stored"),
+                });
+            }
+            insert_judgement(&tx, *episode, *step, j).map_err(|source| DataError::Sqlite {
+                path: path.clone(),
+                source,
+            })?;
+        }
+        tx.commit()
+            .map_err(|source| DataError::Sqlite { path, source })
+    }
+
+    /// Every judgement, by episode, step and judge.
+    pub fn judgements(&self) -> Result<Vec<(i64, i64, Judgement)>, DataError> {
+        if !self.has_judgements {
+            return Ok(Vec::new());
+        }
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT episode, step, judge, appropriate, note FROM judgements ORDER BY episode, step, judge",
+            )
+            .map_err(self.sql_err())?;
+        let rows = st
+            .query_map([], |r| {
+                Ok((
+                    r.get(0)?,
+                    r.get(1)?,
+                    Judgement {
+                        judge: r.get(2)?,
+                        appropriate: r.get::<_, i64>(3)? as u8,
+                        note: r.get(4)?,
+                    },
+                ))
+            })
+            .map_err(self.sql_err())?;
+        rows.collect::<Result<_, _>>().map_err(self.sql_err())
     }
 
     /// Stores preprocessed states of steps already recorded (replacing any
@@ -1031,6 +1173,19 @@ impl EncodedFrame {
             }
         })
     }
+}
+
+fn insert_judgement(
+    tx: &rusqlite::Transaction,
+    episode: i64,
+    step: i64,
+    j: &Judgement,
+) -> rusqlite::Result<()> {
+    tx.prepare_cached(
+        "INSERT OR REPLACE INTO judgements (episode, step, judge, appropriate, note) VALUES (?1, ?2, ?3, ?4, ?5)",
+    )?
+    .execute(params![episode, step, j.judge, j.appropriate as i64, j.note])?;
+    Ok(())
 }
 
 fn insert_states(

@@ -17,6 +17,6 @@ pub mod reward;
 
 pub use dataset::{
     DataError, Dataset, DecisionRecord, EncodedFrame, EncodedState, EpisodeMeta, EpisodeSummary,
-    PreparedState, StepRecord,
+    Judgement, PreparedState, StepRecord,
 };
 pub use reward::RewardRule;

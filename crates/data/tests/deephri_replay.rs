@@ -227,7 +227,7 @@ fn recorded(dir: &std::path::Path, steps: i64, prepared: bool) -> Dataset {
         let stored =
             StoredStep::from_frames(1, &st.gray, &st.depth, 0, 0.0, false, &cfg.depth_range);
         let p = stored.prepared(&prep);
-        ds.record_step_prepared(&st, prepared.then_some(&p))
+        ds.record_step_prepared(&st, prepared.then_some(&p), None)
             .unwrap();
     }
     ds
@@ -297,7 +297,7 @@ fn a_version_1_dataset_reads_as_it_is_and_upgrades_when_opened_for_writing() {
     // What mdqn wrote before the states cache.
     rusqlite::Connection::open(&path)
         .unwrap()
-        .execute_batch("DROP TABLE states; PRAGMA user_version = 1;")
+        .execute_batch("DROP TABLE states; DROP TABLE judgements; PRAGMA user_version = 1;")
         .unwrap();
     let ro = Dataset::open_read_only(&path).unwrap();
     assert_eq!(ro.state_counts().unwrap(), (0, 0));
@@ -314,6 +314,89 @@ fn a_version_1_dataset_reads_as_it_is_and_upgrades_when_opened_for_writing() {
         .query_row("PRAGMA user_version", [], |r| r.get(0))
         .unwrap();
     assert_eq!(version, mdqn_data::dataset::SCHEMA_VERSION);
+    // The upgrade brought the judgements table too.
+    let mut rw = Dataset::open(&path).unwrap();
+    rw.add_judgements(&[(1, 2, judgement("ann", 0b0001))])
+        .unwrap();
+    assert_eq!(rw.judgements().unwrap().len(), 1);
+}
+
+fn judgement(judge: &str, appropriate: u8) -> mdqn_data::Judgement {
+    mdqn_data::Judgement {
+        judge: judge.into(),
+        appropriate,
+        note: format!("{judge}'s note"),
+    }
+}
+
+#[test]
+fn a_version_2_dataset_has_no_judgements_until_opened_for_writing() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = recorded(dir.path(), 2, true).path().to_path_buf();
+    rusqlite::Connection::open(&path)
+        .unwrap()
+        .execute_batch("DROP TABLE judgements; PRAGMA user_version = 2;")
+        .unwrap();
+    let ro = Dataset::open_read_only(&path).unwrap();
+    assert!(ro.judgements().unwrap().is_empty());
+    assert_eq!(ro.state_counts().unwrap().0, 2);
+    drop(ro);
+    let mut rw = Dataset::open(&path).unwrap();
+    rw.add_judgements(&[(1, 1, judgement("bo", 0b1000))])
+        .unwrap();
+    assert_eq!(rw.judgements().unwrap()[0].2, judgement("bo", 0b1000));
+}
+
+#[test]
+fn judgements_are_stored_with_their_step_replaced_per_judge_and_all_or_none() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut ds = recorded(dir.path(), 3, false);
+    // Recorded with its step, in the same transaction.
+    let mut st = common::step(1, 4, 64, 48);
+    st.terminal = true;
+    ds.record_step_prepared(&st, None, Some(&judgement("simulator", 0b0101)))
+        .unwrap();
+    ds.add_judgements(&[
+        (1, 1, judgement("ann", 0b0001)),
+        (1, 1, judgement("bo", 0b0011)),
+    ])
+    .unwrap();
+    // Ann changes her mind: her verdict is replaced, Bo's kept.
+    ds.add_judgements(&[(1, 1, judgement("ann", 0b0100))])
+        .unwrap();
+    let all = ds.judgements().unwrap();
+    assert_eq!(
+        all,
+        vec![
+            (1, 1, judgement("ann", 0b0100)),
+            (1, 1, judgement("bo", 0b0011)),
+            (1, 4, judgement("simulator", 0b0101)),
+        ]
+    );
+    let path = ds.path().display().to_string();
+    // A step that does not exist: an error naming it, and nothing of the
+    // batch stored.
+    let err = ds
+        .add_judgements(&[(1, 2, judgement("cy", 1)), (1, 9, judgement("cy", 1))])
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains(&path) && err.contains("1/9"), "{err}");
+    // No action, or more than the four, or no judge: refused.
+    for bad in [judgement("cy", 0), judgement("cy", 16), judgement(" ", 1)] {
+        let err = ds.add_judgements(&[(1, 2, bad)]).unwrap_err().to_string();
+        assert!(err.contains("step 1/2"), "{err}");
+    }
+    let mut st = common::step(1, 5, 64, 48);
+    st.terminal = true;
+    assert!(ds
+        .record_step_prepared(&st, None, Some(&judgement("simulator", 0)))
+        .is_err());
+    assert!(
+        ds.load_step(1, 5).is_err(),
+        "the step was stored without its judgement"
+    );
+    assert_eq!(ds.judgements().unwrap().len(), 3);
+    assert!(ds.verify().unwrap().is_empty());
 }
 
 #[test]
