@@ -8,6 +8,7 @@
 use std::collections::BTreeMap;
 
 use mdqn_data::replay::StoredStep;
+use mdqn_data::{DataError, Dataset, Judgement};
 use mdqn_engine::Tensor;
 use mdqn_env::{Action, ActionSet, Environment};
 use mdqn_frames::DepthRange;
@@ -30,6 +31,8 @@ pub struct TestState {
     pub depth: Box<[u8]>,
     /// Appropriate actions.
     pub truth: ActionSet,
+    /// Why they are (the ground truth's rule, or a judge's note).
+    pub reason: String,
 }
 
 /// Builds the simulator test set: every catalogued scenario played with its
@@ -50,11 +53,13 @@ pub fn simulator_test_set(
             let (mut obs, mut truth) = sim.reset(0)?;
             for step in 1..=sc.steps + 1 {
                 let s = StoredStep::from_frames(0, &obs.gray, &obs.depth, 0, 0.0, false, range);
+                let t = truth.expect("the simulator knows");
                 out.push(TestState {
                     scenario: sc.name.to_string(),
                     gray: s.gray.expect("grey frames"),
                     depth: s.depth.expect("depth frames"),
-                    truth: truth.expect("the simulator knows").appropriate,
+                    truth: t.appropriate,
+                    reason: t.reason,
                 });
                 if step > sc.steps {
                     break;
@@ -66,6 +71,76 @@ pub fn simulator_test_set(
         }
     }
     Ok(out)
+}
+
+/// A test set from a dataset's judged steps (`mdqn dataset judge`, or the
+/// simulator's ground truth recorded with each step): each step's state as
+/// the replay memory would hold it, with the actions that at least half of
+/// its judges found appropriate. Steps on which the judges share no such
+/// action are left out; their number is returned with the set.
+pub fn dataset_test_set(
+    ds: &Dataset,
+    range: &DepthRange,
+) -> Result<(Vec<TestState>, usize), DataError> {
+    let mut by_step: BTreeMap<(i64, i64), Vec<Judgement>> = BTreeMap::new();
+    for (e, s, j) in ds.judgements()? {
+        by_step.entry((e, s)).or_default().push(j);
+    }
+    if by_step.is_empty() {
+        return Err(DataError::Invalid {
+            path: ds.path().to_path_buf(),
+            message: "no step is judged: add judgements with `mdqn dataset judge` (or record from the simulator)".into(),
+        });
+    }
+    let names: BTreeMap<i64, String> = ds
+        .episodes()?
+        .into_iter()
+        .map(|x| {
+            let m = x.meta;
+            let r#where = m.scenario.or(m.place).unwrap_or(m.environment);
+            (x.id, format!("day {} ({where})", x.id))
+        })
+        .collect();
+    let mut out = Vec::new();
+    let mut skipped = 0;
+    for ((e, s), js) in by_step {
+        let mut set = 0u8;
+        for a in 0..4 {
+            let votes = js.iter().filter(|j| j.appropriate & (1 << a) != 0).count();
+            if 2 * votes >= js.len() {
+                set |= 1 << a;
+            }
+        }
+        if set == 0 {
+            skipped += 1;
+            continue;
+        }
+        let rec = ds.load_step(e, s)?;
+        let st = StoredStep::from_frames(e, &rec.gray, &rec.depth, rec.action, 0.0, false, range);
+        let (Some(gray), Some(depth)) = (st.gray, st.depth) else {
+            return Err(DataError::Invalid {
+                path: ds.path().to_path_buf(),
+                message: format!(
+                    "step {e}/{s} lacks grey or depth frames; judging the three networks needs both cameras"
+                ),
+            });
+        };
+        let reason = if js.iter().all(|j| j.note == js[0].note) && !js[0].note.is_empty() {
+            js[0].note.clone()
+        } else if js.len() == 1 {
+            format!("judged by {}", js[0].judge)
+        } else {
+            format!("judged by {} people", js.len())
+        };
+        out.push(TestState {
+            scenario: names.get(&e).cloned().unwrap_or_else(|| format!("day {e}")),
+            gray,
+            depth,
+            truth: ActionSet(set),
+            reason,
+        });
+    }
+    Ok((out, skipped))
 }
 
 /// Table I's measures for one network.
@@ -86,6 +161,9 @@ pub struct Measures {
     pub confusion: [[usize; 4]; 4],
     /// Accuracy per scenario.
     pub per_scenario: BTreeMap<String, f64>,
+    /// Decisions (wait, look, wave, handshake) per reason of the ground
+    /// truth: what the network does in each kind of situation.
+    pub per_reason: BTreeMap<String, [usize; 4]>,
 }
 
 /// The three networks' measures.
@@ -113,6 +191,7 @@ fn measures(decisions: &[(usize, &TestState)]) -> Measures {
         let e = per.entry(s.scenario.clone()).or_default();
         e.0 += ok as usize;
         e.1 += 1;
+        m.per_reason.entry(s.reason.clone()).or_default()[d] += 1;
         let positive = s.truth.contains(Action::Handshake);
         if positive {
             pos += 1;
@@ -234,4 +313,29 @@ pub fn table_markdown(e: &Evaluation) -> String {
         );
     }
     s
+}
+
+/// What a network decided in each kind of situation (the ground truth's
+/// reasons): the situation and its decisions (wait, look, wave,
+/// handshake), most frequent situation first.
+pub fn situations(m: &Measures) -> Vec<(&str, [usize; 4])> {
+    let mut rows: Vec<(&str, [usize; 4])> =
+        m.per_reason.iter().map(|(r, d)| (r.as_str(), *d)).collect();
+    rows.sort_by_key(|(r, d)| (std::cmp::Reverse(d.iter().sum::<usize>()), *r));
+    rows
+}
+
+/// [`situations`] as a Markdown table.
+pub fn situations_markdown(m: &Measures) -> String {
+    let mut md = String::from(
+        "| situation (ground truth) | states | wait | look | wave | handshake |\n|---|---:|---:|---:|---:|---:|\n",
+    );
+    for (reason, d) in situations(m) {
+        let n: usize = d.iter().sum();
+        md += &format!(
+            "| {reason} | {n} | {} | {} | {} | {} |\n",
+            d[0], d[1], d[2], d[3]
+        );
+    }
+    md
 }

@@ -23,7 +23,7 @@ use std::time::Instant;
 
 use indicatif::{ProgressBar, ProgressStyle};
 use mdqn_data::replay::{Camera, ReplayConfig, ReplayMemory, StoredStep, STATE_BYTES};
-use mdqn_data::{Dataset, DecisionRecord, EpisodeMeta, RewardRule, StepRecord};
+use mdqn_data::{Dataset, DecisionRecord, EpisodeMeta, Judgement, RewardRule, StepRecord};
 use mdqn_engine::Tensor;
 use mdqn_env::{mix_seed as mix, Action, Environment, Observation};
 use mdqn_frames::DepthRange;
@@ -472,7 +472,7 @@ impl Run {
                     .map(|r| Action::from_index(r.action as usize).expect("0..4"))
             })
             .collect::<Result<_, _>>()?;
-        let (mut obs, _) = env.resume(e, &actions)?;
+        let (mut obs, mut truth) = env.resume(e, &actions)?;
         if done.is_empty() {
             let info = env.info();
             let meta = EpisodeMeta {
@@ -535,6 +535,14 @@ impl Run {
                     decision: Some(decision.clone()),
                 },
                 prepared.as_ref(),
+                truth
+                    .as_ref()
+                    .map(|t| Judgement {
+                        judge: "simulator".into(),
+                        appropriate: t.appropriate.0,
+                        note: t.reason.clone(),
+                    })
+                    .as_ref(),
             )?;
             stored.episode = e as i64;
             stored.action = action.index() as u8;
@@ -550,6 +558,7 @@ impl Run {
                 decision.epsilon
             ));
             obs = out.observation;
+            truth = out.truth;
             if terminal {
                 break;
             }

@@ -25,6 +25,7 @@ fn measures_follow_table_one_definitions() {
         gray: blank.clone(),
         depth: blank.clone(),
         truth: ActionSet::of(truth),
+        reason: format!("{truth:?}"),
     };
     let set = vec![
         state(&[Action::Handshake]),
@@ -40,6 +41,8 @@ fn measures_follow_table_one_definitions() {
         assert_eq!(x.false_positive_rate, 1.0);
         assert_eq!(x.misclassification_rate, 0.5);
         assert_eq!(x.confusion[3], [2, 0, 0, 2]);
+        assert_eq!(x.per_reason.len(), 4);
+        assert!(x.per_reason.values().all(|d| *d == [0, 0, 0, 1]));
     }
     assert!(eval::table(&e).contains("95.3"));
 }
@@ -54,6 +57,10 @@ fn the_simulator_test_set_covers_the_catalogue() {
     assert!(set
         .iter()
         .any(|s| s.truth == ActionSet::of(&[Action::Wait])));
+    assert!(set.iter().all(|s| !s.reason.is_empty()));
+    assert!(set
+        .iter()
+        .any(|s| s.reason == "nobody" && s.truth == ActionSet::of(&[Action::Wait])));
     assert!(
         set.len() >= 50,
         "{} states from one seed per scenario",
