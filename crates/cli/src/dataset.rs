@@ -74,6 +74,33 @@ pub enum DatasetCommand {
         #[arg(long, default_value_t = 4500.0)]
         depth_far_mm: f32,
     },
+    /// Draw a sample of the dataset's states into a grading sheet for human
+    /// judges (pictures, without what the robot did, and a CSV to fill in).
+    Sheet {
+        /// The dataset.
+        dataset: PathBuf,
+        /// Folder to write the sheet into.
+        #[arg(long)]
+        out: PathBuf,
+        /// States to draw (the paper's test set had 560).
+        #[arg(long, default_value_t = 560)]
+        states: usize,
+        /// Seed of the draw.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+    /// Store a judge's filled-in grades (`episode,step,actions,note`, the
+    /// actions as `wave|look`) as their judgements of those states.
+    Judge {
+        /// The dataset.
+        dataset: PathBuf,
+        /// The judge's name.
+        #[arg(long)]
+        judge: String,
+        /// The grades file (`grades.csv` of `mdqn dataset sheet`).
+        #[arg(long)]
+        grades: PathBuf,
+    },
     /// Compare the frame codecs (size, speed) on a dataset's frames.
     Codecs {
         /// The dataset whose frames to use.
@@ -96,6 +123,17 @@ fn bar(len: u64, what: &str) -> ProgressBar {
 pub fn run(cmd: DatasetCommand) -> Result<()> {
     match cmd {
         DatasetCommand::Info { dataset, json } => info(&dataset, json),
+        DatasetCommand::Sheet {
+            dataset,
+            out,
+            states,
+            seed,
+        } => crate::judge::sheet(&dataset, &out, states, seed),
+        DatasetCommand::Judge {
+            dataset,
+            judge,
+            grades,
+        } => crate::judge::judge(&dataset, &judge, &grades),
         DatasetCommand::Verify { dataset } => {
             let ds = Dataset::open_read_only(&dataset)?;
             let problems = ds.verify()?;
@@ -205,6 +243,10 @@ fn info(path: &std::path::Path, json: bool) -> Result<()> {
     let eps = ds.episodes()?;
     let (frames, frame_bytes, refs) = ds.frame_counts()?;
     let (state_steps, state_bytes) = ds.state_counts()?;
+    let mut judged: std::collections::BTreeMap<String, usize> = Default::default();
+    for (_, _, j) in ds.judgements()? {
+        *judged.entry(j.judge).or_default() += 1;
+    }
     if json {
         let days: Vec<_> = eps
             .iter()
@@ -218,7 +260,7 @@ fn info(path: &std::path::Path, json: bool) -> Result<()> {
                 })
             })
             .collect();
-        let out = serde_json::json!({"dataset": path, "file_bytes": ds.file_bytes(), "frames": frames, "frame_bytes": frame_bytes, "frame_slots": refs, "prepared_steps": state_steps, "prepared_bytes": state_bytes, "episodes": days});
+        let out = serde_json::json!({"dataset": path, "file_bytes": ds.file_bytes(), "frames": frames, "frame_bytes": frame_bytes, "frame_slots": refs, "prepared_steps": state_steps, "prepared_bytes": state_bytes, "judged_steps": judged, "episodes": days});
         println!("{}", serde_json::to_string_pretty(&out)?);
         return Ok(());
     }
@@ -237,6 +279,9 @@ fn info(path: &std::path::Path, json: bool) -> Result<()> {
             "prepared states (the replay memory's view) of {state_steps} steps, {:.1} MiB",
             state_bytes as f64 / 1048576.0
         );
+    }
+    for (judge, n) in &judged {
+        println!("{n} steps judged by {judge}");
     }
     println!(
         "{:>4} {:>6} {:>6} {:>6} {:>6} {:>9} {:>8} {:>8} {:>9}  environment",

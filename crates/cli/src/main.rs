@@ -14,6 +14,7 @@ use mdqn_model::{
 
 mod bench;
 mod dataset;
+mod judge;
 mod report;
 mod robot;
 mod sim;

@@ -74,6 +74,11 @@ pub fn report(args: ReportArgs) -> Result<()> {
     }
     writeln!(
         md,
+        "\nDecisions of the fusion by situation (the ground truth's reason):\n"
+    )?;
+    md += &eval::situations_markdown(&e.fused);
+    writeln!(
+        md,
         "\nAccuracy per scenario (%):\n\n| scenario | MDQN | grey | depth |\n|---|---:|---:|---:|"
     )?;
     for (k, v) in &e.fused.per_scenario {
@@ -223,7 +228,8 @@ fn examples(set: &[TestState]) -> Vec<&TestState> {
         .collect()
 }
 
-fn write_plane(path: &Path, px: &[u8]) -> Result<()> {
+/// One 8-bit plane of a state (198×198) as a grey PNG.
+pub fn write_plane(path: &Path, px: &[u8]) -> Result<()> {
     let f = Frame {
         width: SIDE,
         height: SIDE,

@@ -298,7 +298,9 @@ pub struct EvalArgs {
     /// Evaluate every episode's checkpoint of a run (the paper's Fig. 4).
     #[arg(long)]
     curve: Option<PathBuf>,
-    /// Test set: `sim` (the scenario catalogue with held-out seeds).
+    /// Test set: `sim` (the scenario catalogue with held-out seeds), or a
+    /// dataset whose states were judged (`mdqn dataset judge`, or recorded
+    /// from the simulator with its ground truth).
     #[arg(long, default_value = "sim")]
     test: String,
     /// Held-out seeds per scenario.
@@ -312,11 +314,27 @@ pub struct EvalArgs {
     json: bool,
 }
 
+/// The test set `test` names: `sim`, or the path of a judged dataset.
 pub fn test_set(test: &str, seeds: u64) -> Result<Vec<eval::TestState>> {
-    if test != "sim" {
-        bail!("test set {test:?} is not known; use --test sim");
+    if test == "sim" {
+        return Ok(eval::simulator_test_set(seeds, &DepthRange::default())?);
     }
-    Ok(eval::simulator_test_set(seeds, &DepthRange::default())?)
+    let path = Path::new(test);
+    if !path.exists() {
+        bail!("test set {test:?}: use `sim` or the path of a judged dataset");
+    }
+    let ds = mdqn_data::Dataset::open_read_only(path)?;
+    let (set, skipped) = eval::dataset_test_set(&ds, &DepthRange::default())?;
+    println!(
+        "test set {test}: {} judged states{}",
+        set.len(),
+        if skipped > 0 {
+            format!(" ({skipped} left out: no action that half the judges accept)")
+        } else {
+            String::new()
+        }
+    );
+    Ok(set)
 }
 
 fn episode_checkpoints(run: &Path) -> Result<Vec<(u64, PathBuf)>> {
@@ -401,6 +419,10 @@ fn print_details(e: &Evaluation) {
     println!("confusion (MDQN; rows: decision W L H S; columns: the decision where appropriate, else the first appropriate action):");
     for (i, row) in e.fused.confusion.iter().enumerate() {
         println!("  {} {:?}", ['W', 'L', 'H', 'S'][i], row);
+    }
+    println!("decisions of the MDQN by situation (wait, look, wave, handshake):");
+    for (reason, d) in eval::situations(&e.fused) {
+        println!("  {:>4} {d:?}  {reason}", d.iter().sum::<usize>());
     }
     println!("accuracy per scenario (MDQN / grey / depth):");
     for (k, v) in &e.fused.per_scenario {

@@ -294,6 +294,8 @@ fn train_killed_at_random_moments_resumes_to_the_same_weights() {
         "(Fig. 4)",
         "| 3 | 8 |",
         "## Example decisions",
+        "Decisions of the fusion by situation",
+        "| nobody |",
     ] {
         assert!(page.contains(part), "{part} missing from\n{page}");
     }
@@ -395,4 +397,120 @@ fn sweep_trains_one_agent_per_penalty_and_plots_fig_8() {
     assert!(std::fs::read_to_string(base.join("sweep.svg"))
         .unwrap()
         .contains("Fig. 8"));
+}
+
+#[test]
+fn judges_grade_a_sheet_and_eval_scores_the_networks_against_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    run_ok(mdqn().args(train_args(&run)));
+    let ds = run.join("dataset.sqlite");
+    // The simulator judged every recorded state with its ground truth.
+    let info = support::dataset_info(&run);
+    assert_eq!(info["judged_steps"]["simulator"], 24, "{info}");
+    let ckpt = run.join("checkpoints/latest.safetensors");
+    let out = run_ok(
+        mdqn()
+            .args(["eval", "--checkpoint"])
+            .arg(&ckpt)
+            .arg("--test")
+            .arg(&ds),
+    );
+    assert!(out.contains("24 judged states"), "{out}");
+    assert!(
+        out.contains("Accuracy (%)") && out.contains("95.3"),
+        "{out}"
+    );
+    assert!(out.contains("decisions of the MDQN by situation"), "{out}");
+    // A sheet of five states for a person to grade, blind.
+    let sheet = dir.path().join("sheet");
+    run_ok(
+        mdqn()
+            .args(["dataset", "sheet", "--states", "5", "--out"])
+            .arg(&sheet)
+            .arg(&ds),
+    );
+    let md = std::fs::read_to_string(sheet.join("sheet.md")).unwrap();
+    assert_eq!(
+        md.matches("| day 1, step").count()
+            + md.matches("| day 2, step").count()
+            + md.matches("| day 3, step").count(),
+        5,
+        "{md}"
+    );
+    assert_eq!(
+        std::fs::read_dir(sheet.join("states")).unwrap().count(),
+        5 * 4
+    );
+    let csv = std::fs::read_to_string(sheet.join("grades.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().collect();
+    assert_eq!(rows[0], "episode,step,actions,note");
+    assert_eq!(rows.len(), 6);
+    // Ann grades four of them, one with a note, and leaves one.
+    let mut graded = vec![rows[0].to_string()];
+    for (i, r) in rows[1..].iter().enumerate() {
+        let key = r.trim_end_matches(',');
+        let key = key.trim_end_matches(',');
+        graded.push(match i {
+            0 => format!("{key},handshake,\"offers her hand, smiling\""),
+            4 => r.to_string(),
+            _ => format!("{key},wait|look,"),
+        });
+    }
+    let grades = sheet.join("grades.csv");
+    std::fs::write(&grades, graded.join("\n")).unwrap();
+    let out = run_ok(
+        mdqn()
+            .args(["dataset", "judge", "--judge", "ann", "--grades"])
+            .arg(&grades)
+            .arg(&ds),
+    );
+    assert!(
+        out.contains("stored 4 judgements by ann") && out.contains("1 rows not graded yet"),
+        "{out}"
+    );
+    assert_eq!(support::dataset_info(&run)["judged_steps"]["ann"], 4);
+    // A grade that names no action: refused with the file and line, nothing stored.
+    let bad = sheet.join("bad.csv");
+    std::fs::write(
+        &bad,
+        format!(
+            "{}\n{}\n",
+            graded[1],
+            graded[2].replace("wait|look", "dance")
+        ),
+    )
+    .unwrap();
+    let out = mdqn()
+        .args(["dataset", "judge", "--judge", "bo", "--grades"])
+        .arg(&bad)
+        .arg(&ds)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("bad.csv:2") && err.contains("\"dance\""),
+        "{err}"
+    );
+    assert!(support::dataset_info(&run)["judged_steps"]
+        .get("bo")
+        .is_none());
+    // The simulator's name is its own.
+    assert!(!mdqn()
+        .args(["dataset", "judge", "--judge", "simulator", "--grades"])
+        .arg(&grades)
+        .arg(&ds)
+        .output()
+        .unwrap()
+        .status
+        .success());
+    // Judged by two now where Ann graded: still every state scored.
+    let out = run_ok(
+        mdqn()
+            .args(["eval", "--checkpoint"])
+            .arg(&ckpt)
+            .arg("--test")
+            .arg(&ds),
+    );
+    assert!(out.contains("24 judged states"), "{out}");
 }

@@ -1,0 +1,167 @@
+//! Human judges grading a dataset's states, as the paper's three judges did:
+//! `mdqn dataset sheet` draws a sample of states into a grading sheet (the
+//! first and last frame of each camera, without what the robot did, so the
+//! grade is blind) with a CSV to fill in; `mdqn dataset judge` stores the
+//! filled-in CSV as one judge's judgements. `mdqn eval --test DATASET` then
+//! scores a network against the judges.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use mdqn_data::replay::StoredStep;
+use mdqn_data::{Dataset, Judgement};
+use mdqn_env::Action;
+use mdqn_frames::DepthRange;
+use mdqn_model::{FRAMES, SIDE};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+
+/// Header of a grades file.
+pub const GRADES_HEADER: &str = "episode,step,actions,note";
+
+/// Writes a grading sheet of `states` steps drawn at random (by `seed`) into
+/// `out`: `sheet.md`, its pictures, and `grades.csv` with one row per state
+/// and the `actions` column left empty.
+pub fn sheet(dataset: &Path, out: &Path, states: usize, seed: u64) -> Result<()> {
+    let ds = Dataset::open_read_only(dataset)?;
+    let mut steps: Vec<(i64, i64)> = Vec::new();
+    for e in ds.episodes()? {
+        steps.extend(ds.steps_of(e.id)?.into_iter().map(|s| (e.id, s)));
+    }
+    if steps.is_empty() {
+        bail!("{} has no steps to judge", dataset.display());
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    steps.shuffle(&mut rng);
+    steps.truncate(states);
+    steps.sort();
+    let pictures = out.join("states");
+    std::fs::create_dir_all(&pictures)
+        .with_context(|| format!("creating {}", pictures.display()))?;
+    let mut md = format!(
+        "# Grading sheet: {} states of {}\n\nFor each state, which of **wait**, **look**, **wave** and **handshake** would be appropriate for a robot greeting people? Name every action you would accept in the `actions` column of `grades.csv` (separated by `|`, e.g. `wave|look`), with a note if you like, then store your grades with\n\n    mdqn dataset judge {} --judge YOUR_NAME --grades grades.csv\n\nWhat the robot did is not shown. Each row: the first and the last of the state's eight frames, grey and depth (near is bright).\n\n| state | grey, first | grey, last | depth, first | depth, last |\n|---|---|---|---|---|\n",
+        steps.len(),
+        dataset.display(),
+        dataset.display()
+    );
+    let mut csv = format!("{GRADES_HEADER}\n");
+    let range = DepthRange::default();
+    for &(e, s) in &steps {
+        let rec = ds.load_step(e, s)?;
+        let st = StoredStep::from_frames(e, &rec.gray, &rec.depth, rec.action, 0.0, false, &range);
+        write!(md, "| day {e}, step {s} |")?;
+        for (cam, px) in [("grey", &st.gray), ("depth", &st.depth)] {
+            for k in [0, FRAMES - 1] {
+                match px {
+                    Some(px) => {
+                        let name = format!("{e}_{s}_{cam}_{}.png", k + 1);
+                        crate::report::write_plane(
+                            &pictures.join(&name),
+                            &px[k * SIDE * SIDE..(k + 1) * SIDE * SIDE],
+                        )?;
+                        write!(md, " ![](states/{name}) |")?;
+                    }
+                    None => write!(md, " (no {cam} camera) |")?,
+                }
+            }
+        }
+        md.push('\n');
+        writeln!(csv, "{e},{s},,")?;
+    }
+    for (name, text) in [("sheet.md", &md), ("grades.csv", &csv)] {
+        let p = out.join(name);
+        std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))?;
+    }
+    println!(
+        "wrote a sheet of {} states to grade: {} (fill in {})",
+        steps.len(),
+        out.join("sheet.md").display(),
+        out.join("grades.csv").display()
+    );
+    Ok(())
+}
+
+/// Actions named as `wave|look` (also separated by spaces, `;` or `+`) as a
+/// bit mask; `None` when the field is empty (not graded yet).
+pub fn parse_actions(field: &str) -> Result<Option<u8>, String> {
+    let mut mask = 0u8;
+    for name in field
+        .split(['|', ' ', ';', '+'])
+        .map(str::trim)
+        .filter(|n| !n.is_empty())
+    {
+        let a = Action::ALL
+            .iter()
+            .find(|a| a.name().eq_ignore_ascii_case(name))
+            .ok_or_else(|| {
+                format!("{name:?} is not an action; use wait, look, wave or handshake")
+            })?;
+        mask |= 1 << a.index();
+    }
+    Ok((mask != 0).then_some(mask))
+}
+
+/// Reads a grades file: (episode, step, appropriate actions, note) for
+/// each graded row, and how many rows were left ungraded.
+pub fn read_grades(path: &Path, judge: &str) -> Result<(Vec<(i64, i64, Judgement)>, usize)> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut out = Vec::new();
+    let mut ungraded = 0;
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || (i == 0 && line.starts_with("episode")) {
+            continue;
+        }
+        let at = || format!("{}:{}", path.display(), i + 1);
+        let f: Vec<&str> = line.splitn(4, ',').collect();
+        if f.len() < 3 {
+            bail!("{}: expected {GRADES_HEADER}, found {line:?}", at());
+        }
+        let num = |v: &str, what: &str| {
+            v.trim()
+                .parse::<i64>()
+                .with_context(|| format!("{}: {what} {v:?} is not a number", at()))
+        };
+        let (e, s) = (num(f[0], "episode")?, num(f[1], "step")?);
+        match parse_actions(f[2]).map_err(|m| anyhow::anyhow!("{}: {m}", at()))? {
+            None => ungraded += 1,
+            Some(appropriate) => out.push((
+                e,
+                s,
+                Judgement {
+                    judge: judge.to_string(),
+                    appropriate,
+                    note: f
+                        .get(3)
+                        .map(|n| n.trim().trim_matches('"').to_string())
+                        .unwrap_or_default(),
+                },
+            )),
+        }
+    }
+    Ok((out, ungraded))
+}
+
+/// Stores a judge's grades in the dataset (all or none).
+pub fn judge(dataset: &Path, judge: &str, grades: &Path) -> Result<()> {
+    if judge.trim().is_empty() || judge == "simulator" {
+        bail!("--judge: give the judge's own name (\"simulator\" is the simulator's)");
+    }
+    let (judged, ungraded) = read_grades(grades, judge)?;
+    let mut ds = Dataset::open(dataset)?;
+    ds.add_judgements(&judged)?;
+    println!(
+        "{}: stored {} judgements by {judge} from {}{}",
+        dataset.display(),
+        judged.len(),
+        grades.display(),
+        if ungraded > 0 {
+            format!(" ({ungraded} rows not graded yet)")
+        } else {
+            String::new()
+        }
+    );
+    Ok(())
+}
