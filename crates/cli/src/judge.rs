@@ -102,9 +102,12 @@ pub fn parse_actions(field: &str) -> Result<Option<u8>, String> {
     Ok((mask != 0).then_some(mask))
 }
 
-/// Reads a grades file: (episode, step, appropriate actions, note) for
-/// each graded row, and how many rows were left ungraded.
-pub fn read_grades(path: &Path, judge: &str) -> Result<(Vec<(i64, i64, Judgement)>, usize)> {
+/// A judgement of (episode, step).
+type Graded = (i64, i64, Judgement);
+
+/// Reads a grades file: the judgement of each graded row, and how many rows
+/// were left ungraded.
+pub fn read_grades(path: &Path, judge: &str) -> Result<(Vec<Graded>, usize)> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let mut out = Vec::new();
