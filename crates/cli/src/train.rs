@@ -60,6 +60,9 @@ pub struct ExperimentArgs {
     /// Any other setting, as section.key=value (repeatable).
     #[arg(long = "set")]
     sets: Vec<String>,
+    /// Also write TensorBoard event files into RUN/tensorboard.
+    #[arg(long)]
+    tensorboard: bool,
 }
 
 impl ExperimentArgs {
@@ -92,6 +95,9 @@ impl ExperimentArgs {
             );
         }
         sets.extend(self.sets.iter().cloned());
+        if self.tensorboard {
+            sets.push("experiment.tensorboard=true".into());
+        }
         if let Some(v) = self.episodes {
             sets.push(format!("experiment.episodes={v}"));
         }

@@ -514,3 +514,69 @@ fn judges_grade_a_sheet_and_eval_scores_the_networks_against_them() {
     );
     assert!(out.contains("24 judged states"), "{out}");
 }
+
+#[test]
+fn tensorboard_reads_the_runs_event_files() {
+    let probe = Command::new("python3")
+        .args([
+            "-c",
+            "import tensorboard.backend.event_processing.event_accumulator",
+        ])
+        .output();
+    if !probe.is_ok_and(|o| o.status.success()) {
+        assert!(
+            std::env::var_os("MDQN_REQUIRE_TENSORBOARD").is_none(),
+            "MDQN_REQUIRE_TENSORBOARD is set but python3 cannot import tensorboard"
+        );
+        eprintln!("skipping: python3 with tensorboard is not available");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let mut args = train_args(&run);
+    args.push("--tensorboard".into());
+    run_ok(mdqn().args(&args));
+    let read = |run: &Path| -> serde_json::Value {
+        let out = run_ok(
+            Command::new("python3")
+                .arg(concat!(
+                    env!("CARGO_MANIFEST_DIR"),
+                    "/tests/python/read_tensorboard.py"
+                ))
+                .arg(run.join("tensorboard")),
+        );
+        serde_json::from_str(&out).unwrap()
+    };
+    let tb = read(&run);
+    let log = std::fs::read_to_string(run.join("episodes.jsonl")).unwrap();
+    let days: Vec<serde_json::Value> = log
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(days.len(), 3);
+    for (tag, key) in [
+        ("episode/handshakes_ok", "successes"),
+        ("episode/reward", "reward"),
+        ("episode/epsilon", "epsilon"),
+    ] {
+        let series = tb[tag]
+            .as_array()
+            .unwrap_or_else(|| panic!("no {tag} in {tb}"));
+        assert_eq!(series.len(), 3, "{tag}: {series:?}");
+        for (d, point) in days.iter().zip(series) {
+            assert_eq!(point[0], d["episode"], "{tag}");
+            let (got, want) = (point[1].as_f64().unwrap(), d[key].as_f64().unwrap());
+            assert!((got - want).abs() < 1e-5, "{tag}: {got} vs {want}");
+        }
+    }
+    // Generation every 50 steps or at a day's end (8-step days: 3 points),
+    // training at every checkpoint (every minibatch here), at the global
+    // update count.
+    assert_eq!(tb["generation/epsilon"].as_array().unwrap().len(), 3);
+    let td = tb["training/td_error_depth"].as_array().unwrap();
+    let updates: u64 = days.iter().map(|d| d["updates"].as_u64().unwrap()).sum();
+    assert_eq!(td.len() as u64, updates, "{td:?}");
+    let steps: Vec<i64> = td.iter().map(|p| p[0].as_i64().unwrap()).collect();
+    assert!(steps.windows(2).all(|w| w[0] < w[1]), "{steps:?}");
+    assert!(td.iter().all(|p| p[1].as_f64().unwrap().is_finite()));
+}

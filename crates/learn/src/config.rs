@@ -22,7 +22,8 @@ section!(Experiment {
     episodes: u64,
     steps_per_episode: u64,
     seed: u64,
-    streams: String
+    streams: String,
+    tensorboard: bool
 });
 section!(Policy {
     epsilon_start: f64,

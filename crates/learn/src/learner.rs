@@ -21,6 +21,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use crate::tensorboard::EventWriter;
 use indicatif::{ProgressBar, ProgressStyle};
 use mdqn_data::replay::{Camera, ReplayConfig, ReplayMemory, StoredStep, STATE_BYTES};
 use mdqn_data::{Dataset, DecisionRecord, EpisodeMeta, Judgement, RewardRule, StepRecord};
@@ -131,6 +132,19 @@ pub struct Run {
     dataset: Dataset,
     progress: Progress,
     show_progress: bool,
+    /// TensorBoard event file, when the experiment asks for one.
+    events: Option<EventWriter>,
+}
+
+/// Writes scalars to the event file, if any. A failed write costs the
+/// TensorBoard view, not the experiment: it is logged and writing stops.
+fn log_scalars(events: &mut Option<EventWriter>, step: u64, scalars: &[(&str, f32)]) {
+    if let Some(w) = events {
+        if let Err(e) = w.scalars(step, scalars) {
+            tracing::warn!("{}: {e}; no more TensorBoard events", w.path().display());
+            *events = None;
+        }
+    }
 }
 
 impl Run {
@@ -217,8 +231,15 @@ impl Run {
                 },
             )
         };
+        let events = if cfg.experiment.tensorboard {
+            let tb = dir.join("tensorboard");
+            Some(EventWriter::create(&tb).map_err(|e| run_err(&tb, e.to_string()))?)
+        } else {
+            None
+        };
         let mut run = Run {
             dir: dir.to_path_buf(),
+            events,
             memory: ReplayMemory::new(Self::replay_config(&cfg)),
             cfg,
             model,
@@ -376,6 +397,27 @@ impl Run {
                 path: log.clone(),
                 message: e.to_string(),
             })?;
+            let f = &figures;
+            log_scalars(
+                &mut self.events,
+                e,
+                &[
+                    ("episode/handshakes_ok", f.successes as f32),
+                    ("episode/handshakes_failed", f.failures as f32),
+                    ("episode/reward", f.reward as f32),
+                    ("episode/epsilon", f.epsilon as f32),
+                    ("episode/wait", f.actions[0] as f32),
+                    ("episode/look", f.actions[1] as f32),
+                    ("episode/wave", f.actions[2] as f32),
+                    ("episode/handshake", f.actions[3] as f32),
+                    ("episode/td_error_gray", f.td_error[0] as f32),
+                    ("episode/td_error_depth", f.td_error[1] as f32),
+                    ("episode/max_q_gray", f.max_q[0] as f32),
+                    ("episode/max_q_depth", f.max_q[1] as f32),
+                    ("episode/generation_seconds", f.generation_seconds as f32),
+                    ("episode/training_seconds", f.training_seconds as f32),
+                ],
+            );
             all.push(figures);
         }
         Ok(all)
@@ -557,6 +599,17 @@ impl Run {
                 "ε {:.3}  handshakes {succ} ok / {fail} failed",
                 decision.epsilon
             ));
+            if step.is_multiple_of(50) || terminal {
+                log_scalars(
+                    &mut self.events,
+                    self.model.counters.steps,
+                    &[
+                        ("generation/epsilon", decision.epsilon as f32),
+                        ("generation/handshakes_ok_today", succ as f32),
+                        ("generation/handshakes_failed_today", fail as f32),
+                    ],
+                );
+            }
             obs = out.observation;
             truth = out.truth;
             if terminal {
@@ -768,6 +821,16 @@ impl Run {
                 };
                 if (b as u64 + 1).is_multiple_of(tr.checkpoint_every_minibatches.max(1)) {
                     self.save("latest")?;
+                    log_scalars(
+                        &mut self.events,
+                        self.model.counters.updates,
+                        &[
+                            ("training/td_error_gray", (td_sum[0] / n as f64) as f32),
+                            ("training/td_error_depth", (td_sum[1] / n as f64) as f32),
+                            ("training/max_q_gray", (q_sum[0] / n as f64) as f32),
+                            ("training/max_q_depth", (q_sum[1] / n as f64) as f32),
+                        ],
+                    );
                 }
             }
             self.progress.phase = Phase::Train {

@@ -1,11 +1,13 @@
 //! The experiment: Algorithm 1 of the paper ([`learner`]), its settings
-//! ([`config`]), and the paper's evaluation ([`eval`]).
+//! ([`config`]), the paper's evaluation ([`eval`]), and TensorBoard event
+//! files to watch a run ([`tensorboard`]).
 
 #![warn(missing_docs)]
 
 pub mod config;
 pub mod eval;
 pub mod learner;
+pub mod tensorboard;
 
 pub use config::ExperimentConfig;
 pub use learner::{EpisodeFigures, LearnError, Phase, Progress, Run};
