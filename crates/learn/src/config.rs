@@ -21,6 +21,7 @@ macro_rules! section {
 section!(Experiment {
     episodes: u64,
     steps_per_episode: u64,
+    interaction_period_s: f64,
     seed: u64,
     streams: String,
     tensorboard: bool
@@ -186,6 +187,12 @@ impl ExperimentConfig {
     }
 
     fn check(&self) -> Result<(), String> {
+        let p = self.experiment.interaction_period_s;
+        if !(p.is_finite() && p >= 0.0) {
+            return Err(format!(
+                "experiment.interaction_period_s = {p}; use seconds (0: steps only)"
+            ));
+        }
         let one_of = |what: &str, v: &str, allowed: &[&str]| {
             if allowed.contains(&v) {
                 Ok(())

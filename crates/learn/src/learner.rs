@@ -537,8 +537,27 @@ impl Run {
             .iter()
             .map(|x| x.steps as u64)
             .sum();
-        let bar = self.bar(t_max, &format!("day {e} data generation"));
-        bar.set_position(done.len() as u64);
+        // With an interaction period the day ends by the clock, counted from
+        // its first step (recorded before a stop, or now).
+        let period = self.cfg.experiment.interaction_period_s;
+        let mut day_start = match done.first() {
+            Some(&s) => self.dataset.load_step_logs(e as i64, s)?.started_at,
+            None => None,
+        };
+        let bar = if period > 0.0 {
+            let b = self.bar(
+                period.ceil() as u64,
+                &format!("day {e} data generation (s)"),
+            );
+            b.set_position(day_start.map_or(0.0, |t| unix_now() - t).max(0.0) as u64);
+            b
+        } else {
+            let b = self.bar(t_max, &format!("day {e} data generation"));
+            b.set_position(done.len() as u64);
+            b
+        };
+        // (A day whose period ran out while mdqn was stopped ends with the
+        // next step, so that its last recorded step is terminal.)
         let (mut succ, mut fail) = (0u64, 0u64);
         for step in done.len() as u64 + 1..=t_max {
             if stop() {
@@ -547,6 +566,7 @@ impl Run {
             }
             let (action, decision, mut stored) = self.choose(&obs)?;
             let started = unix_now();
+            let day_start = *day_start.get_or_insert(started);
             let values: &[f32] = if decision.greedy {
                 &decision.q_fused
             } else {
@@ -555,7 +575,8 @@ impl Run {
             env.decided(action, values);
             let out = env.step(action)?;
             let reward = rule.reward(out.raw_reward);
-            let terminal = out.episode_end || step == t_max;
+            let out_of_time = period > 0.0 && unix_now() - day_start >= period;
+            let terminal = out.episode_end || step == t_max || out_of_time;
             let (use_g, use_d) = self.streams();
             let prepared = self
                 .cfg
@@ -594,7 +615,11 @@ impl Run {
             self.model.counters.steps += 1;
             succ += (reward > 0.0) as u64;
             fail += (reward < 0.0) as u64;
-            bar.set_position(step);
+            bar.set_position(if period > 0.0 {
+                (unix_now() - day_start) as u64
+            } else {
+                step
+            });
             bar.set_message(format!(
                 "ε {:.3}  handshakes {succ} ok / {fail} failed",
                 decision.epsilon

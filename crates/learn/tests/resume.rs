@@ -124,3 +124,58 @@ fn settings_are_checked_and_overridable() {
     assert!(!c.memory.day_end_terminal);
     assert_eq!(c.training.gamma, 0.99);
 }
+
+/// (step, terminal, started_at, ended_at) of each step of a day.
+fn day_steps(dir: &Path, day: i64) -> Vec<(i64, bool, f64, f64)> {
+    let ds = mdqn_data::Dataset::open_read_only(&dir.join("dataset.sqlite")).unwrap();
+    ds.steps_of(day)
+        .unwrap()
+        .into_iter()
+        .map(|s| {
+            let r = ds.load_step_logs(day, s).unwrap();
+            (s, r.terminal, r.started_at.unwrap(), r.ended_at.unwrap())
+        })
+        .collect()
+}
+
+#[test]
+fn an_interaction_period_ends_each_day_by_the_clock_even_across_a_stop() {
+    let mut cfg = small();
+    for s in [
+        "experiment.steps_per_episode=100000",
+        "experiment.interaction_period_s=2.0",
+    ] {
+        cfg.set(s).unwrap();
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let open = || Run::open(dir.path(), cfg.clone()).unwrap().quiet();
+    let sim = || -> Box<dyn Environment> { Box::new(env(&cfg)) };
+    // Stopped a few steps into day 1, and left stopped past its period.
+    let calls = Cell::new(0u64);
+    open()
+        .run(sim().as_mut(), &|| {
+            calls.set(calls.get() + 1);
+            calls.get() > 2
+        })
+        .unwrap();
+    let before = day_steps(dir.path(), 1);
+    assert!(!before.is_empty());
+    assert!(!before.iter().any(|s| s.1));
+    std::thread::sleep(std::time::Duration::from_millis(2100));
+    let mut run = open();
+    run.run(sim().as_mut(), &|| false).unwrap();
+    assert_eq!(run.progress().phase, Phase::Done);
+    // Day 1 ended with the first step after the stop, which is terminal.
+    let d1 = day_steps(dir.path(), 1);
+    assert_eq!(d1.len(), before.len() + 1, "{d1:?}");
+    assert!(d1.last().unwrap().1);
+    // Day 2 ran by the clock: its last step is the first to end after the
+    // period, the only terminal one.
+    let d2 = day_steps(dir.path(), 2);
+    let start = d2[0].2;
+    let last = d2.last().unwrap();
+    assert!(d2.len() >= 2 && d2.len() < 100_000, "{} steps", d2.len());
+    assert!(last.1 && d2[..d2.len() - 1].iter().all(|s| !s.1));
+    assert!(last.3 - start >= 2.0, "{}", last.3 - start);
+    assert!(d2[d2.len() - 2].3 - start < 2.0);
+}
