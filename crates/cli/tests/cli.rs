@@ -409,13 +409,24 @@ fn judges_grade_a_sheet_and_eval_scores_the_networks_against_them() {
     let info = support::dataset_info(&run);
     assert_eq!(info["judged_steps"]["simulator"], 24, "{info}");
     let ckpt = run.join("checkpoints/latest.safetensors");
-    let out = run_ok(
+    let eval = || {
+        run_ok(
+            mdqn()
+                .args(["eval", "--checkpoint"])
+                .arg(&ckpt)
+                .arg("--test")
+                .arg(&ds),
+        )
+    };
+    let judge = |name: &str, grades: &Path| {
         mdqn()
-            .args(["eval", "--checkpoint"])
-            .arg(&ckpt)
-            .arg("--test")
-            .arg(&ds),
-    );
+            .args(["dataset", "judge", "--judge", name, "--grades"])
+            .arg(grades)
+            .arg(&ds)
+            .output()
+            .unwrap()
+    };
+    let out = eval();
     assert!(out.contains("24 judged states"), "{out}");
     assert!(
         out.contains("Accuracy (%)") && out.contains("95.3"),
@@ -459,12 +470,9 @@ fn judges_grade_a_sheet_and_eval_scores_the_networks_against_them() {
     }
     let grades = sheet.join("grades.csv");
     std::fs::write(&grades, graded.join("\n")).unwrap();
-    let out = run_ok(
-        mdqn()
-            .args(["dataset", "judge", "--judge", "ann", "--grades"])
-            .arg(&grades)
-            .arg(&ds),
-    );
+    let out = judge("ann", &grades);
+    assert!(out.status.success());
+    let out = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.contains("stored 4 judgements by ann") && out.contains("1 rows not graded yet"),
         "{out}"
@@ -481,12 +489,7 @@ fn judges_grade_a_sheet_and_eval_scores_the_networks_against_them() {
         ),
     )
     .unwrap();
-    let out = mdqn()
-        .args(["dataset", "judge", "--judge", "bo", "--grades"])
-        .arg(&bad)
-        .arg(&ds)
-        .output()
-        .unwrap();
+    let out = judge("bo", &bad);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
         !out.status.success() && err.contains("bad.csv:2") && err.contains("\"dance\""),
@@ -496,23 +499,12 @@ fn judges_grade_a_sheet_and_eval_scores_the_networks_against_them() {
         .get("bo")
         .is_none());
     // The simulator's name is its own.
-    assert!(!mdqn()
-        .args(["dataset", "judge", "--judge", "simulator", "--grades"])
-        .arg(&grades)
-        .arg(&ds)
-        .output()
-        .unwrap()
-        .status
-        .success());
-    // Judged by two now where Ann graded: still every state scored.
-    let out = run_ok(
-        mdqn()
-            .args(["eval", "--checkpoint"])
-            .arg(&ckpt)
-            .arg("--test")
-            .arg(&ds),
-    );
+    assert!(!judge("simulator", &grades).status.success());
+    // Judged by two now where Ann graded: still every state scored, those
+    // four with both judges' verdicts.
+    let out = eval();
     assert!(out.contains("24 judged states"), "{out}");
+    assert!(out.contains("judged by 2 people"), "{out}");
 }
 
 #[test]

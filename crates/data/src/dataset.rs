@@ -665,13 +665,11 @@ impl Dataset {
             self.check_judgement(*episode, *step, j)?;
         }
         let path = self.path.clone();
-        let tx = self
-            .conn
-            .transaction()
-            .map_err(|source| DataError::Sqlite {
-                path: path.clone(),
-                source,
-            })?;
+        let e = |source| DataError::Sqlite {
+            path: path.clone(),
+            source,
+        };
+        let tx = self.conn.transaction().map_err(e)?;
         for (episode, step, j) in judged {
             let known: bool = tx
                 .query_row(
@@ -679,23 +677,16 @@ impl Dataset {
                     params![episode, step],
                     |r| r.get(0),
                 )
-                .map_err(|source| DataError::Sqlite {
-                    path: path.clone(),
-                    source,
-                })?;
+                .map_err(e)?;
             if !known {
                 return Err(DataError::Invalid {
                     path: path.clone(),
                     message: format!("no step {episode}/{step} to judge; nothing was stored"),
                 });
             }
-            insert_judgement(&tx, *episode, *step, j).map_err(|source| DataError::Sqlite {
-                path: path.clone(),
-                source,
-            })?;
+            insert_judgement(&tx, *episode, *step, j).map_err(e)?;
         }
-        tx.commit()
-            .map_err(|source| DataError::Sqlite { path, source })
+        tx.commit().map_err(e)
     }
 
     /// Every judgement, by episode, step and judge.
