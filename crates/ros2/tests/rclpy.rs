@@ -176,7 +176,9 @@ fn the_served_simulator_to_an_rclpy_node() {
             serve(&mut sim, &cfg, &stop, None).unwrap()
         })
     };
-    let mut py = node(&["watch", log.to_str().unwrap(), "6", "60"], domain);
+    // The budget only bounds a failing run; a loaded machine needs more than a
+    // quiet one (60 s saw 4 of 6 states with two trainings running).
+    let mut py = node(&["watch", log.to_str().unwrap(), "6", "150"], domain);
     let status = py.wait().unwrap();
     stop.store(true, Ordering::SeqCst);
     let report = server.join().unwrap();
