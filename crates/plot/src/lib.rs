@@ -157,7 +157,7 @@ fn tick(v: f64) -> String {
 
 impl Figure for LineChart {
     fn size(&self) -> (u32, u32) {
-        (720, 440)
+        (860, 440)
     }
 
     fn draw<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> Result<(), PlotError> {
@@ -184,7 +184,9 @@ impl Figure for LineChart {
         let pad = if hi > lo { (hi - lo) * 0.04 } else { 0.5 };
         let (y0, y1) = self.y_range;
         area.fill(&WHITE).map_err(drawing)?;
-        let mut chart = ChartBuilder::on(area)
+        // The legend stands beside the plot, where it hides no point.
+        let (plot, legend) = area.split_horizontally(area.dim_in_pixel().0 - 170);
+        let mut chart = ChartBuilder::on(&plot)
             .caption(&self.title, ("sans-serif", 18))
             .margin(14)
             .x_label_area_size(44)
@@ -213,29 +215,28 @@ impl Figure for LineChart {
             .bold_line_style(RGBColor(215, 215, 215))
             .draw()
             .map_err(drawing)?;
+        let label = ("sans-serif", 13).into_font();
         for (i, s) in self.series.iter().enumerate() {
             let colour = PALETTE[i % PALETTE.len()];
             let mut pts = s.points.clone();
             pts.sort_by(|a, b| a.0.total_cmp(&b.0));
             chart
                 .draw_series(LineSeries::new(pts.clone(), colour.stroke_width(2)))
-                .map_err(drawing)?
-                .label(s.name.as_str())
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 22, y)], colour.stroke_width(2))
-                });
+                .map_err(drawing)?;
             chart
                 .draw_series(pts.iter().map(|&p| Circle::new(p, 3, colour.filled())))
                 .map_err(drawing)?;
+            let y = 60 + 22 * i as i32;
+            legend
+                .draw(&PathElement::new(
+                    vec![(8, y), (30, y)],
+                    colour.stroke_width(2),
+                ))
+                .map_err(drawing)?;
+            legend
+                .draw(&Text::new(s.name.clone(), (36, y - 7), label.clone()))
+                .map_err(drawing)?;
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(RGBColor(180, 180, 180))
-            .label_font(("sans-serif", 13))
-            .draw()
-            .map_err(drawing)?;
         Ok(())
     }
 }
