@@ -25,6 +25,10 @@ pub struct ReportArgs {
     /// Held-out seeds per scenario for the evaluation.
     #[arg(long, default_value_t = 10)]
     seeds: u64,
+    /// Test set: `sim` (held-out simulator states), or a dataset whose
+    /// states were judged (as `mdqn eval --test`).
+    #[arg(long, default_value = "sim")]
+    test: String,
 }
 
 /// Writes the report.
@@ -32,7 +36,12 @@ pub fn report(args: ReportArgs) -> Result<()> {
     let out = args.out.clone().unwrap_or_else(|| args.run.join("report"));
     std::fs::create_dir_all(out.join("examples"))
         .with_context(|| format!("creating {}", out.display()))?;
-    let set = crate::train::test_set("sim", args.seeds)?;
+    let set = crate::train::test_set(&args.test, args.seeds)?;
+    let judged_by = if args.test == "sim" {
+        "held-out simulator states".to_string()
+    } else {
+        format!("judged states of {}", args.test)
+    };
     let curve = crate::train::curve(&args.run, &set, Normalisation::Softmax)?;
     let (last, e) = curve.last().context("the run has no episode checkpoint")?;
     let mut md = String::new();
@@ -52,7 +61,7 @@ pub fn report(args: ReportArgs) -> Result<()> {
     }
     writeln!(
         md,
-        "## Table I (episode {last}, {} held-out simulator states)\n",
+        "## Table I (episode {last}, {} {judged_by})\n",
         e.fused.states
     )?;
     md += &eval::table_markdown(e);

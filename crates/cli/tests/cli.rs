@@ -505,6 +505,20 @@ fn judges_grade_a_sheet_and_eval_scores_the_networks_against_them() {
     let out = eval();
     assert!(out.contains("24 judged states"), "{out}");
     assert!(out.contains("judged by 2 people"), "{out}");
+    // And a report against the judges.
+    let page = dir.path().join("judged-report");
+    run_ok(
+        mdqn()
+            .arg("report")
+            .arg(&run)
+            .arg("--test")
+            .arg(&ds)
+            .arg("--out")
+            .arg(&page),
+    );
+    let md = std::fs::read_to_string(page.join("report.md")).unwrap();
+    assert!(md.contains("24 judged states of"), "{md}");
+    assert!(md.contains("| judged by 2 people | 4 |"), "{md}");
 }
 
 #[test]
