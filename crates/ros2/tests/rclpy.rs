@@ -208,7 +208,7 @@ fn delivered(w: usize, h: usize, n: usize, domain: u16, qos: &str, big: bool) ->
     let dir = std::env::temp_dir().join(format!("mdqn-rclpy-count-{}-{w}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let log = dir.join("count.jsonl");
-    let secs = (n as f64 * 0.1 + 20.0).to_string();
+    let secs = (n as f64 * 0.1 + 50.0).to_string();
     let mut py = node_with(&["count", log.to_str().unwrap(), &secs, qos], domain, big);
     let mut g = Graph::join("mdqn_probe", domain).unwrap();
     let p = g
@@ -226,8 +226,7 @@ fn delivered(w: usize, h: usize, n: usize, domain: u16, qos: &str, big: bool) ->
         );
         std::thread::sleep(Duration::from_millis(50));
     }
-    std::thread::sleep(Duration::from_secs(5));
-    for k in 0..n {
+    let image = |k: usize| {
         let frame = mdqn_frames::Frame {
             width: w,
             height: h,
@@ -242,14 +241,31 @@ fn delivered(w: usize, h: usize, n: usize, domain: u16, qos: &str, big: bool) ->
                 })
                 .collect(),
         };
-        p.publish(mdqn_ros2::image::image_of(
+        mdqn_ros2::image::image_of(
             &frame,
             Header {
                 stamp: Time::now(),
                 frame_id: "d".into(),
             },
-        ))
-        .unwrap();
+        )
+    };
+    // Discovery matches the two ends some time after the node subscribed
+    // (longer on a busy machine), and a best-effort image sent before is
+    // simply gone: warm-up images (900 and up) until the node hears one, or
+    // 30 s for buffers that lose everything.
+    let t = std::time::Instant::now();
+    let mut warm = 900;
+    while t.elapsed() < Duration::from_secs(30)
+        && !std::fs::read_to_string(&log)
+            .unwrap_or_default()
+            .contains("heard")
+    {
+        p.publish(image(warm)).unwrap();
+        warm += 1;
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    for k in 0..n {
+        p.publish(image(k)).unwrap();
         std::thread::sleep(Duration::from_millis(100));
     }
     py.wait().unwrap();

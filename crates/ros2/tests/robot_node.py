@@ -8,7 +8,8 @@ python3 robot_node.py robot LOG ENCODING DEPTH_ENCODING SECONDS
     Pixel (x, y) of frame n: grey (x + y + n) % 256; depth 1000 + n + x mm.
 
 python3 robot_node.py count LOG SECONDS (best_effort|reliable)
-    counts the distinct images on /camera/depth/image_raw.
+    counts the distinct images on /camera/depth/image_raw (logging when it
+    hears the first, warm-up ones numbered 900 and up included).
 
 python3 robot_node.py watch LOG STATES SECONDS
     drives a robot served by mdqn (`mdqn sim serve --ros2`): publishes a
@@ -72,17 +73,24 @@ if mode == "robot":
 elif mode == "count":
     # Counts distinct images on /camera/depth/image_raw for SECONDS.
     seconds = float(sys.argv[3])
-    seen = {}
+    seen, last = {}, [None]
     def on_img(m):
-        # The image's number k is its first pixel minus 1000.
-        seen[(m.header.stamp.sec, m.header.stamp.nanosec)] = m.data[0] | (m.data[1] << 8)
+        # The image's number k is its first pixel minus 1000; 900 and up are
+        # the sender's warm-up, published until discovery has matched us.
+        k = (m.data[0] | (m.data[1] << 8)) - 1000
+        if not seen:
+            log.write(json.dumps({"heard": k}) + "\n")
+        seen[(m.header.stamp.sec, m.header.stamp.nanosec)] = k
+        if k < 900:
+            last[0] = time.time()
     qos = qos_profile_sensor_data if sys.argv[4] == "best_effort" else 10
     node.create_subscription(Image, "/camera/depth/image_raw", on_img, qos)
     log.write(json.dumps({"ready": True}) + "\n")
+    # Until SECONDS, or 3 s after the last numbered image.
     end = time.time() + seconds
-    while time.time() < end:
+    while time.time() < end and (last[0] is None or time.time() < last[0] + 3):
         rclpy.spin_once(node, timeout_sec=0.05)
-    log.write(json.dumps({"received": sorted(v - 1000 for v in seen.values())}) + "\n")
+    log.write(json.dumps({"received": sorted(k for k in seen.values() if k < 900)}) + "\n")
 else:
     states, seconds = int(sys.argv[3]), float(sys.argv[4])
     pub = node.create_publisher(String, "/mdqn/action", latched)
