@@ -13,7 +13,6 @@ use mdqn_data::replay::StoredStep;
 use mdqn_data::{Dataset, Judgement};
 use mdqn_env::Action;
 use mdqn_frames::DepthRange;
-use mdqn_model::{FRAMES, SIDE};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 
@@ -52,18 +51,14 @@ pub fn sheet(dataset: &Path, out: &Path, states: usize, seed: u64) -> Result<()>
         let st = StoredStep::from_frames(e, &rec.gray, &rec.depth, rec.action, 0.0, false, &range);
         write!(md, "| day {e}, step {s} |")?;
         for (cam, px) in [("grey", &st.gray), ("depth", &st.depth)] {
-            for k in [0, FRAMES - 1] {
-                match px {
-                    Some(px) => {
-                        let name = format!("{e}_{s}_{cam}_{}.png", k + 1);
-                        crate::report::write_plane(
-                            &pictures.join(&name),
-                            &px[k * SIDE * SIDE..(k + 1) * SIDE * SIDE],
-                        )?;
+            match px {
+                Some(px) => {
+                    let stem = format!("{e}_{s}_{cam}");
+                    for name in crate::report::write_first_and_last(&pictures, &stem, px)? {
                         write!(md, " ![](states/{name}) |")?;
                     }
-                    None => write!(md, " (no {cam} camera) |")?,
                 }
+                None => write!(md, " (no {cam} camera) | (no {cam} camera) |")?,
             }
         }
         md.push('\n');

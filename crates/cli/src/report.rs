@@ -127,7 +127,7 @@ pub fn report(args: ReportArgs) -> Result<()> {
             .join(format!("checkpoints/episode_{last}.safetensors")),
     )?
     .model;
-    writeln!(md, "\n## Example decisions (Fig. 5)\n\nFirst and last grey and depth frame of a state, the fused Q-values normalised, the chosen action filled, the appropriate ones underlined.\n")?;
+    writeln!(md, "\n## Example decisions (Fig. 5)\n\nFirst and last grey and depth frame of a state, the fused Q-values normalised, the chosen action filled, the appropriate ones ticked.\n")?;
     writeln!(md, "| scenario | grey (first, last) | depth (first, last) | fused Q-values | decision |\n|---|---|---|---|---|")?;
     for (i, s) in examples(&set).into_iter().enumerate() {
         let tensor = |b: &[u8]| {
@@ -144,16 +144,8 @@ pub fn report(args: ReportArgs) -> Result<()> {
         let stem = format!("{i:02}_{}", s.scenario);
         let mut cells = Vec::new();
         for (cam, px) in [("grey", &s.gray), ("depth", &s.depth)] {
-            let mut names = Vec::new();
-            for k in [0, FRAMES - 1] {
-                let name = format!("{stem}_{cam}_{}.png", k + 1);
-                write_plane(
-                    &out.join("examples").join(&name),
-                    &px[k * SIDE * SIDE..(k + 1) * SIDE * SIDE],
-                )?;
-                names.push(format!("![](examples/{name})"));
-            }
-            cells.push(names.join(" "));
+            let names = write_first_and_last(&out.join("examples"), &format!("{stem}_{cam}"), px)?;
+            cells.push(names.map(|n| format!("![](examples/{n})")).join(" "));
         }
         let bars = format!("{stem}_q");
         mdqn_plot::write(
@@ -237,8 +229,21 @@ fn examples(set: &[TestState]) -> Vec<&TestState> {
         .collect()
 }
 
+/// The first and the last frame of a state (eight 198×198 planes) as grey
+/// PNGs `<stem>_1.png` and `<stem>_8.png` in `dir`; returns their names.
+pub fn write_first_and_last(dir: &Path, stem: &str, state: &[u8]) -> Result<[String; 2]> {
+    let names = [1, FRAMES].map(|k| format!("{stem}_{k}.png"));
+    for (name, k) in names.iter().zip([0, FRAMES - 1]) {
+        write_plane(
+            &dir.join(name),
+            &state[k * SIDE * SIDE..(k + 1) * SIDE * SIDE],
+        )?;
+    }
+    Ok(names)
+}
+
 /// One 8-bit plane of a state (198×198) as a grey PNG.
-pub fn write_plane(path: &Path, px: &[u8]) -> Result<()> {
+fn write_plane(path: &Path, px: &[u8]) -> Result<()> {
     let f = Frame {
         width: SIDE,
         height: SIDE,
