@@ -207,11 +207,7 @@ fn the_authors_model_imports_from_the_command_line() {
 
 #[test]
 fn infer_matches_pytorch_loading_the_same_checkpoint() {
-    let probe = Command::new("python3")
-        .args(["-c", "import torch, safetensors, PIL, numpy"])
-        .output();
-    if !matches!(probe, Ok(ref o) if o.status.success()) {
-        eprintln!("skipping: python3 with torch, safetensors, pillow and numpy is not available");
+    if !support::python_has("torch, safetensors, PIL, numpy", None) {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
@@ -523,18 +519,10 @@ fn judges_grade_a_sheet_and_eval_scores_the_networks_against_them() {
 
 #[test]
 fn tensorboard_reads_the_runs_event_files() {
-    let probe = Command::new("python3")
-        .args([
-            "-c",
-            "import tensorboard.backend.event_processing.event_accumulator",
-        ])
-        .output();
-    if !probe.is_ok_and(|o| o.status.success()) {
-        assert!(
-            std::env::var_os("MDQN_REQUIRE_TENSORBOARD").is_none(),
-            "MDQN_REQUIRE_TENSORBOARD is set but python3 cannot import tensorboard"
-        );
-        eprintln!("skipping: python3 with tensorboard is not available");
+    if !support::python_has(
+        "tensorboard.backend.event_processing.event_accumulator",
+        Some("MDQN_REQUIRE_TENSORBOARD"),
+    ) {
         return;
     }
     let dir = tempfile::tempdir().unwrap();

@@ -81,17 +81,10 @@ fn train_on_an_rclpy_robot_node() {
     if !common::in_netns("train_on_an_rclpy_robot_node") {
         return;
     }
-    let ok = Command::new("python3")
-        .args(["-c", "import rclpy, sensor_msgs.msg, std_msgs.msg, numpy"])
-        .status()
-        .map(|s| s.success())
-        .unwrap_or(false);
-    if !ok {
-        assert!(
-            std::env::var_os("MDQN_REQUIRE_RCLPY").is_none(),
-            "rclpy is required here"
-        );
-        eprintln!("skipped: rclpy is not installed");
+    if !support::python_has(
+        "rclpy, sensor_msgs.msg, std_msgs.msg, numpy",
+        Some("MDQN_REQUIRE_RCLPY"),
+    ) {
         return;
     }
     let dir = tempfile::tempdir().unwrap();

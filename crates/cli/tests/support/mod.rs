@@ -31,3 +31,23 @@ pub fn dataset_info(run: &Path) -> serde_json::Value {
     );
     serde_json::from_str(&out).unwrap()
 }
+
+/// Whether python3 can import `modules` (as `import rclpy, numpy`). Where it
+/// cannot, the test skips, saying so, unless the environment variable
+/// `require` is set (as CI sets it): then it fails.
+pub fn python_has(modules: &str, require: Option<&str>) -> bool {
+    let ok = Command::new("python3")
+        .args(["-c", &format!("import {modules}")])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !ok {
+        if let Some(var) = require {
+            assert!(
+                std::env::var_os(var).is_none(),
+                "{var} is set but python3 cannot import {modules}"
+            );
+        }
+        eprintln!("skipping: python3 cannot import {modules}");
+    }
+    ok
+}
