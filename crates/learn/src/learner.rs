@@ -574,8 +574,10 @@ impl Run {
             };
             env.decided(action, values);
             let out = env.step(action)?;
+            // The step's end, as recorded, is what the day's clock reads.
+            let ended = unix_now();
             let reward = rule.reward(out.raw_reward);
-            let out_of_time = period > 0.0 && unix_now() - day_start >= period;
+            let out_of_time = period > 0.0 && ended - day_start >= period;
             let terminal = out.episode_end || step == t_max || out_of_time;
             let (use_g, use_d) = self.streams();
             let prepared = self
@@ -594,7 +596,7 @@ impl Run {
                     reward,
                     terminal,
                     started_at: Some(started),
-                    ended_at: Some(unix_now()),
+                    ended_at: Some(ended),
                     decision: Some(decision.clone()),
                 },
                 prepared.as_ref(),
