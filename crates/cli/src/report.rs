@@ -204,7 +204,7 @@ fn episode_log(run: &Path) -> Result<String> {
     }
     writeln!(
         md,
-        "| **all** | {steps} | | | | | | | | | | | | | {:.0} | {:.0} | {:.0} |\n\nTime: {:.1} min in all, {:.1} min generating and {:.1} min training ({:.1} min of it computing max Q̂(s′) once per state). Times are of the process that ran each phase: a phase interrupted and resumed counts only from its resumption.",
+        "| **all** | {steps} | | | | | | | | | | | | | {:.0} | {:.0} | {:.0} |\n\nTime: {:.1} min in all, {:.1} min generating and {:.1} min training ({:.1} min of it computing max Q̂(s′) once per state). A phase interrupted and resumed counts its time before the stop (to the last checkpoint in training, to the last recorded step in data generation) but not the stop itself.",
         total[0],
         total[1],
         total[2],

@@ -123,6 +123,42 @@ pub struct EpisodeFigures {
     pub target_seconds: f64,
 }
 
+/// The figures of the episode in progress, kept in every checkpoint so that
+/// an episode resumed after a stop reports its whole phases, not the part
+/// since the resumption.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+struct Tally {
+    /// Seconds of data generation so far.
+    generation_seconds: f64,
+    /// The day's recorded steps whose time `generation_seconds` holds.
+    generation_steps: u64,
+    /// Seconds of training so far (up to the last checkpoint).
+    training_seconds: f64,
+    /// Of which computing max Q̂(s′), once per process that trained.
+    target_seconds: f64,
+    /// Minibatch updates so far.
+    updates: u64,
+    /// Sums of the updates' mean |TD error| and mean max Q, per stream.
+    td_sum: [f64; 2],
+    q_sum: [f64; 2],
+}
+
+impl Tally {
+    fn figures(&self, episode: u64) -> EpisodeFigures {
+        let n = self.updates.max(1) as f64;
+        EpisodeFigures {
+            episode,
+            updates: self.updates,
+            td_error: self.td_sum.map(|s| s / n),
+            max_q: self.q_sum.map(|s| s / n),
+            generation_seconds: self.generation_seconds,
+            training_seconds: self.training_seconds,
+            target_seconds: self.target_seconds,
+            ..Default::default()
+        }
+    }
+}
+
 /// A run of Algorithm 1.
 pub struct Run {
     dir: PathBuf,
@@ -134,6 +170,12 @@ pub struct Run {
     show_progress: bool,
     /// TensorBoard event file, when the experiment asks for one.
     events: Option<EventWriter>,
+    /// The episode in progress.
+    tally: Tally,
+    /// The last finished episode's figures, kept in the checkpoint until the
+    /// next one ends: a stop between its checkpoint and its line in
+    /// `episodes.jsonl` does not lose the line.
+    finished: Option<EpisodeFigures>,
 }
 
 /// Writes scalars to the event file, if any. A failed write costs the
@@ -208,7 +250,7 @@ impl Run {
             cfg
         };
         let dataset = Dataset::open_or_create(&dir.join("dataset.sqlite"))?;
-        let (model, progress) = if latest.exists() {
+        let (model, progress, tally, finished) = if latest.exists() {
             let l = checkpoint::load(&latest)?;
             let progress: Progress = l
                 .metadata
@@ -220,7 +262,17 @@ impl Run {
                         "has no progress entry; it is not a run's checkpoint".into(),
                     )
                 })?;
-            (l.model, progress)
+            // (Checkpoints before the tally have none: the figures then count
+            // from the resumption.)
+            fn note<T: serde::de::DeserializeOwned>(
+                m: &BTreeMap<String, String>,
+                k: &str,
+            ) -> Option<T> {
+                m.get(k).and_then(|t| serde_json::from_str(t).ok())
+            }
+            let tally: Tally = note(&l.metadata, "tally").unwrap_or_default();
+            let finished: Option<EpisodeFigures> = note(&l.metadata, "finished_episode");
+            (l.model, progress, tally, finished)
         } else {
             let model = Mdqn::new(cfg.experiment.seed, Self::rmsprop(&cfg));
             (
@@ -229,6 +281,8 @@ impl Run {
                     episode: 1,
                     phase: Phase::Generate,
                 },
+                Tally::default(),
+                None,
             )
         };
         let events = if cfg.experiment.tensorboard {
@@ -246,10 +300,17 @@ impl Run {
             dataset,
             progress,
             show_progress: true,
+            tally,
+            finished,
         };
         if !latest.exists() {
             run.save("episode_0")?;
             run.save("latest")?;
+        }
+        if let Some(f) = run.finished.clone() {
+            if !run.logged_episodes()?.contains(&f.episode) {
+                run.log_episode(&f)?;
+            }
         }
         // The replay memory is what the dataset holds (the last N transitions).
         let loaded = run.memory.load(
@@ -298,6 +359,16 @@ impl Run {
             serde_json::to_string(&self.progress).expect("serialisable"),
         );
         notes.insert("experiment".to_string(), self.cfg.to_toml());
+        notes.insert(
+            "tally".to_string(),
+            serde_json::to_string(&self.tally).expect("serialisable"),
+        );
+        if let Some(f) = &self.finished {
+            notes.insert(
+                "finished_episode".to_string(),
+                serde_json::to_string(f).expect("serialisable"),
+            );
+        }
         checkpoint::save(
             &self.model,
             &Self::ckpt_dir(&self.dir).join(format!("{name}.safetensors")),
@@ -343,31 +414,27 @@ impl Run {
                 break;
             }
             let e = self.progress.episode;
-            let mut figures = EpisodeFigures {
-                episode: e,
-                ..Default::default()
-            };
             if self.progress.phase == Phase::Generate {
-                let t = Instant::now();
                 if !self.generation_phase(env, stop)? {
                     break;
                 }
-                figures.generation_seconds = t.elapsed().as_secs_f64();
                 self.progress.phase = Phase::Train {
                     replay: 0,
                     minibatch: 0,
                 };
                 self.save("latest")?;
             }
-            let t = Instant::now();
-            if !self.training_phase(&mut figures, stop)? {
+            if !self.training_phase(stop)? {
                 break;
             }
-            figures.training_seconds = t.elapsed().as_secs_f64();
             if e.is_multiple_of(self.cfg.training.target_sync_episodes.max(1)) {
                 self.model.sync_targets();
             }
             self.model.counters.episodes = e;
+            let mut figures = self.tally.figures(e);
+            self.fill_episode_counts(&mut figures)?;
+            self.tally = Tally::default();
+            self.finished = Some(figures.clone());
             self.progress = if e >= self.cfg.experiment.episodes {
                 Progress {
                     episode: e,
@@ -381,22 +448,7 @@ impl Run {
             };
             self.save(&format!("episode_{e}"))?;
             self.save("latest")?;
-            self.fill_episode_counts(&mut figures)?;
-            let line = serde_json::to_string(&figures).expect("serialisable");
-            use std::io::Write;
-            let log = self.dir.join("episodes.jsonl");
-            let mut f = std::fs::OpenOptions::new()
-                .create(true)
-                .append(true)
-                .open(&log)
-                .map_err(|e| LearnError::Run {
-                    path: log.clone(),
-                    message: e.to_string(),
-                })?;
-            writeln!(f, "{line}").map_err(|e| LearnError::Run {
-                path: log.clone(),
-                message: e.to_string(),
-            })?;
+            self.log_episode(&figures)?;
             let f = &figures;
             log_scalars(
                 &mut self.events,
@@ -421,6 +473,45 @@ impl Run {
             all.push(figures);
         }
         Ok(all)
+    }
+
+    fn episode_log(&self) -> PathBuf {
+        self.dir.join("episodes.jsonl")
+    }
+
+    /// The episodes `episodes.jsonl` has a line for.
+    fn logged_episodes(&self) -> Result<Vec<u64>, LearnError> {
+        let path = self.episode_log();
+        let text = match std::fs::read_to_string(&path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
+            Err(e) => {
+                return Err(LearnError::Run {
+                    path,
+                    message: e.to_string(),
+                })
+            }
+        };
+        Ok(text
+            .lines()
+            .filter_map(|l| serde_json::from_str::<EpisodeFigures>(l).ok())
+            .map(|f| f.episode)
+            .collect())
+    }
+
+    fn log_episode(&self, figures: &EpisodeFigures) -> Result<(), LearnError> {
+        use std::io::Write;
+        let path = self.episode_log();
+        let line = serde_json::to_string(figures).expect("serialisable");
+        std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .and_then(|mut f| writeln!(f, "{line}"))
+            .map_err(|e| LearnError::Run {
+                path,
+                message: e.to_string(),
+            })
     }
 
     fn fill_episode_counts(&self, f: &mut EpisodeFigures) -> Result<(), LearnError> {
@@ -530,6 +621,20 @@ impl Run {
                 self.dataset.add_episode(Some(e as i64), &meta)?;
             }
         }
+        // Steps recorded by a process that stopped: their time is what their
+        // recorded clock says, from the first one's start to the last one's end.
+        if done.len() as u64 > self.tally.generation_steps {
+            let first = done[self.tally.generation_steps as usize];
+            let last = *done.last().expect("non-empty");
+            let t0 = self.dataset.load_step_logs(e as i64, first)?.started_at;
+            let t1 = self.dataset.load_step_logs(e as i64, last)?.ended_at;
+            if let (Some(t0), Some(t1)) = (t0, t1) {
+                self.tally.generation_seconds += (t1 - t0).max(0.0);
+            }
+            self.tally.generation_steps = done.len() as u64;
+            self.save("latest")?;
+        }
+        let clock = Instant::now();
         // The global step counter (ε) counts every recorded step.
         self.model.counters.steps = self
             .dataset
@@ -640,9 +745,11 @@ impl Run {
             obs = out.observation;
             truth = out.truth;
             if terminal {
+                self.tally.generation_steps = step;
                 break;
             }
         }
+        self.tally.generation_seconds += clock.elapsed().as_secs_f64();
         bar.finish_and_clear();
         Ok(true)
     }
@@ -692,11 +799,7 @@ impl Run {
     }
 
     /// The training phase; false when stopped.
-    fn training_phase(
-        &mut self,
-        figures: &mut EpisodeFigures,
-        stop: &dyn Fn() -> bool,
-    ) -> Result<bool, LearnError> {
+    fn training_phase(&mut self, stop: &dyn Fn() -> bool) -> Result<bool, LearnError> {
         let Phase::Train {
             replay: r0,
             minibatch: b0,
@@ -731,7 +834,8 @@ impl Run {
                 self.memory.minibuffer(tr.minibuffer, &mut rng)
             })
             .collect();
-        let t = Instant::now();
+        let clock = Instant::now();
+        let trained_before = self.tally.training_seconds;
         let (tg, td) = if tr.precompute_targets {
             let mut next: Vec<usize> = minibuffers
                 .iter()
@@ -756,7 +860,7 @@ impl Run {
         } else {
             (None, None)
         };
-        figures.target_seconds = t.elapsed().as_secs_f64();
+        self.tally.target_seconds += clock.elapsed().as_secs_f64();
         let per_replay =
             (tr.minibuffer.min(self.memory.len()) as u64).div_ceil(tr.minibatch as u64);
         let bar = self.bar(
@@ -764,7 +868,8 @@ impl Run {
             &format!("day {e} training"),
         );
         bar.set_position(r0 * per_replay + b0);
-        let (mut td_sum, mut q_sum, mut n) = ([0.0f64; 2], [0.0f64; 2], 0u64);
+        let (mut td_sum, mut q_sum, mut n) =
+            (self.tally.td_sum, self.tally.q_sum, self.tally.updates);
         for (r, mb) in (0..tr.experience_replays)
             .zip(&minibuffers)
             .skip(r0 as usize)
@@ -831,7 +936,6 @@ impl Run {
                     }
                 }
                 n += 1;
-                figures.updates += 1;
                 bar.inc(1);
                 bar.set_message(format!(
                     "replay {}/{}  |TD| {:.4}/{:.4}  max Q {:.3}/{:.3}",
@@ -846,6 +950,10 @@ impl Run {
                     replay: r,
                     minibatch: b as u64 + 1,
                 };
+                self.tally.td_sum = td_sum;
+                self.tally.q_sum = q_sum;
+                self.tally.updates = n;
+                self.tally.training_seconds = trained_before + clock.elapsed().as_secs_f64();
                 if (b as u64 + 1).is_multiple_of(tr.checkpoint_every_minibatches.max(1)) {
                     self.save("latest")?;
                     log_scalars(
@@ -864,13 +972,11 @@ impl Run {
                 replay: r + 1,
                 minibatch: 0,
             };
+            self.tally.training_seconds = trained_before + clock.elapsed().as_secs_f64();
             self.save("latest")?;
         }
         bar.finish_and_clear();
-        if n > 0 {
-            figures.td_error = [td_sum[0] / n as f64, td_sum[1] / n as f64];
-            figures.max_q = [q_sum[0] / n as f64, q_sum[1] / n as f64];
-        }
+        self.tally.training_seconds = trained_before + clock.elapsed().as_secs_f64();
         Ok(true)
     }
 }

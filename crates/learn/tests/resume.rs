@@ -5,7 +5,7 @@ use std::cell::Cell;
 use std::path::Path;
 
 use mdqn_env::Environment;
-use mdqn_learn::{ExperimentConfig, Phase, Run};
+use mdqn_learn::{EpisodeFigures, ExperimentConfig, Phase, Run};
 use mdqn_model::checkpoint;
 use mdqn_sim::{SimConfig, Simulator};
 
@@ -99,7 +99,71 @@ fn stopped_and_resumed_runs_equal_an_uninterrupted_one() {
             got.0 == want.0,
             "trial {trial}: weights or optimiser state differ after {stops} stops"
         );
+        // Each episode's figures cover its whole phases, whatever the stops.
+        let (mine, theirs) = (figures(&dir), figures(&straight));
+        assert_eq!(mine.len(), 2, "trial {trial}: one line per episode");
+        for (m, t) in mine.iter().zip(&theirs) {
+            assert_eq!(
+                (
+                    m.episode,
+                    m.steps,
+                    m.updates,
+                    m.actions,
+                    m.successes,
+                    m.failures
+                ),
+                (
+                    t.episode,
+                    t.steps,
+                    t.updates,
+                    t.actions,
+                    t.successes,
+                    t.failures
+                ),
+                "trial {trial}"
+            );
+            for (a, b) in m
+                .td_error
+                .iter()
+                .chain(&m.max_q)
+                .zip(t.td_error.iter().chain(&t.max_q))
+            {
+                assert!(
+                    (a - b).abs() <= 1e-9 * b.abs().max(1.0),
+                    "trial {trial}: {a} vs {b}"
+                );
+            }
+            assert!(
+                m.generation_seconds > 0.0 && m.training_seconds > 0.0,
+                "{m:?}"
+            );
+        }
     }
+}
+
+fn figures(dir: &Path) -> Vec<EpisodeFigures> {
+    std::fs::read_to_string(dir.join("episodes.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+#[test]
+fn an_episode_line_lost_to_a_stop_is_written_on_resumption() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    assert!(finish(&run, None));
+    let log = run.join("episodes.jsonl");
+    let whole = std::fs::read_to_string(&log).unwrap();
+    // As if killed between the episode's checkpoint and its line.
+    let first = whole.lines().next().unwrap();
+    std::fs::write(&log, format!("{first}\n")).unwrap();
+    Run::open(&run, small()).unwrap();
+    assert_eq!(std::fs::read_to_string(&log).unwrap(), whole);
+    // Opening again adds nothing.
+    Run::open(&run, small()).unwrap();
+    assert_eq!(std::fs::read_to_string(&log).unwrap(), whole);
 }
 
 #[test]
