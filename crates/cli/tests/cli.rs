@@ -342,6 +342,21 @@ fn train_killed_at_random_moments_resumes_to_the_same_weights() {
             == mdqn_model::checkpoint::tensors_of(&want.model),
         "weights differ after kills"
     );
+    // One line per episode, each with its whole training phase.
+    let updates = |run: &std::path::Path| -> Vec<(u64, u64)> {
+        std::fs::read_to_string(run.join("episodes.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let v: serde_json::Value = serde_json::from_str(l).unwrap();
+                (
+                    v["episode"].as_u64().unwrap(),
+                    v["updates"].as_u64().unwrap(),
+                )
+            })
+            .collect()
+    };
+    assert_eq!(updates(&killed), updates(&straight));
     let eval = run_ok(
         mdqn()
             .args(["eval", "--seeds", "1", "--checkpoint"])
