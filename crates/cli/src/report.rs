@@ -10,7 +10,7 @@ use clap::Args;
 use mdqn_engine::Tensor;
 use mdqn_env::Action;
 use mdqn_frames::Frame;
-use mdqn_learn::eval::{self, TestState};
+use mdqn_learn::eval::{self, Evaluation, TestState};
 use mdqn_model::fusion::Normalisation;
 use mdqn_model::{checkpoint, FRAMES, SIDE};
 
@@ -120,6 +120,7 @@ pub fn report(args: ReportArgs) -> Result<()> {
             100.0 * e.depth.accuracy
         )?;
     }
+    md += &last_episodes_summary(&curve, 5);
     md += &episode_log(&args.run)?;
     let mut model = checkpoint::load(
         &args
@@ -270,4 +271,29 @@ fn q_bars(values: &[f32], chosen: usize, s: &TestState) -> mdqn_plot::Bars {
             })
             .collect(),
     }
+}
+
+/// How much the last `k` trained episodes' accuracies vary: Table I reads
+/// one checkpoint, and the greedy policy can swing from one day to the next.
+fn last_episodes_summary(curve: &[(u64, Evaluation)], k: usize) -> String {
+    let trained: Vec<_> = curve.iter().filter(|(e, _)| *e > 0).collect();
+    let last = &trained[trained.len().saturating_sub(k)..];
+    let (Some(first), Some(end)) = (last.first(), last.last()) else {
+        return String::new();
+    };
+    let stats = |f: &dyn Fn(&Evaluation) -> f64| {
+        let v: Vec<f64> = last.iter().map(|(_, c)| 100.0 * f(c)).collect();
+        let mean = v.iter().sum::<f64>() / v.len() as f64;
+        let lo = v.iter().cloned().fold(f64::INFINITY, f64::min);
+        let hi = v.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        format!("{mean:.1} % (from {lo:.1} to {hi:.1})")
+    };
+    format!(
+        "\nOver episodes {}–{}, accuracy averages MDQN {}, grey {}, depth {}.\n",
+        first.0,
+        end.0,
+        stats(&|c| c.fused.accuracy),
+        stats(&|c| c.gray.accuracy),
+        stats(&|c| c.depth.accuracy),
+    )
 }

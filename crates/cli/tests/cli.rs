@@ -289,6 +289,7 @@ fn train_killed_at_random_moments_resumes_to_the_same_weights() {
         "| Accuracy (%) |",
         "(Fig. 4)",
         "| 3 | 8 |",
+        "Over episodes 1–3, accuracy averages MDQN ",
         "## Example decisions",
         "Decisions of the fusion by situation",
         "| nobody |",
