@@ -243,3 +243,34 @@ fn an_interaction_period_ends_each_day_by_the_clock_even_across_a_stop() {
     assert!(last.3 - start >= 2.0, "{}", last.3 - start);
     assert!(d2[d2.len() - 2].3 - start < 2.0);
 }
+
+#[test]
+fn precomputed_targets_train_as_targets_computed_in_each_update() {
+    let base = tempfile::tempdir().unwrap();
+    let mut weights = Vec::new();
+    for precompute in [true, false] {
+        let dir = base.path().join(format!("precompute_{precompute}"));
+        let mut cfg = small();
+        cfg.set(&format!("training.precompute_targets={precompute}"))
+            .unwrap();
+        let mut run = Run::open(&dir, cfg.clone()).unwrap().quiet();
+        run.run(&mut env(&cfg), &|| false).unwrap();
+        weights.push(state(&dir));
+    }
+    let (a, b) = (&weights[0], &weights[1]);
+    assert_eq!(a.1, b.1, "counters");
+    assert_eq!(a.2, b.2, "the recorded steps");
+    let mut worst = 0.0f32;
+    for (name, (shape, x)) in &a.0 {
+        let (s, y) = &b.0[name];
+        assert_eq!(shape, s, "{name}");
+        for (p, q) in x.iter().zip(y) {
+            worst = worst.max((p - q).abs() / p.abs().max(q.abs()).max(1e-3));
+        }
+    }
+    eprintln!("largest relative difference of a tensor element: {worst:e}");
+    assert!(
+        worst <= 1e-4,
+        "precomputing max Q(s') changed training by {worst:e}"
+    );
+}
