@@ -868,8 +868,6 @@ impl Run {
             &format!("day {e} training"),
         );
         bar.set_position(r0 * per_replay + b0);
-        let (mut td_sum, mut q_sum, mut n) =
-            (self.tally.td_sum, self.tally.q_sum, self.tally.updates);
         for (r, mb) in (0..tr.experience_replays)
             .zip(&minibuffers)
             .skip(r0 as usize)
@@ -931,39 +929,38 @@ impl Run {
                 let stats = self.model.update(g, d, &cfg)?;
                 for (i, s) in stats.iter().enumerate() {
                     if let Some(s) = s {
-                        td_sum[i] += s.mean_abs_td as f64;
-                        q_sum[i] += s.mean_max_q as f64;
+                        self.tally.td_sum[i] += s.mean_abs_td as f64;
+                        self.tally.q_sum[i] += s.mean_max_q as f64;
                     }
                 }
-                n += 1;
+                self.tally.updates += 1;
+                self.tally.training_seconds = trained_before + clock.elapsed().as_secs_f64();
+                let means = self.tally.figures(e);
+                let (td_mean, q_mean) = (means.td_error, means.max_q);
                 bar.inc(1);
                 bar.set_message(format!(
                     "replay {}/{}  |TD| {:.4}/{:.4}  max Q {:.3}/{:.3}",
                     r + 1,
                     tr.experience_replays,
-                    td_sum[0] / n as f64,
-                    td_sum[1] / n as f64,
-                    q_sum[0] / n as f64,
-                    q_sum[1] / n as f64
+                    td_mean[0],
+                    td_mean[1],
+                    q_mean[0],
+                    q_mean[1]
                 ));
                 self.progress.phase = Phase::Train {
                     replay: r,
                     minibatch: b as u64 + 1,
                 };
-                self.tally.td_sum = td_sum;
-                self.tally.q_sum = q_sum;
-                self.tally.updates = n;
-                self.tally.training_seconds = trained_before + clock.elapsed().as_secs_f64();
                 if (b as u64 + 1).is_multiple_of(tr.checkpoint_every_minibatches.max(1)) {
                     self.save("latest")?;
                     log_scalars(
                         &mut self.events,
                         self.model.counters.updates,
                         &[
-                            ("training/td_error_gray", (td_sum[0] / n as f64) as f32),
-                            ("training/td_error_depth", (td_sum[1] / n as f64) as f32),
-                            ("training/max_q_gray", (q_sum[0] / n as f64) as f32),
-                            ("training/max_q_depth", (q_sum[1] / n as f64) as f32),
+                            ("training/td_error_gray", td_mean[0] as f32),
+                            ("training/td_error_depth", td_mean[1] as f32),
+                            ("training/max_q_gray", q_mean[0] as f32),
+                            ("training/max_q_depth", q_mean[1] as f32),
                         ],
                     );
                 }
