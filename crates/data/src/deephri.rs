@@ -204,7 +204,7 @@ pub fn import(
                 depth,
                 action: act as u8 - 1,
                 raw_reward: r[i],
-                reward: rule.reward(r[i]),
+                reward: rule.reward(r[i], act as usize - 1),
                 terminal: i + 1 == n,
                 started_at: None,
                 ended_at: None,

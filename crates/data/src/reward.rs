@@ -2,7 +2,8 @@
 
 /// The reward function of the paper: a successful handshake (the touch
 /// signal above a threshold) earns `success`, a failed one (a negative raw
-/// signal) `penalty`, everything else 0.
+/// signal) `penalty`, everything else 0; and, beyond the paper, a small
+/// cost for each action that reaches out to people (see `costs`).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RewardRule {
     /// Raw readings above this are a successful handshake (original: 3).
@@ -11,6 +12,11 @@ pub struct RewardRule {
     pub success: f64,
     /// Reward of a failed handshake (paper: −0.1).
     pub penalty: f64,
+    /// What each action costs (wait, look, wave, handshake), subtracted
+    /// from its reward. The paper's rule has none; a small cost for the
+    /// actions that move towards people breaks the ties of an empty room,
+    /// where the paper's reward cannot prefer waiting.
+    pub costs: [f64; 4],
 }
 
 impl Default for RewardRule {
@@ -19,12 +25,13 @@ impl Default for RewardRule {
             threshold: 3.0,
             success: 1.0,
             penalty: -0.1,
+            costs: [0.0; 4],
         }
     }
 }
 
 impl RewardRule {
-    /// The rule with another failure penalty.
+    /// The paper's rule with another failure penalty.
     pub fn with_penalty(penalty: f64) -> Self {
         Self {
             penalty,
@@ -32,22 +39,51 @@ impl RewardRule {
         }
     }
 
-    /// The learning reward of a raw signal.
-    pub fn reward(&self, raw: f64) -> f64 {
-        if raw > self.threshold {
+    /// The learning reward of a raw signal after `action` (0…3).
+    pub fn reward(&self, raw: f64, action: usize) -> f64 {
+        let signal = if raw > self.threshold {
             self.success
         } else if raw < 0.0 {
             self.penalty
         } else {
             0.0
-        }
+        };
+        signal - self.costs.get(action).copied().unwrap_or(0.0)
     }
 
     /// A description for dataset metadata.
     pub fn describe(&self) -> String {
-        format!(
+        let mut s = format!(
             "raw>{}:{:+}, raw<0:{:+}, else 0",
             self.threshold, self.success, self.penalty
-        )
+        );
+        if self.costs.iter().any(|&c| c != 0.0) {
+            let [w, l, h, k] = self.costs;
+            s.push_str(&format!("; costs W{w} L{l} H{h} S{k}"));
+        }
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::RewardRule;
+
+    #[test]
+    fn costs_are_subtracted_per_action_and_the_paper_has_none() {
+        let paper = RewardRule::default();
+        assert_eq!(paper.reward(50.0, 3), 1.0);
+        assert_eq!(paper.reward(-1.0, 3), -0.1);
+        assert_eq!(paper.reward(0.0, 2), 0.0);
+        assert_eq!(paper.describe(), "raw>3:+1, raw<0:-0.1, else 0");
+        let costly = RewardRule {
+            costs: [0.0, 0.01, 0.02, 0.0],
+            ..paper
+        };
+        assert_eq!(costly.reward(0.0, 0), 0.0);
+        assert_eq!(costly.reward(0.0, 1), -0.01);
+        assert_eq!(costly.reward(0.0, 2), -0.02);
+        assert_eq!(costly.reward(50.0, 3), 1.0);
+        assert!(costly.describe().ends_with("costs W0 L0.01 H0.02 S0"));
     }
 }

@@ -58,7 +58,10 @@ section!(Memory {
 section!(Reward {
     threshold: f64,
     success: f64,
-    penalty: f64
+    penalty: f64,
+    cost_look: f64,
+    cost_wave: f64,
+    cost_handshake: f64
 });
 section!(EnvironmentConfig {
     kind: String,

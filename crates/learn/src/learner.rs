@@ -210,6 +210,12 @@ impl Run {
             threshold: cfg.reward.threshold,
             success: cfg.reward.success,
             penalty: cfg.reward.penalty,
+            costs: [
+                0.0,
+                cfg.reward.cost_look,
+                cfg.reward.cost_wave,
+                cfg.reward.cost_handshake,
+            ],
         }
     }
 
@@ -681,7 +687,7 @@ impl Run {
             let out = env.step(action)?;
             // The step's end, as recorded, is what the day's clock reads.
             let ended = unix_now();
-            let reward = rule.reward(out.raw_reward);
+            let reward = rule.reward(out.raw_reward, action.index());
             let out_of_time = period > 0.0 && ended - day_start >= period;
             let terminal = out.episode_end || step == t_max || out_of_time;
             let (use_g, use_d) = self.streams();

@@ -14,6 +14,7 @@
 pub mod config;
 pub mod person;
 pub mod place;
+pub mod reference;
 pub mod render;
 pub mod scenario;
 mod sim;

@@ -42,7 +42,10 @@ impl Default for SimConfig {
     }
 }
 
-/// The social simulator.
+/// The social simulator. A clone is the same world, people and generator:
+/// rollouts from it (see [`Simulator::step_unseen`]) explore what would
+/// follow each action.
+#[derive(Clone)]
 pub struct Simulator {
     cfg: SimConfig,
     scenario: Option<&'static Scenario>,
@@ -149,7 +152,39 @@ impl Simulator {
         (gray, depth, raw)
     }
 
-    fn action_seconds(&self, a: Action) -> f64 {
+    /// Reseeds the generator of what happens next (rollouts from a saved
+    /// world draw their futures from seeds of their own).
+    pub fn reseed(&mut self, seed: u64) {
+        self.rng = ChaCha8Rng::seed_from_u64(seed);
+    }
+
+    /// Executes `action` without drawing frames or judging the new state
+    /// (rollouts): the raw reward and the seconds the action took. A
+    /// scenario's world goes on past its last scripted step.
+    pub fn step_unseen(&mut self, action: Action) -> (f64, f64) {
+        let b = self.cfg.behaviour.clone();
+        if let Some(s) = self.scenario {
+            s.before_step(self.step + 1, &mut self.world, &mut self.rng, &b);
+        }
+        let secs = self.action_seconds(action);
+        let (_, _, raw) = self.run_with(action, secs, false);
+        self.step += 1;
+        let raw = if action == Action::Handshake { raw } else { 0.0 };
+        (raw, secs)
+    }
+
+    /// What the reference policy, which sees the hidden world, would do now.
+    pub fn reference_action(&self) -> Action {
+        crate::reference::reference_action(&self.world, &self.cfg.behaviour)
+    }
+
+    /// The behaviour model's settings.
+    pub fn behaviour(&self) -> &Behaviour {
+        &self.cfg.behaviour
+    }
+
+    /// How long an action lasts here, in seconds.
+    pub fn action_seconds(&self, a: Action) -> f64 {
         let t = &self.cfg.behaviour.actions;
         match a {
             Action::Wait => t.wait,
