@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 use mdqn_data::replay::StoredStep;
 use mdqn_data::{DataError, Dataset, Judgement};
 use mdqn_engine::Tensor;
-use mdqn_env::{Action, ActionSet, Environment};
+use mdqn_env::{Action, ActionSet, EnvError, Environment, GroundTruth, Observation};
 use mdqn_frames::DepthRange;
 use mdqn_model::fusion::Normalisation;
 use mdqn_model::{Mdqn, FRAMES, SIDE};
@@ -19,6 +19,10 @@ use serde::Serialize;
 
 /// First seed of held-out test sets: training never uses these.
 pub const TEST_SEED_BASE: u64 = 1_000_000;
+
+/// First seed of the validation set that picks a run's checkpoint: neither
+/// the test seeds (Table I must not choose on its own states) nor training's.
+pub const VALIDATION_SEED_BASE: u64 = 2_000_000;
 
 /// One judged state.
 #[derive(Clone, Debug)]
@@ -35,32 +39,42 @@ pub struct TestState {
     pub reason: String,
 }
 
-/// Builds the simulator test set: every catalogued scenario played with its
-/// script for `seeds` held-out seeds, every state of it judged. With ten
-/// seeds it has about the size of the paper's (560 states of 8 frames).
-pub fn simulator_test_set(
+impl TestState {
+    fn from_simulator(
+        scenario: &str,
+        obs: &Observation,
+        truth: GroundTruth,
+        range: &DepthRange,
+    ) -> Self {
+        let s = StoredStep::from_frames(0, &obs.gray, &obs.depth, 0, 0.0, false, range);
+        TestState {
+            scenario: scenario.to_string(),
+            gray: s.gray.expect("grey frames"),
+            depth: s.depth.expect("depth frames"),
+            truth: truth.appropriate,
+            reason: truth.reason,
+        }
+    }
+}
+
+/// Visits the states of every catalogued scenario played with its script,
+/// for `seeds` seeds from `base`: the scenario's name, the live simulator
+/// in that state (rollouts clone it), the state's frames and its truth.
+pub fn walk_simulator(
+    base: u64,
     seeds: u64,
-    range: &DepthRange,
-) -> Result<Vec<TestState>, mdqn_env::EnvError> {
-    let mut out = Vec::new();
+    mut visit: impl FnMut(&'static str, &Simulator, &Observation, GroundTruth),
+) -> Result<(), EnvError> {
     for sc in scenario::CATALOGUE {
         for k in 0..seeds {
             let mut sim = Simulator::new(SimConfig {
                 scenario: Some(sc.name.to_string()),
-                seed: TEST_SEED_BASE + k,
+                seed: base + k,
                 ..SimConfig::default()
             })?;
             let (mut obs, mut truth) = sim.reset(0)?;
             for step in 1..=sc.steps + 1 {
-                let s = StoredStep::from_frames(0, &obs.gray, &obs.depth, 0, 0.0, false, range);
-                let t = truth.expect("the simulator knows");
-                out.push(TestState {
-                    scenario: sc.name.to_string(),
-                    gray: s.gray.expect("grey frames"),
-                    depth: s.depth.expect("depth frames"),
-                    truth: t.appropriate,
-                    reason: t.reason,
-                });
+                visit(sc.name, &sim, &obs, truth.expect("the simulator knows"));
                 if step > sc.steps {
                     break;
                 }
@@ -70,7 +84,52 @@ pub fn simulator_test_set(
             }
         }
     }
+    Ok(())
+}
+
+/// The judged states of [`walk_simulator`] from `base`.
+pub fn simulator_set(
+    base: u64,
+    seeds: u64,
+    range: &DepthRange,
+) -> Result<Vec<TestState>, EnvError> {
+    let mut out = Vec::new();
+    walk_simulator(base, seeds, |name, _, obs, truth| {
+        out.push(TestState::from_simulator(name, obs, truth, range))
+    })?;
     Ok(out)
+}
+
+/// The judged states of [`walk_simulator`] from `base`, each with the
+/// simulator in that state.
+pub fn simulator_set_with_worlds(
+    base: u64,
+    seeds: u64,
+    range: &DepthRange,
+) -> Result<Vec<(TestState, Simulator)>, EnvError> {
+    let mut out = Vec::new();
+    walk_simulator(base, seeds, |name, sim, obs, truth| {
+        out.push((
+            TestState::from_simulator(name, obs, truth, range),
+            sim.clone(),
+        ))
+    })?;
+    Ok(out)
+}
+
+/// Builds the simulator test set: every catalogued scenario played with its
+/// script for `seeds` held-out seeds, every state of it judged. With ten
+/// seeds it has about the size of the paper's (560 states of 8 frames).
+pub fn simulator_test_set(seeds: u64, range: &DepthRange) -> Result<Vec<TestState>, EnvError> {
+    simulator_set(TEST_SEED_BASE, seeds, range)
+}
+
+/// The validation set: as the test set, on [`VALIDATION_SEED_BASE`]'s seeds.
+pub fn simulator_validation_set(
+    seeds: u64,
+    range: &DepthRange,
+) -> Result<Vec<TestState>, EnvError> {
+    simulator_set(VALIDATION_SEED_BASE, seeds, range)
 }
 
 /// A test set from a dataset's judged steps (`mdqn dataset judge`, or the
@@ -221,36 +280,53 @@ fn measures(decisions: &[(usize, &TestState)]) -> Measures {
     m
 }
 
-/// Evaluates a model on a test set (the streams' decisions and the fusion's).
-pub fn evaluate(
+/// The three networks' decisions on one state: fused, grey, depth.
+pub type Decisions = [usize; 3];
+
+/// Each network's decision on each state of a test set.
+pub fn decide(
     model: &mut Mdqn,
     set: &[TestState],
     rule: Normalisation,
-) -> Result<Evaluation, mdqn_engine::EngineError> {
-    let (mut g, mut d, mut f) = (Vec::new(), Vec::new(), Vec::new());
+) -> Result<Vec<Decisions>, mdqn_engine::EngineError> {
     let tensor = |b: &[u8]| {
         Tensor::from_vec(
             &[1, FRAMES, SIDE, SIDE],
             b.iter().map(|&v| v as f32 / 255.0).collect(),
         )
     };
-    for s in set {
-        let dec = model.decide(Some(tensor(&s.gray)?), Some(tensor(&s.depth)?), rule)?;
-        g.push((
-            mdqn_model::fusion::argmax(dec.gray.as_deref().expect("grey")),
-            s,
-        ));
-        d.push((
-            mdqn_model::fusion::argmax(dec.depth.as_deref().expect("depth")),
-            s,
-        ));
-        f.push((dec.action(), s));
+    set.iter()
+        .map(|s| {
+            let dec = model.decide(Some(tensor(&s.gray)?), Some(tensor(&s.depth)?), rule)?;
+            Ok([
+                dec.action(),
+                mdqn_model::fusion::argmax(dec.gray.as_deref().expect("grey")),
+                mdqn_model::fusion::argmax(dec.depth.as_deref().expect("depth")),
+            ])
+        })
+        .collect()
+}
+
+/// Judges decisions (one per state of `set`, as [`decide`] makes them).
+pub fn judge(decisions: &[Decisions], set: &[TestState]) -> Evaluation {
+    assert_eq!(decisions.len(), set.len(), "one decision per state");
+    let of = |n: usize| -> Vec<(usize, &TestState)> {
+        decisions.iter().zip(set).map(|(d, s)| (d[n], s)).collect()
+    };
+    Evaluation {
+        fused: measures(&of(0)),
+        gray: measures(&of(1)),
+        depth: measures(&of(2)),
     }
-    Ok(Evaluation {
-        fused: measures(&f),
-        gray: measures(&g),
-        depth: measures(&d),
-    })
+}
+
+/// Evaluates a model on a test set (the streams' decisions and the fusion's).
+pub fn evaluate(
+    model: &mut Mdqn,
+    set: &[TestState],
+    rule: Normalisation,
+) -> Result<Evaluation, mdqn_engine::EngineError> {
+    Ok(judge(&decide(model, set, rule)?, set))
 }
 
 /// The paper's Table I: MDQN, grey, depth.

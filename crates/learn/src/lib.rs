@@ -1,5 +1,6 @@
 //! The experiment: Algorithm 1 of the paper ([`learner`]), its settings
-//! ([`config`]), the paper's evaluation ([`eval`]), and TensorBoard event
+//! ([`config`]), the paper's evaluation ([`eval`]), the
+//! reward-optimal ceiling it can reach ([`oracle`]), and TensorBoard event
 //! files to watch a run ([`tensorboard`]).
 
 #![warn(missing_docs)]
@@ -7,6 +8,7 @@
 pub mod config;
 pub mod eval;
 pub mod learner;
+pub mod oracle;
 pub mod tensorboard;
 
 pub use config::ExperimentConfig;
