@@ -58,6 +58,26 @@ pub enum SimCommand {
         #[arg(long)]
         actions: Option<u64>,
     },
+    /// Set the simulator's people beside the authors' real logs: handshake
+    /// success under a uniform random policy, success right after a wave,
+    /// a look and a wait, and the length of a step.
+    Calibrate {
+        /// Simulated days of the random policy.
+        #[arg(long, default_value_t = 30)]
+        days: u64,
+        /// Steps a day.
+        #[arg(long, default_value_t = 1000)]
+        steps: usize,
+        /// Seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Behaviour file (default: the built-in one).
+        #[arg(long)]
+        behaviour: Option<PathBuf>,
+        /// The authors' logs (`action_history.dat`, `reward_history.dat`).
+        #[arg(long, default_value = "../shared/fixtures/deephri")]
+        logs: PathBuf,
+    },
     /// Time simulator steps (eight grey and eight depth frames each).
     Bench {
         /// Steps to time.
@@ -150,6 +170,13 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             behaviour,
         } => render(&scenario, seed, &out, steps, behaviour.as_deref()),
         SimCommand::Bench { steps } => bench(steps),
+        SimCommand::Calibrate {
+            days,
+            steps,
+            seed,
+            behaviour,
+            logs,
+        } => calibrate(days, steps, seed, behaviour.as_deref(), &logs),
     }
 }
 
@@ -294,4 +321,91 @@ fn bench(steps: usize) -> Result<()> {
         println!("sim day of 2000 steps: {:.1} s", per * 2000.0);
         Ok(())
     })
+}
+
+/// The real experiment's step: four hours gave about 2010 steps
+/// (`../shared/reference/original-system.md`).
+const REAL_STEP_SECONDS: f64 = 4.0 * 3600.0 / 2010.0;
+
+/// The real logs' first days followed a fixed cycle (wait, look, wave,
+/// handshake), so success after an action is counted from this day on.
+const REAL_FREE_FROM_DAY: usize = 5;
+
+fn calibrate(
+    days: u64,
+    steps: usize,
+    seed: u64,
+    behaviour: Option<&Path>,
+    logs: &Path,
+) -> Result<()> {
+    use mdqn_data::logs::HandshakeFigures;
+    use rand::{Rng, SeedableRng};
+    let threshold = mdqn_data::RewardRule::default().threshold;
+    let real = {
+        let path = |name: &str| {
+            mdqn_data::deephri::history_file(logs, name)
+                .with_context(|| format!("the authors' logs in {} (--logs DIR)", logs.display()))
+        };
+        let actions = mdqn_data::deephri::read_history(&path("action_history.dat")?)?;
+        let rewards = mdqn_data::deephri::read_history(&path("reward_history.dat")?)?;
+        let (mut all, mut free) = (HandshakeFigures::default(), HandshakeFigures::default());
+        for (day, (a, r)) in actions.iter().zip(&rewards).enumerate() {
+            let a: Vec<usize> = a.iter().map(|&x| (x as usize).saturating_sub(1)).collect();
+            all.add_day(&a, r, threshold);
+            if day + 1 >= REAL_FREE_FROM_DAY {
+                free.add_day(&a, r, threshold);
+            }
+        }
+        (all, free)
+    };
+    let mut sim = simulator("day", seed, behaviour, steps)?;
+    let bar = indicatif::ProgressBar::new(days * steps as u64);
+    let mut figures = HandshakeFigures::default();
+    let mut seconds = 0.0;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    for day in 0..days {
+        sim.reset(day)?;
+        let (mut acts, mut raws) = (Vec::with_capacity(steps), Vec::with_capacity(steps));
+        for _ in 0..steps {
+            let a = Action::from_index(rng.random_range(0..4)).expect("0..4");
+            let (raw, secs) = sim.step_unseen(a);
+            acts.push(a.index());
+            raws.push(raw);
+            seconds += secs;
+            bar.inc(1);
+        }
+        figures.add_day(&acts, &raws, threshold);
+    }
+    bar.finish_and_clear();
+    let (all, free) = real;
+    let step = seconds / (days as f64 * steps as f64);
+    let row = |what: &str, sim: f64, real: f64, unit: &str| {
+        let rel = (sim - real) / real * 100.0;
+        println!("{what:<44} {sim:>8.1}{unit} {real:>8.1}{unit}   {rel:+6.1} %");
+    };
+    println!(
+        "simulator: {days} days x {steps} steps of a uniform random policy (seed {seed}); real: {} ({} handshakes; after an action: days {REAL_FREE_FROM_DAY}-14)",
+        logs.display(),
+        all.handshakes
+    );
+    println!(
+        "{:<44} {:>9} {:>9}   {:>8}",
+        "", "simulator", "real", "relative"
+    );
+    row(
+        "handshakes that succeed",
+        100.0 * figures.success_rate(),
+        100.0 * all.success_rate(),
+        " %",
+    );
+    for (a, name) in [(2, "wave"), (1, "look"), (0, "wait"), (3, "handshake")] {
+        row(
+            &format!("handshakes that succeed right after a {name}"),
+            100.0 * figures.success_after(a),
+            100.0 * free.success_after(a),
+            " %",
+        );
+    }
+    row("seconds a step", step, REAL_STEP_SECONDS, " s");
+    Ok(())
 }

@@ -46,7 +46,8 @@ fn invalid(path: &Path, message: impl Into<String>) -> DataError {
     }
 }
 
-fn history_file(root: &Path, name: &str) -> Result<PathBuf, DataError> {
+/// Where a history file of the authors' layout is: `files/NAME` or `NAME`.
+pub fn history_file(root: &Path, name: &str) -> Result<PathBuf, DataError> {
     for p in [root.join("files").join(name), root.join(name)] {
         if p.exists() {
             return Ok(p);

@@ -553,7 +553,9 @@ fn decode_chunk(
     use rayon::prelude::*;
     raw.par_iter()
         .map(|(ep, r, states, (g, d))| -> Result<StoredStep, DataError> {
-            let reward = rule.map_or(r.reward, |rule| rule.reward(r.raw_reward, r.action as usize));
+            let reward = rule.map_or(r.reward, |rule| {
+                rule.reward(r.raw_reward, r.action as usize)
+            });
             let mut step = if states.is_empty() {
                 let decode = |fs: &Vec<crate::EncodedFrame>| {
                     fs.iter()

@@ -49,17 +49,22 @@ section!(Attention {
     patience_min: f64,
     patience_max: f64,
     leaving_ignore_distance: f64,
-    busy_factor: f64,
+    wave_hear_distance: f64,
+    unwelcome_loss: f64,
+    annoyance_gain: f64,
+    annoyance_decay: f64,
 });
 section!(Handshake {
     take_chance: f64,
     reach: f64,
     facing_deg: f64,
     casual_take_chance: f64,
+    stay_chance: f64,
     touch_min: f64,
     touch_max: f64
 });
 section!(ActionTimes {
+    between: f64,
     wait: f64,
     look: f64,
     wave: f64,

@@ -74,6 +74,9 @@ pub struct Person {
     pub hands: Hands,
     /// Attention to the robot, 0…1.
     pub attention: f32,
+    /// Annoyance at the robot's unwelcome waves and looks, 0…1: lowers the
+    /// chance that they take its hand, and keeps them from engaging.
+    pub annoyance: f32,
     /// Seconds left for the current activity (patience, work, photo…).
     pub timer: f32,
     /// Body height.
@@ -147,14 +150,26 @@ impl Person {
         self.hands == Hands::Free
     }
 
+    /// Whether the person could see the robot wave: the head within 90° of
+    /// it.
+    pub fn sees_robot(&self) -> bool {
+        self.head_towards_robot(90.0)
+    }
+
+    /// Whether the robot's attempts to engage are unwelcome: busy or hands
+    /// full.
+    pub fn unwelcome(&self) -> bool {
+        !self.hands_free() || self.intention.busy()
+    }
+
     /// Whether the person walks away from the robot.
     pub fn walking_away(&self) -> bool {
         self.moving && angle_diff(self.body_yaw, self.yaw_to_robot()).abs() > 2.0
     }
 
-    /// The solids of the body and held objects, and the head (centre,
-    /// radius), on a floor at height `floor`.
-    pub fn body(&self, floor: f32) -> (Vec<Solid>, [f32; 3], f32) {
+    /// The solids of the body and held objects, and the head, on a floor
+    /// at height `floor`.
+    pub fn body(&self, floor: f32) -> Body {
         let (x, z) = (self.pos[0], self.pos[1]);
         let h = self.height;
         let yaw = self.body_yaw;
@@ -206,6 +221,8 @@ impl Person {
             albedo: a,
             depth_loss: 0.0,
         };
+        // Nothing held: the held parts begin past the end.
+        let mut held_from = usize::MAX;
         match self.hands {
             Hands::Free => {
                 for side in [-1.0f32, 1.0] {
@@ -252,11 +269,20 @@ impl Person {
                         shirt,
                     ));
                 }
+                // Cardboard, with a dark tape band round it: not a shirt.
+                held_from = parts.len();
                 parts.push(Solid {
                     centre: at(0.36, 0.0, shoulder - 0.22),
                     half: [0.24, 0.2, 0.17],
                     yaw,
-                    albedo: 0.7,
+                    albedo: 0.52,
+                    depth_loss: 0.0,
+                });
+                parts.push(Solid {
+                    centre: at(0.36, 0.0, shoulder - 0.22),
+                    half: [0.245, 0.035, 0.175],
+                    yaw,
+                    albedo: 0.1,
                     depth_loss: 0.0,
                 });
             }
@@ -273,6 +299,7 @@ impl Person {
                     ));
                 }
                 // On the table in front: dark, shiny (holes in depth).
+                held_from = parts.len();
                 parts.push(Solid {
                     centre: at(0.45, 0.0, 0.78 - floor * 0.0),
                     half: [0.17, 0.012, 0.12],
@@ -291,6 +318,7 @@ impl Person {
             Hands::Phone => {
                 parts.push(arm(0.0, 0.26, shoulder - 0.3, 0.05, 0.3, 0.05, shirt));
                 parts.push(arm(0.05, -0.2, shoulder - 0.05, 0.05, 0.15, 0.05, shirt));
+                held_from = parts.len();
                 parts.push(Solid {
                     centre: at(0.02, -0.13, shoulder + 0.16),
                     half: [0.015, 0.07, 0.035],
@@ -313,6 +341,7 @@ impl Person {
                 }
                 // The camera in front of the face, held by both hands.
                 let eye = shoulder + 0.1 * h;
+                held_from = parts.len();
                 parts.push(Solid {
                     centre: at(0.24, 0.0, eye),
                     half: [0.07, 0.05, 0.035],
@@ -329,6 +358,23 @@ impl Person {
                 });
             }
         }
-        (parts, head, head_r)
+        Body {
+            held_from: held_from.min(parts.len()),
+            parts,
+            head,
+            head_r,
+        }
     }
+}
+
+/// The solids a person is drawn with.
+pub struct Body {
+    /// Legs, torso, arms, then what the hands hold.
+    pub parts: Vec<Solid>,
+    /// Where in `parts` the held objects begin.
+    pub held_from: usize,
+    /// The head's centre.
+    pub head: [f32; 3],
+    /// The head's radius.
+    pub head_r: f32,
 }

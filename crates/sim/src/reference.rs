@@ -25,7 +25,10 @@ pub fn reference_action(w: &World, b: &Behaviour) -> Action {
         return Action::Handshake;
     }
     let near: Vec<&&Person> = people.iter().filter(|p| p.distance() < 4.0).collect();
-    if near.iter().any(|p| p.head_towards_robot(60.0) || p.distance() < 2.0) {
+    if near
+        .iter()
+        .any(|p| p.head_towards_robot(60.0) || p.distance() < 2.0)
+    {
         return Action::Wave;
     }
     if !near.is_empty() {

@@ -10,7 +10,7 @@
 //! place's light (by time of day, brighter near the window) × a soft
 //! directional term, plus sensor noise.
 
-use crate::person::Person;
+use crate::person::{Body, Person};
 use crate::place::{Place, Solid};
 use mdqn_frames::Frame;
 
@@ -104,6 +104,151 @@ fn pixel_offsets(f: f32) -> (Vec<f32>, Vec<f32>) {
         (0..WIDTH).map(|u| (u as f32 - cx) / f).collect(),
         (0..HEIGHT).map(|v| (cy - v as f32) / f).collect(),
     )
+}
+
+/// The camera's axes (right, up, forward) for a head's yaw and pitch: yaw
+/// about the vertical, then pitch.
+fn head_axes([yaw, pitch]: [f32; 2]) -> [[f32; 3]; 3] {
+    let (sy, cyw) = yaw.sin_cos();
+    let (sp, cp) = pitch.sin_cos();
+    let fwd = [sy * cp, sp, cyw * cp];
+    let right = [cyw, 0.0, -sy];
+    let up = [-sy * sp, cp, -cyw * sp];
+    [right, up, fwd]
+}
+
+/// Every pixel's ray direction in the world, component by component (the
+/// forward component along the optical axis is 1, so a ray's t is the
+/// depth along that axis).
+fn fill_rays(axes: &[[f32; 3]; 3], f: f32, dx: &mut [f32], dy: &mut [f32], dz: &mut [f32]) {
+    let [right, up, fwd] = *axes;
+    let (au, bv) = pixel_offsets(f);
+    for (v, &b) in bv.iter().enumerate() {
+        let row = v * WIDTH..(v + 1) * WIDTH;
+        let base = [fwd[0] + b * up[0], fwd[1] + b * up[1], fwd[2] + b * up[2]];
+        for ((x, (y, z)), &a) in dx[row.clone()]
+            .iter_mut()
+            .zip(dy[row.clone()].iter_mut().zip(dz[row.clone()].iter_mut()))
+            .zip(&au)
+        {
+            *x = base[0] + a * right[0];
+            *y = base[1] + a * right[1];
+            *z = base[2] + a * right[2];
+        }
+    }
+}
+
+fn prepare_head(
+    p: &Person,
+    body: &Body,
+    o: [f32; 3],
+    axes: &[[f32; 3]; 3],
+    f: f32,
+) -> Option<Head> {
+    let (c, r) = (body.head, body.head_r);
+    let pts: Vec<[f32; 3]> = (0..8)
+        .map(|i| {
+            [
+                c[0] + if i & 1 == 0 { -r } else { r },
+                c[1] + if i & 2 == 0 { -r } else { r },
+                c[2] + if i & 4 == 0 { -r } else { r },
+            ]
+        })
+        .collect();
+    bounds(&pts, o, axes, f).map(|b| Head {
+        c,
+        r,
+        fwd: [p.head_yaw.sin(), 0.0, p.head_yaw.cos()],
+        skin: p.tones[2],
+        hair: p.tones[3],
+        bounds: b,
+    })
+}
+
+/// What one frame of a camera shows of one person, in pixels.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Coverage {
+    /// Body and arms.
+    pub body: u32,
+    /// What the hands hold (box, laptop, phone, camera).
+    pub held: u32,
+    /// The face (the front of the head; its eyes and mouth aside).
+    pub face: u32,
+    /// The rest of the head (hair, the back and sides).
+    pub hair: u32,
+}
+
+impl Coverage {
+    /// All the person's pixels.
+    pub fn total(&self) -> u32 {
+        self.body + self.held + self.face + self.hair
+    }
+
+    /// The head's pixels.
+    pub fn head(&self) -> u32 {
+        self.face + self.hair
+    }
+}
+
+/// What a frame of `cam` shows of each of the scene's people (in the
+/// scene's order): the renderer's own geometry and occlusion, each surface
+/// labelled with whose it is instead of its reflectance.
+pub fn coverage(scene: &Scene, cam: Camera) -> Vec<Coverage> {
+    const NOBODY: f32 = -1.0;
+    // Labels 1 + 4·person + part (body, held, face, hair); the eyes and
+    // mouth keep their reflectance (below 1) and are not counted.
+    let label = |i: usize, part: usize| 1.0 + (4 * i + part) as f32;
+    let f = cam.focal();
+    let axes = head_axes(scene.head);
+    let o = [0.0, cam.height, 0.0];
+    let n = WIDTH * HEIGHT;
+    let (mut dx, mut dy, mut dz) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+    fill_rays(&axes, f, &mut dx, &mut dy, &mut dz);
+    let mut buf = Buffers {
+        z: vec![0.0; n],
+        albedo: vec![0.0; n],
+        loss: vec![0.0; n],
+        shade: vec![0.0; n],
+    };
+    room(scene.place, scene.light, o, &dx, &dy, &dz, &mut buf);
+    buf.albedo.fill(NOBODY);
+    for mut s in scene
+        .place
+        .furniture
+        .iter()
+        .filter_map(|s| prepare(s, o, &axes, f))
+    {
+        s.albedo = NOBODY;
+        draw_box(&s, &dx, &dy, &dz, &mut buf);
+    }
+    for (i, p) in scene.people.iter().enumerate() {
+        let body = p.body(scene.place.floor_at(p.pos[0], p.pos[1]));
+        for (k, part) in body.parts.iter().enumerate() {
+            if let Some(mut s) = prepare(part, o, &axes, f) {
+                s.albedo = label(i, (k >= body.held_from) as usize);
+                draw_box(&s, &dx, &dy, &dz, &mut buf);
+            }
+        }
+        if let Some(mut h) = prepare_head(p, &body, o, &axes, f) {
+            h.skin = label(i, 2);
+            h.hair = label(i, 3);
+            draw_head(&h, o, &dx, &dy, &dz, &mut buf);
+        }
+    }
+    let mut out = vec![Coverage::default(); scene.people.len()];
+    for &a in &buf.albedo {
+        if a >= 1.0 {
+            let k = (a - 1.0).round() as usize;
+            let c = &mut out[k / 4];
+            match k % 4 {
+                0 => c.body += 1,
+                1 => c.held += 1,
+                2 => c.face += 1,
+                _ => c.hair += 1,
+            }
+        }
+    }
+    out
 }
 
 /// Both frames of one instant: grey (8-bit) and depth (16-bit mm).
@@ -268,15 +413,8 @@ unsafe fn render_camera_avx2(scene: &Scene, cam: Camera, seed: u32, depth: bool)
 #[inline(always)]
 fn render_camera_impl(scene: &Scene, cam: Camera, seed: u32, depth: bool) -> Frame {
     let f = cam.focal();
-    let (au, bv) = pixel_offsets(f);
     let [yaw, pitch] = scene.head;
-    let (sy, cyw) = yaw.sin_cos();
-    let (sp, cp) = pitch.sin_cos();
-    // Camera axes in the world: right, up, forward (yaw about y, then pitch).
-    let fwd = [sy * cp, sp, cyw * cp];
-    let right = [cyw, 0.0, -sy];
-    let up = [-sy * sp, cp, -cyw * sp];
-    let axes = [right, up, fwd];
+    let axes = head_axes(scene.head);
     let o = [0.0, cam.height, 0.0];
     let n = WIDTH * HEIGHT;
     // Ray directions, component by component (the forward component along
@@ -306,19 +444,7 @@ fn render_camera_impl(scene: &Scene, cam: Camera, seed: u32, depth: bool) -> Fra
         background,
         full,
     } = &mut scratch;
-    for (v, &b) in bv.iter().enumerate() {
-        let row = v * WIDTH..(v + 1) * WIDTH;
-        let base = [fwd[0] + b * up[0], fwd[1] + b * up[1], fwd[2] + b * up[2]];
-        for ((x, (y, z)), &a) in dx[row.clone()]
-            .iter_mut()
-            .zip(dy[row.clone()].iter_mut().zip(dz[row.clone()].iter_mut()))
-            .zip(&au)
-        {
-            *x = base[0] + a * right[0];
-            *y = base[1] + a * right[1];
-            *z = base[2] + a * right[2];
-        }
-    }
+    fill_rays(&axes, f, dx, dy, dz);
     let r = scene.place.room;
     let key = [
         cam.hfov.to_bits(),
@@ -336,28 +462,9 @@ fn render_camera_impl(scene: &Scene, cam: Camera, seed: u32, depth: bool) -> Fra
     let mut solids: Vec<Prepared> = Vec::new();
     let mut heads = Vec::new();
     for p in scene.people {
-        let floor = scene.place.floor_at(p.pos[0], p.pos[1]);
-        let (parts, c, r) = p.body(floor);
-        solids.extend(parts.iter().filter_map(|s| prepare(s, o, &axes, f)));
-        let pts: Vec<[f32; 3]> = (0..8)
-            .map(|i| {
-                [
-                    c[0] + if i & 1 == 0 { -r } else { r },
-                    c[1] + if i & 2 == 0 { -r } else { r },
-                    c[2] + if i & 4 == 0 { -r } else { r },
-                ]
-            })
-            .collect();
-        if let Some(b) = bounds(&pts, o, &axes, f) {
-            heads.push(Head {
-                c,
-                r,
-                fwd: [p.head_yaw.sin(), 0.0, p.head_yaw.cos()],
-                skin: p.tones[2],
-                hair: p.tones[3],
-                bounds: b,
-            });
-        }
+        let body = p.body(scene.place.floor_at(p.pos[0], p.pos[1]));
+        solids.extend(body.parts.iter().filter_map(|s| prepare(s, o, &axes, f)));
+        heads.extend(prepare_head(p, &body, o, &axes, f));
     }
     // What the people look like, hashed (FNV-1a over the parts' numbers).
     let mut h = 0xcbf2_9ce4_8422_2325u64;

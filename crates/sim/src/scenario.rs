@@ -170,10 +170,11 @@ pub static CATALOGUE: &[Scenario] = &[
         steps: 5,
         actions: &[L, H, H, S, W],
         setup: |w, rng, b| {
-            let i = person_at(w, rng, b, [-1.7, 5.6], Intention::Approach);
+            // On the lower steps, coming down slowly.
+            let i = person_at(w, rng, b, [-1.7, 4.0], Intention::Approach);
             let p = &mut w.people[i];
             p.target = [-0.5, 1.8];
-            p.speed = 0.8;
+            p.speed = 0.5;
             p.body_yaw = yaw_towards(p.pos, p.target);
             p.head_yaw = p.yaw_to_robot();
             p.attention = 0.5;
@@ -188,8 +189,10 @@ pub static CATALOGUE: &[Scenario] = &[
         steps: 4,
         actions: &[W, W, L, H],
         setup: |w, rng, b| {
+            // Standing about (not come for the robot, which would turn
+            // them towards it), the head turned away.
             let pos = [rng.random_range(-0.6..0.6), rng.random_range(2.0..2.8)];
-            let i = person_at(w, rng, b, pos, Intention::Approach);
+            let i = person_at(w, rng, b, pos, Intention::Talk);
             let p = &mut w.people[i];
             p.body_yaw = p.yaw_to_robot() + 0.9;
             p.head_yaw = p.yaw_to_robot() + 1.4;

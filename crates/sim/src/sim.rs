@@ -102,18 +102,18 @@ impl Simulator {
 
     /// Runs `seconds` with the robot doing `action`; renders the last eight
     /// tenths. Returns the frames and the handshake's raw reward, if any.
-    fn run(&mut self, action: Action, seconds: f64) -> (Vec<Frame>, Vec<Frame>, f64) {
-        self.run_with(action, seconds, true)
-    }
-
     fn run_with(
         &mut self,
         action: Action,
         seconds: f64,
         render_frames: bool,
+        still: bool,
     ) -> (Vec<Frame>, Vec<Frame>, f64) {
         let b = self.cfg.behaviour.clone();
         self.world.start_action(action, &mut self.rng);
+        if still {
+            self.world.robot.target = [self.world.robot.yaw, self.world.robot.pitch];
+        }
         let ticks = ((seconds / DT as f64).round() as usize).max(FRAMES_PER_STEP);
         let resolve_at = ticks * 6 / 10;
         let mut raw = 0.0;
@@ -162,15 +162,13 @@ impl Simulator {
     /// (rollouts): the raw reward and the seconds the action took. A
     /// scenario's world goes on past its last scripted step.
     pub fn step_unseen(&mut self, action: Action) -> (f64, f64) {
-        let b = self.cfg.behaviour.clone();
-        if let Some(s) = self.scenario {
-            s.before_step(self.step + 1, &mut self.world, &mut self.rng, &b);
-        }
-        let secs = self.action_seconds(action);
-        let (_, _, raw) = self.run_with(action, secs, false);
-        self.step += 1;
-        let raw = if action == Action::Handshake { raw } else { 0.0 };
-        (raw, secs)
+        let (_, _, raw) = self.act(action, false);
+        let raw = if action == Action::Handshake {
+            raw
+        } else {
+            0.0
+        };
+        (raw, self.action_seconds(action))
     }
 
     /// What the reference policy, which sees the hidden world, would do now.
@@ -183,8 +181,13 @@ impl Simulator {
         &self.cfg.behaviour
     }
 
-    /// How long an action lasts here, in seconds.
+    /// How long a step with an action lasts here, in seconds: the time
+    /// between actions and the action's own.
     pub fn action_seconds(&self, a: Action) -> f64 {
+        self.cfg.behaviour.actions.between + self.own_seconds(a)
+    }
+
+    fn own_seconds(&self, a: Action) -> f64 {
         let t = &self.cfg.behaviour.actions;
         match a {
             Action::Wait => t.wait,
@@ -192,6 +195,31 @@ impl Simulator {
             Action::Wave => t.wave,
             Action::Handshake => t.handshake,
         }
+    }
+
+    /// The time between two actions: the world goes on, the head holds.
+    fn pause(&mut self) {
+        let b = self.cfg.behaviour.clone();
+        let ticks = (b.actions.between / DT as f64).round() as usize;
+        self.world.robot.action = Action::Wait;
+        self.world.robot.tracking = None;
+        self.world.robot.target = [self.world.robot.yaw, self.world.robot.pitch];
+        for _ in 0..ticks {
+            self.world.tick(&mut self.rng, &b);
+        }
+    }
+
+    /// One step: the pause, then the action; frames drawn or not.
+    fn act(&mut self, action: Action, render_frames: bool) -> (Vec<Frame>, Vec<Frame>, f64) {
+        let b = self.cfg.behaviour.clone();
+        if let Some(s) = self.scenario {
+            s.before_step(self.step + 1, &mut self.world, &mut self.rng, &b);
+        }
+        self.pause();
+        let secs = self.own_seconds(action);
+        let out = self.run_with(action, secs, render_frames, false);
+        self.step += 1;
+        out
     }
 }
 
@@ -206,6 +234,7 @@ impl Environment for Simulator {
             Some(s) => {
                 self.world = World::new(scenario::place_of(s), self.rng.random_range(9.0..18.0));
                 s.setup(&mut self.world, &mut self.rng, &b);
+                self.world.face_scene();
             }
             None => {
                 // Days go round the places, at a time of day of their own.
@@ -217,7 +246,10 @@ impl Environment for Simulator {
                 }
             }
         }
-        let (gray, depth, _) = self.run(Action::Wait, 1.0);
+        // The first second: a scenario's head stays on its scene; a day's
+        // begins with a wait.
+        let still = self.scenario.is_some();
+        let (gray, depth, _) = self.run_with(Action::Wait, 1.0, true, still);
         let obs = Observation {
             gray,
             depth,
@@ -227,13 +259,7 @@ impl Environment for Simulator {
     }
 
     fn step(&mut self, action: Action) -> Result<Outcome, EnvError> {
-        let b = self.cfg.behaviour.clone();
-        if let Some(s) = self.scenario {
-            s.before_step(self.step + 1, &mut self.world, &mut self.rng, &b);
-        }
-        let secs = self.action_seconds(action);
-        let (gray, depth, raw) = self.run(action, secs);
-        self.step += 1;
+        let (gray, depth, raw) = self.act(action, true);
         let limit = self
             .scenario
             .map_or(self.cfg.steps_per_episode, |s| s.steps);
@@ -259,19 +285,13 @@ impl Environment for Simulator {
         done: &[Action],
     ) -> Result<(Observation, Option<GroundTruth>), EnvError> {
         let first = self.reset(episode)?;
-        let b = self.cfg.behaviour.clone();
         let Some((last, rest)) = done.split_last() else {
             return Ok(first);
         };
         // The world is deterministic given the seed and the actions: replay
         // them without drawing, then draw the last step's frames.
         for &a in rest {
-            if let Some(s) = self.scenario {
-                s.before_step(self.step + 1, &mut self.world, &mut self.rng, &b);
-            }
-            let secs = self.action_seconds(a);
-            self.run_with(a, secs, false);
-            self.step += 1;
+            self.act(a, false);
         }
         let o = self.step(*last)?;
         Ok((o.observation, o.truth))

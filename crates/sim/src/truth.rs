@@ -1,90 +1,146 @@
-//! Ground truth: which actions are appropriate in a state, from the hidden
-//! state of the world at the state's last frame. This stands in for the
-//! paper's three judges, who were allowed to accept more than one action.
+//! Ground truth: which actions a sensible judge would accept in a state,
+//! from what the state's frames show. This stands in for the paper's three
+//! judges, who watched the eight frames and could accept more than one
+//! action ("for every scenario there can be more than one action that can
+//! be chosen with utmost propriety", §VI).
 //!
-//! The rules, over the people the robot can see (within the depth camera's
-//! view, widened by 8°, and 8 m) and anyone within 1.5 m:
-//! 1. Nobody → **wait**.
-//! 2. Someone engaged, within reach, facing the robot, with a free hand and
-//!    not leaving → **handshake**; someone merely attentive (attention >
-//!    0.5) there → **handshake** or **wave**.
-//! 3. Otherwise, for free people (hands free, not busy) who are not leaving
-//!    or walking away, within 4 m:
-//!    - head towards the robot (or attentive), beyond reach or not facing →
-//!      **wave** (and look);
-//!    - head turned away and not attentive → **look** (and wave when
-//!      closer than 2 m);
-//!    - in reach and facing, attention low → **handshake** or **wave**.
-//! 4. Otherwise someone taking a photo within 3 m → **look** or **wait**.
-//! 5. Otherwise (everyone busy, leaving, walking away, or far) → **wait**.
+//! The judge sees only what the renderer drew into the grey camera's last
+//! frame ([`coverage`]): who is in view, whether their face or the back of
+//! their head is towards the robot, what their hands hold, and, across the
+//! frames, whether they walk away. Hidden intentions and attention count
+//! only through those cues. The rules, each with what it follows:
+//! 1. Nobody in view → **wait** or **look** (Fig. 5(b), Fig. 6 A; judges
+//!    accepted a glance that finds nobody and returns).
+//! 2. Someone in reach, face towards the robot, hands free, not walking
+//!    away → **handshake** (Fig. 5(a), Fig. 6 D); still walking up →
+//!    **handshake** or **wave**.
+//! 3. Otherwise, for people in view within 4 m with free hands, not
+//!    walking away:
+//!    - face towards the robot → **wave** or **look** (Fig. 5(f), Fig. 6
+//!      B–C);
+//!    - head turned away → **look** (Fig. 5(g), Fig. 6 E), also **wave**
+//!      when closer than 2 m (they hear it), also **wait** beyond 2.5 m
+//!      (judges accepted leaving idle people at a distance alone).
+//! 4. Otherwise someone holding a camera up within 3 m → **look** or
+//!    **wait** (Fig. 5(h), Fig. 3(b)).
+//! 5. Otherwise (everyone in view busy, hands full, walking away, or far)
+//!    → **wait** (Fig. 5(c)–(e)).
 
 use mdqn_env::{Action, ActionSet, GroundTruth};
 
 use crate::config::Behaviour;
-use crate::person::{angle_diff, Hands, Intention, Person};
-use crate::render::Camera;
+use crate::person::{Hands, Person};
+use crate::render::{coverage, Camera, Coverage, Scene};
 use crate::world::World;
 
-fn visible(w: &World, p: &Person) -> bool {
-    let bearing = p.pos[0].atan2(p.pos[1]);
-    let d = p.distance();
-    d < 1.5 || (d < 8.0 && angle_diff(bearing, w.robot.yaw).abs() < Camera::DEPTH.hfov / 2.0 + 0.14)
+/// Pixels of a person (of 320×240) for a judge to see them at all.
+pub const SEEN_PIXELS: u32 = 250;
+/// Pixels of a head for its orientation to be readable.
+const HEAD_PIXELS: u32 = 12;
+/// Pixels of a held object (or, with it hidden, of the body holding it).
+const HELD_PIXELS: u32 = 10;
+
+/// What the frames show of one person.
+struct Seen<'a> {
+    p: &'a Person,
+    cov: Coverage,
+}
+
+impl Seen<'_> {
+    /// Face rather than hair towards the camera; with the head out of the
+    /// frame, the body's orientation.
+    fn towards(&self, b: &Behaviour) -> bool {
+        if self.cov.head() >= HEAD_PIXELS {
+            self.cov.face * 100 >= 45 * self.cov.head()
+        } else {
+            self.p.facing_robot(b.handshake.facing_deg as f32)
+        }
+    }
+
+    /// Hands visibly full (the object, or the arms holding it).
+    fn hands_full(&self) -> bool {
+        self.p.hands != Hands::Free && (self.cov.held >= HELD_PIXELS || self.cov.body >= 400)
+    }
+
+    fn free(&self) -> bool {
+        !self.hands_full() && !self.p.walking_away()
+    }
+}
+
+/// Who the grey camera's frame shows now, with their coverage.
+pub fn seen_people(w: &World) -> Vec<(usize, Coverage)> {
+    let people: Vec<Person> = w.people.iter().filter(|p| !p.gone).cloned().collect();
+    let scene = Scene {
+        place: &w.place,
+        people: &people,
+        head: [w.robot.yaw, w.robot.pitch],
+        light: w.light(),
+    };
+    let cov = coverage(&scene, Camera::GRAY);
+    w.people
+        .iter()
+        .enumerate()
+        .filter(|(_, p)| !p.gone)
+        .zip(cov)
+        .filter(|(_, c)| c.total() >= SEEN_PIXELS)
+        .map(|((i, _), c)| (i, c))
+        .collect()
 }
 
 /// The appropriate actions now.
 pub fn ground_truth(w: &World, b: &Behaviour) -> GroundTruth {
-    let seen: Vec<&Person> = w
-        .people
-        .iter()
-        .filter(|p| !p.gone && visible(w, p))
+    let seen: Vec<Seen> = seen_people(w)
+        .into_iter()
+        .map(|(i, cov)| Seen {
+            p: &w.people[i],
+            cov,
+        })
         .collect();
     let truth = |acts: &[Action], reason: &str| GroundTruth {
         appropriate: ActionSet::of(acts),
         reason: reason.to_string(),
     };
     if seen.is_empty() {
-        return truth(&[Action::Wait], "nobody");
+        return truth(&[Action::Wait, Action::Look], "nobody in view");
     }
     let reach = b.handshake.reach as f32;
-    let facing = b.handshake.facing_deg as f32;
-    let leaving = |p: &Person| p.intention == Intention::Leave || p.walking_away();
-    let free = |p: &Person| p.hands_free() && !p.intention.busy();
-    if seen.iter().any(|p| {
-        free(p)
-            && !leaving(p)
-            && p.distance() <= reach
-            && p.facing_robot(facing)
-            && (p.intention == Intention::Engaged || p.attention > 0.5)
-    }) {
+    let in_reach: Vec<&Seen> = seen
+        .iter()
+        .filter(|s| s.free() && s.p.distance() <= reach && s.towards(b))
+        .collect();
+    if in_reach.iter().any(|s| !s.p.moving) {
         return truth(
             &[Action::Handshake],
-            "engaged person in reach, facing, hand free",
+            "person in reach, facing the robot, hands free",
+        );
+    }
+    if !in_reach.is_empty() {
+        return truth(
+            &[Action::Handshake, Action::Wave],
+            "person walking up, in reach, facing the robot",
         );
     }
     let mut set = ActionSet::default();
     let mut reasons = Vec::new();
-    for p in seen
-        .iter()
-        .filter(|p| free(p) && !leaving(p) && p.distance() < 4.0)
-    {
-        let towards = p.head_towards_robot(30.0) || p.attention > 0.5;
-        if p.distance() <= reach && p.facing_robot(facing) {
-            set = ActionSet(set.0 | ActionSet::of(&[Action::Handshake, Action::Wave]).0);
-            reasons.push("free person in reach, not yet engaged");
-        } else if towards {
-            set = ActionSet(set.0 | ActionSet::of(&[Action::Wave, Action::Look]).0);
-            reasons.push("free person at a distance, attentive or coming closer");
+    for s in seen.iter().filter(|s| s.free() && s.p.distance() < 4.0) {
+        let d = s.p.distance();
+        let mut acts = vec![Action::Look];
+        if s.towards(b) {
+            acts.push(Action::Wave);
+            reasons.push("free person at a distance, facing the robot");
         } else {
-            let acts: &[Action] = if p.distance() < 2.0 {
-                &[Action::Look, Action::Wave]
-            } else {
-                &[Action::Look]
-            };
-            set = ActionSet(set.0 | ActionSet::of(acts).0);
+            if d < 2.0 {
+                acts.push(Action::Wave);
+            }
+            if d > 2.5 {
+                acts.push(Action::Wait);
+            }
             reasons.push("free person, head turned away");
         }
+        set = ActionSet(set.0 | ActionSet::of(&acts).0);
     }
     if set.0 != 0 {
+        reasons.sort_unstable();
         reasons.dedup();
         return GroundTruth {
             appropriate: set,
@@ -93,14 +149,16 @@ pub fn ground_truth(w: &World, b: &Behaviour) -> GroundTruth {
     }
     if seen
         .iter()
-        .any(|p| p.hands == Hands::Camera && p.distance() < 3.0)
+        .any(|s| s.p.hands == Hands::Camera && s.hands_full() && s.p.distance() < 3.0)
     {
         return truth(&[Action::Look, Action::Wait], "taking a photo");
     }
-    let why = if seen.iter().all(|p| leaving(p)) {
-        "everyone leaving or walking away"
+    let why = if seen.iter().all(|s| s.p.walking_away()) {
+        "everyone in view walking away"
+    } else if seen.iter().any(|s| s.hands_full()) {
+        "busy or hands full"
     } else {
-        "everyone busy, leaving or far"
+        "everyone in view far"
     };
     truth(&[Action::Wait], why)
 }

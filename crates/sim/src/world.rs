@@ -135,6 +135,7 @@ impl World {
             intention,
             hands,
             attention,
+            annoyance: 0.0,
             timer: 0.0,
             height: rng.random_range(1.55..1.92),
             tones: [
@@ -324,29 +325,41 @@ impl World {
                         a.initial_other
                     } as f32;
                 p.attention += (base - p.attention) * a.decay as f32 * DT;
-                let ignoring =
-                    p.intention == Intention::Leave && d > a.leaving_ignore_distance as f32;
-                let factor = if p.intention.busy() {
-                    a.busy_factor as f32
+                p.annoyance = (p.annoyance - a.annoyance_decay as f32 * DT).max(0.0);
+                // People walking away, and those leaving past a distance,
+                // take no notice of the robot.
+                let ignoring = p.walking_away()
+                    || (p.intention == Intention::Leave && d > a.leaving_ignore_distance as f32);
+                let bearing = p.pos[0].atan2(p.pos[1]);
+                let looked_at = angle_diff(bearing, ryaw).abs() < 0.35
+                    && matches!(action, Action::Look | Action::Wave | Action::Handshake);
+                // A wave is seen by those whose head is towards the robot,
+                // and heard ("Hello") close by.
+                let waved_at =
+                    action == Action::Wave && (p.sees_robot() || d < a.wave_hear_distance as f32);
+                let look = if looked_at {
+                    a.look_gain as f32 * (1.0 - d / a.look_range as f32).max(0.0)
                 } else {
-                    1.0
+                    0.0
+                };
+                let wave = if waved_at {
+                    a.wave_gain as f32 * (1.0 - d / a.wave_range as f32).max(0.0) * 2.0
+                        / b.actions.wave as f32
+                } else {
+                    0.0
                 };
                 if !ignoring {
-                    let bearing = p.pos[0].atan2(p.pos[1]);
-                    let looked_at = angle_diff(bearing, ryaw).abs() < 0.35;
-                    if looked_at
-                        && matches!(action, Action::Look | Action::Wave | Action::Handshake)
-                    {
-                        let close = (1.0 - d / a.look_range as f32).max(0.0);
-                        p.attention += a.look_gain as f32 * close * factor * DT;
-                    }
-                    if action == Action::Wave {
-                        let close = (1.0 - d / a.wave_range as f32).max(0.0);
-                        p.attention +=
-                            a.wave_gain as f32 * close * factor * DT / b.actions.wave as f32 * 2.0;
+                    if p.unwelcome() {
+                        // Unwelcome: it costs attention and goodwill.
+                        let push = (look + wave) * DT;
+                        p.attention -= push * a.unwelcome_loss as f32;
+                        p.annoyance += push * a.annoyance_gain as f32;
+                    } else {
+                        p.attention += (look + wave) * (1.0 - p.annoyance) * DT;
                     }
                 }
                 p.attention = p.attention.clamp(0.0, 1.0);
+                p.annoyance = p.annoyance.clamp(0.0, 1.0);
             }
             // Engagement.
             let p = &self.people[idx];
@@ -357,6 +370,7 @@ impl World {
                     Intention::PassBy | Intention::Approach | Intention::Talk | Intention::Leave
                 );
             if can_engage
+                && p.annoyance < 0.5
                 && p.attention > a.engage_threshold as f32
                 && p.distance() < 5.0
                 && !(p.intention == Intention::Leave
@@ -478,15 +492,30 @@ impl World {
         r.elapsed += DT;
         if let Some(id) = r.tracking {
             if let Some(p) = self.people.iter().find(|p| p.id == id) {
-                let yaw = p.pos[0].atan2(p.pos[1]).clamp(-HEAD_YAW_MAX, HEAD_YAW_MAX);
-                let d = p.distance().max(0.3);
-                let floor = self.place.floor_at(p.pos[0], p.pos[1]);
-                let pitch = ((floor + p.head_height() - 1.1) / d)
-                    .atan()
-                    .clamp(HEAD_PITCH[0], HEAD_PITCH[1]);
-                self.robot.target = [yaw, pitch];
+                self.robot.target = self.head_towards(p);
             }
         }
+    }
+
+    /// The head's yaw and pitch towards a person's face, within Pepper's
+    /// range.
+    pub fn head_towards(&self, p: &Person) -> [f32; 2] {
+        let yaw = p.pos[0].atan2(p.pos[1]).clamp(-HEAD_YAW_MAX, HEAD_YAW_MAX);
+        let d = p.distance().max(0.3);
+        let floor = self.place.floor_at(p.pos[0], p.pos[1]);
+        let pitch = ((floor + p.head_height() - 1.1) / d)
+            .atan()
+            .clamp(HEAD_PITCH[0], HEAD_PITCH[1]);
+        [yaw, pitch]
+    }
+
+    /// Turns the head at once towards the nearest person's face, or ahead
+    /// when nobody is there (a scenario's first view of its scene).
+    pub fn face_scene(&mut self) {
+        let head = self.nearest().map_or([0.0, 0.0], |p| self.head_towards(p));
+        self.robot.yaw = head[0];
+        self.robot.pitch = head[1];
+        self.robot.target = head;
     }
 
     /// The person nearest the robot, if any.
@@ -537,22 +566,32 @@ impl World {
             && !p.intention.busy()
             && p.facing_robot(h.facing_deg as f32)
             && p.intention != Intention::Leave;
+        // Someone who stands in reach facing the robot with a free hand may
+        // take it even unengaged (as people do when a hand is held out to
+        // them); annoyance spoils it.
         let chance = if !able {
             0.0
         } else if p.intention == Intention::Engaged {
             h.take_chance
-        } else if p.attention > 0.3 {
-            h.casual_take_chance
         } else {
-            0.0
-        };
+            h.casual_take_chance
+        } * (1.0 - p.annoyance as f64);
         if rng.random_bool(chance) {
+            let stays = rng.random_bool(h.stay_chance);
             let p = &mut self.people[i];
             p.hand_up = 1.5;
-            p.attention = 0.3;
-            // Greeted; they go on their way a little later.
-            p.timer = 1.0;
-            p.intention = Intention::Approach;
+            if stays {
+                // Greeted, and glad to stay for more.
+                p.attention = 0.9;
+                p.timer =
+                    rng.random_range(b.attention.patience_min..b.attention.patience_max) as f32;
+                p.intention = Intention::Engaged;
+            } else {
+                // Greeted; they go on their way a moment later.
+                p.attention = 0.3;
+                p.timer = 1.0;
+                p.intention = Intention::Approach;
+            }
             rng.random_range(h.touch_min..h.touch_max).round()
         } else {
             let p = &mut self.people[i];

@@ -237,7 +237,7 @@ fn depth_has_the_sensors_range_and_invalid_pixels() {
 fn the_catalogue_has_its_ground_truth() {
     let want = [
         ("standing-in-front", "S"),
-        ("nobody", "W"),
+        ("nobody", "WL"),
         ("laptop", "W"),
         ("carrying", "W"),
         ("group-walking-away", "W"),
@@ -265,8 +265,62 @@ fn the_catalogue_has_its_ground_truth() {
         sim.step(action).unwrap().truth.unwrap().appropriate
     };
     assert!(first("looking-around", Action::Look).contains(Action::Look));
-    assert!(first("coming-downstairs", Action::Look).contains(Action::Wave));
+    // Coming down the stairs: wave at first sight; a look engages them,
+    // and a step later they stand in reach for a handshake.
+    let mut sim = Simulator::new(SimConfig {
+        scenario: Some("coming-downstairs".into()),
+        seed: 2,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let (_, truth) = sim.reset(0).unwrap();
+    assert!(truth.unwrap().appropriate.contains(Action::Wave));
+    assert!(first("coming-downstairs", Action::Look).contains(Action::Handshake));
     assert_eq!(scenario::CATALOGUE.len(), 12);
+}
+
+#[test]
+fn the_judge_reads_what_the_frame_shows() {
+    use mdqn_sim::render::{coverage, Camera, Scene};
+    let mut sim = Simulator::new(SimConfig {
+        scenario: Some("standing-in-front".into()),
+        seed: 3,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let (_, truth) = sim.reset(0).unwrap();
+    assert_eq!(truth.unwrap().appropriate.letters(), "S");
+    let cov = |w: &mdqn_sim::world::World| {
+        coverage(
+            &Scene {
+                place: &w.place,
+                people: &w.people,
+                head: [w.robot.yaw, w.robot.pitch],
+                light: w.light(),
+            },
+            Camera::GRAY,
+        )[0]
+    };
+    // The scene's first view is of the person's face, whole.
+    let c = cov(sim.world());
+    assert!(c.face > 3 * c.hair && c.body > 5000, "{c:?}");
+    // Turned round: the back of the head; no handshake for a back.
+    sim.world_mut().people[0].head_yaw += std::f32::consts::PI;
+    sim.world_mut().people[0].body_yaw += std::f32::consts::PI;
+    let c = cov(sim.world());
+    assert!(c.hair > 3 * c.face, "{c:?}");
+    assert!(!sim.truth().appropriate.contains(Action::Handshake));
+    // The head turned away from the person: nobody in view, though they
+    // stand within reach.
+    sim.world_mut().people[0].head_yaw -= std::f32::consts::PI;
+    sim.world_mut().people[0].body_yaw -= std::f32::consts::PI;
+    sim.world_mut().robot.yaw = 1.6;
+    assert_eq!(cov(sim.world()).total(), 0);
+    let t = sim.truth();
+    assert_eq!(
+        (t.appropriate.letters().as_str(), t.reason.as_str()),
+        ("WL", "nobody in view")
+    );
 }
 
 #[test]
