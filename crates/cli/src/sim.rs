@@ -398,6 +398,12 @@ fn calibrate(
         100.0 * all.success_rate(),
         " %",
     );
+    row(
+        &format!("  (real: days {REAL_FREE_FROM_DAY}-14 only)"),
+        100.0 * figures.success_rate(),
+        100.0 * free.success_rate(),
+        " %",
+    );
     for (a, name) in [(2, "wave"), (1, "look"), (0, "wait"), (3, "handshake")] {
         row(
             &format!("handshakes that succeed right after a {name}"),

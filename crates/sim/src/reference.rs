@@ -20,14 +20,17 @@ pub fn reference_action(w: &World, b: &Behaviour) -> Action {
     let people: Vec<&Person> = w.people.iter().filter(|p| !p.gone && free(p)).collect();
     if people
         .iter()
-        .any(|p| p.distance() <= reach && p.facing_robot(facing) && p.attention > 0.3)
+        .any(|p| p.distance() <= reach && p.facing_robot(facing) && p.annoyance < 0.5)
     {
         return Action::Handshake;
     }
-    let near: Vec<&&Person> = people.iter().filter(|p| p.distance() < 4.0).collect();
+    let near: Vec<&&Person> = people
+        .iter()
+        .filter(|p| p.distance() < b.attention.wave_range as f32)
+        .collect();
     if near
         .iter()
-        .any(|p| p.head_towards_robot(60.0) || p.distance() < 2.0)
+        .any(|p| p.sees_robot() || p.distance() < b.attention.wave_hear_distance as f32)
     {
         return Action::Wave;
     }
