@@ -14,6 +14,7 @@ use mdqn_model::{
 
 mod bench;
 mod dataset;
+mod eval;
 mod judge;
 mod report;
 mod robot;
@@ -77,8 +78,9 @@ enum Command {
     Bench(bench::BenchArgs),
     /// Run (or resume) an experiment: Algorithm 1 in the simulator (the default).
     Train(train::TrainArgs),
-    /// Table I of a checkpoint on a held-out test set, or a run's curve (Fig. 4).
-    Eval(train::EvalArgs),
+    /// Table I of a checkpoint on a held-out test set, the reward-optimal
+    /// ceiling (--oracle), or a run's curve (Fig. 4).
+    Eval(eval::EvalArgs),
     /// One agent per failure penalty, and the true positive rate against it (Fig. 8).
     Sweep(train::SweepArgs),
     /// The social simulator: list and render scenarios, time a step.
@@ -167,7 +169,7 @@ fn main() -> Result<()> {
         Command::Robot { what } => robot::run(what)?,
         Command::Report(args) => report::report(args)?,
         Command::Train(args) => train::train(args)?,
-        Command::Eval(args) => train::eval(args)?,
+        Command::Eval(args) => eval::eval(args)?,
         Command::Sweep(args) => train::sweep(args)?,
     }
     Ok(())

@@ -1,6 +1,7 @@
 //! `mdqn report RUN`: one Markdown page of a run: Table I of its last
-//! episode beside the paper's, the accuracy per episode (Fig. 4), every
-//! episode's figures, and example decisions drawn as in Fig. 5.
+//! episode and of the checkpoint chosen on validation seeds beside the
+//! paper's, the reward-optimal ceiling, the accuracy per episode (Fig. 4),
+//! every episode's figures, and example decisions drawn as in Fig. 5.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -10,7 +11,10 @@ use clap::Args;
 use mdqn_engine::Tensor;
 use mdqn_env::Action;
 use mdqn_frames::Frame;
-use mdqn_learn::eval::{self, Evaluation, TestState};
+use mdqn_learn::eval::{self, TestState};
+use mdqn_learn::oracle::{Oracle, Relevant};
+
+use crate::eval::{CurvePoint, RolloutArgs};
 use mdqn_model::fusion::Normalisation;
 use mdqn_model::{checkpoint, FRAMES, SIDE};
 
@@ -29,6 +33,13 @@ pub struct ReportArgs {
     /// states were judged (as `mdqn eval --test`).
     #[arg(long, default_value = "sim")]
     test: String,
+    /// Validation seeds per scenario, on which a checkpoint is chosen (0: none).
+    #[arg(long, default_value_t = 10)]
+    validation_seeds: u64,
+    /// The reward-optimal ceiling on the simulator test set, with the run's
+    /// reward and γ (`--rollouts 0` leaves it out).
+    #[command(flatten)]
+    rollouts: RolloutArgs,
 }
 
 /// Writes the report.
@@ -36,18 +47,36 @@ pub fn report(args: ReportArgs) -> Result<()> {
     let out = args.out.clone().unwrap_or_else(|| args.run.join("report"));
     std::fs::create_dir_all(out.join("examples"))
         .with_context(|| format!("creating {}", out.display()))?;
-    let set = crate::train::test_set(&args.test, args.seeds)?;
+    let cfg = mdqn_learn::ExperimentConfig::from_file(&args.run.join("config.toml")).ok();
+    let oracle_cfg = match (&cfg, args.test == "sim") {
+        (Some(c), true) => args.rollouts.oracle(c)?,
+        _ => None,
+    };
+    let (set, worlds) = if oracle_cfg.is_some() {
+        crate::eval::test_set_with_worlds(args.seeds)?
+    } else {
+        (crate::eval::test_set(&args.test, args.seeds)?, Vec::new())
+    };
     let judged_by = if args.test == "sim" {
         "held-out simulator states".to_string()
     } else {
         format!("judged states of {}", args.test)
     };
-    let curve = crate::train::curve(&args.run, &set, Normalisation::Softmax)?;
-    let (last, e) = curve.last().context("the run has no episode checkpoint")?;
+    let validation = crate::eval::validation_set(args.validation_seeds)?;
+    let curve = crate::eval::curve(
+        &args.run,
+        &set,
+        validation.as_deref(),
+        Normalisation::Softmax,
+    )?;
+    let last_point = curve.last().context("the run has no episode checkpoint")?;
+    let (last, e) = (last_point.episode, &last_point.test);
+    let chosen = crate::eval::chosen(&curve);
+    let oracle = oracle_cfg.map(|c| crate::eval::measure_oracle(&set, &worlds, &c));
+    drop(worlds);
     let mut md = String::new();
     writeln!(md, "# mdqn run {}\n", args.run.display())?;
-    let cfg_path = args.run.join("config.toml");
-    if let Ok(cfg) = mdqn_learn::ExperimentConfig::from_file(&cfg_path) {
+    if let Some(cfg) = &cfg {
         writeln!(
             md,
             "{} episodes of {} steps, seed {}, failure penalty {}, environment {} ({}); settings in `config.toml`.\n",
@@ -61,11 +90,26 @@ pub fn report(args: ReportArgs) -> Result<()> {
     }
     writeln!(
         md,
-        "## Table I (episode {last}, {} {judged_by})\n",
+        "## Table I, last episode ({last}): {} {judged_by}\n",
         e.fused.states
     )?;
     md += &eval::table_markdown(e);
-    writeln!(md, "\nConfusion of the fusion (rows: decision; columns: the decision where appropriate, else the first appropriate action):\n")?;
+    if let (Some(c), Some(v)) = (chosen, &validation) {
+        let acc = c.validation.as_ref().expect("validated").fused.accuracy;
+        writeln!(
+            md,
+            "\n## Table I, chosen on validation seeds (episode {}): {} {judged_by}\n\nThe paper does not say which checkpoint its Table I reads. This one is the trained episode whose fusion was most accurate ({:.1} %) on the validation set, {}; on a tie, the later episode.\n",
+            c.episode,
+            c.test.fused.states,
+            100.0 * acc,
+            crate::eval::validation_words(args.validation_seeds, v.len())
+        )?;
+        md += &eval::table_markdown(&c.test);
+    }
+    if let Some(o) = &oracle {
+        md += &oracle_section(o, last_point, chosen);
+    }
+    writeln!(md, "\n## The last episode's decisions\n\nConfusion of the fusion (rows: decision; columns: the decision where appropriate, else the first appropriate action):\n")?;
     writeln!(
         md,
         "| decision | wait | look | wave | handshake |\n|---|---:|---:|---:|---:|"
@@ -107,18 +151,31 @@ pub fn report(args: ReportArgs) -> Result<()> {
         md,
         "\n## Accuracy per episode (Fig. 4)\n\n![accuracy per episode](curve.png) ([SVG](curve.svg))\n"
     )?;
+    let validated = validation.is_some();
     writeln!(
         md,
-        "| episode | MDQN | grey | depth |\n|---:|---:|---:|---:|"
+        "| episode | MDQN | grey | depth |{}\n|---:|---:|---:|---:|{}",
+        if validated {
+            " MDQN, validation seeds |"
+        } else {
+            ""
+        },
+        if validated { "---:|" } else { "" }
     )?;
-    for (k, e) in &curve {
-        writeln!(
+    for p in &curve {
+        let e = &p.test;
+        write!(
             md,
-            "| {k} | {:.1} | {:.1} | {:.1} |",
+            "| {} | {:.1} | {:.1} | {:.1} |",
+            p.episode,
             100.0 * e.fused.accuracy,
             100.0 * e.gray.accuracy,
             100.0 * e.depth.accuracy
         )?;
+        if let Some(v) = &p.validation {
+            write!(md, " {:.1} |", 100.0 * v.fused.accuracy)?;
+        }
+        md.push('\n');
     }
     md += &last_episodes_summary(&curve, 5);
     md += &episode_log(&args.run)?;
@@ -275,14 +332,14 @@ fn q_bars(values: &[f32], chosen: usize, s: &TestState) -> mdqn_plot::Bars {
 
 /// How much the last `k` trained episodes' accuracies vary: Table I reads
 /// one checkpoint, and the greedy policy can swing from one day to the next.
-fn last_episodes_summary(curve: &[(u64, Evaluation)], k: usize) -> String {
-    let trained: Vec<_> = curve.iter().filter(|(e, _)| *e > 0).collect();
+fn last_episodes_summary(curve: &[CurvePoint], k: usize) -> String {
+    let trained: Vec<_> = curve.iter().filter(|p| p.episode > 0).collect();
     let last = &trained[trained.len().saturating_sub(k)..];
     let (Some(first), Some(end)) = (last.first(), last.last()) else {
         return String::new();
     };
-    let stats = |f: &dyn Fn(&Evaluation) -> f64| {
-        let v: Vec<f64> = last.iter().map(|(_, c)| 100.0 * f(c)).collect();
+    let stats = |f: &dyn Fn(&eval::Evaluation) -> f64| {
+        let v: Vec<f64> = last.iter().map(|p| 100.0 * f(&p.test)).collect();
         let mean = v.iter().sum::<f64>() / v.len() as f64;
         let lo = v.iter().cloned().fold(f64::INFINITY, f64::min);
         let hi = v.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
@@ -290,10 +347,63 @@ fn last_episodes_summary(curve: &[(u64, Evaluation)], k: usize) -> String {
     };
     format!(
         "\nOver episodes {}–{}, accuracy averages MDQN {}, grey {}, depth {}.\n",
-        first.0,
-        end.0,
+        first.episode,
+        end.episode,
         stats(&|c| c.fused.accuracy),
         stats(&|c| c.gray.accuracy),
         stats(&|c| c.depth.accuracy),
     )
+}
+
+/// The reward-optimal ceiling, and how near the last and the chosen
+/// checkpoint come on the states where the reward decides.
+fn oracle_section(o: &Oracle, last: &CurvePoint, chosen: Option<&CurvePoint>) -> String {
+    let c = &o.all;
+    let cfg = &o.config;
+    let mut md = format!(
+        "\n## The reward-optimal ceiling (oracle)\n\nFrom each test state, every first action followed by a reference policy that sees the hidden world, {} rollouts of {} steps on the same seeds for every first action, γ {} {}, reward {}; actions within two standard errors of the best are reward-optimal ({:.1} s).\n\n",
+        cfg.rollouts, cfg.horizon, cfg.gamma, cfg.discount, o.reward, o.seconds
+    );
+    let pc = |x: f64| format!("{:.1} %", 100.0 * x);
+    md += &format!(
+        "| measure | value |\n|---|---:|\n| ceiling: a reward-optimal agent breaking ties at random | {} |\n| optimistic ceiling: some reward-optimal action appropriate | {} |\n| states where the reward separates the actions | {} |\n| states where it picks one action | {} |\n| largest standard error of a difference | {:.4} |\n",
+        pc(c.ceiling),
+        pc(c.optimistic),
+        pc(c.separated),
+        pc(c.single),
+        c.max_se
+    );
+    let mut rows = vec![(format!("last episode ({})", last.episode), last)];
+    if let Some(ch) = chosen {
+        rows.push((
+            format!("chosen on validation seeds (episode {})", ch.episode),
+            ch,
+        ));
+    }
+    let relevant: Vec<(String, Relevant)> = rows
+        .into_iter()
+        .map(|(name, p)| (name, Relevant::of(o, &p.decisions)))
+        .collect();
+    if let Some((_, r)) = relevant.first() {
+        md += &format!(
+            "\nOn the {} decision-relevant states (where the reward separates the actions), accuracy against the judge and the share of reward-optimal decisions (%):\n\n| checkpoint | MDQN | grey | depth | MDQN reward-optimal | grey reward-optimal | depth reward-optimal |\n|---|---:|---:|---:|---:|---:|---:|\n",
+            r.states
+        );
+    }
+    for (name, r) in &relevant {
+        let [a, b, d] = r.accuracy.map(|x| 100.0 * x);
+        let [oa, ob, od] = r.optimal.map(|x| 100.0 * x);
+        md += &format!("| {name} | {a:.1} | {b:.1} | {d:.1} | {oa:.1} | {ob:.1} | {od:.1} |\n");
+    }
+    md += "\nPer scenario (%):\n\n| scenario | ceiling | separated | one action | states |\n|---|---:|---:|---:|---:|\n";
+    for (k, c) in &o.per_scenario {
+        md += &format!(
+            "| {k} | {:.1} | {:.1} | {:.1} | {} |\n",
+            100.0 * c.ceiling,
+            100.0 * c.separated,
+            100.0 * c.single,
+            c.states
+        );
+    }
+    md
 }

@@ -1,13 +1,12 @@
-//! `mdqn train`, `mdqn eval` and `mdqn sweep`: the experiment.
+//! `mdqn train` and `mdqn sweep`: the experiment.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use mdqn_frames::DepthRange;
-use mdqn_learn::eval::{self, Evaluation};
+use mdqn_learn::eval;
 use mdqn_learn::{ExperimentConfig, Run};
 use mdqn_model::checkpoint;
 use mdqn_model::fusion::Normalisation;
@@ -285,7 +284,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         println!("done: checkpoints in {}", dir.join("checkpoints").display());
         if cfg.environment.kind == "simulator" && args.eval_seeds > 0 {
             // Table I of the final agent on held-out simulator states.
-            let set = test_set("sim", args.eval_seeds)?;
+            let set = crate::eval::test_set("sim", args.eval_seeds)?;
             let mut m = checkpoint::load(&dir.join("checkpoints/latest.safetensors"))?.model;
             let e = eval::evaluate(&mut m, &set, Normalisation::Softmax)?;
             println!("Table I on {} held-out simulator states:", set.len());
@@ -293,201 +292,6 @@ pub fn train(args: TrainArgs) -> Result<()> {
         }
     }
     Ok(())
-}
-
-/// Options of `mdqn eval`.
-#[derive(Args)]
-pub struct EvalArgs {
-    /// Checkpoint to evaluate.
-    #[arg(long, required_unless_present = "curve")]
-    checkpoint: Option<PathBuf>,
-    /// Evaluate every episode's checkpoint of a run (the paper's Fig. 4).
-    #[arg(long)]
-    curve: Option<PathBuf>,
-    /// Test set: `sim` (the scenario catalogue with held-out seeds), or a
-    /// dataset whose states were judged (`mdqn dataset judge`, or recorded
-    /// from the simulator with its ground truth).
-    #[arg(long, default_value = "sim")]
-    test: String,
-    /// Held-out seeds per scenario.
-    #[arg(long, default_value_t = 10)]
-    seeds: u64,
-    /// Fusion normalisation.
-    #[arg(long, default_value = "softmax")]
-    fusion: Normalisation,
-    /// Print JSON.
-    #[arg(long)]
-    json: bool,
-}
-
-/// The test set `test` names: `sim`, or the path of a judged dataset.
-pub fn test_set(test: &str, seeds: u64) -> Result<Vec<eval::TestState>> {
-    if test == "sim" {
-        return Ok(eval::simulator_test_set(seeds, &DepthRange::default())?);
-    }
-    let path = Path::new(test);
-    if !path.exists() {
-        bail!("test set {test:?}: use `sim` or the path of a judged dataset");
-    }
-    let ds = mdqn_data::Dataset::open_read_only(path)?;
-    let (set, skipped) = eval::dataset_test_set(&ds, &DepthRange::default())?;
-    println!(
-        "test set {test}: {} judged states{}",
-        set.len(),
-        if skipped > 0 {
-            format!(" ({skipped} left out: no action that half the judges accept)")
-        } else {
-            String::new()
-        }
-    );
-    Ok(set)
-}
-
-fn episode_checkpoints(run: &Path) -> Result<Vec<(u64, PathBuf)>> {
-    let dir = run.join("checkpoints");
-    let mut v: Vec<(u64, PathBuf)> = std::fs::read_dir(&dir)
-        .with_context(|| format!("reading {}", dir.display()))?
-        .filter_map(|e| e.ok())
-        .filter_map(|e| {
-            let name = e.file_name().to_string_lossy().into_owned();
-            let k = name
-                .strip_prefix("episode_")?
-                .strip_suffix(".safetensors")?
-                .parse()
-                .ok()?;
-            Some((k, e.path()))
-        })
-        .collect();
-    v.sort();
-    if v.is_empty() {
-        bail!("{} holds no episode checkpoints", dir.display());
-    }
-    Ok(v)
-}
-
-pub fn eval(args: EvalArgs) -> Result<()> {
-    let set = test_set(&args.test, args.seeds)?;
-    if let Some(run) = &args.curve {
-        curve(run, &set, args.fusion)?;
-        return Ok(());
-    }
-    let path = args.checkpoint.expect("required unless --curve");
-    let mut m = checkpoint::load(&path)?.model;
-    let e = eval::evaluate(&mut m, &set, args.fusion)?;
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&e)?);
-    } else {
-        print!("{}", eval::table(&e));
-        print_details(&e);
-    }
-    Ok(())
-}
-
-/// Evaluates every episode's checkpoint of a run (the paper's Fig. 4) and
-/// writes `curve.csv`, `curve.svg` and `curve.png` into it.
-pub fn curve(
-    run: &Path,
-    set: &[eval::TestState],
-    fusion: Normalisation,
-) -> Result<Vec<(u64, Evaluation)>> {
-    let mut rows = Vec::new();
-    for (k, p) in episode_checkpoints(run)? {
-        let mut m = checkpoint::load(&p)?.model;
-        let e = eval::evaluate(&mut m, set, fusion)?;
-        println!(
-            "episode {k:>3}: accuracy MDQN {:.1}%  grey {:.1}%  depth {:.1}%",
-            100.0 * e.fused.accuracy,
-            100.0 * e.gray.accuracy,
-            100.0 * e.depth.accuracy
-        );
-        rows.push((k, e));
-    }
-    let pts: Vec<(f64, [f64; 3])> = rows
-        .iter()
-        .map(|(k, e)| {
-            (
-                *k as f64,
-                [e.fused.accuracy, e.gray.accuracy, e.depth.accuracy],
-            )
-        })
-        .collect();
-    let figure = Figure {
-        title: "MDQN performance on the test set over episodes (Fig. 4)",
-        x: ("episode", "episode"),
-        y: "accuracy (%)",
-        series: [("mdqn", "MDQN"), ("grey", "grey"), ("depth", "depth")],
-    };
-    figure.write(run, "curve", &pts)?;
-    Ok(rows)
-}
-
-fn print_details(e: &Evaluation) {
-    println!("confusion (MDQN; rows: decision W L H S; columns: the decision where appropriate, else the first appropriate action):");
-    for (i, row) in e.fused.confusion.iter().enumerate() {
-        println!("  {} {:?}", ['W', 'L', 'H', 'S'][i], row);
-    }
-    println!("decisions of the MDQN by situation (wait, look, wave, handshake):");
-    for (reason, d) in eval::situations(&e.fused) {
-        println!("  {:>4} {d:?}  {reason}", d.iter().sum::<usize>());
-    }
-    println!("accuracy per scenario (MDQN / grey / depth):");
-    for (k, v) in &e.fused.per_scenario {
-        println!(
-            "  {k:<20} {:>5.1}% {:>5.1}% {:>5.1}%",
-            100.0 * v,
-            100.0 * e.gray.per_scenario[k],
-            100.0 * e.depth.per_scenario[k]
-        );
-    }
-}
-
-/// A figure of three series over x, written as `<stem>.csv`, `<stem>.svg`
-/// and `<stem>.png`.
-struct Figure {
-    title: &'static str,
-    /// CSV column name and axis label of x.
-    x: (&'static str, &'static str),
-    /// Axis label of y.
-    y: &'static str,
-    /// CSV column name and legend of each series.
-    series: [(&'static str, &'static str); 3],
-}
-
-impl Figure {
-    /// `pts`: x and the three series' values, fractions in [0, 1].
-    fn write(&self, dir: &Path, stem: &str, pts: &[(f64, [f64; 3])]) -> Result<()> {
-        let mut csv = format!(
-            "{},{},{},{}\n",
-            self.x.0, self.series[0].0, self.series[1].0, self.series[2].0
-        );
-        for (x, y) in pts {
-            csv += &format!("{x},{:.4},{:.4},{:.4}\n", y[0], y[1], y[2]);
-        }
-        let csv_path = dir.join(format!("{stem}.csv"));
-        std::fs::write(&csv_path, csv)
-            .with_context(|| format!("writing {}", csv_path.display()))?;
-        let chart = mdqn_plot::LineChart {
-            title: self.title.into(),
-            x_label: self.x.1.into(),
-            y_label: self.y.into(),
-            y_range: (0.0, 1.0),
-            percent: true,
-            series: (0..3)
-                .map(|k| mdqn_plot::Series {
-                    name: self.series[k].1.into(),
-                    points: pts.iter().map(|p| (p.0, p.1[k])).collect(),
-                })
-                .collect(),
-        };
-        let [svg, png] = mdqn_plot::write(&chart, dir, stem)?;
-        println!(
-            "wrote {}, {} and {}",
-            csv_path.display(),
-            svg.display(),
-            png.display()
-        );
-        Ok(())
-    }
 }
 
 /// Options of `mdqn sweep`.
@@ -522,7 +326,7 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
         .run
         .clone()
         .unwrap_or_else(|| PathBuf::from("runs/sweep"));
-    let set = test_set("sim", args.seeds)?;
+    let set = crate::eval::test_set("sim", args.seeds)?;
     let mut rows = Vec::new();
     for &p in &args.penalty {
         let dir = base.join(format!("penalty_{p}"));
@@ -556,12 +360,12 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
         );
         rows.push((p, e));
     }
-    let pts: Vec<(f64, [f64; 3])> = rows
+    let pts: Vec<(f64, Vec<f64>)> = rows
         .iter()
         .map(|(p, e)| {
             (
                 *p,
-                [
+                vec![
                     e.fused.true_positive_rate,
                     e.fused.accuracy,
                     e.fused.false_positive_rate,
@@ -569,11 +373,11 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
             )
         })
         .collect();
-    let figure = Figure {
+    let figure = crate::eval::Figure {
         title: "Effect of the failure penalty (Fig. 8)",
         x: ("penalty", "penalty on a failed handshake"),
         y: "rate (%)",
-        series: [
+        series: vec![
             ("tpr", "true positive rate"),
             ("accuracy", "accuracy"),
             ("fpr", "false positive rate"),

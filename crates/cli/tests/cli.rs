@@ -282,10 +282,20 @@ fn train_killed_at_random_moments_resumes_to_the_same_weights() {
         "{out}"
     );
     // The run's report: Table I, the curve, the episodes, example decisions.
-    run_ok(mdqn().args(["report", "--seeds", "1"]).arg(&straight));
+    run_ok(
+        mdqn()
+            .args(["report", "--seeds", "1", "--validation-seeds", "1"])
+            .args(["--rollouts", "2", "--horizon", "3"])
+            .arg(&straight),
+    );
     let page = std::fs::read_to_string(straight.join("report/report.md")).unwrap();
     for part in [
-        "## Table I (episode 3, 63",
+        "## Table I, last episode (3): 63",
+        "## Table I, chosen on validation seeds (episode ",
+        "on seed 2000000, which are neither test nor training seeds",
+        "## The reward-optimal ceiling (oracle)",
+        "| ceiling: a reward-optimal agent breaking ties at random |",
+        "| last episode (3) |",
         "| Accuracy (%) |",
         "(Fig. 4)",
         "| 3 | 8 |",
@@ -307,6 +317,12 @@ fn train_killed_at_random_moments_resumes_to_the_same_weights() {
     for f in ["curve.csv", "report/curve.svg", "report/curve.png"] {
         assert!(straight.join(f).exists(), "no {f}");
     }
+    let csv = std::fs::read_to_string(straight.join("curve.csv")).unwrap();
+    assert!(
+        csv.starts_with("episode,mdqn,grey,depth,validation_mdqn\n"),
+        "{csv}"
+    );
+    assert_eq!(csv.lines().count(), 5, "a header and episodes 0–3: {csv}");
     let png = std::fs::read(straight.join("report/curve.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
     assert!(
@@ -525,6 +541,7 @@ fn judges_grade_a_sheet_and_eval_scores_the_networks_against_them() {
             .arg(&run)
             .arg("--test")
             .arg(&ds)
+            .args(["--validation-seeds", "1"])
             .arg("--out")
             .arg(&page),
     );
@@ -589,4 +606,40 @@ fn tensorboard_reads_the_runs_event_files() {
     let steps: Vec<i64> = td.iter().map(|p| p[0].as_i64().unwrap()).collect();
     assert!(steps.windows(2).all(|w| w[0] < w[1]), "{steps:?}");
     assert!(td.iter().all(|p| p[1].as_f64().unwrap().is_finite()));
+}
+
+#[test]
+fn eval_oracle_gives_the_ceiling_without_a_checkpoint() {
+    let out = run_ok(mdqn().args([
+        "eval",
+        "--oracle",
+        "--seeds",
+        "1",
+        "--rollouts",
+        "3",
+        "--horizon",
+        "4",
+        "--discount",
+        "per-second",
+        "--set",
+        "reward.cost_look=0.01",
+        "--json",
+    ]));
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let o = &v["oracle"];
+    assert_eq!(o["config"]["rollouts"], 3);
+    assert_eq!(o["config"]["discount"], "per-second");
+    assert!(o["reward"].as_str().unwrap().contains("L0.01"), "{o}");
+    let states = o["states"].as_array().unwrap();
+    assert_eq!(o["all"]["states"].as_u64().unwrap() as usize, states.len());
+    let ceiling = o["all"]["ceiling"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&ceiling), "{ceiling}");
+    assert!(v["evaluation"].is_null() && v["decision_relevant"].is_null());
+    // Without a run, a dataset cannot be rolled out.
+    let bad = mdqn()
+        .args(["eval", "--oracle", "--test", "no-such.sqlite"])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--test sim"));
 }

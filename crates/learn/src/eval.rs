@@ -100,21 +100,19 @@ pub fn simulator_set(
     Ok(out)
 }
 
-/// The judged states of [`walk_simulator`] from `base`, each with the
-/// simulator in that state.
+/// The judged states of [`walk_simulator`] from `base`, and the simulator
+/// in each of them.
 pub fn simulator_set_with_worlds(
     base: u64,
     seeds: u64,
     range: &DepthRange,
-) -> Result<Vec<(TestState, Simulator)>, EnvError> {
-    let mut out = Vec::new();
+) -> Result<(Vec<TestState>, Vec<Simulator>), EnvError> {
+    let (mut set, mut worlds) = (Vec::new(), Vec::new());
     walk_simulator(base, seeds, |name, sim, obs, truth| {
-        out.push((
-            TestState::from_simulator(name, obs, truth, range),
-            sim.clone(),
-        ))
+        set.push(TestState::from_simulator(name, obs, truth, range));
+        worlds.push(sim.clone());
     })?;
-    Ok(out)
+    Ok((set, worlds))
 }
 
 /// Builds the simulator test set: every catalogued scenario played with its

@@ -180,14 +180,17 @@ pub fn state_values(
     }
 }
 
-/// Values every state of `worlds` (in parallel); `bar` counts states.
+/// Values every state of `set`, `worlds` holding the simulator in each (in
+/// parallel); `bar` counts states.
 pub fn values(
-    worlds: &[(TestState, Simulator)],
+    set: &[TestState],
+    worlds: &[Simulator],
     cfg: &OracleConfig,
     bar: &ProgressBar,
 ) -> Vec<StateValues> {
-    worlds
-        .par_iter()
+    assert_eq!(set.len(), worlds.len(), "one world per state");
+    set.par_iter()
+        .zip(worlds)
         .map(|(s, sim)| {
             let v = state_values(sim, &s.scenario, s.truth, cfg);
             bar.inc(1);
@@ -257,14 +260,15 @@ pub struct Oracle {
 }
 
 impl Oracle {
-    /// Rolls out every state of `worlds`; `bar` counts states.
+    /// Rolls out every state of `set` from its world; `bar` counts states.
     pub fn measure(
-        worlds: &[(TestState, Simulator)],
+        set: &[TestState],
+        worlds: &[Simulator],
         cfg: &OracleConfig,
         bar: &ProgressBar,
     ) -> Oracle {
         let start = std::time::Instant::now();
-        let states = values(worlds, cfg, bar);
+        let states = values(set, worlds, cfg, bar);
         let seconds = start.elapsed().as_secs_f64();
         let mut by: BTreeMap<String, Vec<&StateValues>> = BTreeMap::new();
         for v in &states {

@@ -113,10 +113,11 @@ fn the_ceiling_counts_ties_as_a_random_choice() {
 
 #[test]
 fn the_oracle_walks_the_test_set_states() {
-    let worlds = eval::simulator_set_with_worlds(TEST_SEED_BASE, 1, &Default::default()).unwrap();
+    let (walked, worlds) =
+        eval::simulator_set_with_worlds(TEST_SEED_BASE, 1, &Default::default()).unwrap();
     let set = eval::simulator_test_set(1, &Default::default()).unwrap();
-    assert_eq!(worlds.len(), set.len());
-    for ((w, _), s) in worlds.iter().zip(&set) {
+    assert_eq!((walked.len(), worlds.len()), (set.len(), set.len()));
+    for (w, s) in walked.iter().zip(&set) {
         assert_eq!(
             (&w.scenario, w.truth, &w.gray),
             (&s.scenario, s.truth, &s.gray)
@@ -127,7 +128,7 @@ fn the_oracle_walks_the_test_set_states() {
         horizon: 3,
         ..OracleConfig::new(RewardRule::default(), 0.99)
     };
-    let o = Oracle::measure(&worlds, &cfg, &indicatif::ProgressBar::hidden());
+    let o = Oracle::measure(&set, &worlds, &cfg, &indicatif::ProgressBar::hidden());
     assert_eq!(o.all.states, set.len());
     assert_eq!(o.per_scenario.len(), mdqn_sim::scenario::CATALOGUE.len());
     assert!(o.text().contains("ceiling"));

@@ -1,0 +1,485 @@
+//! `mdqn eval`: Table I of a checkpoint on a held-out test set, the
+//! reward-optimal ceiling beside it (`--oracle`), and a run's accuracy over
+//! its episodes (Fig. 4) with the checkpoint chosen on validation seeds.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use mdqn_frames::DepthRange;
+use mdqn_learn::eval::{self, Decisions, Evaluation, TestState};
+use mdqn_learn::oracle::{Discount, Oracle, OracleConfig, Relevant};
+use mdqn_learn::{ExperimentConfig, Run};
+use mdqn_model::checkpoint;
+use mdqn_model::fusion::Normalisation;
+use mdqn_sim::Simulator;
+
+/// Options of `mdqn eval`.
+#[derive(Args)]
+pub struct EvalArgs {
+    /// Checkpoint to evaluate.
+    #[arg(long, required_unless_present_any = ["curve", "oracle"])]
+    checkpoint: Option<PathBuf>,
+    /// Evaluate every episode's checkpoint of a run (the paper's Fig. 4).
+    #[arg(long, conflicts_with = "oracle")]
+    curve: Option<PathBuf>,
+    /// Test set: `sim` (the scenario catalogue with held-out seeds), or a
+    /// dataset whose states were judged (`mdqn dataset judge`, or recorded
+    /// from the simulator with its ground truth).
+    #[arg(long, default_value = "sim")]
+    test: String,
+    /// Held-out seeds per scenario.
+    #[arg(long, default_value_t = 10)]
+    seeds: u64,
+    /// Validation seeds per scenario, on which `--curve` chooses a
+    /// checkpoint (0: none).
+    #[arg(long, default_value_t = 10)]
+    validation_seeds: u64,
+    /// Fusion normalisation.
+    #[arg(long, default_value = "softmax")]
+    fusion: Normalisation,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+    /// The reward-optimal ceiling, with or without a checkpoint.
+    #[arg(long)]
+    oracle: bool,
+    /// How the oracle estimates values.
+    #[command(flatten)]
+    rollouts: RolloutArgs,
+    /// Experiment file whose reward and γ the oracle uses (default: the
+    /// checkpoint's run's `config.toml`, else the paper's protocol).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Any other setting for the oracle, as section.key=value (repeatable),
+    /// e.g. reward.cost_look=0.01.
+    #[arg(long = "set")]
+    sets: Vec<String>,
+}
+
+/// How the oracle estimates values (`mdqn eval --oracle`, `mdqn report`).
+#[derive(Args)]
+pub struct RolloutArgs {
+    /// Rollouts per state and first action (`report`: 0 skips the oracle).
+    #[arg(long, default_value_t = 64)]
+    rollouts: u64,
+    /// Steps of each rollout, the first action's included.
+    #[arg(long, default_value_t = 25)]
+    horizon: usize,
+    /// How later rewards count: per-step (γ^step, the paper's) or
+    /// per-second (γ per second of the robot's time, a semi-MDP).
+    #[arg(long, default_value = "per-step")]
+    discount: Discount,
+}
+
+impl RolloutArgs {
+    /// The oracle for the reward and γ of `cfg`; `None` for no rollouts.
+    pub fn oracle(&self, cfg: &ExperimentConfig) -> Result<Option<OracleConfig>> {
+        if self.rollouts == 0 {
+            return Ok(None);
+        }
+        // The setting's decimal value, not its f32 widened (0.99, not 0.9900000095).
+        let gamma: f64 = cfg.training.gamma.to_string().parse()?;
+        Ok(Some(OracleConfig {
+            rollouts: self.rollouts,
+            horizon: self.horizon,
+            discount: self.discount,
+            ..OracleConfig::new(Run::reward_rule(cfg), gamma)
+        }))
+    }
+}
+
+/// The test set `test` names: `sim`, or the path of a judged dataset.
+pub fn test_set(test: &str, seeds: u64) -> Result<Vec<TestState>> {
+    if test == "sim" {
+        return Ok(eval::simulator_test_set(seeds, &DepthRange::default())?);
+    }
+    let path = Path::new(test);
+    if !path.exists() {
+        bail!("test set {test:?}: use `sim` or the path of a judged dataset");
+    }
+    let ds = mdqn_data::Dataset::open_read_only(path)?;
+    let (set, skipped) = eval::dataset_test_set(&ds, &DepthRange::default())?;
+    println!(
+        "test set {test}: {} judged states{}",
+        set.len(),
+        if skipped > 0 {
+            format!(" ({skipped} left out: no action that half the judges accept)")
+        } else {
+            String::new()
+        }
+    );
+    Ok(set)
+}
+
+/// The simulator test set with the simulator in each state (for the oracle).
+pub fn test_set_with_worlds(seeds: u64) -> Result<(Vec<TestState>, Vec<Simulator>)> {
+    Ok(eval::simulator_set_with_worlds(
+        eval::TEST_SEED_BASE,
+        seeds,
+        &DepthRange::default(),
+    )?)
+}
+
+/// The validation set of `seeds` seeds per scenario (`None` for 0).
+pub fn validation_set(seeds: u64) -> Result<Option<Vec<TestState>>> {
+    if seeds == 0 {
+        return Ok(None);
+    }
+    Ok(Some(eval::simulator_validation_set(
+        seeds,
+        &DepthRange::default(),
+    )?))
+}
+
+/// What the validation set is, in words.
+pub fn validation_words(seeds: u64, states: usize) -> String {
+    let first = eval::VALIDATION_SEED_BASE;
+    let seeds = match seeds {
+        1 => format!("seed {first}"),
+        n => format!("seeds {first}–{}", first + n - 1),
+    };
+    format!("{states} states: the scenario catalogue on {seeds}, which are neither test nor training seeds")
+}
+
+/// Rolls out every state, with a progress bar.
+pub fn measure_oracle(set: &[TestState], worlds: &[Simulator], cfg: &OracleConfig) -> Oracle {
+    let bar = ProgressBar::new(set.len() as u64).with_style(
+        ProgressStyle::with_template("oracle {bar:30} {pos}/{len} states {elapsed}<{eta}")
+            .expect("template"),
+    );
+    let o = Oracle::measure(set, worlds, cfg, &bar);
+    bar.finish_and_clear();
+    o
+}
+
+/// The experiment file a checkpoint's run holds, if it is in one
+/// (RUN/checkpoints/<name>.safetensors).
+fn run_config_of(ckpt: &Path) -> Option<PathBuf> {
+    let dir = ckpt.parent()?;
+    if dir.file_name()? != "checkpoints" {
+        return None;
+    }
+    let p = dir.parent()?.join("config.toml");
+    p.exists().then_some(p)
+}
+
+impl EvalArgs {
+    /// The experiment whose reward and γ the oracle uses, and where it came from.
+    fn experiment(&self) -> Result<(ExperimentConfig, String)> {
+        let from = self
+            .config
+            .clone()
+            .or_else(|| self.checkpoint.as_deref().and_then(run_config_of));
+        let (mut cfg, mut what) = match from {
+            Some(p) => (ExperimentConfig::from_file(&p)?, p.display().to_string()),
+            None => (ExperimentConfig::default(), "the paper's protocol".into()),
+        };
+        for s in &self.sets {
+            cfg.set(s).map_err(anyhow::Error::msg)?;
+            what += &format!(", {s}");
+        }
+        Ok((cfg, what))
+    }
+}
+
+pub fn eval(args: EvalArgs) -> Result<()> {
+    let set_name = &args.test;
+    if let Some(run) = &args.curve {
+        let set = test_set(set_name, args.seeds)?;
+        let validation = validation_set(args.validation_seeds)?;
+        let points = curve(run, &set, validation.as_deref(), args.fusion)?;
+        let last = points.last().expect("curve has a checkpoint");
+        println!("Table I of the last episode ({}):", last.episode);
+        print!("{}", eval::table(&last.test));
+        if let (Some(v), Some(c)) = (&validation, chosen(&points)) {
+            println!(
+                "Table I of the checkpoint chosen on validation seeds (episode {}; validation MDQN accuracy {:.1} % on {}):",
+                c.episode,
+                100.0 * c.validation.as_ref().expect("validated").fused.accuracy,
+                validation_words(args.validation_seeds, v.len())
+            );
+            print!("{}", eval::table(&c.test));
+        }
+        return Ok(());
+    }
+    let (set, oracle) = if args.oracle {
+        if set_name != "sim" {
+            bail!("--oracle rolls out the simulator's worlds: use it with --test sim");
+        }
+        let (cfg, from) = args.experiment()?;
+        let ocfg = args
+            .rollouts
+            .oracle(&cfg)?
+            .context("--oracle needs --rollouts of 1 or more")?;
+        if !args.json {
+            println!("oracle's reward and γ from {from}");
+        }
+        let (set, worlds) = test_set_with_worlds(args.seeds)?;
+        let o = measure_oracle(&set, &worlds, &ocfg);
+        (set, Some(o))
+    } else {
+        (test_set(set_name, args.seeds)?, None)
+    };
+    let decided = match &args.checkpoint {
+        Some(path) => {
+            let mut m = checkpoint::load(path)?.model;
+            let d = eval::decide(&mut m, &set, args.fusion)?;
+            Some((eval::judge(&d, &set), d))
+        }
+        None => None,
+    };
+    let relevant = match (&oracle, &decided) {
+        (Some(o), Some((_, d))) => Some(Relevant::of(o, d)),
+        _ => None,
+    };
+    if args.json {
+        let out = serde_json::json!({
+            "evaluation": decided.as_ref().map(|(e, _)| e),
+            "oracle": oracle,
+            "decision_relevant": relevant,
+        });
+        println!("{}", serde_json::to_string_pretty(&out)?);
+        return Ok(());
+    }
+    if let Some((e, _)) = &decided {
+        print!("{}", eval::table(e));
+    }
+    if let Some(o) = &oracle {
+        print!("{}", o.text());
+    }
+    if let Some(r) = &relevant {
+        print!("{}", r.text());
+    }
+    if let Some((e, _)) = &decided {
+        print_details(e);
+    }
+    Ok(())
+}
+
+fn episode_checkpoints(run: &Path) -> Result<Vec<(u64, PathBuf)>> {
+    let dir = run.join("checkpoints");
+    let mut v: Vec<(u64, PathBuf)> = std::fs::read_dir(&dir)
+        .with_context(|| format!("reading {}", dir.display()))?
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let k = name
+                .strip_prefix("episode_")?
+                .strip_suffix(".safetensors")?
+                .parse()
+                .ok()?;
+            Some((k, e.path()))
+        })
+        .collect();
+    v.sort();
+    if v.is_empty() {
+        bail!("{} holds no episode checkpoints", dir.display());
+    }
+    Ok(v)
+}
+
+/// One episode's checkpoint on the test set and the validation set.
+pub struct CurvePoint {
+    /// The episode (0: before training).
+    pub episode: u64,
+    /// Table I's measures on the test set.
+    pub test: Evaluation,
+    /// Its decisions on the test set (fused, grey, depth).
+    pub decisions: Vec<Decisions>,
+    /// The measures on the validation set, if one was given.
+    pub validation: Option<Evaluation>,
+}
+
+/// The checkpoint Table I reads when chosen on validation seeds: the
+/// trained episode of best validation fusion accuracy, the later on a tie.
+pub fn chosen(points: &[CurvePoint]) -> Option<&CurvePoint> {
+    let trained = points.iter().filter(|p| p.episode > 0);
+    let candidates: Vec<&CurvePoint> = if trained.clone().next().is_some() {
+        trained.collect()
+    } else {
+        points.iter().collect()
+    };
+    candidates
+        .into_iter()
+        .filter_map(|p| Some((p, p.validation.as_ref()?.fused.accuracy)))
+        .fold(
+            None,
+            |best: Option<(&CurvePoint, f64)>, (p, acc)| match best {
+                Some((_, b)) if b > acc => best,
+                _ => Some((p, acc)),
+            },
+        )
+        .map(|(p, _)| p)
+}
+
+/// Evaluates every episode's checkpoint of a run on the test set (the
+/// paper's Fig. 4) and on the validation set, and writes `curve.csv`,
+/// `curve.svg` and `curve.png` into it.
+pub fn curve(
+    run: &Path,
+    set: &[TestState],
+    validation: Option<&[TestState]>,
+    fusion: Normalisation,
+) -> Result<Vec<CurvePoint>> {
+    let mut points = Vec::new();
+    for (k, p) in episode_checkpoints(run)? {
+        let mut m = checkpoint::load(&p)?.model;
+        let decisions = eval::decide(&mut m, set, fusion)?;
+        let test = eval::judge(&decisions, set);
+        let validation = validation
+            .map(|v| eval::evaluate(&mut m, v, fusion))
+            .transpose()?;
+        println!(
+            "episode {k:>3}: accuracy MDQN {:.1}%  grey {:.1}%  depth {:.1}%{}",
+            100.0 * test.fused.accuracy,
+            100.0 * test.gray.accuracy,
+            100.0 * test.depth.accuracy,
+            validation.as_ref().map_or(String::new(), |v| format!(
+                "  (validation MDQN {:.1}%)",
+                100.0 * v.fused.accuracy
+            ))
+        );
+        points.push(CurvePoint {
+            episode: k,
+            test,
+            decisions,
+            validation,
+        });
+    }
+    let mut series = vec![("mdqn", "MDQN"), ("grey", "grey"), ("depth", "depth")];
+    if validation.is_some() {
+        series.push(("validation_mdqn", "MDQN, validation seeds"));
+    }
+    let pts: Vec<(f64, Vec<f64>)> = points
+        .iter()
+        .map(|p| {
+            let e = &p.test;
+            let mut y = vec![e.fused.accuracy, e.gray.accuracy, e.depth.accuracy];
+            y.extend(p.validation.as_ref().map(|v| v.fused.accuracy));
+            (p.episode as f64, y)
+        })
+        .collect();
+    let figure = Figure {
+        title: "MDQN performance on the test set over episodes (Fig. 4)",
+        x: ("episode", "episode"),
+        y: "accuracy (%)",
+        series,
+    };
+    figure.write(run, "curve", &pts)?;
+    Ok(points)
+}
+
+fn print_details(e: &Evaluation) {
+    println!("confusion (MDQN; rows: decision W L H S; columns: the decision where appropriate, else the first appropriate action):");
+    for (i, row) in e.fused.confusion.iter().enumerate() {
+        println!("  {} {:?}", ['W', 'L', 'H', 'S'][i], row);
+    }
+    println!("decisions of the MDQN by situation (wait, look, wave, handshake):");
+    for (reason, d) in eval::situations(&e.fused) {
+        println!("  {:>4} {d:?}  {reason}", d.iter().sum::<usize>());
+    }
+    println!("accuracy per scenario (MDQN / grey / depth):");
+    for (k, v) in &e.fused.per_scenario {
+        println!(
+            "  {k:<20} {:>5.1}% {:>5.1}% {:>5.1}%",
+            100.0 * v,
+            100.0 * e.gray.per_scenario[k],
+            100.0 * e.depth.per_scenario[k]
+        );
+    }
+}
+
+/// A figure of series over x, written as `<stem>.csv`, `<stem>.svg` and
+/// `<stem>.png`.
+pub struct Figure {
+    pub title: &'static str,
+    /// CSV column name and axis label of x.
+    pub x: (&'static str, &'static str),
+    /// Axis label of y.
+    pub y: &'static str,
+    /// CSV column name and legend of each series.
+    pub series: Vec<(&'static str, &'static str)>,
+}
+
+impl Figure {
+    /// `pts`: x and each series' value, fractions in [0, 1].
+    pub fn write(&self, dir: &Path, stem: &str, pts: &[(f64, Vec<f64>)]) -> Result<()> {
+        let mut csv = String::from(self.x.0);
+        for (column, _) in &self.series {
+            csv += &format!(",{column}");
+        }
+        csv.push('\n');
+        for (x, y) in pts {
+            assert_eq!(y.len(), self.series.len(), "a value per series");
+            csv += &x.to_string();
+            for v in y {
+                csv += &format!(",{v:.4}");
+            }
+            csv.push('\n');
+        }
+        let csv_path = dir.join(format!("{stem}.csv"));
+        std::fs::write(&csv_path, csv)
+            .with_context(|| format!("writing {}", csv_path.display()))?;
+        let chart = mdqn_plot::LineChart {
+            title: self.title.into(),
+            x_label: self.x.1.into(),
+            y_label: self.y.into(),
+            y_range: (0.0, 1.0),
+            percent: true,
+            series: self
+                .series
+                .iter()
+                .enumerate()
+                .map(|(k, (_, legend))| mdqn_plot::Series {
+                    name: (*legend).into(),
+                    points: pts.iter().map(|p| (p.0, p.1[k])).collect(),
+                })
+                .collect(),
+        };
+        let [svg, png] = mdqn_plot::write(&chart, dir, stem)?;
+        println!(
+            "wrote {}, {} and {}",
+            csv_path.display(),
+            svg.display(),
+            png.display()
+        );
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{chosen, CurvePoint};
+    use mdqn_learn::eval::Evaluation;
+
+    fn point(episode: u64, validation: f64) -> CurvePoint {
+        let mut v = Evaluation::default();
+        v.fused.accuracy = validation;
+        CurvePoint {
+            episode,
+            test: Evaluation::default(),
+            decisions: Vec::new(),
+            validation: Some(v),
+        }
+    }
+
+    #[test]
+    fn the_chosen_checkpoint_is_the_best_trained_on_validation_the_later_on_a_tie() {
+        let pts = [
+            point(0, 0.9),
+            point(1, 0.5),
+            point(2, 0.7),
+            point(3, 0.7),
+            point(4, 0.6),
+        ];
+        assert_eq!(chosen(&pts).map(|p| p.episode), Some(3));
+        assert_eq!(chosen(&pts[..1]).map(|p| p.episode), Some(0));
+        let unvalidated = CurvePoint {
+            validation: None,
+            ..point(5, 0.0)
+        };
+        assert!(chosen(&[unvalidated]).is_none());
+    }
+}
