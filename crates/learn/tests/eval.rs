@@ -60,7 +60,8 @@ fn the_simulator_test_set_covers_the_catalogue() {
     assert!(set.iter().all(|s| !s.reason.is_empty()));
     assert!(set
         .iter()
-        .any(|s| s.reason == "nobody" && s.truth == ActionSet::of(&[Action::Wait])));
+        .any(|s| s.reason == "nobody in view"
+            && s.truth == ActionSet::of(&[Action::Wait, Action::Look])));
     assert!(
         set.len() >= 50,
         "{} states from one seed per scenario",

@@ -35,6 +35,8 @@ section!(Motion {
     approach_speed: f64,
     stop_distance_min: f64,
     stop_distance_max: f64,
+    approach_distance_min: f64,
+    approach_distance_max: f64,
     turn_rate: f64
 });
 section!(Attention {
@@ -50,9 +52,11 @@ section!(Attention {
     patience_max: f64,
     leaving_ignore_distance: f64,
     wave_hear_distance: f64,
+    hand_gain: f64,
     unwelcome_loss: f64,
     annoyance_gain: f64,
     annoyance_decay: f64,
+    refused_annoyance: f64,
 });
 section!(Handshake {
     take_chance: f64,

@@ -162,6 +162,11 @@ impl Person {
         !self.hands_free() || self.intention.busy()
     }
 
+    /// Whether the person walks towards the robot (within 60° of it).
+    pub fn coming_closer(&self) -> bool {
+        self.moving && angle_diff(self.body_yaw, self.yaw_to_robot()).abs() < 1.05
+    }
+
     /// Whether the person walks away from the robot.
     pub fn walking_away(&self) -> bool {
         self.moving && angle_diff(self.body_yaw, self.yaw_to_robot()).abs() > 2.0

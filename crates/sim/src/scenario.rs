@@ -85,7 +85,7 @@ pub static CATALOGUE: &[Scenario] = &[
             let i = person_at(w, rng, b, pos, Intention::Engaged);
             face_robot(w, i);
             w.people[i].attention = 0.85;
-            w.people[i].timer = 60.0;
+            w.people[i].timer = rng.random_range(b.attention.patience_min..b.attention.patience_max) as f32;
         },
         on_step: None,
     },

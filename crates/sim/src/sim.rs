@@ -110,7 +110,11 @@ impl Simulator {
         still: bool,
     ) -> (Vec<Frame>, Vec<Frame>, f64) {
         let b = self.cfg.behaviour.clone();
-        self.world.start_action(action, &mut self.rng);
+        // Where a wait turns the head is drawn apart from the world's own
+        // chance, so that rollouts from one state share their futures
+        // whatever the first action.
+        let mut head = ChaCha8Rng::seed_from_u64(mix(self.episode_seed ^ 0x4EAD, self.step as u64));
+        self.world.start_action(action, &mut head);
         if still {
             self.world.robot.target = [self.world.robot.yaw, self.world.robot.pitch];
         }

@@ -12,15 +12,17 @@
 //! 1. Nobody in view → **wait** or **look** (Fig. 5(b), Fig. 6 A; judges
 //!    accepted a glance that finds nobody and returns).
 //! 2. Someone in reach, face towards the robot, hands free, not walking
-//!    away → **handshake** (Fig. 5(a), Fig. 6 D); still walking up →
-//!    **handshake** or **wave**.
+//!    away, face and body towards the robot → **handshake** (Fig. 5(a),
+//!    Fig. 6 D); walking up so, within 3 m (in reach by the time a hand is
+//!    out, a step being about 7 s) → **handshake** or **wave**.
 //! 3. Otherwise, for people in view within 4 m with free hands, not
 //!    walking away:
+//!    - walking past (not coming closer) → **wait** or **look** (§VII.B);
 //!    - face towards the robot → **wave** or **look** (Fig. 5(f), Fig. 6
 //!      B–C);
-//!    - head turned away → **look** (Fig. 5(g), Fig. 6 E), also **wave**
-//!      when closer than 2 m (they hear it), also **wait** beyond 2.5 m
-//!      (judges accepted leaving idle people at a distance alone).
+//!    - head turned away → **look** (Fig. 5(g), Fig. 6 E) or **wave**, also
+//!      **wait** beyond 2.5 m (judges accepted wait, look or wave for idle
+//!      people at a distance).
 //! 4. Otherwise someone holding a camera up within 3 m → **look** or
 //!    **wait** (Fig. 5(h), Fig. 3(b)).
 //! 5. Otherwise (everyone in view busy, hands full, walking away, or far)
@@ -51,7 +53,7 @@ impl Seen<'_> {
     /// frame, the body's orientation.
     fn towards(&self, b: &Behaviour) -> bool {
         if self.cov.head() >= HEAD_PIXELS {
-            self.cov.face * 100 >= 45 * self.cov.head()
+            self.cov.face * 100 >= 65 * self.cov.head()
         } else {
             self.p.facing_robot(b.handshake.facing_deg as f32)
         }
@@ -104,9 +106,16 @@ pub fn ground_truth(w: &World, b: &Behaviour) -> GroundTruth {
         return truth(&[Action::Wait, Action::Look], "nobody in view");
     }
     let reach = b.handshake.reach as f32;
+    // In reach, or walking up and there by the time a hand is out.
     let in_reach: Vec<&Seen> = seen
         .iter()
-        .filter(|s| s.free() && s.p.distance() <= reach && s.towards(b))
+        .filter(|s| {
+            let d = s.p.distance();
+            s.free()
+                && s.towards(b)
+                && s.p.facing_robot(b.handshake.facing_deg as f32)
+                && (d <= reach || (s.p.coming_closer() && d <= 3.0))
+        })
         .collect();
     if in_reach.iter().any(|s| !s.p.moving) {
         return truth(
@@ -117,26 +126,27 @@ pub fn ground_truth(w: &World, b: &Behaviour) -> GroundTruth {
     if !in_reach.is_empty() {
         return truth(
             &[Action::Handshake, Action::Wave],
-            "person walking up, in reach, facing the robot",
+            "person walking up, facing the robot",
         );
     }
     let mut set = ActionSet::default();
     let mut reasons = Vec::new();
     for s in seen.iter().filter(|s| s.free() && s.p.distance() < 4.0) {
         let d = s.p.distance();
-        let mut acts = vec![Action::Look];
-        if s.towards(b) {
-            acts.push(Action::Wave);
+        let acts: Vec<Action> = if s.p.moving && !s.p.coming_closer() {
+            reasons.push("free person walking past");
+            vec![Action::Wait, Action::Look]
+        } else if s.towards(b) {
             reasons.push("free person at a distance, facing the robot");
+            vec![Action::Look, Action::Wave]
         } else {
-            if d < 2.0 {
-                acts.push(Action::Wave);
-            }
-            if d > 2.5 {
-                acts.push(Action::Wait);
-            }
             reasons.push("free person, head turned away");
-        }
+            let mut a = vec![Action::Look, Action::Wave];
+            if d > 2.5 {
+                a.push(Action::Wait);
+            }
+            a
+        };
         set = ActionSet(set.0 | ActionSet::of(&acts).0);
     }
     if set.0 != 0 {

@@ -245,7 +245,11 @@ impl World {
         };
         match intention {
             Intention::PassBy | Intention::Carry | Intention::Leave => exit,
-            Intention::Approach => Self::spot_in_front(rng, 1.4, 2.6),
+            Intention::Approach => Self::spot_in_front(
+                rng,
+                b.motion.approach_distance_min as f32,
+                b.motion.approach_distance_max as f32,
+            ),
             Intention::Photo => Self::spot_in_front(rng, 1.0, 1.9),
             Intention::Engaged => Self::spot_in_front(
                 rng,
@@ -332,7 +336,7 @@ impl World {
                     || (p.intention == Intention::Leave && d > a.leaving_ignore_distance as f32);
                 let bearing = p.pos[0].atan2(p.pos[1]);
                 let looked_at = angle_diff(bearing, ryaw).abs() < 0.35
-                    && matches!(action, Action::Look | Action::Wave | Action::Handshake);
+                    && matches!(action, Action::Look | Action::Wave);
                 // A wave is seen by those whose head is towards the robot,
                 // and heard ("Hello") close by.
                 let waved_at =
@@ -348,6 +352,13 @@ impl World {
                 } else {
                     0.0
                 };
+                // A hand held out invites those who see it, less than a wave.
+                let hand = if action == Action::Handshake && p.sees_robot() {
+                    a.hand_gain as f32 * (1.0 - d / a.wave_range as f32).max(0.0)
+                } else {
+                    0.0
+                };
+                let (look, wave) = (look, wave + hand);
                 if !ignoring {
                     if p.unwelcome() {
                         // Unwelcome: it costs attention and goodwill.
@@ -550,6 +561,23 @@ impl World {
         }
     }
 
+    /// A hand held out that nobody took: awkward for the one it was held
+    /// out to (person `to`, if any) and for those who saw it.
+    fn hand_refused(&mut self, to: usize, b: &Behaviour) {
+        let a = &b.attention;
+        for (k, p) in self.people.iter_mut().enumerate() {
+            if p.gone {
+                continue;
+            }
+            if k == to {
+                p.attention *= 0.8;
+            }
+            if p.sees_robot() && p.distance() < a.wave_range as f32 {
+                p.annoyance = (p.annoyance + a.refused_annoyance as f32).min(1.0);
+            }
+        }
+    }
+
     /// The handshake's outcome: the touch reading, or −1.
     pub fn resolve_handshake(&mut self, rng: &mut ChaCha8Rng, b: &Behaviour) -> f64 {
         let h = &b.handshake;
@@ -560,7 +588,10 @@ impl World {
             .filter(|(_, p)| !p.gone && p.distance() <= h.reach as f32)
             .min_by(|a, b| a.1.distance().total_cmp(&b.1.distance()))
             .map(|(i, _)| i);
-        let Some(i) = candidate else { return -1.0 };
+        let Some(i) = candidate else {
+            self.hand_refused(usize::MAX, b);
+            return -1.0;
+        };
         let p = &self.people[i];
         let able = p.hands_free()
             && !p.intention.busy()
@@ -587,15 +618,14 @@ impl World {
                     rng.random_range(b.attention.patience_min..b.attention.patience_max) as f32;
                 p.intention = Intention::Engaged;
             } else {
-                // Greeted; they go on their way a moment later.
+                // Greeted; they go on their way at once.
                 p.attention = 0.3;
-                p.timer = 1.0;
+                p.timer = 0.1;
                 p.intention = Intention::Approach;
             }
             rng.random_range(h.touch_min..h.touch_max).round()
         } else {
-            let p = &mut self.people[i];
-            p.attention *= 0.8;
+            self.hand_refused(i, b);
             -1.0
         }
     }
