@@ -101,6 +101,13 @@ pub enum DatasetCommand {
         #[arg(long)]
         grades: PathBuf,
     },
+    /// How far the simulator's judge agrees with the people who graded the
+    /// same states: the simulator's actions inside the people's majority
+    /// set, and the same handshake label.
+    Agreement {
+        /// The dataset.
+        dataset: PathBuf,
+    },
     /// Compare the frame codecs (size, speed) on a dataset's frames.
     Codecs {
         /// The dataset whose frames to use.
@@ -134,6 +141,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             judge,
             grades,
         } => crate::judge::judge(&dataset, &judge, &grades),
+        DatasetCommand::Agreement { dataset } => crate::judge::agreement(&dataset),
         DatasetCommand::Verify { dataset } => {
             let ds = Dataset::open_read_only(&dataset)?;
             let problems = ds.verify()?;

@@ -163,3 +163,99 @@ pub fn judge(dataset: &Path, judge: &str, grades: &Path) -> Result<()> {
     );
     Ok(())
 }
+
+/// The actions that at least half of `judges` accept (the majority rule of
+/// `mdqn eval --test`).
+fn majority(judges: &[&Judgement]) -> u8 {
+    (0..4)
+        .filter(|a| {
+            let votes = judges
+                .iter()
+                .filter(|j| j.appropriate & (1 << a) != 0)
+                .count();
+            2 * votes >= judges.len()
+        })
+        .fold(0, |m, a| m | 1 << a)
+}
+
+/// Prints how far the simulator's judge agrees with the people's.
+pub fn agreement(dataset: &Path) -> Result<()> {
+    use std::collections::BTreeMap;
+    let ds = Dataset::open_read_only(dataset)?;
+    let mut by_step: BTreeMap<(i64, i64), Vec<Judgement>> = BTreeMap::new();
+    for (e, s, j) in ds.judgements()? {
+        by_step.entry((e, s)).or_default().push(j);
+    }
+    let hs = 1u8 << Action::Handshake.index();
+    let letters = |m: u8| mdqn_env::ActionSet(m).letters();
+    let (mut n, mut inside, mut same_hs) = (0usize, 0usize, 0usize);
+    let mut people: Vec<String> = Vec::new();
+    let mut by_reason: BTreeMap<String, (usize, usize)> = BTreeMap::new();
+    let mut apart = Vec::new();
+    for ((e, s), js) in &by_step {
+        let Some(sim) = js.iter().find(|j| j.judge == "simulator") else {
+            continue;
+        };
+        let humans: Vec<&Judgement> = js.iter().filter(|j| j.judge != "simulator").collect();
+        if humans.is_empty() {
+            continue;
+        }
+        for h in &humans {
+            if !people.contains(&h.judge) {
+                people.push(h.judge.clone());
+            }
+        }
+        let m = majority(&humans);
+        let ok = sim.appropriate & !m == 0;
+        n += 1;
+        inside += ok as usize;
+        same_hs += ((sim.appropriate & hs) == (m & hs)) as usize;
+        let r = by_reason.entry(sim.note.clone()).or_default();
+        r.0 += ok as usize;
+        r.1 += 1;
+        if !ok {
+            apart.push(format!(
+                "  day {e} step {s}: simulator {} ({}), people {}",
+                letters(sim.appropriate),
+                sim.note,
+                letters(m)
+            ));
+        }
+    }
+    if n == 0 {
+        bail!(
+            "{}: no state is judged by both the simulator and a person (grade a sheet with `mdqn dataset sheet` and `mdqn dataset judge`)",
+            dataset.display()
+        );
+    }
+    let pct = |k: usize| 100.0 * k as f64 / n as f64;
+    println!(
+        "{}: {n} states judged by the simulator and by {} ({})",
+        dataset.display(),
+        if people.len() == 1 {
+            "one person".to_string()
+        } else {
+            format!("{} people", people.len())
+        },
+        people.join(", ")
+    );
+    println!(
+        "  the simulator's actions inside the people's majority set: {inside} of {n} ({:.1} %)",
+        pct(inside)
+    );
+    println!(
+        "  the same handshake label (appropriate or not): {same_hs} of {n} ({:.1} %)",
+        pct(same_hs)
+    );
+    println!("  by the simulator's reason: agreeing / states");
+    for (reason, (ok, all)) in &by_reason {
+        println!("    {reason:<52} {ok:>4} / {all}");
+    }
+    if !apart.is_empty() {
+        println!("  where they differ:");
+        for line in apart {
+            println!("{line}");
+        }
+    }
+    Ok(())
+}

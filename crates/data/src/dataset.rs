@@ -259,9 +259,9 @@ pub struct EpisodeSummary {
     pub steps: i64,
     /// Steps per action 0…3.
     pub actions: [i64; 4],
-    /// Steps whose learning reward is positive (successful handshakes).
+    /// Handshakes whose learning reward is positive (taken).
     pub successes: i64,
-    /// Steps whose learning reward is negative (failed handshakes).
+    /// Handshakes nobody took (a negative raw reward).
     pub failures: i64,
     /// Sum of learning rewards.
     pub reward_sum: f64,
@@ -840,7 +840,7 @@ impl Dataset {
             };
             let mut q = self
                 .conn
-                .prepare_cached("SELECT action, COUNT(*), SUM(reward > 0), SUM(reward < 0), TOTAL(reward) FROM steps WHERE episode = ?1 GROUP BY action")
+                .prepare_cached("SELECT action, COUNT(*), SUM(action = 3 AND reward > 0), SUM(action = 3 AND raw_reward < 0), TOTAL(reward) FROM steps WHERE episode = ?1 GROUP BY action")
                 .map_err(self.sql_err())?;
             let rows = q
                 .query_map([id], |r| {

@@ -726,8 +726,9 @@ impl Run {
             stored.ends_episode = terminal;
             self.memory.push(stored);
             self.model.counters.steps += 1;
-            succ += (reward > 0.0) as u64;
-            fail += (reward < 0.0) as u64;
+            let handshake = action == Action::Handshake;
+            succ += (handshake && out.raw_reward > rule.threshold) as u64;
+            fail += (handshake && out.raw_reward < 0.0) as u64;
             bar.set_position(if period > 0.0 {
                 (unix_now() - day_start) as u64
             } else {

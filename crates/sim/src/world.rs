@@ -30,6 +30,8 @@ pub const DT: f32 = 0.1;
 
 /// Pepper's head range.
 pub const HEAD_YAW_MAX: f32 = 2.0857; // 119.5°
+/// How far a wait turns the head either way (34°).
+pub const WAIT_YAW: f32 = 0.6;
 /// Pepper's head pitch range (down positive in NAOqi; here up positive).
 pub const HEAD_PITCH: [f32; 2] = [-0.637, 0.706];
 
@@ -544,10 +546,13 @@ impl World {
         self.robot.tracking = None;
         match action {
             Action::Wait => {
-                // Random head motion within Pepper's range.
+                // A random glance over the scene in front (the paper: a
+                // random head orientation "from the allowable range"; it
+                // gives no range, and the real logs' 30 % of handshakes
+                // taken right after a wait say people stayed in view).
                 self.robot.target = [
-                    rng.random_range(-HEAD_YAW_MAX..HEAD_YAW_MAX) * 0.7,
-                    rng.random_range(HEAD_PITCH[0]..HEAD_PITCH[1]) * 0.5,
+                    rng.random_range(-WAIT_YAW..WAIT_YAW),
+                    rng.random_range(HEAD_PITCH[0]..HEAD_PITCH[1]) * 0.3,
                 ];
             }
             Action::Look | Action::Wave | Action::Handshake => {
