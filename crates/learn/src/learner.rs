@@ -775,31 +775,35 @@ impl Run {
 
     /// max Q̂(s′) of the states at `positions` (the next states of the
     /// phase's minibuffers, in memory order, in fixed batches), computed once:
-    /// the target networks are frozen for the whole phase.
+    /// the target networks are frozen for the whole phase. A state without
+    /// this camera has none (`None`), and a minibatch that needs it is not
+    /// trained, as when the targets are computed in each update.
     fn precompute_targets(
         &mut self,
         kind: StreamKind,
         positions: &[usize],
-    ) -> Result<Vec<f32>, LearnError> {
+    ) -> Result<Vec<Option<f32>>, LearnError> {
         let cam = if kind == StreamKind::Gray {
             Camera::Gray
         } else {
             Camera::Depth
         };
-        let n = self.memory.len_steps();
-        let mut out = vec![0.0f32; n];
-        for chunk in positions.chunks(32) {
+        let mut out = vec![None; self.memory.len_steps()];
+        let present: Vec<usize> = positions
+            .iter()
+            .copied()
+            .filter(|&p| self.memory.state(p, cam).is_some())
+            .collect();
+        for chunk in present.chunks(32) {
             let mut data = Vec::with_capacity(chunk.len() * STATE_BYTES);
             for &p in chunk {
-                let Some(st) = self.memory.state(p, cam) else {
-                    return Ok(out);
-                };
+                let st = self.memory.state(p, cam).expect("filtered above");
                 data.extend(st.iter().map(|&v| v as f32 / 255.0));
             }
             let t = Tensor::from_vec(&[chunk.len(), FRAMES, SIDE, SIDE], data)?;
             let q = self.model.stream_mut(kind).target_max_q(t)?;
             for (&p, v) in chunk.iter().zip(q) {
-                out[p] = v;
+                out[p] = Some(v);
             }
         }
         Ok(out)
@@ -890,7 +894,7 @@ impl Run {
                     return Ok(false);
                 }
                 let make = |cam: Camera,
-                            pre: &Option<Vec<f32>>|
+                            pre: &Option<Vec<Option<f32>>>|
                  -> Result<Option<Minibatch>, LearnError> {
                     // With max Q̂(s′) precomputed the next states are not needed.
                     let batch = if pre.is_some() {
@@ -903,13 +907,17 @@ impl Run {
                     };
                     let k = batch.actions.len();
                     let next = match pre {
-                        Some(v) => NextValues::MaxQ(
-                            positions
+                        Some(v) => {
+                            let q: Option<Vec<f32>> = positions
                                 .iter()
                                 .zip(&batch.terminal)
-                                .map(|(&p, &t)| if t { 0.0 } else { v[p + 1] })
-                                .collect(),
-                        ),
+                                .map(|(&p, &t)| if t { Some(0.0) } else { v[p + 1] })
+                                .collect();
+                            let Some(q) = q else {
+                                return Ok(None);
+                            };
+                            NextValues::MaxQ(q)
+                        }
                         None => NextValues::States(Tensor::from_vec(
                             &[k, FRAMES, SIDE, SIDE],
                             batch.next_states,

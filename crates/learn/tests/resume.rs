@@ -274,3 +274,69 @@ fn precomputed_targets_train_as_targets_computed_in_each_update() {
         "precomputing max Q(s') changed training by {worst:e}"
     );
 }
+
+/// The simulator with the grey camera blind on every third step, as a
+/// robot whose camera drops out: those states have depth only.
+struct GreyDropouts {
+    sim: Simulator,
+    steps: u64,
+}
+
+impl GreyDropouts {
+    fn drop(&mut self, obs: &mut mdqn_env::Observation) {
+        self.steps += 1;
+        if self.steps.is_multiple_of(3) {
+            obs.gray.clear();
+        }
+    }
+}
+
+impl Environment for GreyDropouts {
+    fn reset(
+        &mut self,
+        episode: u64,
+    ) -> Result<(mdqn_env::Observation, Option<mdqn_env::GroundTruth>), mdqn_env::EnvError> {
+        let (mut obs, truth) = self.sim.reset(episode)?;
+        self.drop(&mut obs);
+        Ok((obs, truth))
+    }
+    fn step(&mut self, action: mdqn_env::Action) -> Result<mdqn_env::Outcome, mdqn_env::EnvError> {
+        let mut out = self.sim.step(action)?;
+        self.drop(&mut out.observation);
+        Ok(out)
+    }
+    fn info(&self) -> mdqn_env::EpisodeInfo {
+        self.sim.info()
+    }
+}
+
+#[test]
+fn precomputed_targets_survive_states_without_a_camera() {
+    let base = tempfile::tempdir().unwrap();
+    let mut weights = Vec::new();
+    for precompute in [true, false] {
+        let dir = base.path().join(format!("precompute_{precompute}"));
+        let mut cfg = small();
+        cfg.set(&format!("training.precompute_targets={precompute}"))
+            .unwrap();
+        let mut run = Run::open(&dir, cfg.clone()).unwrap().quiet();
+        let mut e = GreyDropouts {
+            sim: env(&cfg),
+            steps: 0,
+        };
+        run.run(&mut e, &|| false).unwrap();
+        weights.push(state(&dir));
+    }
+    let (a, b) = (&weights[0], &weights[1]);
+    assert_eq!(a.1, b.1, "counters");
+    let mut worst = 0.0f32;
+    for (name, (_, x)) in &a.0 {
+        for (p, q) in x.iter().zip(&b.0[name].1) {
+            worst = worst.max((p - q).abs() / p.abs().max(q.abs()).max(1e-3));
+        }
+    }
+    assert!(
+        worst <= 1e-4,
+        "with grey states missing, precomputing max Q(s') changed training by {worst:e}"
+    );
+}
