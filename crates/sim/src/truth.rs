@@ -8,21 +8,24 @@
 //! frame ([`coverage`]): who is in view, whether their face or the back of
 //! their head is towards the robot, what their hands hold, and, across the
 //! frames, whether they walk away. Hidden intentions and attention count
-//! only through those cues. The rules, each with what it follows:
-//! 1. Nobody in view → **wait** or **look** (Fig. 5(b), Fig. 6 A; judges
-//!    accepted a glance that finds nobody and returns).
-//! 2. Someone in reach, face towards the robot, hands free, not walking
-//!    away, face and body towards the robot → **handshake** (Fig. 5(a),
-//!    Fig. 6 D); walking up so, within 3 m (in reach by the time a hand is
-//!    out, a step being about 7 s) → **handshake** or **wave**.
+//! only through those cues.
+//!
+//! The rules, each with what it follows (the paper's figures, and the
+//! blind grades of 100 states of a held-out day by three judges, compared
+//! with `mdqn dataset agreement`):
+//! 1. Nobody in view → **wait** (Fig. 5(b), Fig. 6 A).
+//! 2. Someone in reach, face and body towards the robot, hands free, not
+//!    walking away → **handshake** (Fig. 5(a), Fig. 6 D); still walking →
+//!    **handshake** or **wave**.
 //! 3. Otherwise, for people in view within 4 m with free hands, not
 //!    walking away:
 //!    - walking past (not coming closer) → **wait** or **look** (§VII.B);
 //!    - face towards the robot → **wave** or **look** (Fig. 5(f), Fig. 6
 //!      B–C);
-//!    - head turned away → **look** (Fig. 5(g), Fig. 6 E) or **wave**, also
-//!      **wait** beyond 2.5 m (judges accepted wait, look or wave for idle
-//!      people at a distance).
+//!    - face not in view (turned away, or the head out of the frame) →
+//!      **look** (Fig. 5(g), Fig. 6 E) or **wait** (judges left people
+//!      turned away alone, and took a torso filling the view for someone
+//!      passing close).
 //! 4. Otherwise someone holding a camera up within 3 m → **look** or
 //!    **wait** (Fig. 5(h), Fig. 3(b)).
 //! 5. Otherwise (everyone in view busy, hands full, walking away, or far)
@@ -49,14 +52,11 @@ struct Seen<'a> {
 }
 
 impl Seen<'_> {
-    /// Face rather than hair towards the camera; with the head out of the
-    /// frame, the body's orientation.
-    fn towards(&self, b: &Behaviour) -> bool {
-        if self.cov.head() >= HEAD_PIXELS {
-            self.cov.face * 100 >= 65 * self.cov.head()
-        } else {
-            self.p.facing_robot(b.handshake.facing_deg as f32)
-        }
+    /// The face rather than hair towards the camera (a head out of the
+    /// frame shows no one's attention: judges took a torso filling the view
+    /// for someone passing close).
+    fn towards(&self) -> bool {
+        self.cov.head() >= HEAD_PIXELS && self.cov.face * 100 >= 65 * self.cov.head()
     }
 
     /// Hands visibly full (the object, or the arms holding it).
@@ -103,18 +103,16 @@ pub fn ground_truth(w: &World, b: &Behaviour) -> GroundTruth {
         reason: reason.to_string(),
     };
     if seen.is_empty() {
-        return truth(&[Action::Wait, Action::Look], "nobody in view");
+        return truth(&[Action::Wait], "nobody in view");
     }
     let reach = b.handshake.reach as f32;
-    // In reach, or walking up and there by the time a hand is out.
     let in_reach: Vec<&Seen> = seen
         .iter()
         .filter(|s| {
-            let d = s.p.distance();
             s.free()
-                && s.towards(b)
+                && s.towards()
                 && s.p.facing_robot(b.handshake.facing_deg as f32)
-                && (d <= reach || (s.p.coming_closer() && d <= 3.0))
+                && s.p.distance() <= reach
         })
         .collect();
     if in_reach.iter().any(|s| !s.p.moving) {
@@ -126,26 +124,21 @@ pub fn ground_truth(w: &World, b: &Behaviour) -> GroundTruth {
     if !in_reach.is_empty() {
         return truth(
             &[Action::Handshake, Action::Wave],
-            "person walking up, facing the robot",
+            "person walking up in reach, facing the robot",
         );
     }
     let mut set = ActionSet::default();
     let mut reasons = Vec::new();
     for s in seen.iter().filter(|s| s.free() && s.p.distance() < 4.0) {
-        let d = s.p.distance();
         let acts: Vec<Action> = if s.p.moving && !s.p.coming_closer() {
             reasons.push("free person walking past");
             vec![Action::Wait, Action::Look]
-        } else if s.towards(b) {
+        } else if s.towards() {
             reasons.push("free person at a distance, facing the robot");
             vec![Action::Look, Action::Wave]
         } else {
-            reasons.push("free person, head turned away");
-            let mut a = vec![Action::Look, Action::Wave];
-            if d > 2.5 {
-                a.push(Action::Wait);
-            }
-            a
+            reasons.push("free person, face not in view");
+            vec![Action::Wait, Action::Look]
         };
         set = ActionSet(set.0 | ActionSet::of(&acts).0);
     }
