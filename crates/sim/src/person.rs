@@ -150,10 +150,10 @@ impl Person {
         self.hands == Hands::Free
     }
 
-    /// Whether the person could see the robot wave: the head within 90° of
-    /// it.
+    /// Whether the person would notice the robot wave: the head within 50°
+    /// of it (about where a judge sees their face rather than their hair).
     pub fn sees_robot(&self) -> bool {
-        self.head_towards_robot(90.0)
+        self.head_towards_robot(50.0)
     }
 
     /// Whether the robot's attempts to engage are unwelcome: busy or hands
