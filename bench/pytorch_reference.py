@@ -179,19 +179,34 @@ def scale_image(img, dw, dh):
     return np.stack([scale_line(tmp[:, c], dh) for c in range(dw)], axis=1)
 
 
-def load_png(path):
+def load_png(path, near_mm, far_mm):
+    """A frame in [0, 1] as mdqn-frames makes it: 8-bit samples divided by
+    255, 16-bit depth (mm) mapped over near..far onto 1..255 (0 stays 0)."""
     from PIL import Image  # only needed for --infer
     im = Image.open(path)
     arr = np.array(im)
     if arr.ndim == 3:
         arr = np.round(0.299 * arr[..., 0] + 0.587 * arr[..., 1] + 0.114 * arr[..., 2])
-    maxv = 65535.0 if arr.dtype == np.uint16 or im.mode.startswith("I;16") else 255.0
-    return arr.astype(np.float32) / np.float32(maxv)
+    if arr.dtype == np.uint16 or im.mode.startswith("I;16"):
+        mm = arr.astype(np.float32)
+        t = np.clip((mm - np.float32(near_mm)) / (np.float32(far_mm) - np.float32(near_mm)), 0, 1)
+        return np.where(mm == 0, np.float32(0), (np.float32(1) + np.float32(254) * t) / np.float32(255)).astype(np.float32)
+    return arr.astype(np.float32) / np.float32(255.0)
+
+
+def preprocessing(path):
+    """The checkpoint's recorded preprocessing (mdqn's `preprocessing` entry)."""
+    from safetensors import safe_open
+    with safe_open(path, framework="pt") as f:
+        meta = f.metadata() or {}
+    p = json.loads(meta.get("preprocessing", "{}"))
+    return p.get("depth_near_mm", 400.0), p.get("depth_far_mm", 4500.0)
 
 
 def infer(args):
     from safetensors.torch import load_file
     sd = load_file(args.infer)
+    near, far = preprocessing(args.infer)
     out = {}
     for stream, prefix in (("gray", "image"), ("depth", "depth")):
         files = sorted(glob.glob(os.path.join(args.state, f"{prefix}_*_*.png")))
@@ -199,8 +214,9 @@ def infer(args):
         if not steps:
             continue
         step = args.step if args.step is not None else steps[0]
-        frames = [scale_image(load_png(os.path.join(args.state, f"{prefix}_{step}_{i}.png")), 198, 198) for i in range(1, 9)]
-        x = torch.from_numpy(np.stack(frames)[None])
+        frames = [scale_image(load_png(os.path.join(args.state, f"{prefix}_{step}_{i}.png"), near, far), 198, 198) for i in range(1, 9)]
+        # Quantised to 8 bits, as the replay memory holds a state.
+        x = torch.from_numpy((np.clip(np.floor(np.stack(frames) * np.float32(255) + np.float32(0.5)), 0, 255) / np.float32(255)).astype(np.float32)[None])
         net = Stream()
         net.load_state_dict({k[len(stream) + 1:]: v for k, v in sd.items() if k.startswith(stream + ".")})
         with torch.no_grad():

@@ -7,10 +7,12 @@ use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use mdqn_engine::Tensor;
 use mdqn_frames::Camera;
+use mdqn_frames::Preprocessor;
+use mdqn_learn::checkpointed::PREPROCESSING_KEY;
+use mdqn_learn::CheckpointSettings;
 use mdqn_model::checkpoint;
-use mdqn_model::{
-    Action, Mdqn, Normalisation, RmsPropConfig, StreamKind, FRAMES, SIDE, STATE_DIMS,
-};
+use mdqn_model::provenance::STREAMS_KEY;
+use mdqn_model::{Action, Mdqn, Normalisation, Origin, Provenance, RmsPropConfig, StreamKind};
 
 mod bench;
 mod dataset;
@@ -62,9 +64,14 @@ enum Command {
         /// Which step, when the directory holds several.
         #[arg(long)]
         step: Option<u64>,
-        /// Fusion normalisation: softmax (default) or sum-ratio (the original's).
-        #[arg(long, default_value = "softmax")]
-        fusion: Normalisation,
+        /// Fusion normalisation: softmax or sum-ratio (the original's);
+        /// default: the one the checkpoint's run acted with (else softmax).
+        #[arg(long)]
+        fusion: Option<Normalisation>,
+        /// Also use a stream the checkpoint records as never trained (a
+        /// random initialisation), which is otherwise left out or refused.
+        #[arg(long)]
+        untrained: bool,
         /// Print JSON instead of text.
         #[arg(long)]
         json: bool,
@@ -139,12 +146,7 @@ fn main() -> Result<()> {
     match cli.command {
         Command::Init { seed, out } => {
             let model = Mdqn::new(seed, RmsPropConfig::default());
-            let mut notes = BTreeMap::new();
-            notes.insert(
-                "init".into(),
-                format!("torch7-default seed={seed} (depth: seed+1)"),
-            );
-            checkpoint::save(&model, &out, &notes)?;
+            checkpoint::save(&model, &out, &init_notes(seed))?;
             println!("wrote {} (seed {seed})", out.display());
         }
         Command::Infer {
@@ -152,8 +154,9 @@ fn main() -> Result<()> {
             state,
             step,
             fusion,
+            untrained,
             json,
-        } => infer(&ckpt, &state, step, fusion, json)?,
+        } => infer(&ckpt, &state, step, fusion, untrained, json)?,
         Command::Import {
             what:
                 ImportCommand::Torch7 {
@@ -183,19 +186,26 @@ fn import_torch7(file: &Path, stream: StreamKind, into: &Path, seed: u64) -> Res
         let l = checkpoint::load(into)?;
         (l.model, l.metadata)
     } else {
-        let mut notes = BTreeMap::new();
-        notes.insert(
-            "init".into(),
-            format!("torch7-default seed={seed} (depth: seed+1)"),
-        );
-        (Mdqn::new(seed, RmsPropConfig::default()), notes)
+        (Mdqn::new(seed, RmsPropConfig::default()), init_notes(seed))
     };
+    let mut provenance = Provenance::from_metadata(&notes)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", into.display()))?;
     let report = mdqn_model::import::import_stream(&doc, model.stream_mut(stream))
         .with_context(|| format!("{} does not hold an MDQN stream", file.display()))?;
     notes.insert(
         format!("imported.{}", stream.name()),
         file.display().to_string(),
     );
+    provenance.set(
+        stream,
+        Origin::Imported {
+            from: file.display().to_string(),
+        },
+    );
+    notes.insert(STREAMS_KEY.into(), provenance.to_note());
+    notes
+        .entry(PREPROCESSING_KEY.into())
+        .or_insert_with(|| Preprocessor::default().to_note());
     for k in [
         "format",
         "format_version",
@@ -217,14 +227,34 @@ fn import_torch7(file: &Path, stream: StreamKind, into: &Path, seed: u64) -> Res
     Ok(())
 }
 
+/// The metadata of a fresh initialisation: both streams untrained, the
+/// paper's preprocessing.
+fn init_notes(seed: u64) -> BTreeMap<String, String> {
+    let how = format!("torch7-default seed={seed} (depth: seed+1)");
+    let mut notes = BTreeMap::new();
+    notes.insert(
+        STREAMS_KEY.into(),
+        Provenance::initialised(&format!("mdqn init, {how}")).to_note(),
+    );
+    notes.insert(PREPROCESSING_KEY.into(), Preprocessor::default().to_note());
+    notes.insert("init".into(), how);
+    notes
+}
+
 fn infer(
     ckpt: &Path,
     dir: &Path,
     step: Option<u64>,
-    fusion: Normalisation,
+    fusion: Option<Normalisation>,
+    untrained: bool,
     json: bool,
 ) -> Result<()> {
-    let mut model = checkpoint::load(ckpt)?.model;
+    let loaded = checkpoint::load(ckpt)?;
+    let settings = CheckpointSettings::of(&loaded.metadata)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", ckpt.display()))?;
+    let mut model = loaded.model;
+    let fusion = fusion.unwrap_or(settings.fusion);
+    let pre = settings.preprocessor;
     let gray_steps = mdqn_frames::steps_in(dir, Camera::Gray)?;
     let depth_steps = mdqn_frames::steps_in(dir, Camera::Depth)?;
     let step = match step {
@@ -246,18 +276,32 @@ fn infer(
             }
         }
     };
-    let load = |cam: Camera, present: &[u64]| -> Result<Option<Tensor>> {
-        if !present.contains(&step) {
-            return Ok(None);
-        }
-        let v = mdqn_frames::load_state(dir, cam, step, FRAMES, SIDE)?;
-        Ok(Some(Tensor::from_vec(&[1, STATE_DIMS[0], SIDE, SIDE], v)?))
-    };
-    let gray = load(Camera::Gray, &gray_steps)?;
-    let depth = load(Camera::Depth, &depth_steps)?;
-    if gray.is_none() && depth.is_none() {
+    let have = [gray_steps.contains(&step), depth_steps.contains(&step)];
+    if have == [false, false] {
         bail!("{} has no frames of step {step}", dir.display());
     }
+    let choice = settings
+        .provenance
+        .select(have, untrained)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", ckpt.display()))?;
+    let load = |cam: Camera, used: bool| -> Result<Option<Tensor>> {
+        if !used {
+            return Ok(None);
+        }
+        let v = mdqn_frames::load_state(dir, cam, step, &pre)?;
+        Ok(Some(Tensor::from_vec(
+            &[1, pre.frames, pre.side, pre.side],
+            v,
+        )?))
+    };
+    let gray = load(Camera::Gray, choice.gray)?;
+    let depth = load(Camera::Depth, choice.depth)?;
+    let notes: Vec<String> = settings
+        .assumed
+        .iter()
+        .chain(&choice.notes)
+        .cloned()
+        .collect();
     let d = model.decide(gray, depth, fusion)?;
     let action = Action::from_index(d.action()).expect("four actions");
     if json {
@@ -268,6 +312,12 @@ fn infer(
             "fused": d.fused.values,
             "fusion": format!("{fusion:?}").to_lowercase(),
             "fusion_fell_back": d.fused.fell_back,
+            "streams": {
+                "gray": settings.provenance.gray.describe(),
+                "depth": settings.provenance.depth.describe(),
+            },
+            "notes": notes,
+            "preprocessing": pre.to_note(),
             "action": action.name(),
             "action_index": d.action(),
         });
@@ -282,6 +332,9 @@ fn infer(
                 .join(" ")
         };
         println!("step {step}");
+        for n in &notes {
+            println!("note: {n}");
+        }
         if let Some(q) = &d.gray {
             println!("gray   Q: {}", fmt(q));
         }

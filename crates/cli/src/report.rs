@@ -63,12 +63,11 @@ pub fn report(args: ReportArgs) -> Result<()> {
         format!("judged states of {}", args.test)
     };
     let validation = crate::eval::validation_set(args.validation_seeds)?;
-    let curve = crate::eval::curve(
-        &args.run,
-        &set,
-        validation.as_deref(),
-        Normalisation::Softmax,
-    )?;
+    // The fusion the run acted with.
+    let fusion = cfg
+        .as_ref()
+        .map_or(Normalisation::Softmax, mdqn_learn::ExperimentConfig::fusion);
+    let curve = crate::eval::curve(&args.run, &set, validation.as_deref(), fusion)?;
     let last_point = curve.last().context("the run has no episode checkpoint")?;
     let (last, e) = (last_point.episode, &last_point.test);
     let chosen = crate::eval::chosen(&curve);
@@ -194,11 +193,7 @@ pub fn report(args: ReportArgs) -> Result<()> {
                 b.iter().map(|&v| v as f32 / 255.0).collect(),
             )
         };
-        let d = model.decide(
-            Some(tensor(&s.gray)?),
-            Some(tensor(&s.depth)?),
-            Normalisation::Softmax,
-        )?;
+        let d = model.decide(Some(tensor(&s.gray)?), Some(tensor(&s.depth)?), fusion)?;
         let stem = format!("{i:02}_{}", s.scenario);
         let mut cells = Vec::new();
         for (cam, px) in [("grey", &s.gray), ("depth", &s.depth)] {

@@ -9,7 +9,6 @@ use clap::Args;
 use mdqn_learn::eval;
 use mdqn_learn::{ExperimentConfig, Run};
 use mdqn_model::checkpoint;
-use mdqn_model::fusion::Normalisation;
 
 /// Options of `mdqn train`.
 #[derive(Args)]
@@ -286,7 +285,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
             // Table I of the final agent on held-out simulator states.
             let set = crate::eval::test_set("sim", args.eval_seeds)?;
             let mut m = checkpoint::load(&dir.join("checkpoints/latest.safetensors"))?.model;
-            let e = eval::evaluate(&mut m, &set, Normalisation::Softmax)?;
+            let e = eval::evaluate(&mut m, &set, cfg.fusion())?;
             println!("Table I on {} held-out simulator states:", set.len());
             print!("{}", eval::table(&e));
         }
@@ -352,7 +351,7 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
             }
         }
         let mut m = checkpoint::load(&dir.join("checkpoints/latest.safetensors"))?.model;
-        let e = eval::evaluate(&mut m, &set, Normalisation::Softmax)?;
+        let e = eval::evaluate(&mut m, &set, cfg.fusion())?;
         println!(
             "penalty {p}: TPR {:.1}%, accuracy {:.1}%",
             100.0 * e.fused.true_positive_rate,

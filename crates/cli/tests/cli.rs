@@ -66,7 +66,7 @@ fn init_then_infer_matches_the_library() {
     write_step(&state, 17, true);
     let out = run_ok(
         mdqn()
-            .args(["infer", "--json", "--checkpoint"])
+            .args(["infer", "--untrained", "--json", "--checkpoint"])
             .arg(&ckpt)
             .arg("--state")
             .arg(&state),
@@ -76,7 +76,8 @@ fn init_then_infer_matches_the_library() {
     // The same computation in-process.
     let mut model = mdqn_model::checkpoint::load(&ckpt).unwrap().model;
     let load = |cam| {
-        let s = mdqn_frames::load_state(&state, cam, 17, 8, 198).unwrap();
+        let s = mdqn_frames::load_state(&state, cam, 17, &mdqn_frames::Preprocessor::default())
+            .unwrap();
         Some(mdqn_engine::Tensor::from_vec(&[1, 8, 198, 198], s).unwrap())
     };
     let d = model
@@ -100,7 +101,7 @@ fn init_then_infer_matches_the_library() {
     // Text output names the decision.
     let text = run_ok(
         mdqn()
-            .args(["infer", "--checkpoint"])
+            .args(["infer", "--untrained", "--checkpoint"])
             .arg(&ckpt)
             .arg("--state")
             .arg(&state),
@@ -116,7 +117,7 @@ fn depth_only_steps_use_the_depth_stream_alone() {
     write_step(dir.path(), 5, false);
     let out = run_ok(
         mdqn()
-            .args(["infer", "--json", "--checkpoint"])
+            .args(["infer", "--untrained", "--json", "--checkpoint"])
             .arg(&ckpt)
             .arg("--state")
             .arg(dir.path()),
@@ -216,7 +217,7 @@ fn infer_matches_pytorch_loading_the_same_checkpoint() {
     write_step(dir.path(), 2, true);
     let ours: serde_json::Value = serde_json::from_str(&run_ok(
         mdqn()
-            .args(["infer", "--json", "--checkpoint"])
+            .args(["infer", "--untrained", "--json", "--checkpoint"])
             .arg(&ckpt)
             .arg("--state")
             .arg(dir.path()),

@@ -359,16 +359,17 @@ pub fn steps_in(dir: &Path, camera: Camera) -> Result<Vec<u64>, FrameError> {
     Ok(steps)
 }
 
-/// Reads the eight frames of one step of one camera and preprocesses them
-/// to the network's input: `8 × side × side` values in [0, 1].
+/// Reads the frames of one step of one camera (the authors' naming) and
+/// preprocesses them as `pre` does for acting and learning: the network's
+/// input, `frames × side × side` values in [0, 1].
 pub fn load_state(
     dir: &Path,
     camera: Camera,
     step: u64,
-    frames: usize,
-    side: usize,
+    pre: &Preprocessor,
 ) -> Result<Vec<f32>, FrameError> {
-    let mut out = Vec::with_capacity(frames * side * side);
+    let frames = pre.frames;
+    let mut read = Vec::with_capacity(frames);
     for i in 1..=frames {
         let path = frame_path(dir, camera, step, i);
         if !path.exists() {
@@ -379,16 +380,99 @@ pub fn load_state(
                 camera.prefix()
             )));
         }
-        let f = read_png(&path)?;
-        out.extend(scale_bilinear_torch(
-            &f.to_unit(),
-            f.width,
-            f.height,
-            side,
-            side,
-        ));
+        read.push(read_png(&path)?);
     }
-    Ok(out)
+    Ok(pre.to_input(&pre.state_u8(&read)))
+}
+
+/// How camera frames become the network's input, the one owner of that
+/// fact: each frame scaled to `side`×`side` as Torch7's `image.scale`
+/// (bilinear), 16-bit depth mapped through `depth`, quantised to 8 bits,
+/// `frames` of them stacked; the network sees the bytes divided by 255.
+/// Acting, learning, `infer`, evaluation and judging use it, and each
+/// checkpoint records it ([`Preprocessor::to_note`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Preprocessor {
+    /// How 16-bit depth becomes 8 bits.
+    pub depth: DepthRange,
+    /// Frames per state (8).
+    pub frames: usize,
+    /// Side of each scaled frame (198).
+    pub side: usize,
+}
+
+impl Default for Preprocessor {
+    fn default() -> Self {
+        Preprocessor::new(DepthRange::default())
+    }
+}
+
+impl Preprocessor {
+    /// The paper's 8 frames of 198×198, with `depth`.
+    pub fn new(depth: DepthRange) -> Preprocessor {
+        Preprocessor {
+            depth,
+            frames: 8,
+            side: 198,
+        }
+    }
+
+    /// Bytes of one camera's state.
+    pub fn state_len(&self) -> usize {
+        self.frames * self.side * self.side
+    }
+
+    /// One camera's state as bytes (what the replay memory and the
+    /// dataset's `states` cache hold).
+    pub fn state_u8(&self, frames: &[Frame]) -> Vec<u8> {
+        preprocess_u8(frames, self.side, &self.depth)
+    }
+
+    /// The network's input from a state's bytes.
+    pub fn to_input(&self, state: &[u8]) -> Vec<f32> {
+        state.iter().map(|&v| v as f32 / 255.0).collect()
+    }
+
+    /// The checkpoint metadata entry (JSON) that records this preprocessing.
+    pub fn to_note(&self) -> String {
+        serde_json::json!({
+            "scale": "torch7-bilinear",
+            "quantise": "u8",
+            "frames": self.frames,
+            "side": self.side,
+            "depth_near_mm": self.depth.near_mm,
+            "depth_far_mm": self.depth.far_mm,
+        })
+        .to_string()
+    }
+
+    /// Reads [`Preprocessor::to_note`]'s entry, refusing one this code
+    /// does not compute the same way.
+    pub fn from_note(note: &str) -> Result<Preprocessor, String> {
+        let v: serde_json::Value =
+            serde_json::from_str(note).map_err(|e| format!("preprocessing entry {note:?}: {e}"))?;
+        let num = |k: &str| {
+            v[k].as_f64()
+                .ok_or_else(|| format!("preprocessing entry {note:?} lacks {k}"))
+        };
+        for (k, want) in [("scale", "torch7-bilinear"), ("quantise", "u8")] {
+            if v[k].as_str() != Some(want) {
+                return Err(format!(
+                    "preprocessing entry {note:?}: {k} is not {want:?}, the only one this mdqn computes"
+                ));
+            }
+        }
+        let p = Preprocessor {
+            depth: DepthRange {
+                near_mm: num("depth_near_mm")? as f32,
+                far_mm: num("depth_far_mm")? as f32,
+            },
+            frames: num("frames")? as usize,
+            side: num("side")? as usize,
+        };
+        p.depth.check()?;
+        Ok(p)
+    }
 }
 
 /// How 16-bit depth (millimetres) becomes the network's 8-bit input.
@@ -414,6 +498,18 @@ impl Default for DepthRange {
 }
 
 impl DepthRange {
+    /// Refuses a range that maps nothing: both ends finite, near < far.
+    pub fn check(&self) -> Result<(), String> {
+        let (n, f) = (self.near_mm, self.far_mm);
+        if n.is_finite() && f.is_finite() && n >= 0.0 && n < f {
+            Ok(())
+        } else {
+            Err(format!(
+                "depth range {n}…{f} mm: near and far must be finite, 0 ≤ near < far"
+            ))
+        }
+    }
+
     /// A 16-bit depth sample in [0, 1].
     pub fn unit(&self, mm: u16) -> f32 {
         if mm == 0 {

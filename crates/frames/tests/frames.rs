@@ -3,7 +3,7 @@
 
 use mdqn_frames::{
     frame_path, load_state, read_png, scale_bilinear_torch, steps_in, write_png, Camera, Frame,
-    FrameError,
+    FrameError, Preprocessor,
 };
 
 /// Torch7's algorithm written out directly, one line at a time with strides,
@@ -148,10 +148,10 @@ fn steps_are_found_and_incomplete_steps_refused() {
         write_png(&frame_path(dir.path(), Camera::Gray, 42, i), &f).unwrap();
     }
     assert_eq!(steps_in(dir.path(), Camera::Depth).unwrap(), vec![42]);
-    let s = load_state(dir.path(), Camera::Depth, 42, 8, 198).unwrap();
+    let s = load_state(dir.path(), Camera::Depth, 42, &Preprocessor::default()).unwrap();
     assert_eq!(s.len(), 8 * 198 * 198);
     assert!(s.iter().all(|&v| (v - 128.0 / 255.0).abs() < 1e-6));
-    let e = load_state(dir.path(), Camera::Gray, 42, 8, 198)
+    let e = load_state(dir.path(), Camera::Gray, 42, &Preprocessor::default())
         .unwrap_err()
         .to_string();
     assert!(e.contains("image_42_8.png is missing"), "{e}");

@@ -249,6 +249,23 @@ impl ExperimentConfig {
         Ok(())
     }
 
+    /// How this experiment's frames become the network's input.
+    pub fn preprocessor(&self) -> mdqn_frames::Preprocessor {
+        mdqn_frames::Preprocessor::new(mdqn_frames::DepthRange {
+            near_mm: self.memory.depth_near_mm,
+            far_mm: self.memory.depth_far_mm,
+        })
+    }
+
+    /// The fusion of the streams' Q-values this experiment acts with.
+    pub fn fusion(&self) -> mdqn_model::Normalisation {
+        if self.policy.fusion == "sum-ratio" {
+            mdqn_model::Normalisation::SumRatio
+        } else {
+            mdqn_model::Normalisation::Softmax
+        }
+    }
+
     /// The TOML text of this configuration.
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("serialisable")

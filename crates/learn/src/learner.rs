@@ -27,13 +27,12 @@ use mdqn_data::replay::{Camera, ReplayConfig, ReplayMemory, StoredStep, STATE_BY
 use mdqn_data::{Dataset, DecisionRecord, EpisodeMeta, Judgement, RewardRule, StepRecord};
 use mdqn_engine::Tensor;
 use mdqn_env::{mix_seed as mix, Action, Environment, Observation};
-use mdqn_frames::DepthRange;
 use mdqn_model::checkpoint;
 use mdqn_model::fusion::{fuse, Normalisation};
 use mdqn_model::policy::LinearEpsilon;
 use mdqn_model::{
-    DqnConfig, GradReduction, Mdqn, Minibatch, NextValues, RmsPropConfig, RmsPropKind, StreamKind,
-    FRAMES, SIDE,
+    DqnConfig, GradReduction, Mdqn, Minibatch, NextValues, Origin, Provenance, RmsPropConfig,
+    RmsPropKind, StreamKind, FRAMES, SIDE,
 };
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -223,10 +222,7 @@ impl Run {
         ReplayConfig {
             capacity: cfg.memory.capacity,
             day_end_terminal: cfg.memory.day_end_terminal,
-            depth_range: DepthRange {
-                near_mm: cfg.memory.depth_near_mm,
-                far_mm: cfg.memory.depth_far_mm,
-            },
+            depth_range: cfg.preprocessor().depth,
         }
     }
 
@@ -364,7 +360,18 @@ impl Run {
             "progress".to_string(),
             serde_json::to_string(&self.progress).expect("serialisable"),
         );
-        notes.insert("experiment".to_string(), self.cfg.to_toml());
+        notes.insert(
+            crate::checkpointed::EXPERIMENT_KEY.to_string(),
+            self.cfg.to_toml(),
+        );
+        notes.insert(
+            crate::checkpointed::PREPROCESSING_KEY.to_string(),
+            self.cfg.preprocessor().to_note(),
+        );
+        notes.insert(
+            mdqn_model::provenance::STREAMS_KEY.to_string(),
+            self.provenance().to_note(),
+        );
         notes.insert(
             "tally".to_string(),
             serde_json::to_string(&self.tally).expect("serialisable"),
@@ -381,6 +388,32 @@ impl Run {
             &notes,
         )?;
         Ok(())
+    }
+
+    /// Where the streams come from: those the experiment trains are the
+    /// run's, however many updates they have had; the others stay as
+    /// initialised.
+    fn provenance(&self) -> Provenance {
+        let seed = self.cfg.experiment.seed;
+        let (use_g, use_d) = self.streams();
+        let mut p = Provenance::initialised(&format!(
+            "torch7-default seed={seed} (depth: seed+1), not trained by this run"
+        ));
+        for (kind, used) in [(StreamKind::Gray, use_g), (StreamKind::Depth, use_d)] {
+            if used {
+                let updates = self.model.stream(kind).optimizer.updates;
+                p.set(
+                    kind,
+                    Origin::Trained {
+                        from: format!(
+                            "mdqn train {}, seed {seed}, {updates} updates",
+                            self.dir.display()
+                        ),
+                    },
+                );
+            }
+        }
+        p
     }
 
     fn streams(&self) -> (bool, bool) {
@@ -400,11 +433,7 @@ impl Run {
     }
 
     fn fusion(&self) -> Normalisation {
-        if self.cfg.policy.fusion == "sum-ratio" {
-            Normalisation::SumRatio
-        } else {
-            Normalisation::Softmax
-        }
+        self.cfg.fusion()
     }
 
     /// Runs until every episode is done (or `stop` says so between steps

@@ -5,11 +5,13 @@
 
 #![warn(missing_docs)]
 
+pub mod checkpointed;
 pub mod config;
 pub mod eval;
 pub mod learner;
 pub mod oracle;
 pub mod tensorboard;
 
+pub use checkpointed::CheckpointSettings;
 pub use config::ExperimentConfig;
 pub use learner::{EpisodeFigures, LearnError, Phase, Progress, Run};

@@ -16,9 +16,11 @@ pub mod import;
 pub mod mdqn;
 pub mod optim;
 pub mod policy;
+pub mod provenance;
 
 pub use arch::{Action, ACTIONS, FRAMES, SIDE, STATE_DIMS, STATE_LEN};
 pub use dqn::{DqnConfig, GradReduction, Minibatch, NextValues, StreamDqn};
 pub use fusion::Normalisation;
 pub use mdqn::{Counters, Decision, Mdqn, StreamKind};
 pub use optim::{RmsPropConfig, RmsPropKind};
+pub use provenance::{Origin, Provenance, StreamChoice};
