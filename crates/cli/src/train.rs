@@ -114,9 +114,7 @@ impl ExperimentArgs {
         if let Some(v) = &self.url {
             sets.push(format!("pepper.url={v:?}"));
         }
-        for s in &sets {
-            cfg.set(s).map_err(anyhow::Error::msg)?;
-        }
+        cfg.set_all(&sets).map_err(anyhow::Error::msg)?;
         Ok(cfg)
     }
 }
@@ -279,6 +277,11 @@ pub fn train(args: TrainArgs) -> Result<()> {
             run.progress().episode,
             run.progress().phase
         );
+        // Stopped is not finished: 128 + SIGINT, as a shell reports it.
+        drop(run);
+        use std::io::Write;
+        let _ = std::io::stdout().flush();
+        std::process::exit(130);
     } else {
         println!("done: checkpoints in {}", dir.join("checkpoints").display());
         if cfg.environment.kind == "simulator" && args.eval_seeds > 0 {

@@ -157,8 +157,25 @@ impl ExperimentConfig {
         Ok(cfg)
     }
 
-    /// Sets one value by `section.key = value` (TOML syntax for the value).
+    /// Sets values by `section.key = value` in order, then checks the
+    /// whole (so that, say, both ends of the depth range can move).
+    pub fn set_all<S: AsRef<str>>(&mut self, assignments: &[S]) -> Result<(), String> {
+        let mut next = self.clone();
+        for a in assignments {
+            next.assign(a.as_ref())?;
+        }
+        next.check()?;
+        *self = next;
+        Ok(())
+    }
+
+    /// Sets one value by `section.key = value` (TOML syntax for the value)
+    /// and checks the result.
     pub fn set(&mut self, assignment: &str) -> Result<(), String> {
+        self.set_all(&[assignment])
+    }
+
+    fn assign(&mut self, assignment: &str) -> Result<(), String> {
         let (key, value) = assignment
             .split_once('=')
             .ok_or_else(|| format!("{assignment:?}: expected section.key=value"))?;
@@ -186,10 +203,11 @@ impl ExperimentConfig {
         *self = toml::Value::Table(base)
             .try_into()
             .map_err(|e: toml::de::Error| format!("{assignment:?}: {e}"))?;
-        self.check()
+        Ok(())
     }
 
-    fn check(&self) -> Result<(), String> {
+    /// Refuses a setting out of its range, naming it and the range.
+    pub fn check(&self) -> Result<(), String> {
         let p = self.experiment.interaction_period_s;
         if !(p.is_finite() && p >= 0.0) {
             return Err(format!(
@@ -245,6 +263,124 @@ impl ExperimentConfig {
             || self.memory.capacity == 0
         {
             return Err("minibatch, minibuffer and capacity must be positive".into());
+        }
+        self.check_ranges()
+    }
+
+    /// Every number within the range where it means something: a NaN, an
+    /// infinity or an impossible value would otherwise train silently into
+    /// NaN weights or run no episode.
+    fn check_ranges(&self) -> Result<(), String> {
+        fn within(name: &str, v: f64, ok: impl Fn(f64) -> bool, range: &str) -> Result<(), String> {
+            if v.is_finite() && ok(v) {
+                Ok(())
+            } else {
+                Err(format!("{name} = {v}: use {range}"))
+            }
+        }
+        let unit = |v: f64| (0.0..=1.0).contains(&v);
+        let positive = |v: f64| v > 0.0;
+        let non_negative = |v: f64| v >= 0.0;
+        let (e, p, t, m, r) = (
+            &self.experiment,
+            &self.policy,
+            &self.training,
+            &self.memory,
+            &self.reward,
+        );
+        if e.episodes == 0 {
+            return Err("experiment.episodes = 0: use at least 1".into());
+        }
+        if e.steps_per_episode == 0 {
+            return Err("experiment.steps_per_episode = 0: use at least 1".into());
+        }
+        within(
+            "policy.epsilon_start",
+            p.epsilon_start,
+            unit,
+            "a probability in [0, 1]",
+        )?;
+        within(
+            "policy.epsilon_end",
+            p.epsilon_end,
+            unit,
+            "a probability in [0, 1]",
+        )?;
+        within(
+            "training.gamma",
+            t.gamma as f64,
+            unit,
+            "a discount in [0, 1]",
+        )?;
+        within(
+            "training.learning_rate",
+            t.learning_rate as f64,
+            positive,
+            "a finite rate > 0",
+        )?;
+        within(
+            "training.decay",
+            t.decay as f64,
+            |v| (0.0..1.0).contains(&v),
+            "a decay in [0, 1)",
+        )?;
+        within(
+            "training.rms_epsilon",
+            t.rms_epsilon as f64,
+            positive,
+            "a finite value > 0",
+        )?;
+        within(
+            "training.td_clip",
+            t.td_clip as f64,
+            non_negative,
+            "a finite bound ≥ 0 (0: no clipping)",
+        )?;
+        if t.target_sync_episodes == 0 {
+            return Err("training.target_sync_episodes = 0: use at least 1".into());
+        }
+        if t.checkpoint_every_minibatches == 0 {
+            return Err("training.checkpoint_every_minibatches = 0: use at least 1".into());
+        }
+        within(
+            "memory.depth_near_mm",
+            m.depth_near_mm as f64,
+            non_negative,
+            "millimetres ≥ 0",
+        )?;
+        within(
+            "memory.depth_far_mm",
+            m.depth_far_mm as f64,
+            |v| v > m.depth_near_mm as f64,
+            &format!(
+                "millimetres beyond memory.depth_near_mm ({})",
+                m.depth_near_mm
+            ),
+        )?;
+        for (name, v) in [
+            ("reward.threshold", r.threshold),
+            ("reward.success", r.success),
+            ("reward.penalty", r.penalty),
+        ] {
+            within(name, v, |_| true, "a finite number")?;
+        }
+        for (name, v) in [
+            ("reward.cost_look", r.cost_look),
+            ("reward.cost_wave", r.cost_wave),
+            ("reward.cost_handshake", r.cost_handshake),
+        ] {
+            within(name, v, non_negative, "a finite cost ≥ 0")?;
+        }
+        for (name, v) in [
+            ("pepper.frame_interval_s", self.pepper.frame_interval_s),
+            ("pepper.handshake_wait_s", self.pepper.handshake_wait_s),
+            ("pepper.call_timeout_s", self.pepper.call_timeout_s),
+            ("pepper.reconnect_for_s", self.pepper.reconnect_for_s),
+            ("ros2.frame_timeout_s", self.ros2.frame_timeout_s),
+            ("ros2.pair_tolerance_s", self.ros2.pair_tolerance_s),
+            ("ros2.handshake_wait_s", self.ros2.handshake_wait_s),
+        ] {
+            within(name, v, non_negative, "seconds ≥ 0")?;
         }
         Ok(())
     }

@@ -160,6 +160,8 @@ impl Tally {
 
 /// A run of Algorithm 1.
 pub struct Run {
+    /// The run directory's lock, held while the run is open.
+    _lock: std::fs::File,
     dir: PathBuf,
     cfg: ExperimentConfig,
     model: Mdqn,
@@ -238,8 +240,21 @@ impl Run {
             message,
         };
         std::fs::create_dir_all(Self::ckpt_dir(dir)).map_err(|e| run_err(dir, e.to_string()))?;
+        let lock = lock_run_dir(dir)?;
         let cfg_path = dir.join("config.toml");
         let latest = Self::ckpt_dir(dir).join("latest.safetensors");
+        let dataset_path = dir.join("dataset.sqlite");
+        if latest.exists() && !dataset_path.exists() {
+            return Err(run_err(
+                &dataset_path,
+                format!(
+                    "is missing, but {} says the run has begun: its recorded steps are the \
+                     replay memory and cannot be made anew. Put the dataset back, or start \
+                     a new run in another directory",
+                    latest.display()
+                ),
+            ));
+        }
         let cfg = if cfg_path.exists() {
             crate::config::ExperimentConfig::from_file(&cfg_path)
                 .map_err(|e| run_err(&cfg_path, e.message))?
@@ -251,7 +266,7 @@ impl Run {
             std::fs::write(&cfg_path, text).map_err(|e| run_err(&cfg_path, e.to_string()))?;
             cfg
         };
-        let dataset = Dataset::open_or_create(&dir.join("dataset.sqlite"))?;
+        let dataset = Dataset::open_or_create(&dataset_path)?;
         let (model, progress, tally, finished) = if latest.exists() {
             let l = checkpoint::load(&latest)?;
             let progress: Progress = l
@@ -294,6 +309,7 @@ impl Run {
             None
         };
         let mut run = Run {
+            _lock: lock,
             dir: dir.to_path_buf(),
             events,
             memory: ReplayMemory::new(Self::replay_config(&cfg)),
@@ -1020,6 +1036,58 @@ impl Run {
         self.tally.training_seconds = trained_before + clock.elapsed().as_secs_f64();
         Ok(true)
     }
+}
+
+/// The name of a run directory's lock file.
+pub const LOCK_FILE: &str = "lock";
+
+/// Takes the run directory's exclusive lock (an advisory `flock` on
+/// `lock`, released when the returned file closes, also when the process
+/// dies) and writes this process's id into it. A second process refuses at
+/// once, naming the holder: two processes on one run would train on stale
+/// memories and overwrite each other's checkpoints.
+fn lock_run_dir(dir: &Path) -> Result<std::fs::File, LearnError> {
+    use std::io::{Read, Seek, Write};
+    let path = dir.join(LOCK_FILE);
+    let err = |message: String| LearnError::Run {
+        path: path.clone(),
+        message,
+    };
+    let mut f = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .map_err(|e| err(e.to_string()))?;
+    match f.try_lock() {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => {
+            let mut holder = String::new();
+            let _ = f.read_to_string(&mut holder);
+            let holder = holder.trim();
+            let who = if holder.is_empty() {
+                "another process".to_string()
+            } else {
+                format!("process {holder}")
+            };
+            return Err(err(format!(
+                "the run {} is in use by {who}; wait for it to end or stop it \
+                 (Ctrl-C, or kill {}), then run this again",
+                dir.display(),
+                if holder.is_empty() { "it" } else { holder }
+            )));
+        }
+        Err(std::fs::TryLockError::Error(e)) => {
+            return Err(err(format!("cannot lock the run directory: {e}")))
+        }
+    }
+    f.set_len(0)
+        .and_then(|_| f.rewind())
+        .and_then(|_| writeln!(f, "{}", std::process::id()))
+        .and_then(|_| f.flush())
+        .map_err(|e| err(e.to_string()))?;
+    Ok(f)
 }
 
 fn unix_now() -> f64 {

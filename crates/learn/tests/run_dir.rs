@@ -1,0 +1,123 @@
+//! The run directory is checked before it is trusted: one process at a
+//! time, no dataset made anew under checkpoints that need it, and no
+//! setting out of its range.
+
+use mdqn_learn::{ExperimentConfig, Run};
+
+fn small() -> ExperimentConfig {
+    let mut c = ExperimentConfig::default();
+    c.set_all(&[
+        "experiment.episodes=1",
+        "experiment.steps_per_episode=3",
+        "training.minibuffer=4",
+        "training.minibatch=2",
+        "training.experience_replays=1",
+    ])
+    .unwrap();
+    c
+}
+
+#[test]
+fn a_second_process_on_a_run_is_refused_naming_the_holder() {
+    let dir = tempfile::tempdir().unwrap();
+    let first = Run::open(dir.path(), small()).unwrap().quiet();
+    let err = Run::open(dir.path(), small())
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(
+        err.contains("in use by process") && err.contains(&std::process::id().to_string()),
+        "{err}"
+    );
+    // Released with the run.
+    drop(first);
+    Run::open(dir.path(), small()).unwrap();
+}
+
+#[test]
+fn a_missing_dataset_is_not_made_anew_under_existing_checkpoints() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = small();
+    let mut sim = mdqn_sim::Simulator::new(mdqn_sim::SimConfig {
+        seed: cfg.experiment.seed,
+        steps_per_episode: 3,
+        ..mdqn_sim::SimConfig::default()
+    })
+    .unwrap();
+    Run::open(dir.path(), cfg.clone())
+        .unwrap()
+        .quiet()
+        .run(&mut sim, &|| false)
+        .unwrap();
+    for ext in ["", "-wal", "-shm"] {
+        let _ = std::fs::remove_file(dir.path().join(format!("dataset.sqlite{ext}")));
+    }
+    let err = Run::open(dir.path(), cfg)
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(
+        err.contains("dataset.sqlite")
+            && err.contains("is missing")
+            && err.contains("Put the dataset back"),
+        "{err}"
+    );
+    assert!(!dir.path().join("dataset.sqlite").exists(), "made anew");
+}
+
+#[test]
+fn settings_out_of_their_range_are_refused_naming_setting_and_range() {
+    for (set, says) in [
+        (
+            "training.gamma=nan",
+            "training.gamma = NaN: use a discount in [0, 1]",
+        ),
+        ("training.gamma=1.5", "training.gamma = 1.5"),
+        (
+            "training.learning_rate=inf",
+            "training.learning_rate = inf: use a finite rate > 0",
+        ),
+        ("training.learning_rate=-1", "training.learning_rate = -1"),
+        (
+            "policy.epsilon_start=2.0",
+            "policy.epsilon_start = 2: use a probability in [0, 1]",
+        ),
+        ("policy.epsilon_end=-0.1", "policy.epsilon_end"),
+        (
+            "experiment.episodes=0",
+            "experiment.episodes = 0: use at least 1",
+        ),
+        (
+            "experiment.steps_per_episode=0",
+            "experiment.steps_per_episode = 0",
+        ),
+        (
+            "reward.cost_wave=-0.5",
+            "reward.cost_wave = -0.5: use a finite cost ≥ 0",
+        ),
+        ("reward.cost_look=nan", "reward.cost_look"),
+        (
+            "reward.penalty=-inf",
+            "reward.penalty = -inf: use a finite number",
+        ),
+        (
+            "memory.depth_far_mm=300",
+            "memory.depth_far_mm = 300: use millimetres beyond memory.depth_near_mm (400)",
+        ),
+        ("memory.depth_near_mm=nan", "memory.depth_near_mm"),
+        ("training.rms_epsilon=0", "training.rms_epsilon"),
+    ] {
+        let mut c = ExperimentConfig::default();
+        let before = c.clone();
+        let err = c.set(set).expect_err(set);
+        assert!(err.contains(says), "{set}: {err}");
+        assert_eq!(c, before, "{set}: a refused setting changes nothing");
+    }
+    // Both ends of the range may move together, in either order.
+    let mut c = ExperimentConfig::default();
+    c.set_all(&["memory.depth_near_mm=5000", "memory.depth_far_mm=8000"])
+        .unwrap();
+    // An experiment file is checked the same way.
+    let err = ExperimentConfig::from_toml("[training]\ngamma = nan\n").unwrap_err();
+    assert!(err.contains("training.gamma"), "{err}");
+}
