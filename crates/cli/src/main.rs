@@ -90,7 +90,6 @@ enum Command {
     Eval(eval::EvalArgs),
     /// One agent per failure penalty, and the true positive rate against it (Fig. 8).
     Sweep(train::SweepArgs),
-    /// The social simulator: list and render scenarios, time a step.
     /// One Markdown page of a run: Table I, the curve, the episodes, example
     /// decisions (Fig. 5).
     Report(report::ReportArgs),
@@ -99,6 +98,7 @@ enum Command {
         #[command(subcommand)]
         what: robot::RobotCommand,
     },
+    /// The social simulator: list and render scenarios, time a step.
     Sim {
         #[command(subcommand)]
         what: sim::SimCommand,
@@ -361,5 +361,28 @@ mod tests {
     fn the_command_line_is_consistent() {
         use clap::CommandFactory;
         super::Cli::command().debug_assert();
+    }
+
+    /// Each subcommand's help is its own (`report` once had `sim`'s).
+    #[test]
+    fn each_subcommand_has_its_own_help() {
+        use clap::CommandFactory;
+        let cli = super::Cli::command();
+        let about = |name: &str| {
+            cli.find_subcommand(name)
+                .and_then(|c| c.get_about())
+                .map(|a| a.to_string())
+                .unwrap_or_default()
+        };
+        assert!(
+            about("report").starts_with("One Markdown page"),
+            "{}",
+            about("report")
+        );
+        assert!(
+            about("sim").starts_with("The social simulator"),
+            "{}",
+            about("sim")
+        );
     }
 }
