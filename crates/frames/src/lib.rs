@@ -55,7 +55,12 @@ impl Frame {
     }
 }
 
-/// Reads a grey (or colour, converted with Rec. 601 luma) PNG of 8 or 16 bits.
+/// The most pixels a frame may have: a camera frame has a few megapixels,
+/// and a decoded 60000×60000 image would take 21 GB and a minute.
+pub const MAX_FRAME_PIXELS: u64 = 4096 * 4096;
+
+/// Reads a grey (or colour, converted with Rec. 601 luma) PNG of 8 or 16
+/// bits, of at most [`MAX_FRAME_PIXELS`].
 pub fn read_png(path: &Path) -> Result<Frame, FrameError> {
     let file = fs::File::open(path).map_err(|source| FrameError::Io {
         path: path.to_path_buf(),
@@ -70,6 +75,13 @@ pub fn read_png(path: &Path) -> Result<Frame, FrameError> {
     let mut reader = decoder
         .read_info()
         .map_err(|e| derr(format!("not a readable PNG ({e})")))?;
+    let (w, h) = (reader.info().width as u64, reader.info().height as u64);
+    if w * h > MAX_FRAME_PIXELS {
+        return Err(derr(format!(
+            "{w}×{h} pixels is no camera frame (at most {MAX_FRAME_PIXELS} pixels, \
+             4096×4096); scale it down to the camera's size"
+        )));
+    }
     let mut buf = vec![
         0;
         reader

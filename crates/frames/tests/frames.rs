@@ -156,3 +156,48 @@ fn steps_are_found_and_incomplete_steps_refused() {
         .to_string();
     assert!(e.contains("image_42_8.png is missing"), "{e}");
 }
+
+/// CRC-32 of PNG chunks (ISO 3309), bit by bit.
+fn crc32(bytes: &[u8]) -> u32 {
+    let mut c = 0xFFFF_FFFFu32;
+    for &b in bytes {
+        c ^= b as u32;
+        for _ in 0..8 {
+            c = if c & 1 != 0 {
+                0xEDB8_8320 ^ (c >> 1)
+            } else {
+                c >> 1
+            };
+        }
+    }
+    !c
+}
+
+#[test]
+fn a_huge_png_is_refused_before_it_is_decoded() {
+    // A few hundred bytes that claim 60000×60000 grey pixels.
+    let mut png = b"\x89PNG\r\n\x1a\n".to_vec();
+    let mut chunk = |kind: &[u8], data: &[u8]| {
+        png.extend((data.len() as u32).to_be_bytes());
+        let body: Vec<u8> = kind.iter().chain(data).copied().collect();
+        png.extend(&body);
+        png.extend(crc32(&body).to_be_bytes());
+    };
+    let mut ihdr = Vec::new();
+    ihdr.extend(60_000u32.to_be_bytes());
+    ihdr.extend(60_000u32.to_be_bytes());
+    ihdr.extend([8, 0, 0, 0, 0]);
+    chunk(b"IHDR", &ihdr);
+    chunk(b"IDAT", &[0x78, 0x9c, 0x03, 0x00, 0x00, 0x00, 0x00, 0x01]);
+    chunk(b"IEND", &[]);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("huge.png");
+    std::fs::write(&path, &png).unwrap();
+    let t = std::time::Instant::now();
+    let e = read_png(&path).unwrap_err().to_string();
+    assert!(
+        e.contains("huge.png") && e.contains("60000×60000") && e.contains("scale it down"),
+        "{e}"
+    );
+    assert!(t.elapsed() < std::time::Duration::from_secs(1));
+}
