@@ -302,6 +302,9 @@ impl Run {
                 None,
             )
         };
+        if latest.exists() {
+            check_progress(&latest, &progress, &cfg, &dataset)?;
+        }
         let events = if cfg.experiment.tensorboard {
             let tb = dir.join("tensorboard");
             Some(EventWriter::create(&tb).map_err(|e| run_err(&tb, e.to_string()))?)
@@ -1036,6 +1039,58 @@ impl Run {
         self.tally.training_seconds = trained_before + clock.elapsed().as_secs_f64();
         Ok(true)
     }
+}
+
+/// Refuses a checkpoint whose position does not fit the experiment or the
+/// dataset beside it (a checkpoint or dataset of another run, or an old
+/// copy of one), which would otherwise end or train the run wrongly.
+fn check_progress(
+    latest: &Path,
+    progress: &Progress,
+    cfg: &ExperimentConfig,
+    dataset: &Dataset,
+) -> Result<(), LearnError> {
+    let e = progress.episode;
+    let refuse = |what: String| LearnError::Run {
+        path: latest.to_path_buf(),
+        message: format!(
+            "says the run is at episode {e} ({:?}), but {what}; restore the checkpoint \
+             and dataset of one moment (or start a new run in another directory)",
+            progress.phase
+        ),
+    };
+    if e == 0 || e > cfg.experiment.episodes {
+        return Err(refuse(format!(
+            "the experiment has episodes 1 to {}",
+            cfg.experiment.episodes
+        )));
+    }
+    if let Phase::Train { replay, .. } = progress.phase {
+        if replay > cfg.training.experience_replays {
+            return Err(refuse(format!(
+                "an episode has {} experience replays",
+                cfg.training.experience_replays
+            )));
+        }
+    }
+    let ids: Vec<u64> = dataset
+        .episodes()?
+        .iter()
+        .filter(|x| x.steps > 0)
+        .map(|x| x.id as u64)
+        .collect();
+    let done: Vec<u64> = (1..e).collect();
+    let fits = match progress.phase {
+        // The day in progress may have recorded steps, or none yet.
+        Phase::Generate => ids == done || ids == (1..=e).collect::<Vec<_>>(),
+        _ => ids == (1..=e).collect::<Vec<_>>(),
+    };
+    if !fits {
+        return Err(refuse(format!(
+            "the dataset holds steps of episodes {ids:?}"
+        )));
+    }
+    Ok(())
 }
 
 /// The name of a run directory's lock file.

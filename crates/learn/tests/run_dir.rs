@@ -121,3 +121,58 @@ fn settings_out_of_their_range_are_refused_naming_setting_and_range() {
     let err = ExperimentConfig::from_toml("[training]\ngamma = nan\n").unwrap_err();
     assert!(err.contains("training.gamma"), "{err}");
 }
+
+#[test]
+fn a_checkpoint_whose_progress_does_not_fit_the_dataset_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = small();
+    cfg.set("experiment.episodes=3").unwrap();
+    let mut sim = mdqn_sim::Simulator::new(mdqn_sim::SimConfig {
+        seed: cfg.experiment.seed,
+        steps_per_episode: 3,
+        ..mdqn_sim::SimConfig::default()
+    })
+    .unwrap();
+    // Stopped during day 2.
+    let calls = std::cell::Cell::new(0);
+    Run::open(dir.path(), cfg.clone())
+        .unwrap()
+        .quiet()
+        .run(&mut sim, &|| {
+            calls.set(calls.get() + 1);
+            calls.get() > 6
+        })
+        .unwrap();
+    let latest = dir.path().join("checkpoints/latest.safetensors");
+    let l = mdqn_model::checkpoint::load(&latest).unwrap();
+    let progress = l.metadata["progress"].clone();
+    assert!(progress.contains(r#""episode":2"#), "{progress}");
+    // Moved on (a checkpoint of a later moment, or an edit), with a valid checksum.
+    for (from, to, says) in [
+        (
+            r#""episode":2"#,
+            r#""episode":3"#,
+            "the dataset holds steps of episodes [1",
+        ),
+        (
+            r#""episode":2"#,
+            r#""episode":6"#,
+            "the experiment has episodes 1 to 3",
+        ),
+    ] {
+        let mut meta = l.metadata.clone();
+        meta.insert("progress".into(), progress.replace(from, to));
+        mdqn_model::checkpoint::save(&l.model, &latest, &meta).unwrap();
+        let err = Run::open(dir.path(), cfg.clone())
+            .err()
+            .expect(to)
+            .to_string();
+        assert!(
+            err.contains("latest.safetensors") && err.contains(says),
+            "{err}"
+        );
+    }
+    // The right one resumes.
+    mdqn_model::checkpoint::save(&l.model, &latest, &l.metadata).unwrap();
+    Run::open(dir.path(), cfg).unwrap();
+}

@@ -7,8 +7,9 @@
 //! loads a stream with
 //! `net.load_state_dict({k[5:]: v for k, v in sd.items() if k.startswith("gray.")})`.
 //! Metadata (all strings, in the safetensors header): `format` (`mdqn`),
-//! `format_version`, `architecture`, `optimizer` and `counters` (JSON), and
-//! free-form notes such as where a stream was imported from.
+//! `format_version`, `architecture`, `optimizer` and `counters` (JSON),
+//! `checksum` (BLAKE3 over the tensors and the other entries, verified on
+//! load), and notes such as where each stream comes from (`streams`).
 //!
 //! Files are written atomically: a temporary file beside the target, fsync,
 //! rename, fsync of the directory. A crash leaves the old checkpoint or the
@@ -149,12 +150,55 @@ pub fn save(
         serde_json::json!({"episodes": c.episodes, "steps": c.steps, "updates": c.updates})
             .to_string(),
     );
+    meta.remove(CHECKSUM_KEY);
+    let sum = checksum(
+        bytes
+            .iter()
+            .map(|(k, (d, b))| (*k, d.as_slice(), b.as_slice())),
+        &meta,
+    );
+    meta.insert(CHECKSUM_KEY.into(), sum);
     let data =
         safetensors::tensor::serialize(views, Some(meta)).map_err(|e| CheckpointError::Format {
             path: path.to_path_buf(),
             message: e.to_string(),
         })?;
     write_atomic(path, &data)
+}
+
+/// The metadata entry holding the checkpoint's checksum.
+pub const CHECKSUM_KEY: &str = "checksum";
+
+/// BLAKE3 over every tensor (name, shape, bytes) and every other metadata
+/// entry, in name order, each length-prefixed: a flipped byte anywhere in
+/// the file's content changes it.
+fn checksum<'a>(
+    tensors: impl Iterator<Item = (&'a str, &'a [usize], &'a [u8])>,
+    meta: &HashMap<String, String>,
+) -> String {
+    let mut h = blake3::Hasher::new();
+    let mut put = |b: &[u8]| {
+        h.update(&(b.len() as u64).to_le_bytes());
+        h.update(b);
+    };
+    let mut tensors: Vec<_> = tensors.collect();
+    tensors.sort_by_key(|t| t.0);
+    for (name, dims, bytes) in tensors {
+        put(name.as_bytes());
+        let dims: Vec<u8> = dims
+            .iter()
+            .flat_map(|&d| (d as u64).to_le_bytes())
+            .collect();
+        put(&dims);
+        put(bytes);
+    }
+    let mut entries: Vec<_> = meta.iter().filter(|(k, _)| *k != CHECKSUM_KEY).collect();
+    entries.sort();
+    for (k, v) in entries {
+        put(k.as_bytes());
+        put(v.as_bytes());
+    }
+    format!("blake3:{}", h.finalize().to_hex())
 }
 
 /// Writes `data` to `path` through a temporary file, fsync and rename.
@@ -265,6 +309,29 @@ pub fn load(path: &Path) -> Result<Loaded, CheckpointError> {
             path: path.to_path_buf(),
             problems,
         });
+    }
+    // (Checkpoints written before the checksum have none.)
+    if let Some(want) = metadata.get(CHECKSUM_KEY) {
+        let meta: HashMap<String, String> = metadata.clone().into_iter().collect();
+        let tensors: Vec<(String, Vec<usize>, &[u8])> = st
+            .tensors()
+            .into_iter()
+            .map(|(n, t)| (n, t.shape().to_vec(), t.data()))
+            .collect();
+        let got = checksum(
+            tensors
+                .iter()
+                .map(|(n, d, b)| (n.as_str(), d.as_slice(), *b)),
+            &meta,
+        );
+        if &got != want {
+            return Err(fmt_err(
+                "checksum mismatch: its tensors or metadata changed after it was written \
+                 (damaged or edited). Use another checkpoint (the run's episode_<k>.safetensors) \
+                 or write it again"
+                    .into(),
+            ));
+        }
     }
     let values = |name: &str| -> Vec<f32> {
         let t = st.tensor(name).expect("checked above");

@@ -491,3 +491,34 @@ fn the_authors_model_imports() {
         .unwrap();
     assert!(d.depth.unwrap().iter().all(|v| v.is_finite()));
 }
+
+#[test]
+fn a_changed_byte_in_tensors_or_metadata_fails_the_checksum() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("m.safetensors");
+    let mut notes = BTreeMap::new();
+    notes.insert("progress".to_string(), r#"{"episode":2}"#.to_string());
+    checkpoint::save(&trained_model(), &path, &notes).unwrap();
+    let good = std::fs::read(&path).unwrap();
+    assert!(checkpoint::load(&path).is_ok());
+    // One digit of the metadata, as a hand edit would.
+    let at = good
+        .windows(11)
+        .position(|w| w == br#"episode\":2"#)
+        .expect("the progress note in the header");
+    let mut edited = good.clone();
+    edited[at + 10] = b'6';
+    std::fs::write(&path, &edited).unwrap();
+    let e = checkpoint::load(&path).unwrap_err().to_string();
+    assert!(
+        e.contains("m.safetensors") && e.contains("checksum mismatch"),
+        "{e}"
+    );
+    // One byte of tensor data.
+    let mut flipped = good.clone();
+    let last = flipped.len() - 3;
+    flipped[last] ^= 0x10;
+    std::fs::write(&path, &flipped).unwrap();
+    let e = checkpoint::load(&path).unwrap_err().to_string();
+    assert!(e.contains("checksum mismatch"), "{e}");
+}
