@@ -129,15 +129,70 @@ enum ImportCommand {
     },
 }
 
-fn main() -> Result<()> {
+/// Most worker threads: more than this only costs memory and start-up time.
+const MAX_THREADS: usize = 1024;
+
+fn main() -> std::process::ExitCode {
+    use std::io::IsTerminal;
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
         .init();
     let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {}", error_text(&e));
+            // 2 for bad usage or settings (as clap's own), 1 for failures.
+            let usage = e
+                .chain()
+                .any(|c| c.is::<Usage>() || c.is::<mdqn_learn::config::ConfigError>());
+            std::process::ExitCode::from(if usage { 2 } else { 1 })
+        }
+    }
+}
+
+/// A command line or setting that cannot be used (exit code 2).
+#[derive(Debug)]
+pub struct Usage(pub String);
+
+impl std::fmt::Display for Usage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for Usage {}
+
+/// An error and its causes on one line, each said once: many of mdqn's
+/// errors already include their cause's text, which anyhow's chain would
+/// repeat.
+fn error_text(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if out.contains(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
+}
+
+fn run(cli: Cli) -> Result<()> {
     if let Some(t) = cli.threads {
+        if t == 0 || t > MAX_THREADS {
+            return Err(Usage(format!(
+                "--threads {t}: use 1 to {MAX_THREADS} (default: one per core)"
+            ))
+            .into());
+        }
         rayon::ThreadPoolBuilder::new()
             .num_threads(t)
             .build_global()

@@ -114,7 +114,7 @@ impl ExperimentArgs {
         if let Some(v) = &self.url {
             sets.push(format!("pepper.url={v:?}"));
         }
-        cfg.set_all(&sets).map_err(anyhow::Error::msg)?;
+        cfg.set_all(&sets).map_err(crate::Usage)?;
         Ok(cfg)
     }
 }

@@ -1,0 +1,48 @@
+//! Errors are printed once, on one line, with exit code 2 for a command
+//! line or setting that cannot be used and 1 for a failure.
+
+mod support;
+
+use support::mdqn;
+
+fn fails(args: &[&str]) -> (Option<i32>, String) {
+    let out = mdqn().args(args).output().unwrap();
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn errors_are_said_once_with_an_exit_code_for_their_kind() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let run = run.to_str().unwrap();
+    // A setting out of its range: usage, and nothing written.
+    let (code, err) = fails(&["train", "--set", "training.gamma=nan", "--run", run]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("training.gamma = NaN: use a discount in [0, 1]"),
+        "{err}"
+    );
+    assert!(!std::path::Path::new(run).exists(), "the run was created");
+    let (code, err) = fails(&["train", "--episodes", "0", "--run", run]);
+    assert_eq!(code, Some(2), "{err}");
+    let (code, err) = fails(&["--threads", "100000", "sim", "list"]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("--threads 100000: use 1 to 1024"), "{err}");
+    // A failure: its cause said once, no "Caused by".
+    let absent = dir.path().join("absent.safetensors");
+    let (code, err) = fails(&[
+        "infer",
+        "--checkpoint",
+        absent.to_str().unwrap(),
+        "--state",
+        ".",
+    ]);
+    assert_eq!(code, Some(1), "{err}");
+    assert_eq!(err.matches("No such file or directory").count(), 1, "{err}");
+    assert!(!err.contains("Caused by"), "{err}");
+    // Not a terminal: no colour codes.
+    assert!(!err.contains('\u{1b}'), "{err:?}");
+}
