@@ -40,7 +40,11 @@ impl CheckpointSettings {
             ),
             None => None,
         };
-        let mut assumed = Vec::new();
+        let mut assumed: Vec<String> = metadata
+            .get(mdqn_model::checkpoint::WEIGHTS_ONLY_KEY)
+            .cloned()
+            .into_iter()
+            .collect();
         let preprocessor = match (metadata.get(PREPROCESSING_KEY), &experiment) {
             (Some(note), _) => Preprocessor::from_note(note)?,
             (None, Some(cfg)) => cfg.preprocessor(),

@@ -265,6 +265,7 @@ pub fn load(path: &Path) -> Result<Loaded, CheckpointError> {
         .collect();
     match metadata.get("format").map(String::as_str) {
         Some("mdqn") => {}
+        None => return load_weights_only(path, &st, metadata),
         other => {
             return Err(fmt_err(format!(
                 "not an mdqn checkpoint (format tag {other:?}); `mdqn init` writes one"
@@ -402,4 +403,111 @@ fn parse_counters(s: Option<&String>) -> Result<Counters, String> {
         steps: get("steps")?,
         updates: get("updates")?,
     })
+}
+
+/// The metadata entry that marks a model loaded from weights alone.
+pub const WEIGHTS_ONLY_KEY: &str = "weights_only";
+
+/// A plain safetensors file of PyTorch's names without mdqn's metadata
+/// (`save_file({"gray." + k: v …} | {"depth." + k: v …})`): the online
+/// weights of one or both streams. Loaded as weights only: the target
+/// networks equal the online ones, the optimiser is fresh, the counters
+/// zero, and a stream the file lacks is a fresh initialisation; the
+/// metadata says so (`weights_only`, `streams`).
+fn load_weights_only(
+    path: &Path,
+    st: &SafeTensors<'_>,
+    mut metadata: BTreeMap<String, String>,
+) -> Result<Loaded, CheckpointError> {
+    let mut model = Mdqn::new(0, RmsPropConfig::default());
+    let mut problems = Vec::new();
+    let mut present = Vec::new();
+    for kind in StreamKind::BOTH {
+        let k = kind.name();
+        let expected: Vec<(String, Vec<usize>)> = model
+            .stream(kind)
+            .online
+            .params()
+            .into_iter()
+            .map(|(n, p)| (format!("{k}.{n}"), p.value.dims().to_vec()))
+            .collect();
+        let found = expected
+            .iter()
+            .filter(|(n, _)| st.tensor(n).is_ok())
+            .count();
+        if found == 0 {
+            continue;
+        }
+        for (name, dims) in &expected {
+            match st.tensor(name) {
+                Err(_) => problems.push(format!("missing tensor {name} (expected f32 {dims:?})")),
+                Ok(t) if t.dtype() != Dtype::F32 => {
+                    problems.push(format!("{name} is {:?}, expected F32", t.dtype()))
+                }
+                Ok(t) if t.shape() != dims.as_slice() => problems.push(format!(
+                    "{name} has shape {:?}, expected {dims:?}",
+                    t.shape()
+                )),
+                Ok(_) => {}
+            }
+        }
+        present.push(kind);
+    }
+    for name in st.names() {
+        let ours = StreamKind::BOTH
+            .iter()
+            .any(|k| name.starts_with(&format!("{}.", k.name())));
+        if !ours {
+            problems.push(format!("unexpected tensor {name}"));
+        }
+    }
+    if present.is_empty() || !problems.is_empty() {
+        return Err(CheckpointError::Format {
+            path: path.to_path_buf(),
+            message: format!(
+                "not an mdqn checkpoint (no format tag), nor a stream's weights under \
+                 PyTorch's names (gray.conv1.weight … depth.fc2.bias){}",
+                if problems.is_empty() {
+                    String::new()
+                } else {
+                    problems.sort();
+                    format!(":\n  {}", problems.join("\n  "))
+                }
+            ),
+        });
+    }
+    let mut provenance = crate::provenance::Provenance::initialised(
+        "torch7-default seed=0: the weights file lacks this stream",
+    );
+    for &kind in &present {
+        let k = kind.name();
+        let s = model.stream_mut(kind);
+        for (name, p) in s.online.params_mut() {
+            let t = st.tensor(&format!("{k}.{name}")).expect("checked above");
+            for (v, c) in p.value.data_mut().iter_mut().zip(t.data().chunks_exact(4)) {
+                *v = f32::from_le_bytes(c.try_into().expect("4 bytes"));
+            }
+        }
+        provenance.set(
+            kind,
+            crate::provenance::Origin::Imported {
+                from: format!("{} (weights only)", path.display()),
+            },
+        );
+    }
+    model.sync_targets();
+    metadata.insert(
+        WEIGHTS_ONLY_KEY.into(),
+        format!(
+            "{} holds weights only ({}): targets = online, a fresh optimiser, counters 0",
+            path.display(),
+            present
+                .iter()
+                .map(|k| k.name())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    );
+    metadata.insert(crate::provenance::STREAMS_KEY.into(), provenance.to_note());
+    Ok(Loaded { model, metadata })
 }

@@ -522,3 +522,50 @@ fn a_changed_byte_in_tensors_or_metadata_fails_the_checksum() {
     let e = checkpoint::load(&path).unwrap_err().to_string();
     assert!(e.contains("checksum mismatch"), "{e}");
 }
+
+#[test]
+fn a_pytorch_state_dict_loads_as_weights_only() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("from_pytorch.safetensors");
+    let model = trained_model();
+    // What `save_file({"gray." + k: v …} | {"depth." + k: v …})` writes:
+    // the online weights under PyTorch's names, no metadata.
+    let online: BTreeMap<_, _> = checkpoint::tensors_of(&model)
+        .into_iter()
+        .filter(|(k, _)| k.starts_with("gray.") || k.starts_with("depth."))
+        .collect();
+    write_tensors(&path, &online, None);
+    let l = checkpoint::load(&path).unwrap();
+    let got = checkpoint::tensors_of(&l.model);
+    for (name, (_, v)) in &online {
+        assert_eq!(&got[name].1, v, "{name}");
+        assert_eq!(
+            &got[&format!("target.{name}")].1,
+            v,
+            "target.{name} = online"
+        );
+    }
+    assert!(got["optim.gray.fc2.bias.mean_square"]
+        .1
+        .iter()
+        .all(|&x| x == 0.0));
+    assert!(l.metadata[checkpoint::WEIGHTS_ONLY_KEY].contains("weights only"));
+    let p = mdqn_model::Provenance::from_metadata(&l.metadata).unwrap();
+    assert!(p.gray.is_learned() && p.depth.is_learned(), "{p:?}");
+    // One stream alone: the other is a fresh initialisation, said so.
+    let gray_only: BTreeMap<_, _> = online
+        .iter()
+        .filter(|(k, _)| k.starts_with("gray."))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    write_tensors(&path, &gray_only, None);
+    let l = checkpoint::load(&path).unwrap();
+    let p = mdqn_model::Provenance::from_metadata(&l.metadata).unwrap();
+    assert!(p.gray.is_learned() && !p.depth.is_learned(), "{p:?}");
+    // A stream with a missing tensor is refused, naming it.
+    let mut partial = gray_only.clone();
+    partial.remove("gray.fc1.bias");
+    write_tensors(&path, &partial, None);
+    let e = checkpoint::load(&path).unwrap_err().to_string();
+    assert!(e.contains("missing tensor gray.fc1.bias"), "{e}");
+}
