@@ -22,6 +22,10 @@ pub struct TrainArgs {
     /// Held-out seeds per scenario of the closing Table I (0: none).
     #[arg(long, default_value_t = 10)]
     eval_seeds: u64,
+    /// Let --episodes add episodes to an existing (or finished) run; any
+    /// other change of an existing run's settings is refused.
+    #[arg(long)]
+    extend: bool,
 }
 
 /// Options that say which experiment to run and where (`mdqn train` and
@@ -77,9 +81,15 @@ impl ExperimentArgs {
     /// The experiment file with these options applied, and `penalty` as the
     /// failure penalty where given.
     fn config(&self, penalty: Option<f64>) -> Result<ExperimentConfig> {
+        self.over(ExperimentConfig::default(), penalty)
+    }
+
+    /// `base` (the experiment file instead, where one is given) with these
+    /// options applied.
+    fn over(&self, base: ExperimentConfig, penalty: Option<f64>) -> Result<ExperimentConfig> {
         let mut cfg = match &self.config {
             Some(p) => ExperimentConfig::from_file(p)?,
-            None => ExperimentConfig::default(),
+            None => base,
         };
         let mut sets = Vec::new();
         if self.quick {
@@ -229,14 +239,68 @@ fn environment(
     }
 }
 
+/// The experiment of `mdqn train`: a new run's from the options; an
+/// existing run's own, which the options may not change (they were once
+/// dropped silently), except that with --extend --episodes may add episodes.
+fn run_config(args: &TrainArgs, dir: &std::path::Path) -> Result<ExperimentConfig> {
+    let stored_path = dir.join("config.toml");
+    if !stored_path.exists() {
+        return args.experiment.config(args.penalty);
+    }
+    let stored = ExperimentConfig::from_file(&stored_path)?;
+    let wanted = args.experiment.over(stored.clone(), args.penalty)?;
+    // (Writing TensorBoard events or not changes nothing of the run.)
+    let diff: Vec<_> = stored
+        .differences(&wanted)
+        .into_iter()
+        .filter(|d| d.0 != "experiment.tensorboard")
+        .collect();
+    if diff.is_empty() {
+        return Ok(wanted);
+    }
+    let more_episodes = diff.iter().all(|d| d.0 == "experiment.episodes")
+        && wanted.experiment.episodes > stored.experiment.episodes;
+    if args.extend && more_episodes {
+        let text = format!(
+            "# The experiment of this run (written by mdqn train; extended to {} episodes).\n{}",
+            wanted.experiment.episodes,
+            wanted.to_toml()
+        );
+        checkpoint::write_atomic(&stored_path, text.as_bytes())?;
+        println!(
+            "run {}: extended from {} to {} episodes",
+            dir.display(),
+            stored.experiment.episodes,
+            wanted.experiment.episodes
+        );
+        return Ok(wanted);
+    }
+    let lines: Vec<String> = diff
+        .iter()
+        .map(|(k, have, asked)| format!("  {k}: {have} in the run, {asked} asked"))
+        .collect();
+    let hint = if more_episodes {
+        "add --extend to add the episodes"
+    } else {
+        "run it with the options it was started with (or none), or start a new run with --run elsewhere"
+    };
+    Err(crate::Usage(format!(
+        "{} is an existing run whose settings these options would change:\n{}\n{hint}",
+        dir.display(),
+        lines.join("\n")
+    ))
+    .into())
+}
+
 /// Runs (or resumes) an experiment; Ctrl-C stops it cleanly between steps.
 pub fn train(args: TrainArgs) -> Result<()> {
     let dir = args.experiment.run_dir();
-    let cfg = args.experiment.config(args.penalty)?;
+    let cfg = run_config(&args, &dir)?;
+    // The environment first: a run is created only once it can start.
+    let (mut env, stopper) = environment(&cfg)?;
     let mut run =
         Run::open(&dir, cfg).with_context(|| format!("opening the run in {}", dir.display()))?;
     let cfg = ExperimentConfig::from_file(&dir.join("config.toml"))?;
-    let (mut env, stopper) = environment(&cfg)?;
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();

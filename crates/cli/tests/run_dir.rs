@@ -75,3 +75,73 @@ fn a_second_train_on_a_run_is_refused_and_ctrl_c_exits_130() {
         "{stdout}"
     );
 }
+
+#[test]
+fn options_that_would_change_an_existing_run_are_refused_and_extend_adds_days() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let train = |extra: &[&str]| {
+        let mut cmd = mdqn();
+        cmd.args(["train", "--steps", "3", "--eval-seeds", "0"]);
+        for s in [
+            "training.minibuffer=4",
+            "training.minibatch=2",
+            "training.experience_replays=1",
+        ] {
+            cmd.args(["--set", s]);
+        }
+        cmd.args(extra).arg("--run").arg(&run).output().unwrap()
+    };
+    // A robot that cannot be reached: no run is created.
+    let out = train(&[
+        "--episodes",
+        "1",
+        "--env",
+        "pepper",
+        "--url",
+        "tcp://127.0.0.1:1",
+    ]);
+    assert!(!out.status.success());
+    assert!(
+        !run.join("config.toml").exists(),
+        "config.toml written for a run that never started"
+    );
+    let ok = |out: std::process::Output| {
+        let text = String::from_utf8_lossy(&out.stdout).into_owned();
+        assert!(
+            out.status.success(),
+            "{text}{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        text
+    };
+    ok(train(&["--episodes", "1"]));
+    // The same command again: nothing to do, fine.
+    ok(train(&["--episodes", "1"]));
+    // Other settings: refused with the difference, nothing changed.
+    for (extra, says) in [
+        (
+            vec!["--episodes", "1", "--seed", "9"],
+            "experiment.seed: 1 in the run, 9 asked",
+        ),
+        (
+            vec!["--episodes", "1", "--penalty", "-0.5"],
+            "reward.penalty: -0.1 in the run, -0.5 asked",
+        ),
+        (vec!["--episodes", "2"], "add --extend"),
+    ] {
+        let out = train(&extra);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{extra:?}: {err}");
+        assert!(err.contains(says), "{extra:?}: {err}");
+    }
+    // --extend adds a day to the finished run.
+    let text = ok(train(&["--episodes", "2", "--extend"]));
+    assert!(text.contains("extended from 1 to 2 episodes"), "{text}");
+    assert_eq!(
+        support::dataset_info(&run)["episodes"]
+            .as_array()
+            .map(|a| a.len()),
+        Some(2)
+    );
+}

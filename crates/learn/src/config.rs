@@ -402,6 +402,34 @@ impl ExperimentConfig {
         }
     }
 
+    /// Each setting whose value differs in `other`: (section.key, this
+    /// value, the other value), in file order.
+    pub fn differences(&self, other: &ExperimentConfig) -> Vec<(String, String, String)> {
+        let table = |c: &ExperimentConfig| -> toml::Table {
+            toml::from_str(&c.to_toml()).expect("its own TOML parses")
+        };
+        let (a, b) = (table(self), table(other));
+        let mut out = Vec::new();
+        for (section, values) in &a {
+            let (Some(va), Some(vb)) =
+                (values.as_table(), b.get(section).and_then(|v| v.as_table()))
+            else {
+                continue;
+            };
+            for (key, x) in va {
+                match vb.get(key) {
+                    Some(y) if y == x => {}
+                    y => out.push((
+                        format!("{section}.{key}"),
+                        x.to_string(),
+                        y.map_or("(absent)".into(), |y| y.to_string()),
+                    )),
+                }
+            }
+        }
+        out
+    }
+
     /// The TOML text of this configuration.
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("serialisable")

@@ -305,6 +305,14 @@ impl Run {
         if latest.exists() {
             check_progress(&latest, &progress, &cfg, &dataset)?;
         }
+        // A finished run whose experiment was extended goes on to its next day.
+        let progress = match progress.phase {
+            Phase::Done if progress.episode < cfg.experiment.episodes => Progress {
+                episode: progress.episode + 1,
+                phase: Phase::Generate,
+            },
+            _ => progress,
+        };
         let events = if cfg.experiment.tensorboard {
             let tb = dir.join("tensorboard");
             Some(EventWriter::create(&tb).map_err(|e| run_err(&tb, e.to_string()))?)

@@ -176,3 +176,46 @@ fn a_checkpoint_whose_progress_does_not_fit_the_dataset_is_refused() {
     mdqn_model::checkpoint::save(&l.model, &latest, &l.metadata).unwrap();
     Run::open(dir.path(), cfg).unwrap();
 }
+
+#[test]
+fn a_finished_run_extended_by_a_day_equals_a_run_of_two_days() {
+    let base = tempfile::tempdir().unwrap();
+    let sim = |cfg: &ExperimentConfig| {
+        mdqn_sim::Simulator::new(mdqn_sim::SimConfig {
+            seed: cfg.experiment.seed,
+            steps_per_episode: cfg.experiment.steps_per_episode as usize,
+            ..mdqn_sim::SimConfig::default()
+        })
+        .unwrap()
+    };
+    let state = |dir: &std::path::Path| {
+        let l = mdqn_model::checkpoint::load(&dir.join("checkpoints/latest.safetensors")).unwrap();
+        (
+            mdqn_model::checkpoint::tensors_of(&l.model),
+            l.model.counters,
+        )
+    };
+    let mut two = small();
+    two.set("experiment.episodes=2").unwrap();
+    let straight = base.path().join("straight");
+    Run::open(&straight, two.clone())
+        .unwrap()
+        .quiet()
+        .run(&mut sim(&two), &|| false)
+        .unwrap();
+    let extended = base.path().join("extended");
+    Run::open(&extended, small())
+        .unwrap()
+        .quiet()
+        .run(&mut sim(&two), &|| false)
+        .unwrap();
+    // As `mdqn train --extend --episodes 2` writes it.
+    std::fs::write(extended.join("config.toml"), two.to_toml()).unwrap();
+    let mut run = Run::open(&extended, small()).unwrap().quiet();
+    assert_eq!(run.progress().episode, 2);
+    run.run(&mut sim(&two), &|| false).unwrap();
+    assert_eq!(run.progress().phase, mdqn_learn::Phase::Done);
+    let (a, b) = (state(&straight), state(&extended));
+    assert_eq!(a.1, b.1, "counters");
+    assert!(a.0 == b.0, "weights differ from the straight run's");
+}
