@@ -507,6 +507,21 @@ fn judges_grade_a_sheet_and_eval_scores_the_networks_against_them() {
         "{out}"
     );
     assert_eq!(support::dataset_info(&run)["judged_steps"]["ann"], 4);
+    // The simulator's judge beside hers: each state either agrees or is
+    // listed where they differ.
+    let out = run_ok(mdqn().args(["dataset", "agreement"]).arg(&ds));
+    assert!(
+        out.contains("4 states judged by the simulator and by one person (ann)"),
+        "{out}"
+    );
+    let inside: usize = out
+        .split("majority set: ")
+        .nth(1)
+        .and_then(|r| r.split(' ').next())
+        .and_then(|k| k.parse().ok())
+        .unwrap_or_else(|| panic!("{out}"));
+    assert_eq!(out.matches("\n  day ").count(), 4 - inside, "{out}");
+    assert!(out.contains("the same handshake label"), "{out}");
     // A grade that names no action: refused with the file and line, nothing stored.
     let bad = sheet.join("bad.csv");
     std::fs::write(
@@ -643,4 +658,48 @@ fn eval_oracle_gives_the_ceiling_without_a_checkpoint() {
         .unwrap();
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("--test sim"));
+}
+
+#[test]
+fn sim_calibrate_sets_the_random_policy_beside_the_real_logs() {
+    let logs = repo_root().join("../shared/fixtures/deephri");
+    if !logs.join("action_history.dat").exists() {
+        if std::env::var_os("MDQN_REQUIRE_FIXTURES").is_some() {
+            panic!(
+                "MDQN_REQUIRE_FIXTURES is set but {} is missing",
+                logs.display()
+            );
+        }
+        eprintln!("skipped: the authors' logs are not at {}", logs.display());
+        return;
+    }
+    let out = run_ok(
+        mdqn()
+            .args([
+                "sim",
+                "calibrate",
+                "--days",
+                "2",
+                "--steps",
+                "300",
+                "--logs",
+            ])
+            .arg(&logs),
+    );
+    // The real figures, counted from the authors' 14 days.
+    for (what, real) in [
+        ("handshakes that succeed ", "27.9 %"),
+        ("(real: days 5-14 only)", "36.8 %"),
+        ("right after a wave", "42.4 %"),
+        ("right after a look", "38.6 %"),
+        ("right after a wait", "30.3 %"),
+        ("seconds a step", "7.2 s"),
+    ] {
+        let line = out
+            .lines()
+            .find(|l| l.contains(what))
+            .unwrap_or_else(|| panic!("no {what:?} in {out}"));
+        assert!(line.contains(real), "{line}");
+    }
+    assert!(out.contains("3231 handshakes"), "{out}");
 }
