@@ -219,7 +219,7 @@ fn environment(
         "simulator" => Ok((Box::new(simulator(cfg)?), None)),
         "pepper" => {
             let pc = pepper_config(cfg)?;
-            let url = pc.url.clone();
+            let url = mdqn_naoqi::session::redact(&pc.url);
             let robot = mdqn_naoqi::pepper::Pepper::connect(pc).with_context(|| {
                 format!(
                     "connecting to Pepper at {url} (check it with `mdqn robot check --url {url}`)"

@@ -57,7 +57,7 @@ impl Endpoint {
     /// Parses `tcp://host:port` (port 9559 if absent) or `tcps://host:port`
     /// (port 9503 if absent).
     pub fn parse(url: &str) -> Result<Endpoint, Error> {
-        let bad = |m: &str| Error::Url(url.to_string(), m.to_string());
+        let bad = |m: &str| Error::Url(redact(url), m.to_string());
         let (scheme, rest) = url
             .split_once("://")
             .ok_or_else(|| bad("expected tcp://host:port or tcps://host:port"))?;
@@ -67,22 +67,62 @@ impl Endpoint {
             other => return Err(bad(&format!("unknown scheme {other:?} (tcp or tcps)"))),
         };
         let rest = rest.trim_end_matches('/');
-        let (host, port) = match rest.rsplit_once(':').filter(|(h, _)| !h.ends_with(':')) {
-            Some((h, p)) => (
-                h,
-                p.parse::<u16>()
-                    .map_err(|_| bad("the port is not a number"))?,
-            ),
-            None => (rest, default_port),
+        if rest.contains('@') {
+            return Err(bad(
+                "a user or password in the URL; give them as pepper.user and pepper.password",
+            ));
+        }
+        let port = |p: &str| {
+            p.parse::<u16>()
+                .map_err(|_| bad("the port is not a number"))
+        };
+        let (host, port) = if let Some(inner) = rest.strip_prefix('[') {
+            // An IPv6 address: [addr] or [addr]:port.
+            let (addr, after) = inner
+                .split_once(']')
+                .ok_or_else(|| bad("an IPv6 address needs its closing ]"))?;
+            let port = match after {
+                "" => default_port,
+                p => port(
+                    p.strip_prefix(':')
+                        .ok_or_else(|| bad("expected :port after the ]"))?,
+                )?,
+            };
+            (addr, port)
+        } else {
+            match rest.split_once(':') {
+                Some((h, p)) if !p.contains(':') => (h, port(p)?),
+                Some(_) => return Err(bad("an IPv6 address goes in brackets: tcp://[::1]:9559")),
+                None => (rest, default_port),
+            }
         };
         if host.is_empty() {
             return Err(bad("no host"));
         }
         Ok(Endpoint {
-            host: host.trim_matches(|c| c == '[' || c == ']').to_string(),
+            host: host.to_string(),
             port,
             tls,
         })
+    }
+}
+
+/// A URL as it may be shown: a password in it (`user:pw@`) replaced by `***`.
+pub fn redact(url: &str) -> String {
+    let Some((scheme, rest)) = url.split_once("://") else {
+        return url.to_string();
+    };
+    match rest.rsplit_once('@') {
+        Some((userinfo, host)) => {
+            let user = userinfo.split(':').next().unwrap_or_default();
+            let hidden = if userinfo.contains(':') {
+                format!("{user}:***")
+            } else {
+                user.to_string()
+            };
+            format!("{scheme}://{hidden}@{host}")
+        }
+        None => url.to_string(),
     }
 }
 

@@ -185,4 +185,24 @@ fn urls_name_the_transport_and_default_ports() {
         .to_string()
         .contains("unknown scheme"));
     assert!(Endpoint::parse("tcp://pepper:nine").is_err());
+    // IPv6 in brackets, with or without a port; unclosed or bare refused.
+    let e = Endpoint::parse("tcp://[::1]:9600").unwrap();
+    assert_eq!((e.host.as_str(), e.port), ("::1", 9600));
+    let e = Endpoint::parse("tcps://[fe80::2]").unwrap();
+    assert_eq!((e.host.as_str(), e.port), ("fe80::2", 9503));
+    for bad in ["tcp://[::1", "tcp://::1", "tcp://[::1]x"] {
+        assert!(Endpoint::parse(bad).is_err(), "{bad} accepted");
+    }
+    // A password in the URL is refused and never shown.
+    let e = Endpoint::parse("tcp://nao:s3cret@pepper:9559")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        !e.contains("s3cret") && e.contains("pepper.password"),
+        "{e}"
+    );
+    assert_eq!(
+        mdqn_naoqi::session::redact("tcp://nao:s3cret@pepper:9559"),
+        "tcp://nao:***@pepper:9559"
+    );
 }
