@@ -426,6 +426,20 @@ impl Dataset {
                 source: std::io::Error::new(std::io::ErrorKind::NotFound, "no such dataset"),
             });
         }
+        let invalid = |message: &str| DataError::Invalid {
+            path: path.to_path_buf(),
+            message: message.to_string(),
+        };
+        if path.is_dir() {
+            return Err(invalid(
+                "is a directory, not a dataset; name the .sqlite file (a run's is RUN/dataset.sqlite)",
+            ));
+        }
+        if std::fs::metadata(path).is_ok_and(|m| m.len() == 0) {
+            return Err(invalid(
+                "is empty, not a dataset; `mdqn train` or `mdqn dataset import` makes one",
+            ));
+        }
         let e = |source| DataError::Sqlite {
             path: path.to_path_buf(),
             source,

@@ -210,3 +210,21 @@ fn recorder_killed_50_times_loses_at_most_the_step_in_flight() {
     );
     eprintln!("kill test: 50 kills, {last} steps committed and intact");
 }
+
+#[test]
+fn an_empty_file_or_a_directory_is_named_for_what_it_is() {
+    let dir = tempfile::tempdir().unwrap();
+    let empty = dir.path().join("empty.sqlite");
+    std::fs::write(&empty, b"").unwrap();
+    for open in [Dataset::open, Dataset::open_read_only] {
+        let e = open(&empty).err().expect("an empty file").to_string();
+        assert!(
+            e.contains("empty.sqlite") && e.contains("is empty, not a dataset"),
+            "{e}"
+        );
+        assert!(!e.contains("schema version"), "{e}");
+        let e = open(dir.path()).err().expect("a directory").to_string();
+        assert!(e.contains("is a directory, not a dataset"), "{e}");
+        assert!(!e.contains("disk I/O"), "{e}");
+    }
+}
