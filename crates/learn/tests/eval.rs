@@ -60,8 +60,7 @@ fn the_simulator_test_set_covers_the_catalogue() {
     assert!(set.iter().all(|s| !s.reason.is_empty()));
     assert!(set
         .iter()
-        .any(|s| s.reason == "nobody in view"
-            && s.truth == ActionSet::of(&[Action::Wait, Action::Look])));
+        .any(|s| s.reason == "nobody in view" && s.truth == ActionSet::of(&[Action::Wait])));
     assert!(
         set.len() >= 50,
         "{} states from one seed per scenario",

@@ -237,7 +237,7 @@ fn depth_has_the_sensors_range_and_invalid_pixels() {
 fn the_catalogue_has_its_ground_truth() {
     let want = [
         ("standing-in-front", "S"),
-        ("nobody", "WL"),
+        ("nobody", "W"),
         ("laptop", "W"),
         ("carrying", "W"),
         ("group-walking-away", "W"),
@@ -319,7 +319,7 @@ fn the_judge_reads_what_the_frame_shows() {
     let t = sim.truth();
     assert_eq!(
         (t.appropriate.letters().as_str(), t.reason.as_str()),
-        ("WL", "nobody in view")
+        ("W", "nobody in view")
     );
 }
 
