@@ -390,3 +390,55 @@ fn resume_reaches_the_state_of_an_uninterrupted_run() {
     // And they go on identically.
     assert!(a.step(Action::Wave).unwrap() == b.step(Action::Wave).unwrap());
 }
+
+#[test]
+fn a_wave_reaches_those_who_see_or_hear_it_and_annoys_the_busy() {
+    // Three waves (or looks: a wave also turns the head to the person) at
+    // someone 3 m away.
+    let acted = |action: Action, face: bool, hands: Hands, intention: Intention| {
+        let (mut w, b) = world_with(intention, hands, [0.3, 3.0], face);
+        if !face {
+            w.people[0].head_yaw = w.people[0].yaw_to_robot() + 1.6;
+            w.people[0].body_yaw = w.people[0].head_yaw;
+        }
+        w.people[0].attention = 0.1;
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for _ in 0..3 {
+            w.start_action(action, &mut rng);
+            for _ in 0..35 {
+                w.tick(&mut rng, &b);
+            }
+        }
+        w.people[0].clone()
+    };
+    let waved = |face, hands, intention| acted(Action::Wave, face, hands, intention);
+    let looked = |face| acted(Action::Look, face, Hands::Free, Intention::Talk);
+    // Facing the robot, they see the wave: more than a look gives.
+    let facing = waved(true, Hands::Free, Intention::Talk);
+    assert!(
+        facing.attention > looked(true).attention + 0.1,
+        "{facing:?}"
+    );
+    // Turned away beyond hearing, the wave itself goes unnoticed: no more
+    // than the look that comes with it.
+    let away = waved(false, Hands::Free, Intention::Talk);
+    assert!(
+        (away.attention - looked(false).attention).abs() < 1e-6,
+        "{away:?}"
+    );
+    // On the phone: the waves are unwelcome.
+    let busy = waved(true, Hands::Phone, Intention::Phone);
+    assert!(busy.annoyance > 0.2 && busy.attention < 0.1, "{busy:?}");
+    // An annoyed person in reach is less likely to take the hand.
+    let (ok_calm, _) = handshake_successes(Intention::Approach, Hands::Free, [0.0, 1.0], 400);
+    let mut ok_annoyed = 0;
+    for seed in 0..400 {
+        let (mut w, b) = world_with(Intention::Approach, Hands::Free, [0.0, 1.0], true);
+        w.people[0].annoyance = 0.8;
+        ok_annoyed += (w.resolve_handshake(&mut ChaCha8Rng::seed_from_u64(seed), &b) > 0.0) as u64;
+    }
+    assert!(
+        ok_annoyed * 3 < ok_calm,
+        "{ok_annoyed} annoyed, {ok_calm} calm"
+    );
+}
