@@ -262,7 +262,7 @@ fn info(path: &std::path::Path, json: bool) -> Result<()> {
                 serde_json::json!({
                     "episode": e.id, "steps": e.steps,
                     "actions": {"wait": e.actions[0], "look": e.actions[1], "wave": e.actions[2], "handshake": e.actions[3]},
-                    "successes": e.successes, "failures": e.failures, "reward_sum": e.reward_sum,
+                    "successes": e.successes, "failures": e.failures, "suspect_rewards": e.suspect, "reward_sum": e.reward_sum,
                     "environment": e.meta.environment, "place": e.meta.place, "scenario": e.meta.scenario, "seed": e.meta.seed,
                     "reward_rule": e.meta.reward_rule,
                 })
@@ -327,6 +327,19 @@ fn info(path: &std::path::Path, json: bool) -> Result<()> {
         t(|e| e.failures),
         eps.iter().map(|e| e.reward_sum).sum::<f64>()
     );
+    let suspect: Vec<String> = eps
+        .iter()
+        .filter(|e| e.suspect > 0)
+        .map(|e| format!("day {}: {}", e.id, e.suspect))
+        .collect();
+    if !suspect.is_empty() {
+        println!(
+            "suspect alignment: {} steps of actions other than a handshake carry a reward \
+             (only a handshake has one; the rewards may be out of step with the actions): {}",
+            t(|e| e.suspect),
+            suspect.join(", ")
+        );
+    }
     Ok(())
 }
 

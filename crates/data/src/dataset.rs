@@ -263,6 +263,10 @@ pub struct EpisodeSummary {
     pub successes: i64,
     /// Handshakes nobody took (a negative raw reward).
     pub failures: i64,
+    /// Steps of other actions with a raw reward: only a handshake has one,
+    /// so these suggest rewards out of step with the actions (as in days
+    /// 3 and 4 of the authors' logs).
+    pub suspect: i64,
     /// Sum of learning rewards.
     pub reward_sum: f64,
 }
@@ -850,11 +854,12 @@ impl Dataset {
                 actions: [0; 4],
                 successes: 0,
                 failures: 0,
+                suspect: 0,
                 reward_sum: 0.0,
             };
             let mut q = self
                 .conn
-                .prepare_cached("SELECT action, COUNT(*), SUM(action = 3 AND reward > 0), SUM(action = 3 AND raw_reward < 0), TOTAL(reward) FROM steps WHERE episode = ?1 GROUP BY action")
+                .prepare_cached("SELECT action, COUNT(*), SUM(action = 3 AND reward > 0), SUM(action = 3 AND raw_reward < 0), TOTAL(reward), SUM(action != 3 AND raw_reward != 0) FROM steps WHERE episode = ?1 GROUP BY action")
                 .map_err(self.sql_err())?;
             let rows = q
                 .query_map([id], |r| {
@@ -864,11 +869,13 @@ impl Dataset {
                         r.get::<_, i64>(2)?,
                         r.get::<_, i64>(3)?,
                         r.get::<_, f64>(4)?,
+                        r.get::<_, i64>(5)?,
                     ))
                 })
                 .map_err(self.sql_err())?;
             for row in rows {
-                let (a, n, succ, fail, sum) = row.map_err(self.sql_err())?;
+                let (a, n, succ, fail, sum, odd) = row.map_err(self.sql_err())?;
+                s.suspect += odd;
                 s.steps += n;
                 s.actions[a as usize] += n;
                 s.successes += succ;
