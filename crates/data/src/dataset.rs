@@ -304,9 +304,27 @@ impl PreparedState<'_> {
         use rayon::prelude::*;
         [("gray", self.gray), ("depth", self.depth)]
             .into_par_iter()
-            .filter_map(|(cam, px)| px.map(|px| (cam, codec::encode_plane(px, self.side))))
+            .filter_map(|(cam, px)| px.map(|px| (cam, encode_state(px, self.side))))
             .collect()
     }
+}
+
+/// Bytes of the checksum that leads each stored state.
+const STATE_SUM_BYTES: usize = 16;
+
+/// The checksum of a state's bytes (BLAKE3, truncated).
+fn state_sum(state: &[u8]) -> [u8; STATE_SUM_BYTES] {
+    let mut out = [0; STATE_SUM_BYTES];
+    out.copy_from_slice(&blake3::hash(state).as_bytes()[..STATE_SUM_BYTES]);
+    out
+}
+
+/// A state as [`STATE_CODEC`] stores it: its checksum, then its planes
+/// compressed.
+fn encode_state(state: &[u8], side: usize) -> Vec<u8> {
+    let mut out = state_sum(state).to_vec();
+    out.extend(codec::encode_plane(state, side));
+    out
 }
 
 /// One camera's stored preprocessed state, still compressed.
@@ -324,8 +342,10 @@ pub struct EncodedState {
     pub location: String,
 }
 
-/// The codec of the `states` table.
-const STATE_CODEC: &str = "zstd-delta";
+/// The codec of the `states` table: [`encode_state`], checked on decoding.
+const STATE_CODEC: &str = "zstd-delta+blake3";
+/// The codec of states written before they carried a checksum.
+const STATE_CODEC_UNCHECKED: &str = "zstd-delta";
 
 impl EncodedState {
     /// Decodes it into `frames` stacked frames; `path` names the dataset in
@@ -338,11 +358,30 @@ impl EncodedState {
                 self.location, self.camera
             ),
         };
-        if self.codec != STATE_CODEC {
-            return Err(invalid(format!("unknown codec {:?}", self.codec)));
+        let len = frames * self.side * self.side;
+        match self.codec.as_str() {
+            STATE_CODEC => {
+                if self.data.len() < STATE_SUM_BYTES {
+                    return Err(invalid("truncated before its checksum".into()));
+                }
+                let (sum, planes) = self.data.split_at(STATE_SUM_BYTES);
+                let state =
+                    codec::decode_plane(planes, self.side, len).map_err(|err| invalid(err.0))?;
+                if state_sum(&state)[..] != sum[..] {
+                    return Err(invalid(
+                        "content does not match its checksum (damaged); empty the cache \
+                         (sqlite3 FILE 'DELETE FROM states') and `mdqn dataset prepare FILE` \
+                         computes it again from the frames"
+                            .into(),
+                    ));
+                }
+                Ok(state)
+            }
+            STATE_CODEC_UNCHECKED => {
+                codec::decode_plane(&self.data, self.side, len).map_err(|err| invalid(err.0))
+            }
+            other => Err(invalid(format!("unknown codec {other:?}"))),
         }
-        codec::decode_plane(&self.data, self.side, frames * self.side * self.side)
-            .map_err(|err| invalid(err.0))
     }
 }
 

@@ -228,3 +228,46 @@ fn an_empty_file_or_a_directory_is_named_for_what_it_is() {
         assert!(!e.contains("disk I/O"), "{e}");
     }
 }
+
+#[test]
+fn a_damaged_cached_state_fails_its_checksum_and_verify_names_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("d.sqlite");
+    let mut ds = Dataset::create(&p).unwrap();
+    ds.add_episode(Some(1), &meta()).unwrap();
+    let side = 16;
+    let state: Vec<u8> = (0..8 * side * side).map(|i| (i * 7 % 251) as u8).collect();
+    let prepared = mdqn_data::PreparedState {
+        preprocessing: "test",
+        side,
+        gray: Some(&state),
+        depth: None,
+    };
+    ds.record_step_prepared(&common::step(1, 1, 32, 24), Some(&prepared), None)
+        .unwrap();
+    let load = |ds: &Dataset| ds.load_states(1, 1, "test").unwrap()[0].decode(&p, 8);
+    assert_eq!(load(&ds).unwrap(), state);
+    assert!(ds.verify().unwrap().is_empty());
+    // Any one byte of the stored bytes changed: never a silent wrong state.
+    let conn = rusqlite::Connection::open(&p).unwrap();
+    let good: Vec<u8> = conn
+        .query_row("SELECT data FROM states", [], |r| r.get(0))
+        .unwrap();
+    let mut by_checksum = 0;
+    for at in (0..good.len()).step_by((good.len() / 40).max(1)) {
+        let mut data = good.clone();
+        data[at] ^= 0x01;
+        conn.execute("UPDATE states SET data = ?1", [&data])
+            .unwrap();
+        let ds = Dataset::open_read_only(&p).unwrap();
+        let e = load(&ds).expect_err("a changed byte decoded").to_string();
+        assert!(e.contains("episode 1, step 1"), "{e}");
+        by_checksum += e.contains("does not match its checksum") as usize;
+    }
+    assert!(by_checksum > 0, "the checksum caught none");
+    drop(conn);
+    let ds = Dataset::open(&p).unwrap();
+    let problems = ds.verify().unwrap();
+    assert_eq!(problems.len(), 1, "{problems:?}");
+    assert!(problems[0].contains("episode 1, step 1"), "{problems:?}");
+}
