@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use clap::{Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use mdqn_data::codec::{self, Codec};
@@ -43,7 +43,9 @@ pub enum DatasetCommand {
         #[arg(long)]
         out: PathBuf,
     },
-    /// Import data in another layout into a new or existing dataset.
+    /// Import data in another layout into a new dataset (written under a
+    /// temporary name and renamed when complete: a failed import leaves
+    /// nothing behind).
     Import {
         /// Root of the data (for deephri: the folder holding dataset/ and files/,
         /// or holding the two history files).
@@ -181,19 +183,54 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             logs_only,
             penalty,
         } => {
-            let mut ds = Dataset::create(&into)?;
+            if into.exists() {
+                bail!(
+                    "{} exists: import into a new file (an import is not added to an existing dataset)",
+                    into.display()
+                );
+            }
+            let name = into
+                .file_name()
+                .map_or_else(|| "dataset".into(), |n| n.to_string_lossy().into_owned());
+            let partial = into.with_file_name(format!(".{name}.importing"));
+            let remove_partial = || {
+                for ext in ["", "-wal", "-shm"] {
+                    let _ = std::fs::remove_file(format!("{}{ext}", partial.display()));
+                }
+            };
+            remove_partial();
             let pb = bar(0, "import");
-            let reports = deephri::import(
-                &source,
-                &mut ds,
-                &RewardRule::with_penalty(penalty),
-                logs_only,
-                |d, t| {
-                    pb.set_length(t as u64);
-                    pb.set_position(d as u64);
-                },
-            )?;
+            let imported = Dataset::create(&partial).and_then(|mut ds| {
+                deephri::import(
+                    &source,
+                    &mut ds,
+                    &RewardRule::with_penalty(penalty),
+                    logs_only,
+                    |d, t| {
+                        pb.set_length(t as u64);
+                        pb.set_position(d as u64);
+                    },
+                )
+            });
             pb.finish_and_clear();
+            let reports = match imported {
+                Ok(r) => r,
+                Err(e) => {
+                    remove_partial();
+                    return Err(e.into());
+                }
+            };
+            // The dataset is closed, so its WAL is checkpointed into the file
+            // (what a WAL left behind holds moves with it).
+            for ext in ["-wal", "-shm", ""] {
+                let from = PathBuf::from(format!("{}{ext}", partial.display()));
+                if ext.is_empty() || from.exists() {
+                    let to = PathBuf::from(format!("{}{ext}", into.display()));
+                    std::fs::rename(&from, &to).with_context(|| {
+                        format!("renaming {} to {}", from.display(), to.display())
+                    })?;
+                }
+            }
             println!(
                 "{:>4} {:>8} {:>8} {:>9} {:>11} {:>10}",
                 "day", "actions", "rewards", "imported", "with depth", "with grey"

@@ -44,3 +44,55 @@ fn the_authors_logs_count_handshakes_and_flag_rewards_on_other_actions() {
         .sum();
     assert_eq!(suspect, 21);
 }
+
+#[test]
+fn a_failed_import_leaves_nothing_and_an_existing_dataset_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad");
+    std::fs::create_dir(&bad).unwrap();
+    for f in ["action_history.dat", "reward_history.dat"] {
+        std::fs::write(bad.join(f), b"not a torch7 file").unwrap();
+    }
+    let into = dir.path().join("d.sqlite");
+    let import = |src: &std::path::Path| {
+        mdqn()
+            .args(["dataset", "import", "--layout", "deephri", "--logs-only"])
+            .arg(src)
+            .arg("--into")
+            .arg(&into)
+            .output()
+            .unwrap()
+    };
+    let out = import(&bad);
+    assert!(!out.status.success());
+    let left: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n != "bad")
+        .collect();
+    assert!(left.is_empty(), "a failed import left {left:?}");
+    // A retry from good data then works, and a second import is refused.
+    let logs =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/deephri");
+    if !logs.join("action_history.dat").exists() {
+        eprintln!("skipped the retry: {} is absent", logs.display());
+        return;
+    }
+    let out = import(&logs);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let info: serde_json::Value = serde_json::from_str(&run_ok(
+        mdqn().args(["dataset", "info", "--json"]).arg(&into),
+    ))
+    .unwrap();
+    assert_eq!(info["episodes"].as_array().unwrap().len(), 14);
+    let out = import(&logs);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("import into a new file"),
+        "{err}"
+    );
+}
