@@ -173,6 +173,11 @@ fn errors_name_the_file_and_what_is_wrong() {
 fn the_authors_model_imports_from_the_command_line() {
     let fixture = repo_root().join("../shared/fixtures/deephri/model_cpu.net");
     if !fixture.exists() {
+        assert!(
+            std::env::var_os("MDQN_REQUIRE_FIXTURES").is_none(),
+            "MDQN_REQUIRE_FIXTURES is set but {} is missing",
+            fixture.display()
+        );
         eprintln!("skipping: {} is absent", fixture.display());
         return;
     }
@@ -208,7 +213,7 @@ fn the_authors_model_imports_from_the_command_line() {
 
 #[test]
 fn infer_matches_pytorch_loading_the_same_checkpoint() {
-    if !support::python_has("torch, safetensors, PIL, numpy", None) {
+    if !support::python_has("torch, safetensors, PIL, numpy", Some("MDQN_REQUIRE_TORCH")) {
         return;
     }
     let dir = tempfile::tempdir().unwrap();

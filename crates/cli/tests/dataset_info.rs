@@ -75,6 +75,11 @@ fn a_failed_import_leaves_nothing_and_an_existing_dataset_is_refused() {
     let logs =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/deephri");
     if !logs.join("action_history.dat").exists() {
+        assert!(
+            std::env::var_os("MDQN_REQUIRE_FIXTURES").is_none(),
+            "MDQN_REQUIRE_FIXTURES is set but {} is missing",
+            logs.display()
+        );
         eprintln!("skipped the retry: {} is absent", logs.display());
         return;
     }

@@ -15,6 +15,11 @@ fn fixtures() -> Option<PathBuf> {
     if p.join("action_history.dat").exists() {
         Some(p)
     } else {
+        assert!(
+            std::env::var_os("MDQN_REQUIRE_FIXTURES").is_none(),
+            "MDQN_REQUIRE_FIXTURES is set but {} is missing",
+            p.display()
+        );
         eprintln!(
             "skipping: {} is absent (the shared fixtures are not here)",
             p.display()

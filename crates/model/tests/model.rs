@@ -466,6 +466,11 @@ fn the_authors_model_imports() {
     let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("../../../shared/fixtures/deephri/model_cpu.net");
     if !p.exists() {
+        assert!(
+            std::env::var_os("MDQN_REQUIRE_FIXTURES").is_none(),
+            "MDQN_REQUIRE_FIXTURES is set but {} is missing",
+            p.display()
+        );
         eprintln!("skipping: {} is absent", p.display());
         return;
     }

@@ -14,6 +14,11 @@ fn fixture(name: &str) -> Option<PathBuf> {
     if p.exists() {
         Some(p)
     } else {
+        assert!(
+            std::env::var_os("MDQN_REQUIRE_FIXTURES").is_none(),
+            "MDQN_REQUIRE_FIXTURES is set but {} is missing",
+            p.display()
+        );
         eprintln!(
             "skipping: {} is absent (the shared fixtures are not here)",
             p.display()
