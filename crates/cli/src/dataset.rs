@@ -255,12 +255,16 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             depth_near_mm,
             depth_far_mm,
         } => {
+            let depth_range = mdqn_frames::DepthRange {
+                near_mm: depth_near_mm,
+                far_mm: depth_far_mm,
+            };
+            depth_range
+                .check()
+                .map_err(|e| crate::Usage(format!("--depth-near-mm/--depth-far-mm: {e}")))?;
             let mut ds = Dataset::open(&dataset)?;
             let cfg = mdqn_data::replay::ReplayConfig {
-                depth_range: mdqn_frames::DepthRange {
-                    near_mm: depth_near_mm,
-                    far_mm: depth_far_mm,
-                },
+                depth_range,
                 ..Default::default()
             };
             let pb = bar(0, "preparing");

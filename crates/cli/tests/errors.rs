@@ -31,6 +31,20 @@ fn errors_are_said_once_with_an_exit_code_for_their_kind() {
     let (code, err) = fails(&["--threads", "100000", "sim", "list"]);
     assert_eq!(code, Some(2), "{err}");
     assert!(err.contains("--threads 100000: use 1 to 1024"), "{err}");
+    // A depth range that maps nothing.
+    for (near, far) in [("5000", "400"), ("NaN", "4500")] {
+        let (code, err) = fails(&[
+            "dataset",
+            "prepare",
+            "absent.sqlite",
+            "--depth-near-mm",
+            near,
+            "--depth-far-mm",
+            far,
+        ]);
+        assert_eq!(code, Some(2), "{err}");
+        assert!(err.contains("0 ≤ near < far"), "{err}");
+    }
     // A failure: its cause said once, no "Caused by".
     let absent = dir.path().join("absent.safetensors");
     let (code, err) = fails(&[
