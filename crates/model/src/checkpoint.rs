@@ -287,17 +287,7 @@ pub fn load(path: &Path) -> Result<Loaded, CheckpointError> {
     let expected = tensors_of(&model);
     let mut problems = Vec::new();
     for (name, (dims, _)) in &expected {
-        match st.tensor(name) {
-            Err(_) => problems.push(format!("missing tensor {name} (expected f32 {dims:?})")),
-            Ok(t) if t.dtype() != Dtype::F32 => {
-                problems.push(format!("{name} is {:?}, expected F32", t.dtype()))
-            }
-            Ok(t) if t.shape() != dims.as_slice() => problems.push(format!(
-                "{name} has shape {:?}, expected {dims:?}",
-                t.shape()
-            )),
-            Ok(_) => {}
-        }
+        problems.extend(tensor_problem(&st, name, dims));
     }
     for name in st.names() {
         if !expected.contains_key(name) {
@@ -439,17 +429,7 @@ fn load_weights_only(
             continue;
         }
         for (name, dims) in &expected {
-            match st.tensor(name) {
-                Err(_) => problems.push(format!("missing tensor {name} (expected f32 {dims:?})")),
-                Ok(t) if t.dtype() != Dtype::F32 => {
-                    problems.push(format!("{name} is {:?}, expected F32", t.dtype()))
-                }
-                Ok(t) if t.shape() != dims.as_slice() => problems.push(format!(
-                    "{name} has shape {:?}, expected {dims:?}",
-                    t.shape()
-                )),
-                Ok(_) => {}
-            }
+            problems.extend(tensor_problem(st, name, dims));
         }
         present.push(kind);
     }
@@ -510,4 +490,19 @@ fn load_weights_only(
     );
     metadata.insert(crate::provenance::STREAMS_KEY.into(), provenance.to_note());
     Ok(Loaded { model, metadata })
+}
+
+/// What is wrong with tensor `name` of a file, expected f32 of `dims`.
+fn tensor_problem(st: &SafeTensors, name: &str, dims: &[usize]) -> Option<String> {
+    match st.tensor(name) {
+        Err(_) => Some(format!("missing tensor {name} (expected f32 {dims:?})")),
+        Ok(t) if t.dtype() != Dtype::F32 => {
+            Some(format!("{name} is {:?}, expected F32", t.dtype()))
+        }
+        Ok(t) if t.shape() != dims => Some(format!(
+            "{name} has shape {:?}, expected {dims:?}",
+            t.shape()
+        )),
+        Ok(_) => None,
+    }
 }
