@@ -171,16 +171,10 @@ fn errors_name_the_file_and_what_is_wrong() {
 
 #[test]
 fn the_authors_model_imports_from_the_command_line() {
-    let fixture = repo_root().join("../shared/fixtures/deephri/model_cpu.net");
-    if !fixture.exists() {
-        assert!(
-            std::env::var_os("MDQN_REQUIRE_FIXTURES").is_none(),
-            "MDQN_REQUIRE_FIXTURES is set but {} is missing",
-            fixture.display()
-        );
-        eprintln!("skipping: {} is absent", fixture.display());
+    let Some(authors) = support::authors_files() else {
         return;
-    }
+    };
+    let fixture = authors.join("model_cpu.net");
     let dir = tempfile::tempdir().unwrap();
     let ckpt = dir.path().join("imported.safetensors");
     let out = run_ok(
@@ -667,17 +661,9 @@ fn eval_oracle_gives_the_ceiling_without_a_checkpoint() {
 
 #[test]
 fn sim_calibrate_sets_the_random_policy_beside_the_real_logs() {
-    let logs = repo_root().join("../shared/fixtures/deephri");
-    if !logs.join("action_history.dat").exists() {
-        if std::env::var_os("MDQN_REQUIRE_FIXTURES").is_some() {
-            panic!(
-                "MDQN_REQUIRE_FIXTURES is set but {} is missing",
-                logs.display()
-            );
-        }
-        eprintln!("skipped: the authors' logs are not at {}", logs.display());
+    let Some(logs) = support::authors_files() else {
         return;
-    }
+    };
     let out = run_ok(
         mdqn()
             .args([

@@ -7,17 +7,9 @@ use support::{mdqn, run_ok};
 
 #[test]
 fn the_authors_logs_count_handshakes_and_flag_rewards_on_other_actions() {
-    let logs =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/deephri");
-    if !logs.join("action_history.dat").exists() {
-        assert!(
-            std::env::var_os("MDQN_REQUIRE_FIXTURES").is_none(),
-            "MDQN_REQUIRE_FIXTURES is set but {} is missing",
-            logs.display()
-        );
-        eprintln!("skipped: the authors' logs are not at {}", logs.display());
+    let Some(logs) = support::authors_files() else {
         return;
-    }
+    };
     let dir = tempfile::tempdir().unwrap();
     let ds = dir.path().join("logs.sqlite");
     run_ok(
@@ -72,17 +64,9 @@ fn a_failed_import_leaves_nothing_and_an_existing_dataset_is_refused() {
         .collect();
     assert!(left.is_empty(), "a failed import left {left:?}");
     // A retry from good data then works, and a second import is refused.
-    let logs =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/deephri");
-    if !logs.join("action_history.dat").exists() {
-        assert!(
-            std::env::var_os("MDQN_REQUIRE_FIXTURES").is_none(),
-            "MDQN_REQUIRE_FIXTURES is set but {} is missing",
-            logs.display()
-        );
-        eprintln!("skipped the retry: {} is absent", logs.display());
+    let Some(logs) = support::authors_files() else {
         return;
-    }
+    };
     let out = import(&logs);
     assert!(
         out.status.success(),

@@ -197,17 +197,10 @@ fn a_stream_never_trained_is_left_out_or_refused_unless_asked() {
     infer(&init, &state, 1, &["--untrained"]);
     // The authors' depth stream imported beside a random grey one (where
     // their files are present): the decision is the depth stream's.
-    let model = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared/fixtures/deephri/model_cpu.net");
-    if !model.exists() {
-        assert!(
-            std::env::var_os("MDQN_REQUIRE_FIXTURES").is_none(),
-            "MDQN_REQUIRE_FIXTURES is set but {} is missing",
-            model.display()
-        );
-        eprintln!("skipped the import: {} is absent", model.display());
+    let Some(authors) = support::authors_files() else {
         return;
-    }
+    };
+    let model = authors.join("model_cpu.net");
     let imported = dir.path().join("imported.safetensors");
     run_ok(
         mdqn()

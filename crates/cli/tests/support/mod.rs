@@ -51,3 +51,23 @@ pub fn python_has(modules: &str, require: Option<&str>) -> bool {
     }
     ok
 }
+
+/// The authors' files (`../shared/fixtures/deephri`: their logs and model),
+/// or `None` where they are absent: the test then skips, saying so, unless
+/// `MDQN_REQUIRE_FIXTURES` is set (as CI sets it), when it fails.
+pub fn authors_files() -> Option<std::path::PathBuf> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/deephri");
+    let present = ["action_history.dat", "reward_history.dat", "model_cpu.net"]
+        .iter()
+        .all(|f| dir.join(f).exists());
+    if present {
+        return Some(dir);
+    }
+    assert!(
+        std::env::var_os("MDQN_REQUIRE_FIXTURES").is_none(),
+        "MDQN_REQUIRE_FIXTURES is set but the authors' files are missing from {}",
+        dir.display()
+    );
+    eprintln!("skipped: the authors' files are not in {}", dir.display());
+    None
+}
