@@ -164,20 +164,6 @@ pub fn judge(dataset: &Path, judge: &str, grades: &Path) -> Result<()> {
     Ok(())
 }
 
-/// The actions that at least half of `judges` accept (the majority rule of
-/// `mdqn eval --test`).
-fn majority(judges: &[&Judgement]) -> u8 {
-    (0..4)
-        .filter(|a| {
-            let votes = judges
-                .iter()
-                .filter(|j| j.appropriate & (1 << a) != 0)
-                .count();
-            2 * votes >= judges.len()
-        })
-        .fold(0, |m, a| m | 1 << a)
-}
-
 /// Prints how far the simulator's judge agrees with the people's.
 pub fn agreement(dataset: &Path) -> Result<()> {
     use std::collections::BTreeMap;
@@ -205,7 +191,7 @@ pub fn agreement(dataset: &Path) -> Result<()> {
                 people.push(h.judge.clone());
             }
         }
-        let m = majority(&humans);
+        let m = Judgement::majority(humans.iter().copied());
         let ok = sim.appropriate & !m == 0;
         n += 1;
         inside += ok as usize;

@@ -221,6 +221,23 @@ pub struct Judgement {
     pub note: String,
 }
 
+impl Judgement {
+    /// The actions that at least half of `judges` found appropriate (the
+    /// paper's majority of three), as a bit mask; 0 when they share none.
+    pub fn majority<'a>(judges: impl IntoIterator<Item = &'a Judgement>) -> u8 {
+        let (mut votes, mut n) = ([0usize; 4], 0usize);
+        for j in judges {
+            n += 1;
+            for (a, v) in votes.iter_mut().enumerate() {
+                *v += (j.appropriate & (1 << a) != 0) as usize;
+            }
+        }
+        (0..4)
+            .filter(|&a| 2 * votes[a] >= n)
+            .fold(0, |m, a| m | 1 << a)
+    }
+}
+
 /// One recorded step.
 #[derive(Clone, Debug, PartialEq)]
 pub struct StepRecord {

@@ -161,13 +161,7 @@ pub fn dataset_test_set(
     let mut out = Vec::new();
     let mut skipped = 0;
     for ((e, s), js) in by_step {
-        let mut set = 0u8;
-        for a in 0..4 {
-            let votes = js.iter().filter(|j| j.appropriate & (1 << a) != 0).count();
-            if 2 * votes >= js.len() {
-                set |= 1 << a;
-            }
-        }
+        let set = Judgement::majority(&js);
         if set == 0 {
             skipped += 1;
             continue;

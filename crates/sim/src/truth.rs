@@ -71,21 +71,17 @@ impl Seen<'_> {
 
 /// Who the grey camera's frame shows now, with their coverage.
 pub fn seen_people(w: &World) -> Vec<(usize, Coverage)> {
-    let people: Vec<Person> = w.people.iter().filter(|p| !p.gone).cloned().collect();
+    // (Those who left are already gone from `w.people` after each tick.)
     let scene = Scene {
         place: &w.place,
-        people: &people,
+        people: &w.people,
         head: [w.robot.yaw, w.robot.pitch],
         light: w.light(),
     };
-    let cov = coverage(&scene, Camera::GRAY);
-    w.people
-        .iter()
+    coverage(&scene, Camera::GRAY)
+        .into_iter()
         .enumerate()
-        .filter(|(_, p)| !p.gone)
-        .zip(cov)
-        .filter(|(_, c)| c.total() >= SEEN_PIXELS)
-        .map(|((i, _), c)| (i, c))
+        .filter(|&(i, c)| !w.people[i].gone && c.total() >= SEEN_PIXELS)
         .collect()
 }
 
