@@ -94,13 +94,15 @@ impl OracleConfig {
 }
 
 /// The discounted return of one rollout: `first`, then the reference
-/// policy, from the saved world `sim` with its future drawn from `seed`.
+/// policy, from the saved world `sim` with its future drawn from `seed`
+/// (a scenario's script ends there: the future is the world's own).
 /// A step's reward counts as of the time its step began: γ^h per step,
 /// γ^(seconds of the steps before it) per second, as the semi-MDP's target
 /// r + γ^τ max Q(s′) would weigh it.
 pub fn rollout(sim: &Simulator, first: Action, seed: u64, cfg: &OracleConfig) -> f64 {
     let mut sim = sim.clone();
     sim.reseed(seed);
+    sim.end_script();
     let (mut ret, mut weight) = (0.0, 1.0);
     let mut action = first;
     for _ in 0..cfg.horizon {

@@ -133,3 +133,34 @@ fn the_oracle_walks_the_test_set_states() {
     assert_eq!(o.per_scenario.len(), mdqn_sim::scenario::CATALOGUE.len());
     assert!(o.text().contains("ceiling"));
 }
+
+#[test]
+fn a_scripts_future_is_not_foreseen() {
+    // Events A–E: the room is empty in the second state; the script then
+    // brings two people in. The rollouts go on in the world's own way, so
+    // nothing in them pays for what no frame shows.
+    let mut sim = Simulator::new(SimConfig {
+        scenario: Some("events-a-to-e".into()),
+        seed: TEST_SEED_BASE,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    sim.reset(0).unwrap();
+    let truth = sim.step(Action::Wait).unwrap().truth.unwrap();
+    assert_eq!(
+        truth.appropriate,
+        ActionSet::of(&[Action::Wait]),
+        "{truth:?}"
+    );
+    let v = state_values(
+        &sim,
+        "events-a-to-e",
+        truth.appropriate,
+        &cheap(RewardRule::default()),
+    );
+    assert!(v.value.iter().all(|x| x.abs() < 0.2), "{v:?}");
+    assert!(
+        !v.optimal.contains(Action::Handshake) || v.optimal.0 == 0b1111,
+        "{v:?}"
+    );
+}

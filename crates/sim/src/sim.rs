@@ -114,7 +114,7 @@ impl Simulator {
         // chance, so that rollouts from one state share their futures
         // whatever the first action.
         let mut head = ChaCha8Rng::seed_from_u64(mix(self.episode_seed ^ 0x4EAD, self.step as u64));
-        self.world.start_action(action, &mut head);
+        self.world.start_action(action, &mut head, &b);
         if still {
             self.world.robot.target = [self.world.robot.yaw, self.world.robot.pitch];
         }
@@ -160,6 +160,14 @@ impl Simulator {
     /// world draw their futures from seeds of their own).
     pub fn reseed(&mut self, seed: u64) {
         self.rng = ChaCha8Rng::seed_from_u64(seed);
+    }
+
+    /// From here on the world goes its own way, without the scenario's
+    /// scripted events (people appearing on cue, a person made to engage):
+    /// rollouts ask what follows an action in the world the learner lives
+    /// in, where nothing happens by script and no frame could foretell it.
+    pub fn end_script(&mut self) {
+        self.scenario = None;
     }
 
     /// Executes `action` without drawing frames or judging the new state

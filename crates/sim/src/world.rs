@@ -540,7 +540,7 @@ impl World {
     }
 
     /// Begins an action: where the head goes and whom it tracks.
-    pub fn start_action(&mut self, action: Action, rng: &mut ChaCha8Rng) {
+    pub fn start_action(&mut self, action: Action, rng: &mut ChaCha8Rng, b: &Behaviour) {
         self.robot.action = action;
         self.robot.elapsed = 0.0;
         self.robot.tracking = None;
@@ -554,6 +554,16 @@ impl World {
                     rng.random_range(-WAIT_YAW..WAIT_YAW),
                     rng.random_range(HEAD_PITCH[0]..HEAD_PITCH[1]) * 0.3,
                 ];
+                // Except that someone in reach holds the gaze, as Pepper's
+                // basic awareness keeps a person in its nearest engagement
+                // zone in view: a wait must not turn away from the one
+                // person a handshake could be for.
+                if let Some(p) = self
+                    .nearest()
+                    .filter(|p| p.distance() <= b.handshake.reach as f32)
+                {
+                    self.robot.tracking = Some(p.id);
+                }
             }
             Action::Look | Action::Wave | Action::Handshake => {
                 // Awareness finds the nearest person within 5 m; else the head returns ahead.

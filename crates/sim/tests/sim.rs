@@ -84,7 +84,7 @@ fn a_person_leaving_does_not_come_back_when_waved_at_from_far() {
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let d0 = w.people[0].distance();
     for _ in 0..5 {
-        w.start_action(Action::Wave, &mut rng);
+        w.start_action(Action::Wave, &mut rng, &b);
         for _ in 0..35 {
             w.tick(&mut rng, &b);
         }
@@ -105,7 +105,7 @@ fn waving_at_a_free_person_nearby_engages_them() {
         let (mut w, b) = world_with(Intention::Approach, Hands::Free, [0.4, 2.0], true);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         for _ in 0..3 {
-            w.start_action(Action::Wave, &mut rng);
+            w.start_action(Action::Wave, &mut rng, &b);
             for _ in 0..35 {
                 w.tick(&mut rng, &b);
             }
@@ -123,7 +123,7 @@ fn waving_at_a_free_person_nearby_engages_them() {
     w.people[0].attention = 0.1;
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     for _ in 0..3 {
-        w.start_action(Action::Wait, &mut rng);
+        w.start_action(Action::Wait, &mut rng, &b);
         for _ in 0..30 {
             w.tick(&mut rng, &b);
         }
@@ -404,7 +404,7 @@ fn a_wave_reaches_those_who_see_or_hear_it_and_annoys_the_busy() {
         w.people[0].attention = 0.1;
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         for _ in 0..3 {
-            w.start_action(action, &mut rng);
+            w.start_action(action, &mut rng, &b);
             for _ in 0..35 {
                 w.tick(&mut rng, &b);
             }
@@ -441,4 +441,25 @@ fn a_wave_reaches_those_who_see_or_hear_it_and_annoys_the_busy() {
         ok_annoyed * 3 < ok_calm,
         "{ok_annoyed} annoyed, {ok_calm} calm"
     );
+}
+
+#[test]
+fn a_wait_keeps_a_person_in_reach_in_view() {
+    // The glance of a wait is random, but someone in reach holds the gaze:
+    // after any wait they are still in the grey camera's frame.
+    for seed in 0..8 {
+        let (mut w, b) = world_with(Intention::Engaged, Hands::Free, [0.35, 0.9], true);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        w.start_action(Action::Wait, &mut rng, &b);
+        for _ in 0..30 {
+            w.tick(&mut rng, &b);
+        }
+        let seen = mdqn_sim::truth::seen_people(&w);
+        assert_eq!(
+            seen.len(),
+            1,
+            "seed {seed}: head {:?}",
+            [w.robot.yaw, w.robot.pitch]
+        );
+    }
 }
