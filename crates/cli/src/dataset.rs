@@ -84,12 +84,8 @@ pub enum DatasetCommand {
         /// Folder to write the sheet into.
         #[arg(long)]
         out: PathBuf,
-        /// States to draw (the paper's test set had 560).
-        #[arg(long, default_value_t = 560)]
-        states: usize,
-        /// Seed of the draw.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
+        #[command(flatten)]
+        draw: crate::judge::Draw,
     },
     /// Store a judge's filled-in grades (`episode,step,actions,note`, the
     /// actions as `wave|look`) as their judgements of those states.
@@ -132,12 +128,7 @@ fn bar(len: u64, what: &str) -> ProgressBar {
 pub fn run(cmd: DatasetCommand) -> Result<()> {
     match cmd {
         DatasetCommand::Info { dataset, json } => info(&dataset, json),
-        DatasetCommand::Sheet {
-            dataset,
-            out,
-            states,
-            seed,
-        } => crate::judge::sheet(&dataset, &out, states, seed),
+        DatasetCommand::Sheet { dataset, out, draw } => crate::judge::sheet(&dataset, &out, &draw),
         DatasetCommand::Judge {
             dataset,
             judge,

@@ -5,6 +5,7 @@
 //! filled-in CSV as one judge's judgements. `mdqn eval --test DATASET` then
 //! scores a network against the judges.
 
+use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
 
@@ -19,22 +20,47 @@ use rand::SeedableRng;
 /// Header of a grades file.
 pub const GRADES_HEADER: &str = "episode,step,actions,note";
 
+/// Which of a dataset's states people judge: `states` steps drawn at random
+/// by `seed`, the same for a grading sheet (`mdqn dataset sheet`) and the
+/// judging server (`mdqn judge serve`), so that both show the same states.
+#[derive(clap::Args, Clone, Debug)]
+pub struct Draw {
+    /// States to draw (the paper's test set had 560).
+    #[arg(long, default_value_t = 560)]
+    pub states: usize,
+    /// Seed of the draw.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+impl Draw {
+    /// The drawn (episode, step) pairs, in order; all steps when the
+    /// dataset has no more than `states`.
+    pub fn states_of(&self, ds: &Dataset) -> Result<Vec<(i64, i64)>> {
+        if self.states == 0 {
+            return Err(crate::Usage("--states 0: draw at least one state".into()).into());
+        }
+        let mut steps: Vec<(i64, i64)> = Vec::new();
+        for e in ds.episodes()? {
+            steps.extend(ds.steps_of(e.id)?.into_iter().map(|s| (e.id, s)));
+        }
+        if steps.is_empty() {
+            bail!("{} has no steps to judge", ds.path().display());
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.seed);
+        steps.shuffle(&mut rng);
+        steps.truncate(self.states);
+        steps.sort();
+        Ok(steps)
+    }
+}
+
 /// Writes a grading sheet of `states` steps drawn at random (by `seed`) into
 /// `out`: `sheet.md`, its pictures, and `grades.csv` with one row per state
 /// and the `actions` column left empty.
-pub fn sheet(dataset: &Path, out: &Path, states: usize, seed: u64) -> Result<()> {
+pub fn sheet(dataset: &Path, out: &Path, draw: &Draw) -> Result<()> {
     let ds = Dataset::open_read_only(dataset)?;
-    let mut steps: Vec<(i64, i64)> = Vec::new();
-    for e in ds.episodes()? {
-        steps.extend(ds.steps_of(e.id)?.into_iter().map(|s| (e.id, s)));
-    }
-    if steps.is_empty() {
-        bail!("{} has no steps to judge", dataset.display());
-    }
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    steps.shuffle(&mut rng);
-    steps.truncate(states);
-    steps.sort();
+    let steps = draw.states_of(&ds)?;
     let pictures = out.join("states");
     std::fs::create_dir_all(&pictures)
         .with_context(|| format!("creating {}", pictures.display()))?;
@@ -144,7 +170,7 @@ pub fn read_grades(path: &Path, judge: &str) -> Result<(Vec<Graded>, usize)> {
 
 /// Stores a judge's grades in the dataset (all or none).
 pub fn judge(dataset: &Path, judge: &str, grades: &Path) -> Result<()> {
-    if judge.trim().is_empty() || judge == "simulator" {
+    if judge.trim().is_empty() || judge == SIMULATOR {
         bail!("--judge: give the judge's own name (\"simulator\" is the simulator's)");
     }
     let (judged, ungraded) = read_grades(grades, judge)?;
@@ -164,50 +190,73 @@ pub fn judge(dataset: &Path, judge: &str, grades: &Path) -> Result<()> {
     Ok(())
 }
 
+/// How far the simulator's judge agrees with the people's, over the states
+/// that both judged.
+#[derive(Debug, Default, PartialEq)]
+pub struct SimulatorAgreement {
+    /// States judged by the simulator and by at least one person.
+    pub states: usize,
+    /// Of them, those where the simulator's actions lie inside the people's
+    /// majority set.
+    pub inside: usize,
+    /// Of them, those where the handshake is appropriate for both or neither.
+    pub same_handshake: usize,
+    /// The people, in the order first met.
+    pub people: Vec<String>,
+    /// By the simulator's reason: (agreeing, states).
+    pub by_reason: BTreeMap<String, (usize, usize)>,
+    /// Where they differ: (episode, step, the simulator's judgement, the
+    /// people's majority set).
+    pub apart: Vec<(i64, i64, Judgement, u8)>,
+}
+
+impl SimulatorAgreement {
+    /// Compares the judge `simulator` with the other judges of each step.
+    pub fn of<'a>(by_step: impl IntoIterator<Item = ((i64, i64), &'a [Judgement])>) -> Self {
+        let hs = 1u8 << Action::Handshake.index();
+        let mut out = SimulatorAgreement::default();
+        for ((e, s), js) in by_step {
+            let Some(sim) = js.iter().find(|j| j.judge == SIMULATOR) else {
+                continue;
+            };
+            let humans: Vec<&Judgement> = js.iter().filter(|j| j.judge != SIMULATOR).collect();
+            if humans.is_empty() {
+                continue;
+            }
+            for h in &humans {
+                if !out.people.contains(&h.judge) {
+                    out.people.push(h.judge.clone());
+                }
+            }
+            let m = Judgement::majority(humans.iter().copied());
+            let ok = sim.appropriate & !m == 0;
+            out.states += 1;
+            out.inside += ok as usize;
+            out.same_handshake += ((sim.appropriate & hs) == (m & hs)) as usize;
+            let r = out.by_reason.entry(sim.note.clone()).or_default();
+            r.0 += ok as usize;
+            r.1 += 1;
+            if !ok {
+                out.apart.push((e, s, sim.clone(), m));
+            }
+        }
+        out
+    }
+}
+
+/// The judge name under which the simulator records its ground truth.
+pub const SIMULATOR: &str = "simulator";
+
 /// Prints how far the simulator's judge agrees with the people's.
 pub fn agreement(dataset: &Path) -> Result<()> {
-    use std::collections::BTreeMap;
     let ds = Dataset::open_read_only(dataset)?;
     let mut by_step: BTreeMap<(i64, i64), Vec<Judgement>> = BTreeMap::new();
     for (e, s, j) in ds.judgements()? {
         by_step.entry((e, s)).or_default().push(j);
     }
-    let hs = 1u8 << Action::Handshake.index();
     let letters = |m: u8| mdqn_env::ActionSet(m).letters();
-    let (mut n, mut inside, mut same_hs) = (0usize, 0usize, 0usize);
-    let mut people: Vec<String> = Vec::new();
-    let mut by_reason: BTreeMap<String, (usize, usize)> = BTreeMap::new();
-    let mut apart = Vec::new();
-    for ((e, s), js) in &by_step {
-        let Some(sim) = js.iter().find(|j| j.judge == "simulator") else {
-            continue;
-        };
-        let humans: Vec<&Judgement> = js.iter().filter(|j| j.judge != "simulator").collect();
-        if humans.is_empty() {
-            continue;
-        }
-        for h in &humans {
-            if !people.contains(&h.judge) {
-                people.push(h.judge.clone());
-            }
-        }
-        let m = Judgement::majority(humans.iter().copied());
-        let ok = sim.appropriate & !m == 0;
-        n += 1;
-        inside += ok as usize;
-        same_hs += ((sim.appropriate & hs) == (m & hs)) as usize;
-        let r = by_reason.entry(sim.note.clone()).or_default();
-        r.0 += ok as usize;
-        r.1 += 1;
-        if !ok {
-            apart.push(format!(
-                "  day {e} step {s}: simulator {} ({}), people {}",
-                letters(sim.appropriate),
-                sim.note,
-                letters(m)
-            ));
-        }
-    }
+    let a = SimulatorAgreement::of(by_step.iter().map(|(k, js)| (*k, js.as_slice())));
+    let n = a.states;
     if n == 0 {
         bail!(
             "{}: no state is judged by both the simulator and a person (grade a sheet with `mdqn dataset sheet` and `mdqn dataset judge`)",
@@ -218,29 +267,36 @@ pub fn agreement(dataset: &Path) -> Result<()> {
     println!(
         "{}: {n} states judged by the simulator and by {} ({})",
         dataset.display(),
-        if people.len() == 1 {
+        if a.people.len() == 1 {
             "one person".to_string()
         } else {
-            format!("{} people", people.len())
+            format!("{} people", a.people.len())
         },
-        people.join(", ")
+        a.people.join(", ")
     );
     println!(
-        "  the simulator's actions inside the people's majority set: {inside} of {n} ({:.1} %)",
-        pct(inside)
+        "  the simulator's actions inside the people's majority set: {} of {n} ({:.1} %)",
+        a.inside,
+        pct(a.inside)
     );
     println!(
-        "  the same handshake label (appropriate or not): {same_hs} of {n} ({:.1} %)",
-        pct(same_hs)
+        "  the same handshake label (appropriate or not): {} of {n} ({:.1} %)",
+        a.same_handshake,
+        pct(a.same_handshake)
     );
     println!("  by the simulator's reason: agreeing / states");
-    for (reason, (ok, all)) in &by_reason {
+    for (reason, (ok, all)) in &a.by_reason {
         println!("    {reason:<52} {ok:>4} / {all}");
     }
-    if !apart.is_empty() {
+    if !a.apart.is_empty() {
         println!("  where they differ:");
-        for line in apart {
-            println!("{line}");
+        for (e, s, sim, m) in &a.apart {
+            println!(
+                "  day {e} step {s}: simulator {} ({}), people {}",
+                letters(sim.appropriate),
+                sim.note,
+                letters(*m)
+            );
         }
     }
     Ok(())

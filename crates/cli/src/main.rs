@@ -20,6 +20,7 @@ mod eval;
 mod judge;
 mod report;
 mod robot;
+mod serve;
 mod sim;
 mod train;
 
@@ -107,6 +108,11 @@ enum Command {
     Dataset {
         #[command(subcommand)]
         what: dataset::DatasetCommand,
+    },
+    /// People grading a dataset's states in their browser.
+    Judge {
+        #[command(subcommand)]
+        what: serve::JudgeCommand,
     },
 }
 
@@ -223,6 +229,7 @@ fn run(cli: Cli) -> Result<()> {
         } => import_torch7(&file, stream, &into, seed)?,
         Command::Bench(args) => bench::run(args)?,
         Command::Dataset { what } => dataset::run(what)?,
+        Command::Judge { what } => serve::run(what)?,
         Command::Sim { what } => sim::run(what)?,
         Command::Robot { what } => robot::run(what)?,
         Command::Report(args) => report::report(args)?,

@@ -180,21 +180,27 @@ pub fn run(cmd: SimCommand) -> Result<()> {
     }
 }
 
+/// The false-colour scale of depth: red at this distance (mm) or nearer…
+pub(crate) const COLOUR_NEAR_MM: f32 = 500.0;
+/// …blue at this one or farther.
+pub(crate) const COLOUR_FAR_MM: f32 = 4000.0;
+
+/// A depth reading in mm as a colour (near red → far blue, black for no
+/// reading).
+pub(crate) fn depth_colour(d: u16) -> [u8; 3] {
+    if d == 0 {
+        return [0, 0, 0];
+    }
+    let t = ((d as f32 - COLOUR_NEAR_MM) / (COLOUR_FAR_MM - COLOUR_NEAR_MM)).clamp(0.0, 1.0);
+    let r = (255.0 * (1.0 - t).powf(0.8)) as u8;
+    let g = (255.0 * (1.0 - (2.0 * t - 1.0).abs())) as u8;
+    let b = (255.0 * t.powf(0.8)) as u8;
+    [r, g, b]
+}
+
 /// Depth in mm as a colour (near red → far blue, black for no reading).
 fn false_colour(f: &Frame) -> Vec<u8> {
-    let mut rgb = Vec::with_capacity(f.pixels.len() * 3);
-    for &d in &f.pixels {
-        if d == 0 {
-            rgb.extend([0, 0, 0]);
-            continue;
-        }
-        let t = ((d as f32 - 500.0) / 3500.0).clamp(0.0, 1.0);
-        let r = (255.0 * (1.0 - t).powf(0.8)) as u8;
-        let g = (255.0 * (1.0 - (2.0 * t - 1.0).abs())) as u8;
-        let b = (255.0 * t.powf(0.8)) as u8;
-        rgb.extend([r, g, b]);
-    }
-    rgb
+    f.pixels.iter().flat_map(|&d| depth_colour(d)).collect()
 }
 
 fn write_rgb(path: &Path, w: usize, h: usize, rgb: &[u8]) -> Result<()> {
