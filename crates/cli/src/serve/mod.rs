@@ -105,8 +105,8 @@ struct App {
     states: Vec<(i64, i64)>,
     /// Each served state's place in `states`.
     index: HashMap<(i64, i64), usize>,
-    /// How the states were chosen, in words.
-    draw: String,
+    /// How the states were chosen.
+    draw: Draw,
     /// The token every request needs, off loopback.
     token: Option<String>,
     /// Name of the cookie that carries the token.
@@ -199,13 +199,7 @@ fn serve(args: ServeArgs) -> Result<()> {
             dataset: path.display().to_string(),
             read_only,
             index,
-            draw: format!(
-                "{n} states drawn with seed {} (`mdqn dataset sheet {} --states {} --seed {}` shows the same)",
-                args.draw.seed,
-                path.display(),
-                args.draw.states,
-                args.draw.seed
-            ),
+            draw: args.draw.clone(),
             states,
             cookie: format!("mdqn_judge_{}", bound.port()),
             token,
@@ -373,7 +367,7 @@ async fn guard(State(app): State<Arc<App>>, req: Request, next: Next) -> Respons
     }
     h.insert(
         header::REFERRER_POLICY,
-        HeaderValue::from_static("no-referrer"),
+        HeaderValue::from_static("same-origin"),
     );
     h.insert(
         header::X_CONTENT_TYPE_OPTIONS,

@@ -9,6 +9,7 @@ use mdqn_env::{Action, ActionSet};
 
 use super::media::{file_name, Cam, Picture};
 use super::stats::{Kappa, Summary};
+use crate::judge::Draw;
 
 /// `text` with `&`, `<`, `>`, `"` and `'` escaped, for HTML text and
 /// attribute values alike.
@@ -48,7 +49,7 @@ const STYLE: &str = r#"
 body { margin: 0; font: 16px/1.45 system-ui, -apple-system, "Segoe UI", sans-serif; color: var(--ink); background: #f6f7f9; }
 header { display: flex; gap: 1.5em; align-items: baseline; padding: .6em 1.2em; background: #fff; border-bottom: 1px solid var(--line); }
 header b { font-size: 1.05em; }
-header a { color: var(--accent); }
+a { color: var(--accent); }
 main { max-width: 1100px; margin: 0 auto; padding: 1em 1.2em 2em; }
 h1 { font-size: 1.35em; margin: .2em 0 .6em; }
 h2 { font-size: 1.1em; margin: 1.4em 0 .5em; }
@@ -56,27 +57,29 @@ h2 { font-size: 1.1em; margin: 1.4em 0 .5em; }
 .error { background: #fdecea; color: var(--bad); border: 1px solid #f5c2bc; padding: .6em .9em; border-radius: 6px; margin: .6em 0; }
 .progress { display: flex; align-items: center; gap: .8em; margin: .2em 0 .8em; }
 .progress progress { flex: 1; height: 1em; accent-color: var(--accent); }
-.cams { display: grid; grid-template-columns: 1fr 1fr; gap: 1em; }
-figure { margin: 0; background: #fff; border: 1px solid var(--line); border-radius: 6px; padding: .5em; }
-figure img { display: block; width: 100%; height: auto; image-rendering: auto; background: #000; }
-figcaption { font-size: .85em; color: var(--muted); margin-top: .3em; }
-.strips figure { margin-top: .7em; }
+.stage { display: grid; grid-template-columns: 1fr 1fr 17em; gap: .7em .9em; align-items: start; }
+.stage form.grade { grid-column: 3; grid-row: 1 / span 3; }
+.stage .strip { grid-column: 1 / span 2; }
+figure { margin: 0; background: #fff; border: 1px solid var(--line); border-radius: 6px; padding: .45em; }
+figure img { display: block; width: 100%; height: auto; background: #000; }
+figcaption { font-size: .82em; color: var(--muted); margin-top: .25em; }
 .none { display: flex; align-items: center; justify-content: center; aspect-ratio: 4 / 3; background: #eceef2; color: var(--muted); }
-form.grade { margin-top: 1em; background: #fff; border: 1px solid var(--line); border-radius: 6px; padding: .8em 1em; }
+.strip .none { aspect-ratio: auto; height: 4em; }
+form.grade { background: #fff; border: 1px solid var(--line); border-radius: 6px; padding: .7em .8em; }
 fieldset { border: 0; padding: 0; margin: 0; }
-legend { font-weight: 600; margin-bottom: .5em; }
-.toggles { display: flex; gap: .6em; flex-wrap: wrap; }
+legend { font-weight: 600; margin-bottom: .5em; line-height: 1.3; }
+.toggles { display: grid; gap: .45em; }
 .toggle { position: relative; cursor: pointer; }
 .toggle input { position: absolute; opacity: 0; }
-.toggle span { display: inline-block; min-width: 8.5em; padding: .55em .9em; border: 2px solid var(--line); border-radius: 8px; background: #fff; }
+.toggle span { display: block; padding: .5em .8em; border: 2px solid var(--line); border-radius: 8px; background: #fff; }
 .toggle input:checked + span { background: var(--accent); border-color: var(--accent); color: #fff; }
 .toggle input:focus-visible + span { outline: 3px solid #9ec0ff; }
-kbd { font: 600 .85em ui-monospace, monospace; border: 1px solid currentColor; border-radius: 4px; padding: 0 .35em; margin-right: .35em; }
-.row { display: flex; gap: .8em; align-items: center; margin-top: .8em; flex-wrap: wrap; }
-.row input[type=text] { flex: 1; min-width: 12em; padding: .45em .6em; border: 1px solid var(--line); border-radius: 6px; font: inherit; }
-button { font: inherit; padding: .5em 1.1em; border: 0; border-radius: 6px; background: var(--accent); color: #fff; cursor: pointer; }
+kbd { font: 600 .85em ui-monospace, monospace; border: 1px solid currentColor; border-radius: 4px; padding: 0 .35em; margin-right: .4em; }
+form.grade input[type=text] { width: 100%; margin-top: .7em; padding: .45em .6em; border: 1px solid var(--line); border-radius: 6px; font: inherit; }
+.row { display: flex; gap: .8em; align-items: center; justify-content: space-between; margin-top: .7em; flex-wrap: wrap; }
+button { font: inherit; padding: .5em 1em; border: 0; border-radius: 6px; background: var(--accent); color: #fff; cursor: pointer; }
 a.back { color: var(--accent); }
-.keys { font-size: .85em; color: var(--muted); margin-top: .7em; }
+.keys { font-size: .8em; color: var(--muted); margin: .7em 0 0; line-height: 1.7; }
 table { border-collapse: collapse; background: #fff; }
 th, td { border: 1px solid var(--line); padding: .3em .7em; text-align: left; }
 td.num, th.num { text-align: right; font-variant-numeric: tabular-nums; }
@@ -158,28 +161,38 @@ pub struct JudgeView<'a> {
 fn camera_figure(v: &JudgeView, cam: Cam, present: bool, picture: Picture) -> String {
     let what = match cam {
         Cam::Gray => "grey camera",
-        Cam::Depth => "depth camera (near red, far blue, black: no reading)",
+        Cam::Depth => "depth camera",
+    };
+    let class = match picture {
+        Picture::Animation => "anim",
+        Picture::Strip => "strip",
     };
     if !present {
         return format!(
-            "<figure><div class=\"none\">no {} frames</div><figcaption>{what}</figcaption></figure>",
+            "<figure class=\"{class}\"><div class=\"none\">no {} frames</div><figcaption>{what}</figcaption></figure>",
             cam.name()
         );
     }
     let (id, caption, alt) = match picture {
         Picture::Animation => (
             format!("anim-{}", cam.name()),
-            format!("{what}: the eight frames playing"),
+            match cam {
+                Cam::Gray => format!("{what}, the eight frames playing"),
+                Cam::Depth => format!("{what}, playing (red near, blue far)"),
+            },
             format!("{what}, eight frames playing"),
         ),
         Picture::Strip => (
             format!("strip-{}", cam.name()),
-            format!("{what}: frames 1 to 8"),
+            match cam {
+                Cam::Gray => format!("{what}, frames 1 to 8"),
+                Cam::Depth => format!("{what}, frames 1 to 8 (black: no reading)"),
+            },
             format!("{what}, frames 1 to 8 side by side"),
         ),
     };
     format!(
-        "<figure><img id=\"{id}\" src=\"{}\" alt=\"{}\"><figcaption>{}</figcaption></figure>",
+        "<figure class=\"{class}\"><img id=\"{id}\" src=\"{}\" alt=\"{}\"><figcaption>{}</figcaption></figure>",
         picture_url(v.state, cam, picture),
         escape(&alt),
         escape(&caption)
@@ -227,7 +240,7 @@ pub fn judge_page(v: &JudgeView) -> String {
     }
     let back = if v.k > 1 {
         format!(
-            "<a class=\"back\" id=\"back\" href=\"{}\">back (Backspace)</a>",
+            "<a class=\"back\" id=\"back\" href=\"{}\">back</a>",
             escape(&judge_url(v.name, v.k - 1))
         )
     } else {
@@ -252,17 +265,16 @@ pub fn judge_page(v: &JudgeView) -> String {
         "{prefetch}\
          <div class=\"progress\"><span id=\"position\">state {k} of {n}</span><progress id=\"progress\" value=\"{done}\" max=\"{n}\"></progress><span class=\"muted\" id=\"graded\">{graded} graded</span></div>\
          {error}\
-         <section class=\"cams\">{ga}{da}</section>\
-         <section class=\"strips\">{gs}{ds}</section>\
+         <section class=\"stage\">{ga}{da}\
          <form class=\"grade\" id=\"grade\" method=\"post\" action=\"/grade\">\
          <input type=\"hidden\" name=\"name\" value=\"{name}\"><input type=\"hidden\" name=\"k\" value=\"{k}\">\
          <input type=\"hidden\" name=\"episode\" value=\"{e}\"><input type=\"hidden\" name=\"step\" value=\"{s}\">\
-         <fieldset><legend>Which actions would be appropriate for a robot greeting people here? Mark every one you would accept.</legend>\
+         <fieldset><legend>Which actions would suit a robot greeting people here? Mark every one you would accept.</legend>\
          <div class=\"toggles\">{toggles}</div></fieldset>\
-         <div class=\"row\"><input type=\"text\" id=\"note\" name=\"note\" maxlength=\"{max_note}\" placeholder=\"note (optional)\" value=\"{note}\" autocomplete=\"off\">\
-         <button type=\"submit\" id=\"save\">save and next (Enter)</button>{back}</div>\
-         <p class=\"keys\"><kbd>W</kbd>wait · <kbd>L</kbd>look · <kbd>H</kbd>wave · <kbd>S</kbd>handshake toggle · <kbd>Enter</kbd>saves and moves on · <kbd>Backspace</kbd>goes back</p>\
-         </form><script>{KEYS_SCRIPT}</script>",
+         <input type=\"text\" id=\"note\" name=\"note\" maxlength=\"{max_note}\" placeholder=\"note (optional)\" value=\"{note}\" autocomplete=\"off\">\
+         <div class=\"row\"><button type=\"submit\" id=\"save\">save, next</button>{back}</div>\
+         <p class=\"keys\"><kbd>W</kbd><kbd>L</kbd><kbd>H</kbd><kbd>S</kbd>toggle<br><kbd>Enter</kbd>save and go on<br><kbd>Backspace</kbd>back</p>\
+         </form>{gs}{ds}</section><script>{KEYS_SCRIPT}</script>",
         k = v.k,
         n = v.n,
         done = v.k - 1,
@@ -334,15 +346,16 @@ fn letters(mask: Option<u8>) -> String {
 }
 
 /// The summary of the grades.
-pub fn summary_page(dataset: &str, draw: &str, s: &Summary) -> String {
+pub fn summary_page(dataset: &str, draw: &Draw, s: &Summary) -> String {
     let n = s.rows.len();
+    let d = escape(dataset);
     let mut body = format!(
-        "<h1>Summary: {n} states of {}</h1><p class=\"muted\">{}. The grades are in the dataset's <code>judgements</code> table; \
-         <code>mdqn eval --checkpoint CKPT --test {}</code> scores a network against them. \
+        "<h1>Summary: {n} states of {d}</h1><p class=\"muted\">The states were drawn with seed {seed} (<code>mdqn dataset sheet {d} --states {states} --seed {seed}</code> draws the same). \
+         The grades are in the dataset's <code>judgements</code> table, where <code>mdqn eval --checkpoint CKPT --test {d}</code> scores a network against them \
+         (it counts every judge of a state, the simulator too where the dataset has its judgement). \
          <a id=\"csv\" href=\"/grades.csv\">Download the grades (CSV)</a>.</p>",
-        escape(dataset),
-        escape(draw),
-        escape(dataset)
+        seed = draw.seed,
+        states = draw.states,
     );
     body.push_str("<h2>Judges</h2>");
     if s.people.is_empty() {

@@ -210,12 +210,15 @@ mod tests {
     /// | 1/2 | wave | wave+look | wave | {wave: 2, wave+look: 1} |
     /// | 1/3 | handshake | wait | — | {handshake: 1, wait: 1} |
     ///
-    /// By hand, over the whole sets: P_1 = (9 − 3) / 6 = 1, P_2 = (4 + 1 −
-    /// 3) / 6 = 1/3, P_3 = (1 + 1 − 2) / 2 = 0, so P̄ = 4/9; of the 8 ratings
-    /// wait has 4, wave 2, wave+look 1 and handshake 1, so P̄e = (16 + 4 + 1 +
-    /// 1) / 64 = 22/64, and κ = (4/9 − 22/64) / (1 − 22/64) = 58/378.
-    /// For the wave alone: yes/no counts (0, 3), (3, 0), (0, 2): every pair
-    /// agrees, P̄ = 1; yes 3 of 8, P̄e = (9 + 25) / 64, κ = 1.
+    /// By hand, over the whole sets:
+    /// - P_1 = (9 − 3) / 6 = 1, P_2 = (4 + 1 − 3) / 6 = 1/3 and
+    ///   P_3 = (1 + 1 − 2) / 2 = 0, so P̄ = 4/9;
+    /// - of the 8 ratings wait has 4, wave 2, wave+look 1 and handshake 1,
+    ///   so P̄e = (16 + 4 + 1 + 1) / 64 = 22/64;
+    /// - κ = (4/9 − 22/64) / (1 − 22/64) = 58/378.
+    ///
+    /// For the wave alone, the yes/no counts are (0, 3), (3, 0) and (0, 2):
+    /// every pair agrees, P̄ = 1; yes is 3 of 8, P̄e = (9 + 25) / 64; κ = 1.
     #[test]
     fn the_summary_of_a_small_table() {
         let states = [(1, 1), (1, 2), (1, 3), (1, 4)];
