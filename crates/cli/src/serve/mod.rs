@@ -163,7 +163,19 @@ type Answer = Result<Response, Failure>;
 fn serve(args: ServeArgs) -> Result<()> {
     let path = &args.dataset;
     let (ds, read_only) = match Dataset::open(path) {
-        Ok(ds) => (ds, None),
+        // SQLite opens a file it may not write for reading only, and says
+        // so at the first write: say it now.
+        Ok(ds) => match std::fs::OpenOptions::new().append(true).open(path) {
+            Ok(_) => (ds, None),
+            Err(e) => {
+                let why = format!(
+                    "{}: {e}: grades cannot be saved until the dataset can be written",
+                    path.display()
+                );
+                tracing::warn!("{why}");
+                (ds, Some(why))
+            }
+        },
         Err(write_err) => match Dataset::open_read_only(path) {
             Ok(ds) => {
                 let why = format!(
@@ -173,7 +185,10 @@ fn serve(args: ServeArgs) -> Result<()> {
                 tracing::warn!("{why}");
                 (ds, Some(why))
             }
-            Err(_) => return Err(write_err.into()),
+            Err(_) => {
+                return Err(anyhow::Error::from(write_err)
+                    .context("the grades go into the dataset, which must be writable"))
+            }
         },
     };
     let states = args.draw.states_of(&ds)?;
@@ -655,7 +670,7 @@ async fn grade(State(app): State<Arc<App>>, body: Bytes) -> Answer {
                     }
                     Err(e) => (
                         StatusCode::SERVICE_UNAVAILABLE,
-                        format!("{e}: your grade was not saved; press Enter to try again"),
+                        format!("{e}: your grade was not saved (Enter tries again)"),
                         appropriate,
                     ),
                 }
