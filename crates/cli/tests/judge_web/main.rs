@@ -398,6 +398,30 @@ fn two_judges_grade_in_a_real_browser_and_the_summary_agrees() {
         inside.to_string(),
         "the simulator inside the majority"
     );
+
+    // And `mdqn eval --test` scores a checkpoint against the judged states:
+    // every judge of a step counts there, the simulator too, and a step
+    // whose judges share no action is left out.
+    let mut by_step: BTreeMap<(i64, i64), Vec<Judgement>> = BTreeMap::new();
+    for (e, st, j) in all {
+        by_step.entry((e, st)).or_default().push(j);
+    }
+    let left_out = by_step
+        .values()
+        .filter(|js| Judgement::majority(js.iter()) == 0)
+        .count();
+    let ckpt = dataset
+        .with_file_name("checkpoints")
+        .join("latest.safetensors");
+    let out = run_ok(
+        mdqn()
+            .args(["eval", "--checkpoint"])
+            .arg(&ckpt)
+            .arg("--test")
+            .arg(&dataset),
+    );
+    let judged = format!("{} judged states", by_step.len() - left_out);
+    assert!(out.contains(&judged), "{judged:?} in {out}");
 }
 
 #[test]
