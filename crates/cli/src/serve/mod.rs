@@ -43,7 +43,7 @@ use mdqn_env::{Action, ActionSet};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 
-use crate::judge::{parse_actions, Draw, SIMULATOR};
+use crate::judge::{parse_actions, Draw, GRADES_HEADER, SIMULATOR};
 use media::{Cam, Picture};
 use pages::{judge_url, JudgeView};
 
@@ -775,10 +775,22 @@ fn csv_field(text: &str) -> String {
 }
 
 /// The people's grades of the served states: `episode,step,judge,actions,note`,
-/// the actions as `mdqn dataset judge` reads them (`wave|look`).
-async fn grades_csv(State(app): State<Arc<App>>) -> Answer {
-    blocking(app, |app| {
-        let mut csv = String::from("episode,step,judge,actions,note\n");
+/// the actions as `mdqn dataset judge` reads them (`wave|look`); with
+/// `?judge=NAME`, one judge's in the format of `mdqn dataset judge`
+/// (`episode,step,actions,note`).
+async fn grades_csv(
+    State(app): State<Arc<App>>,
+    Query(q): Query<HashMap<String, String>>,
+) -> Answer {
+    blocking(app, move |app| {
+        let one = match q.get("judge") {
+            Some(raw) => Some(judge_name(raw).map_err(Failure::bad)?),
+            None => None,
+        };
+        let mut csv = match one {
+            Some(_) => format!("{GRADES_HEADER}\n"),
+            None => String::from("episode,step,judge,actions,note\n"),
+        };
         for (e, s, j) in app.lock().judgements()? {
             if j.judge == SIMULATOR || !app.index.contains_key(&(e, s)) {
                 continue;
@@ -788,12 +800,20 @@ async fn grades_csv(State(app): State<Arc<App>>) -> Answer {
                 .filter(|a| j.appropriate & (1 << a.index()) != 0)
                 .map(|a| a.name())
                 .collect();
-            csv.push_str(&format!(
-                "{e},{s},{},{},{}\n",
-                csv_field(&j.judge),
-                actions.join("|"),
-                csv_field(&j.note)
-            ));
+            let actions = actions.join("|");
+            match &one {
+                // `mdqn dataset judge` reads all after the third comma as
+                // the note.
+                Some(name) if *name == j.judge => {
+                    csv.push_str(&format!("{e},{s},{actions},{}\n", j.note))
+                }
+                Some(_) => {}
+                None => csv.push_str(&format!(
+                    "{e},{s},{},{actions},{}\n",
+                    csv_field(&j.judge),
+                    csv_field(&j.note)
+                )),
+            }
         }
         Ok((
             [

@@ -569,13 +569,27 @@ fn nothing_from_the_browser_reaches_the_file_system_unchecked() {
         a,
         "/grade",
         &[],
-        "name=ann&k=1&episode=1&step=3&action=wave&action=look&note=ok",
+        "name=ann&k=1&episode=1&step=3&action=wave&action=look&note=ok%2C+fine",
     );
     assert_eq!(r.status, 303, "{}", r.text());
     assert!(r
         .header("location")
         .unwrap()
         .starts_with("/judge?name=ann&k="));
+
+    // The grades as CSV: all, and one judge's as `mdqn dataset judge` reads them.
+    let all = http::get(a, "/grades.csv", &[]);
+    assert_eq!(all.status, 200);
+    assert_eq!(
+        all.text(),
+        "episode,step,judge,actions,note\n1,3,ann,look|wave,\"ok, fine\"\n"
+    );
+    let ann = http::get(a, "/grades.csv?judge=ann", &[]);
+    assert_eq!(
+        ann.text(),
+        "episode,step,actions,note\n1,3,look|wave,ok, fine\n"
+    );
+    assert_eq!(http::get(a, "/grades.csv?judge=..%2Fx", &[]).status, 400);
 
     // The log says what was refused.
     let log = server.crash();
@@ -598,6 +612,27 @@ fn nothing_from_the_browser_reaches_the_file_system_unchecked() {
         (people[0].0, people[0].1, people[0].2.appropriate),
         (1, 3, 6)
     );
+    drop(ds);
+
+    // One judge's CSV goes back in with `mdqn dataset judge`, unchanged.
+    let csv = tmp.path().join("ann.csv");
+    std::fs::write(&csv, &ann.body).unwrap();
+    run_ok(
+        mdqn()
+            .args(["dataset", "judge"])
+            .arg(&dataset)
+            .args(["--judge", "ann_again", "--grades"])
+            .arg(&csv),
+    );
+    let ds = Dataset::open_read_only(&dataset).unwrap();
+    let again: Vec<_> = ds
+        .judgements()
+        .unwrap()
+        .into_iter()
+        .filter(|(_, _, j)| j.judge == "ann_again")
+        .map(|(e, s, j)| (e, s, j.appropriate, j.note))
+        .collect();
+    assert_eq!(again, vec![(1, 3, 6, "ok, fine".to_string())]);
 }
 
 /// A message as the page writes it (HTML-escaped quotes).
