@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use clap::Subcommand;
 use mdqn_env::{Action, Environment, GroundTruth, Observation};
-use mdqn_frames::{frame_path, write_png, Camera, Frame};
+use mdqn_frames::{false_colour, frame_path, side_by_side_rgb, write_png, Camera};
 use mdqn_sim::{scenario, SimConfig, Simulator};
 
 /// `mdqn sim` subcommands.
@@ -180,23 +180,6 @@ pub fn run(cmd: SimCommand) -> Result<()> {
     }
 }
 
-/// Depth in mm as a colour (near red → far blue, black for no reading).
-fn false_colour(f: &Frame) -> Vec<u8> {
-    let mut rgb = Vec::with_capacity(f.pixels.len() * 3);
-    for &d in &f.pixels {
-        if d == 0 {
-            rgb.extend([0, 0, 0]);
-            continue;
-        }
-        let t = ((d as f32 - 500.0) / 3500.0).clamp(0.0, 1.0);
-        let r = (255.0 * (1.0 - t).powf(0.8)) as u8;
-        let g = (255.0 * (1.0 - (2.0 * t - 1.0).abs())) as u8;
-        let b = (255.0 * t.powf(0.8)) as u8;
-        rgb.extend([r, g, b]);
-    }
-    rgb
-}
-
 fn write_rgb(path: &Path, w: usize, h: usize, rgb: &[u8]) -> Result<()> {
     let file =
         std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
@@ -216,15 +199,7 @@ fn write_gif(path: &Path, obs: &Observation) -> Result<()> {
     let mut enc = gif::Encoder::new(std::io::BufWriter::new(file), (2 * w) as u16, h as u16, &[])?;
     enc.set_repeat(gif::Repeat::Infinite)?;
     for (g, d) in obs.gray.iter().zip(&obs.depth) {
-        let dc = false_colour(d);
-        let mut rgb = Vec::with_capacity(2 * w * h * 3);
-        for y in 0..h {
-            for x in 0..w {
-                let v = g.pixels[y * w + x] as u8;
-                rgb.extend([v, v, v]);
-            }
-            rgb.extend_from_slice(&dc[y * w * 3..(y + 1) * w * 3]);
-        }
+        let rgb = side_by_side_rgb(g, d);
         let mut frame = gif::Frame::from_rgb_speed((2 * w) as u16, h as u16, &rgb, 10);
         frame.delay = 10; // 10 fps
         enc.write_frame(&frame)?;

@@ -556,3 +556,38 @@ pub fn preprocess_u8(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<u
     }
     out
 }
+
+/// Depth in millimetres as colours a person can read: near red through
+/// green to far blue (500…4000 mm), black for no reading; RGB bytes.
+pub fn false_colour(f: &Frame) -> Vec<u8> {
+    let mut rgb = Vec::with_capacity(f.pixels.len() * 3);
+    for &d in &f.pixels {
+        if d == 0 {
+            rgb.extend([0, 0, 0]);
+            continue;
+        }
+        let t = ((d as f32 - 500.0) / 3500.0).clamp(0.0, 1.0);
+        let r = (255.0 * (1.0 - t).powf(0.8)) as u8;
+        let g = (255.0 * (1.0 - (2.0 * t - 1.0).abs())) as u8;
+        let b = (255.0 * t.powf(0.8)) as u8;
+        rgb.extend([r, g, b]);
+    }
+    rgb
+}
+
+/// A grey frame beside its depth frame in false colour ([`false_colour`]),
+/// as one RGB picture of `height` × 2·`width` × 3 bytes. Both frames have
+/// the grey frame's size.
+pub fn side_by_side_rgb(gray: &Frame, depth: &Frame) -> Vec<u8> {
+    let (w, h) = (gray.width, gray.height);
+    let dc = false_colour(depth);
+    let mut rgb = Vec::with_capacity(2 * w * h * 3);
+    for y in 0..h {
+        for x in 0..w {
+            let v = gray.pixels[y * w + x] as u8;
+            rgb.extend([v, v, v]);
+        }
+        rgb.extend_from_slice(&dc[y * w * 3..(y + 1) * w * 3]);
+    }
+    rgb
+}

@@ -1,0 +1,1 @@
+../../bench/pytorch_reference.py
