@@ -29,9 +29,11 @@ obs, _ = env.reset(seed=args.seed)
 s, ret, returns, loss, start = state(obs), 0.0, [], float("nan"), time.time()
 for global_step in range(args.total_timesteps):
     epsilon = max(args.end_e, 1 - (1 - args.end_e) * global_step / (0.5 * args.total_timesteps))
-    with torch.no_grad():
-        greedy = q_network(torch.from_numpy(s[None]).float() / 255).argmax(1).item()
-    action = env.action_space.sample() if random.random() < epsilon else greedy
+    if random.random() < epsilon:
+        action = env.action_space.sample()
+    else:
+        with torch.no_grad():
+            action = q_network(torch.from_numpy(s[None]).float() / 255).argmax(1).item()
     obs, reward, terminated, truncated, info = env.step(action)
     s2, i = state(obs), global_step % n
     obs_b[i], next_b[i], act_b[i], rew_b[i], done_b[i] = s, s2, action, reward, terminated

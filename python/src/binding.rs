@@ -15,6 +15,12 @@ use pyo3::exceptions::{PyFileNotFoundError, PyIndexError, PyRuntimeError, PyValu
 use pyo3::prelude::*;
 use pyo3::types::{PyByteArray, PyDict, PyList};
 
+// The allocator of the `mdqn` binary, so that a step allocates as it does
+// there (its frames are large: the system allocator maps and unmaps them
+// every time). Python's own objects are not affected.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn value_err(e: impl std::fmt::Display) -> PyErr {
     PyValueError::new_err(e.to_string())
 }
@@ -400,7 +406,11 @@ impl Data {
             rows.iter().map(|r| r.episode).collect::<Vec<_>>(),
         )?;
         d.set_item("step", rows.iter().map(|r| r.step).collect::<Vec<_>>())?;
-        d.set_item("action", rows.iter().map(|r| r.action).collect::<Vec<_>>())?;
+        // (As i64: a Vec<u8> would reach Python as bytes.)
+        d.set_item(
+            "action",
+            rows.iter().map(|r| r.action as i64).collect::<Vec<_>>(),
+        )?;
         d.set_item(
             "action_name",
             rows.iter()
@@ -454,7 +464,9 @@ impl Data {
         )?;
         d.set_item(
             "appropriate_mask",
-            all.iter().map(|j| j.2.appropriate).collect::<Vec<_>>(),
+            all.iter()
+                .map(|j| j.2.appropriate as i64)
+                .collect::<Vec<_>>(),
         )?;
         d.set_item(
             "appropriate",
