@@ -556,3 +556,44 @@ pub fn preprocess_u8(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<u
     }
     out
 }
+
+/// The false-colour scale of depth: red at this distance (mm) or nearer…
+pub const COLOUR_NEAR_MM: f32 = 500.0;
+/// …blue at this one or farther.
+pub const COLOUR_FAR_MM: f32 = 4000.0;
+
+/// A depth reading in mm as a colour a person can read: near red through
+/// green to far blue ([`COLOUR_NEAR_MM`]…[`COLOUR_FAR_MM`]), black for no
+/// reading.
+pub fn depth_colour(d: u16) -> [u8; 3] {
+    if d == 0 {
+        return [0, 0, 0];
+    }
+    let t = ((d as f32 - COLOUR_NEAR_MM) / (COLOUR_FAR_MM - COLOUR_NEAR_MM)).clamp(0.0, 1.0);
+    let r = (255.0 * (1.0 - t).powf(0.8)) as u8;
+    let g = (255.0 * (1.0 - (2.0 * t - 1.0).abs())) as u8;
+    let b = (255.0 * t.powf(0.8)) as u8;
+    [r, g, b]
+}
+
+/// A depth frame in false colour ([`depth_colour`]), RGB bytes.
+pub fn false_colour(f: &Frame) -> Vec<u8> {
+    f.pixels.iter().flat_map(|&d| depth_colour(d)).collect()
+}
+
+/// A grey frame beside its depth frame in false colour ([`false_colour`]),
+/// as one RGB picture of `height` × 2·`width` × 3 bytes. Both frames have
+/// the grey frame's size.
+pub fn side_by_side_rgb(gray: &Frame, depth: &Frame) -> Vec<u8> {
+    let (w, h) = (gray.width, gray.height);
+    let dc = false_colour(depth);
+    let mut rgb = Vec::with_capacity(2 * w * h * 3);
+    for y in 0..h {
+        for x in 0..w {
+            let v = gray.pixels[y * w + x] as u8;
+            rgb.extend([v, v, v]);
+        }
+        rgb.extend_from_slice(&dc[y * w * 3..(y + 1) * w * 3]);
+    }
+    rgb
+}

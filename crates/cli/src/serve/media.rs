@@ -2,9 +2,7 @@
 //! animation (GIF) and as a strip side by side (PNG), depth in the false
 //! colours of `mdqn sim render`.
 
-use mdqn_frames::Frame;
-
-use crate::sim::{depth_colour, COLOUR_FAR_MM, COLOUR_NEAR_MM};
+use mdqn_frames::{depth_colour, Frame, COLOUR_FAR_MM, COLOUR_NEAR_MM};
 
 /// A camera of a step, by its name in the dataset.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
