@@ -20,7 +20,9 @@ mod eval;
 mod judge;
 mod report;
 mod robot;
+mod scratch;
 mod sim;
+mod sweep;
 mod train;
 
 // Large activation buffers are allocated and freed at every minibatch;
@@ -88,8 +90,9 @@ enum Command {
     /// Table I of a checkpoint on a held-out test set, the reward-optimal
     /// ceiling (--oracle), or a run's curve (Fig. 4).
     Eval(eval::EvalArgs),
-    /// One agent per failure penalty, and the true positive rate against it (Fig. 8).
-    Sweep(train::SweepArgs),
+    /// One agent per failure penalty and seed, here or as a Slurm job array,
+    /// and the rates against the penalty with confidence intervals (Fig. 8).
+    Sweep(sweep::SweepArgs),
     /// One Markdown page of a run: Table I, the curve, the episodes, example
     /// decisions (Fig. 5).
     Report(report::ReportArgs),
@@ -228,7 +231,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Report(args) => report::report(args)?,
         Command::Train(args) => train::train(args)?,
         Command::Eval(args) => eval::eval(args)?,
-        Command::Sweep(args) => train::sweep(args)?,
+        Command::Sweep(args) => sweep::sweep(args)?,
     }
     Ok(())
 }

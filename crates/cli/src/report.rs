@@ -21,7 +21,8 @@ use mdqn_model::{checkpoint, FRAMES, SIDE};
 /// Options of `mdqn report`.
 #[derive(Args)]
 pub struct ReportArgs {
-    /// The run directory.
+    /// The run directory (or a sweep's: its figures, and a link to each
+    /// run's report).
     run: PathBuf,
     /// Where to write the page and its pictures (default: RUN/report).
     #[arg(long)]
@@ -44,6 +45,9 @@ pub struct ReportArgs {
 
 /// Writes the report.
 pub fn report(args: ReportArgs) -> Result<()> {
+    if args.run.join(crate::sweep::PLAN_FILE).exists() {
+        return crate::sweep::sweep_report(&args.run, args.seeds, args.out.as_deref());
+    }
     let out = args.out.clone().unwrap_or_else(|| args.run.join("report"));
     std::fs::create_dir_all(out.join("examples"))
         .with_context(|| format!("creating {}", out.display()))?;

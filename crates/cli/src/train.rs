@@ -1,4 +1,4 @@
-//! `mdqn train` and `mdqn sweep`: the experiment.
+//! `mdqn train`: the experiment.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -7,7 +7,7 @@ use std::sync::Arc;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use mdqn_learn::eval;
-use mdqn_learn::{ExperimentConfig, Run};
+use mdqn_learn::{ExperimentConfig, Phase, Run};
 use mdqn_model::checkpoint;
 
 /// Options of `mdqn train`.
@@ -26,6 +26,32 @@ pub struct TrainArgs {
     /// other change of an existing run's settings is refused.
     #[arg(long)]
     extend: bool,
+    /// Node-local directory for the dataset when the run directory is on a
+    /// network filesystem (default: $SLURM_TMPDIR, else $TMPDIR).
+    #[arg(long)]
+    scratch: Option<PathBuf>,
+}
+
+/// The exit code of a run stopped by SIGTERM (128 + 15, as a shell reports
+/// it): resumable; a Slurm task that sees it requeues itself.
+pub const EXIT_TERMINATED: i32 = 143;
+
+/// Set by SIGTERM (what Slurm sends before a preemption or the time limit).
+static TERMINATED: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_sigterm(_: libc::c_int) {
+    TERMINATED.store(true, Ordering::SeqCst);
+}
+
+/// Makes SIGTERM stop the run after its step or minibatch, as Ctrl-C does.
+fn catch_sigterm() {
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(
+            libc::SIGTERM,
+            on_sigterm as extern "C" fn(libc::c_int) as libc::sighandler_t,
+        );
+    }
 }
 
 /// Options that say which experiment to run and where (`mdqn train` and
@@ -34,11 +60,11 @@ pub struct TrainArgs {
 pub struct ExperimentArgs {
     /// Experiment file (default: the paper's protocol).
     #[arg(long)]
-    config: Option<PathBuf>,
+    pub config: Option<PathBuf>,
     /// Run directory: created, or resumed where it stopped (default:
     /// runs/default, or runs/quick with --quick).
     #[arg(long)]
-    run: Option<PathBuf>,
+    pub run: Option<PathBuf>,
     /// A short but real experiment on the paper's settings: 3 days of 400
     /// steps, ε annealed over those 1200 steps (a few minutes on 2 cores).
     #[arg(long)]
@@ -58,7 +84,7 @@ pub struct ExperimentArgs {
     steps: Option<u64>,
     /// Seed.
     #[arg(long)]
-    seed: Option<u64>,
+    pub seed: Option<u64>,
     /// Any other setting, as section.key=value (repeatable).
     #[arg(long = "set")]
     sets: Vec<String>,
@@ -80,7 +106,7 @@ impl ExperimentArgs {
 
     /// The experiment file with these options applied, and `penalty` as the
     /// failure penalty where given.
-    fn config(&self, penalty: Option<f64>) -> Result<ExperimentConfig> {
+    pub fn config(&self, penalty: Option<f64>) -> Result<ExperimentConfig> {
         self.over(ExperimentConfig::default(), penalty)
     }
 
@@ -209,7 +235,7 @@ pub fn ros2_config(cfg: &ExperimentConfig) -> Result<mdqn_ros2::Ros2Config> {
 }
 
 /// The environment the experiment names, and for a robot what stops it.
-fn environment(
+pub fn environment(
     cfg: &ExperimentConfig,
 ) -> Result<(
     Box<dyn mdqn_env::Environment>,
@@ -249,11 +275,12 @@ fn run_config(args: &TrainArgs, dir: &std::path::Path) -> Result<ExperimentConfi
     }
     let stored = ExperimentConfig::from_file(&stored_path)?;
     let wanted = args.experiment.over(stored.clone(), args.penalty)?;
-    // (Writing TensorBoard events or not changes nothing of the run.)
+    // (Writing TensorBoard events or not, or where a sweep submits its
+    // jobs, changes nothing of the run.)
     let diff: Vec<_> = stored
         .differences(&wanted)
         .into_iter()
-        .filter(|d| d.0 != "experiment.tensorboard")
+        .filter(|d| d.0 != "experiment.tensorboard" && !d.0.starts_with("slurm."))
         .collect();
     if diff.is_empty() {
         return Ok(wanted);
@@ -292,15 +319,33 @@ fn run_config(args: &TrainArgs, dir: &std::path::Path) -> Result<ExperimentConfi
     .into())
 }
 
-/// Runs (or resumes) an experiment; Ctrl-C stops it cleanly between steps.
+/// Runs (or resumes) an experiment; Ctrl-C or SIGTERM stops it cleanly
+/// between steps.
 pub fn train(args: TrainArgs) -> Result<()> {
     let dir = args.experiment.run_dir();
     let cfg = run_config(&args, &dir)?;
     // The environment first: a run is created only once it can start.
     let (mut env, stopper) = environment(&cfg)?;
-    let mut run =
-        Run::open(&dir, cfg).with_context(|| format!("opening the run in {}", dir.display()))?;
-    let cfg = ExperimentConfig::from_file(&dir.join("config.toml"))?;
+    let scratch = crate::scratch::Scratch::for_run(&dir, args.scratch.as_deref())?;
+    let opened = match &scratch {
+        None => Run::open(&dir, cfg),
+        Some(s) => {
+            let mut stage = || s.stage_in().map_err(|e| crate::error_text(&e));
+            Run::open_with_dataset(&dir, cfg, &s.dataset(), &mut stage).map(|run| {
+                let (s, dir) = (s.clone(), dir.clone());
+                run.after_episode(Box::new(move |ds, at| {
+                    s.copy_back(ds, at)
+                        .map_err(|e| mdqn_learn::LearnError::Run {
+                            path: dir.clone(),
+                            message: crate::error_text(&e),
+                        })
+                }))
+            })
+        }
+    };
+    let mut run = opened.with_context(|| format!("opening the run in {}", dir.display()))?;
+    let cfg = ExperimentConfig::from_file(&dir.join(mdqn_learn::learner::CONFIG_FILE))?;
+    catch_sigterm();
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();
@@ -328,24 +373,50 @@ pub fn train(args: TrainArgs) -> Result<()> {
         run.progress().episode,
         run.progress().phase
     );
-    let figures = run.run(env.as_mut(), &|| stop.load(Ordering::SeqCst))?;
+    let result = run.run(env.as_mut(), &|| {
+        stop.load(Ordering::SeqCst) || TERMINATED.load(Ordering::SeqCst)
+    });
+    let progress = run.progress();
+    if let Some(s) = &scratch {
+        // At exit, also after a failure: what was recorded is kept. (A run
+        // done was copied at the end of its last episode, or was done and
+        // unchanged when it was opened.)
+        let copied = if progress.phase == Phase::Done {
+            Ok(())
+        } else {
+            s.copy_back(run.dataset(), progress)
+        };
+        drop(run);
+        if let Err(e) = copied {
+            eprintln!("error: {}", crate::error_text(&e));
+            bail!(
+                "the dataset could not be copied back; it is still in {}",
+                s.dataset().display()
+            );
+        }
+        s.remove();
+    } else {
+        drop(run);
+    }
+    let figures = result?;
     for f in &figures {
         println!(
             "episode {:>3}: {:>5} steps, handshakes {:>4} ok {:>4} failed, reward {:>7.2}, ε {:.3}, {} updates, |TD| {:.4}/{:.4}, max Q {:.3}/{:.3}, {:.0}+{:.0} s",
             f.episode, f.steps, f.successes, f.failures, f.reward, f.epsilon, f.updates, f.td_error[0], f.td_error[1], f.max_q[0], f.max_q[1], f.generation_seconds, f.training_seconds
         );
     }
-    if stop.load(Ordering::SeqCst) {
+    let terminated = TERMINATED.load(Ordering::SeqCst);
+    if (stop.load(Ordering::SeqCst) || terminated) && progress.phase != Phase::Done {
         println!(
-            "stopped; run the same command again to continue from episode {} ({:?})",
-            run.progress().episode,
-            run.progress().phase
+            "stopped{}; run the same command again to continue from episode {} ({:?})",
+            if terminated { " by SIGTERM" } else { "" },
+            progress.episode,
+            progress.phase
         );
-        // Stopped is not finished: 128 + SIGINT, as a shell reports it.
-        drop(run);
+        // Stopped is not finished: 128 + the signal, as a shell reports it.
         use std::io::Write;
         let _ = std::io::stdout().flush();
-        std::process::exit(130);
+        std::process::exit(if terminated { EXIT_TERMINATED } else { 130 });
     } else {
         println!("done: checkpoints in {}", dir.join("checkpoints").display());
         if cfg.environment.kind == "simulator" && args.eval_seeds > 0 {
@@ -357,99 +428,5 @@ pub fn train(args: TrainArgs) -> Result<()> {
             print!("{}", eval::table(&e));
         }
     }
-    Ok(())
-}
-
-/// Options of `mdqn sweep`.
-#[derive(Args)]
-pub struct SweepArgs {
-    /// Failure penalties, one agent each.
-    #[arg(
-        long,
-        value_delimiter = ',',
-        allow_negative_numbers = true,
-        default_value = "0,-0.1,-0.2,-0.5,-1"
-    )]
-    penalty: Vec<f64>,
-    /// Everything else of the experiment (as `mdqn train`).
-    #[command(flatten)]
-    experiment: ExperimentArgs,
-    /// Held-out seeds per scenario for the evaluation.
-    #[arg(long, default_value_t = 10)]
-    seeds: u64,
-    /// Keep each finished agent's dataset (about 17 GB at the paper's
-    /// scale); by default it is removed once the agent is done, keeping its
-    /// checkpoints and episodes.jsonl, so that five agents fit on one disk.
-    #[arg(long)]
-    keep_datasets: bool,
-}
-
-/// Trains one agent per failure penalty, everything else equal, and plots
-/// the true positive rate against the penalty (the paper's Fig. 8).
-pub fn sweep(args: SweepArgs) -> Result<()> {
-    let base = args
-        .experiment
-        .run
-        .clone()
-        .unwrap_or_else(|| PathBuf::from("runs/sweep"));
-    let set = crate::eval::test_set("sim", args.seeds)?;
-    let mut rows = Vec::new();
-    for &p in &args.penalty {
-        let dir = base.join(format!("penalty_{p}"));
-        let cfg = args.experiment.config(Some(p))?;
-        println!("== penalty {p}: {}", dir.display());
-        let mut run = Run::open(&dir, cfg)?;
-        let cfg = ExperimentConfig::from_file(&dir.join("config.toml"))?;
-        let (mut env, _) = environment(&cfg)?;
-        run.run(env.as_mut(), &|| false)?;
-        if run.progress().phase == mdqn_learn::learner::Phase::Done && !args.keep_datasets {
-            drop(run);
-            let mut freed = 0;
-            for ext in ["", "-wal", "-shm"] {
-                let f = dir.join(format!("dataset.sqlite{ext}"));
-                freed += std::fs::metadata(&f).map_or(0, |m| m.len());
-                let _ = std::fs::remove_file(&f);
-            }
-            if freed > 1 << 20 {
-                println!(
-                    "penalty {p}: done; its dataset ({:.1} GB) removed (--keep-datasets keeps it)",
-                    freed as f64 / 1e9
-                );
-            }
-        }
-        let mut m = checkpoint::load(&dir.join("checkpoints/latest.safetensors"))?.model;
-        let e = eval::evaluate(&mut m, &set, cfg.fusion())?;
-        println!(
-            "penalty {p}: TPR {:.1}%, accuracy {:.1}%",
-            100.0 * e.fused.true_positive_rate,
-            100.0 * e.fused.accuracy
-        );
-        rows.push((p, e));
-    }
-    let pts: Vec<(f64, Vec<f64>)> = rows
-        .iter()
-        .map(|(p, e)| {
-            (
-                *p,
-                vec![
-                    e.fused.true_positive_rate,
-                    e.fused.accuracy,
-                    e.fused.false_positive_rate,
-                ],
-            )
-        })
-        .collect();
-    let figure = crate::eval::Figure {
-        title: "Effect of the failure penalty (Fig. 8)",
-        x: ("penalty", "penalty on a failed handshake"),
-        y: "rate (%)",
-        series: vec![
-            ("tpr", "true positive rate"),
-            ("accuracy", "accuracy"),
-            ("fpr", "false positive rate"),
-        ],
-    };
-    std::fs::create_dir_all(&base)?;
-    figure.write(&base, "sweep", &pts)?;
     Ok(())
 }

@@ -386,48 +386,6 @@ fn train_killed_at_random_moments_resumes_to_the_same_weights() {
 }
 
 #[test]
-fn sweep_trains_one_agent_per_penalty_and_plots_fig_8() {
-    let dir = tempfile::tempdir().unwrap();
-    let base = dir.path().join("sweep");
-    let mut args = train_args(&base);
-    args[0] = "sweep".into();
-    // `--eval-seeds` is train's; the sweep evaluates with `--seeds`.
-    let at = args.iter().position(|a| a == "--eval-seeds").unwrap();
-    args.drain(at..at + 2);
-    args.extend(["--seeds", "1", "--penalty", "0,-1"].map(String::from));
-    let out = run_ok(mdqn().args(&args));
-    for p in ["0", "-1"] {
-        assert!(out.contains(&format!("penalty {p}: TPR")), "{out}");
-        let agent = base.join(format!("penalty_{p}"));
-        assert!(agent.join("checkpoints/latest.safetensors").exists());
-        assert!(!agent.join("dataset.sqlite").exists(), "dataset kept");
-        let cfg = std::fs::read_to_string(agent.join("config.toml")).unwrap();
-        assert!(cfg.contains(&format!("penalty = {p}.0")), "{cfg}");
-    }
-    let csv = std::fs::read_to_string(base.join("sweep.csv")).unwrap();
-    let rows: Vec<&str> = csv.lines().collect();
-    assert_eq!(rows[0], "penalty,tpr,accuracy,fpr");
-    assert_eq!(rows.len(), 3, "{csv}");
-    assert!(
-        rows[1].starts_with("0,") && rows[2].starts_with("-1,"),
-        "{csv}"
-    );
-    for r in &rows[1..] {
-        for v in r.split(',').skip(1) {
-            let v: f64 = v.parse().unwrap();
-            assert!((0.0..=1.0).contains(&v), "{r}");
-        }
-    }
-    assert_eq!(
-        &std::fs::read(base.join("sweep.png")).unwrap()[1..4],
-        b"PNG"
-    );
-    assert!(std::fs::read_to_string(base.join("sweep.svg"))
-        .unwrap()
-        .contains("Fig. 8"));
-}
-
-#[test]
 fn judges_grade_a_sheet_and_eval_scores_the_networks_against_them() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");

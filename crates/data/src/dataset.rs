@@ -1183,6 +1183,26 @@ impl Dataset {
         Ok(problems)
     }
 
+    /// Moves every committed step from the WAL into the database file and
+    /// empties the WAL (`PRAGMA wal_checkpoint(TRUNCATE)`): until the next
+    /// write, the file alone is the whole dataset and can be copied.
+    pub fn checkpoint_wal(&self) -> Result<(), DataError> {
+        let (busy, _, _): (i64, i64, i64) = self
+            .conn
+            .query_row("PRAGMA wal_checkpoint(TRUNCATE)", [], |r| {
+                Ok((r.get(0)?, r.get(1)?, r.get(2)?))
+            })
+            .map_err(self.sql_err())?;
+        if busy != 0 {
+            return Err(DataError::Invalid {
+                path: self.path.clone(),
+                message: "another connection holds the WAL; the dataset cannot be copied now"
+                    .into(),
+            });
+        }
+        Ok(())
+    }
+
     /// Size of the database file and its WAL, in bytes.
     pub fn file_bytes(&self) -> u64 {
         let wal = PathBuf::from(format!("{}-wal", self.path.display()));

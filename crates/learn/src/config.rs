@@ -98,6 +98,12 @@ section!(Pepper {
     tls_insecure: bool
 });
 
+section!(Slurm {
+    partition: String,
+    account: String,
+    time: String
+});
+
 /// A whole experiment.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -118,6 +124,9 @@ pub struct ExperimentConfig {
     pub pepper: Pepper,
     /// The ROS 2 graph, where `environment.kind` is `ros2`.
     pub ros2: Ros2,
+    /// Where `mdqn sweep --backend slurm` submits its job array (nothing of
+    /// the run itself).
+    pub slurm: Slurm,
 }
 
 impl Default for ExperimentConfig {

@@ -177,6 +177,34 @@ pub struct Run {
     /// next one ends: a stop between its checkpoint and its line in
     /// `episodes.jsonl` does not lose the line.
     finished: Option<EpisodeFigures>,
+    /// Called with the dataset and the run's position after each episode's
+    /// checkpoints (a copy of a dataset on scratch back to the run, say).
+    after_episode: Option<EpisodeHook>,
+}
+
+/// What [`Run::after_episode`] calls: the dataset and the position after
+/// the episode just done (the next episode's start, or done).
+pub type EpisodeHook = Box<dyn FnMut(&Dataset, Progress) -> Result<(), LearnError>>;
+
+/// The experiment file of a run directory.
+pub const CONFIG_FILE: &str = "config.toml";
+/// The dataset of a run directory.
+pub const DATASET_FILE: &str = "dataset.sqlite";
+/// The checkpoints of a run directory.
+pub const CHECKPOINTS_DIR: &str = "checkpoints";
+/// The per-episode figures of a run directory.
+pub const EPISODE_LOG: &str = "episodes.jsonl";
+
+/// The latest checkpoint of the run in `dir` (where it stands).
+pub fn latest_checkpoint(dir: &Path) -> PathBuf {
+    dir.join(CHECKPOINTS_DIR).join("latest.safetensors")
+}
+
+/// Where the run in `dir` stands, from its latest checkpoint; `None` for a
+/// run not begun (or not a run).
+pub fn progress_of(dir: &Path) -> Option<Progress> {
+    let l = checkpoint::load(&latest_checkpoint(dir)).ok()?;
+    serde_json::from_str(l.metadata.get("progress")?).ok()
 }
 
 /// Writes scalars to the event file, if any. A failed write costs the
@@ -229,21 +257,34 @@ impl Run {
     }
 
     fn ckpt_dir(dir: &Path) -> PathBuf {
-        dir.join("checkpoints")
+        dir.join(CHECKPOINTS_DIR)
     }
 
     /// Opens the run in `dir`: a new one with `cfg`, or the one there, which
     /// continues where it stopped (its own configuration is kept).
     pub fn open(dir: &Path, cfg: ExperimentConfig) -> Result<Run, LearnError> {
+        Self::open_with_dataset(dir, cfg, &dir.join(DATASET_FILE), &mut || Ok(()))
+    }
+
+    /// [`Run::open`] with the dataset at `dataset_path` instead of in the
+    /// run directory (node-local scratch, where the run's directory is on a
+    /// network filesystem); `stage` runs once the run directory is locked
+    /// and before anything of it is read (to bring the dataset there).
+    pub fn open_with_dataset(
+        dir: &Path,
+        cfg: ExperimentConfig,
+        dataset_path: &Path,
+        stage: &mut dyn FnMut() -> Result<(), String>,
+    ) -> Result<Run, LearnError> {
         let run_err = |path: &Path, message: String| LearnError::Run {
             path: path.to_path_buf(),
             message,
         };
         std::fs::create_dir_all(Self::ckpt_dir(dir)).map_err(|e| run_err(dir, e.to_string()))?;
         let lock = lock_run_dir(dir)?;
-        let cfg_path = dir.join("config.toml");
-        let latest = Self::ckpt_dir(dir).join("latest.safetensors");
-        let dataset_path = dir.join("dataset.sqlite");
+        stage().map_err(|m| run_err(dir, m))?;
+        let cfg_path = dir.join(CONFIG_FILE);
+        let latest = latest_checkpoint(dir);
         if latest.exists() && !dataset_path.exists() {
             return Err(run_err(
                 &dataset_path,
@@ -266,7 +307,7 @@ impl Run {
             std::fs::write(&cfg_path, text).map_err(|e| run_err(&cfg_path, e.to_string()))?;
             cfg
         };
-        let dataset = Dataset::open_or_create(&dataset_path)?;
+        let dataset = Dataset::open_or_create(dataset_path)?;
         let (model, progress, tally, finished) = if latest.exists() {
             let l = checkpoint::load(&latest)?;
             let progress: Progress = l
@@ -331,6 +372,7 @@ impl Run {
             show_progress: true,
             tally,
             finished,
+            after_episode: None,
         };
         if !latest.exists() {
             run.save("episode_0")?;
@@ -358,6 +400,12 @@ impl Run {
             );
         }
         Ok(run)
+    }
+
+    /// Calls `hook` after each episode's checkpoints and log line.
+    pub fn after_episode(mut self, hook: EpisodeHook) -> Self {
+        self.after_episode = Some(hook);
+        self
     }
 
     /// Switches the progress bars off (tests, logs).
@@ -511,6 +559,9 @@ impl Run {
             self.save(&format!("episode_{e}"))?;
             self.save("latest")?;
             self.log_episode(&figures)?;
+            if let Some(hook) = &mut self.after_episode {
+                hook(&self.dataset, self.progress)?;
+            }
             let f = &figures;
             log_scalars(
                 &mut self.events,
@@ -538,7 +589,7 @@ impl Run {
     }
 
     fn episode_log(&self) -> PathBuf {
-        self.dir.join("episodes.jsonl")
+        self.dir.join(EPISODE_LOG)
     }
 
     /// The episodes `episodes.jsonl` has a line for.
@@ -946,6 +997,9 @@ impl Run {
                 .skip(start as usize)
             {
                 if stop() {
+                    // A stop (SIGTERM before a preemption, say) keeps every
+                    // minibatch done so far.
+                    self.save("latest")?;
                     bar.abandon();
                     return Ok(false);
                 }

@@ -155,12 +155,43 @@ fn tick(v: f64) -> String {
     }
 }
 
+/// A [`LineChart`] whose points carry an interval each (a 95 % confidence
+/// interval over seeds, say), drawn as a band around each line and a bar
+/// at each point.
+#[derive(Clone, Debug)]
+pub struct IntervalChart {
+    /// The lines.
+    pub chart: LineChart,
+    /// For each series, (x, low, high) of its points.
+    pub intervals: Vec<Vec<(f64, f64, f64)>>,
+}
+
+impl Figure for IntervalChart {
+    fn size(&self) -> (u32, u32) {
+        self.chart.size()
+    }
+
+    fn draw<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> Result<(), PlotError> {
+        self.chart.draw_with(area, &self.intervals)
+    }
+}
+
 impl Figure for LineChart {
     fn size(&self) -> (u32, u32) {
         (860, 440)
     }
 
     fn draw<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> Result<(), PlotError> {
+        self.draw_with(area, &[])
+    }
+}
+
+impl LineChart {
+    fn draw_with<DB: DrawingBackend>(
+        &self,
+        area: &DrawingArea<DB, Shift>,
+        intervals: &[Vec<(f64, f64, f64)>],
+    ) -> Result<(), PlotError> {
         let xs = self
             .series
             .iter()
@@ -216,6 +247,37 @@ impl Figure for LineChart {
             .draw()
             .map_err(drawing)?;
         let label = ("sans-serif", 13).into_font();
+        for (i, band) in intervals.iter().enumerate() {
+            let colour = PALETTE[i % PALETTE.len()];
+            let clamp = |v: f64| v.clamp(y0, y1);
+            let mut band = band.clone();
+            band.sort_by(|a, b| a.0.total_cmp(&b.0));
+            let outline: Vec<(f64, f64)> = band
+                .iter()
+                .map(|p| (p.0, clamp(p.2)))
+                .chain(band.iter().rev().map(|p| (p.0, clamp(p.1))))
+                .collect();
+            chart
+                .draw_series([Polygon::new(outline, colour.mix(0.15).filled())])
+                .map_err(drawing)?;
+            // A bar with caps at each point.
+            let cap = if hi > lo { (hi - lo) * 0.008 } else { 0.01 };
+            for &(x, lo, hi) in &band {
+                let (lo, hi) = (clamp(lo), clamp(hi));
+                let lines = [
+                    vec![(x, lo), (x, hi)],
+                    vec![(x - cap, lo), (x + cap, lo)],
+                    vec![(x - cap, hi), (x + cap, hi)],
+                ];
+                chart
+                    .draw_series(
+                        lines
+                            .into_iter()
+                            .map(|l| PathElement::new(l, colour.stroke_width(1))),
+                    )
+                    .map_err(drawing)?;
+            }
+        }
         for (i, s) in self.series.iter().enumerate() {
             let colour = PALETTE[i % PALETTE.len()];
             let mut pts = s.points.clone();

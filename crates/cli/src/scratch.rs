@@ -1,0 +1,285 @@
+//! Datasets where SQLite is safe. A run directory on a network filesystem
+//! (NFS, Lustre, GPFS, …, as `statfs` names it) keeps its checkpoints and
+//! log there, but its dataset is written on node-local scratch
+//! (`--scratch`, else `$SLURM_TMPDIR`, else `$TMPDIR`, else /tmp), where
+//! SQLite's WAL and locks work, and copied back into the run directory at
+//! the end of every episode and at exit. A run resumed on another node
+//! (a requeued Slurm task) starts from the last copy: where the copy is
+//! older than the latest checkpoint (the process was killed without its
+//! exit copy), the run goes back to the checkpoint of the copy's last
+//! whole episode and redoes what came after, reaching the same weights.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use mdqn_data::Dataset;
+use mdqn_learn::learner::{self, Phase, Progress};
+use mdqn_model::checkpoint;
+
+/// Treats every path under this directory as a network filesystem (for
+/// tests, and for filesystems statfs does not name: a FUSE mount of a
+/// cluster filesystem says only "fuse").
+pub const NETWORK_FS_ENV: &str = "MDQN_NETWORK_FS";
+
+/// Beside the copied dataset in the run directory: the run's position when
+/// the copy was made (JSON of [`Progress`]).
+pub const COPY_NOTE: &str = "dataset.copy.json";
+
+/// The network filesystem `path` (or its nearest existing ancestor) lies
+/// on, by name; `None` for a local one.
+pub fn network_fs(path: &Path) -> Option<String> {
+    let abs = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
+    if let Some(root) = std::env::var_os(NETWORK_FS_ENV).filter(|v| !v.is_empty()) {
+        let root = std::path::absolute(Path::new(&root)).unwrap_or_else(|_| root.into());
+        if abs.starts_with(&root) {
+            return Some(format!("network (by {NETWORK_FS_ENV})"));
+        }
+    }
+    let existing = abs.ancestors().find(|p| p.exists())?;
+    fs_name(fs_type(existing)?)
+}
+
+#[cfg(target_os = "linux")]
+fn fs_type(path: &Path) -> Option<i64> {
+    use std::os::unix::ffi::OsStrExt;
+    let c = std::ffi::CString::new(path.as_os_str().as_bytes()).ok()?;
+    // SAFETY: `c` is a NUL-terminated path and `st` a writable statfs.
+    let mut st: libc::statfs = unsafe { std::mem::zeroed() };
+    let r = unsafe { libc::statfs(c.as_ptr(), &mut st) };
+    (r == 0).then_some(st.f_type as i64)
+}
+
+#[cfg(not(target_os = "linux"))]
+fn fs_type(_: &Path) -> Option<i64> {
+    None
+}
+
+/// The network filesystems by their statfs magic (linux/magic.h and the
+/// filesystems' own headers).
+fn fs_name(magic: i64) -> Option<String> {
+    let name = match magic as u32 {
+        0x6969 => "NFS",
+        0xFF53_4D42 => "CIFS",
+        0xFE53_4D42 => "SMB2",
+        0x517B => "SMB",
+        0x0BD0_0BD0 => "Lustre",
+        0x4750_4653 => "GPFS",
+        0x00C3_6400 => "CephFS",
+        0x1983_0326 => "BeeGFS",
+        0x5346_414F | 0x6B41_4653 => "AFS",
+        0x0102_1997 => "9p",
+        0xAAD7_AAEA => "PanFS",
+        0x2003_0528 => "OrangeFS",
+        0x6573_5546 => "FUSE",
+        _ => return None,
+    };
+    Some(name.into())
+}
+
+/// A run whose dataset lives on node-local scratch.
+#[derive(Clone)]
+pub struct Scratch {
+    run: PathBuf,
+    /// This run's directory on scratch.
+    local: PathBuf,
+}
+
+impl Scratch {
+    /// Scratch for the run in `run`, where it is on a network filesystem;
+    /// `None` where SQLite can work in the run directory itself.
+    pub fn for_run(run: &Path, scratch: Option<&Path>) -> Result<Option<Scratch>> {
+        let Some(fs) = network_fs(run) else {
+            return Ok(None);
+        };
+        let (base, from) = match scratch {
+            Some(p) => (p.to_path_buf(), "--scratch"),
+            None => match std::env::var_os("SLURM_TMPDIR").filter(|v| !v.is_empty()) {
+                Some(p) => (PathBuf::from(p), "$SLURM_TMPDIR"),
+                None => (std::env::temp_dir(), "$TMPDIR"),
+            },
+        };
+        if let Some(also) = network_fs(&base) {
+            return Err(crate::Usage(format!(
+                "{} is on a network filesystem ({fs}), and so is the scratch directory {} \
+                 ({from}: {also}); give --scratch a node-local directory",
+                run.display(),
+                base.display()
+            ))
+            .into());
+        }
+        let abs = std::path::absolute(run).unwrap_or_else(|_| run.to_path_buf());
+        let name: String = abs
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default()
+            .chars()
+            .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
+            .collect();
+        let local = base.join(format!("mdqn-{name}-{:016x}", fnv1a(&abs)));
+        tracing::info!(
+            "{} is on {fs}, where SQLite's locks are not reliable: the dataset is written to {} \
+             ({from}) and copied back at the end of each episode and at exit",
+            run.display(),
+            local.display()
+        );
+        Ok(Some(Scratch {
+            run: run.to_path_buf(),
+            local,
+        }))
+    }
+
+    /// Where the dataset is written.
+    pub fn dataset(&self) -> PathBuf {
+        self.local.join(learner::DATASET_FILE)
+    }
+
+    fn copy_in_run(&self) -> PathBuf {
+        self.run.join(learner::DATASET_FILE)
+    }
+
+    /// Brings the run directory's copy of the dataset to scratch and, where
+    /// the latest checkpoint is ahead of that copy, goes back to the
+    /// checkpoint of the copy's last whole episode. Runs under the run's
+    /// lock.
+    pub fn stage_in(&self) -> Result<()> {
+        std::fs::create_dir_all(&self.local)
+            .with_context(|| format!("creating {}", self.local.display()))?;
+        let here = self.dataset();
+        for ext in ["", "-wal", "-shm"] {
+            let f = PathBuf::from(format!("{}{ext}", here.display()));
+            match std::fs::remove_file(&f) {
+                Ok(()) => {}
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) => return Err(e).with_context(|| format!("removing {}", f.display())),
+            }
+        }
+        let copy = self.copy_in_run();
+        if !copy.exists() {
+            return Ok(());
+        }
+        copy_file(&copy, &here)?;
+        let note = self.run.join(COPY_NOTE);
+        let Ok(text) = std::fs::read_to_string(&note) else {
+            return Ok(());
+        };
+        let at: Progress = serde_json::from_str(&text)
+            .with_context(|| format!("{} is not a run's position", note.display()))?;
+        // The episodes whose steps the copy holds whole.
+        let whole = match at.phase {
+            Phase::Generate => at.episode - 1,
+            _ => at.episode,
+        };
+        let Some(latest) = learner::progress_of(&self.run) else {
+            return Ok(());
+        };
+        let ahead = latest.episode > whole + 1
+            || (latest.episode == whole + 1 && latest.phase != Phase::Generate);
+        if !ahead {
+            return Ok(());
+        }
+        let ckpts = self.run.join(learner::CHECKPOINTS_DIR);
+        let back = ckpts.join(format!("episode_{whole}.safetensors"));
+        let bytes = std::fs::read(&back).with_context(|| {
+            format!(
+                "the dataset's last copy holds episodes 1 to {whole}, the latest checkpoint is at \
+                 episode {} ({:?}), and {} cannot be read",
+                latest.episode,
+                latest.phase,
+                back.display()
+            )
+        })?;
+        checkpoint::write_atomic(&learner::latest_checkpoint(&self.run), &bytes)?;
+        // The log keeps the episodes of the copy; the later ones are redone.
+        let log = self.run.join(learner::EPISODE_LOG);
+        if let Ok(text) = std::fs::read_to_string(&log) {
+            let kept: String = text
+                .lines()
+                .filter(|l| {
+                    serde_json::from_str::<serde_json::Value>(l)
+                        .ok()
+                        .and_then(|v| v["episode"].as_u64())
+                        .is_some_and(|e| e <= whole)
+                })
+                .map(|l| format!("{l}\n"))
+                .collect();
+            checkpoint::write_atomic(&log, kept.as_bytes())?;
+        }
+        tracing::warn!(
+            "{}: the dataset's last copy ends with episode {whole} but the latest checkpoint was at \
+             episode {} ({:?}) (the process was killed before its exit copy): resuming from {}",
+            self.run.display(),
+            latest.episode,
+            latest.phase,
+            back.display()
+        );
+        Ok(())
+    }
+
+    /// Copies the dataset back into the run directory (whole, then renamed
+    /// over the last copy), noting the run's position `at`.
+    pub fn copy_back(&self, dataset: &Dataset, at: Progress) -> Result<()> {
+        dataset.checkpoint_wal()?;
+        let dest = self.copy_in_run();
+        copy_file(dataset.path(), &dest)?;
+        let note = serde_json::to_string(&at).expect("serialisable");
+        checkpoint::write_atomic(&self.run.join(COPY_NOTE), note.as_bytes())?;
+        tracing::info!(
+            "copied the dataset back to {} (episode {}, {:?})",
+            dest.display(),
+            at.episode,
+            at.phase
+        );
+        Ok(())
+    }
+
+    /// Removes this run's scratch directory.
+    pub fn remove(&self) {
+        if let Err(e) = std::fs::remove_dir_all(&self.local) {
+            tracing::warn!("could not remove {}: {e}", self.local.display());
+        }
+    }
+}
+
+/// Copies `from` to `to` through `to.part`, synced, then renamed: `to` is
+/// always a whole copy.
+fn copy_file(from: &Path, to: &Path) -> Result<()> {
+    let part = PathBuf::from(format!("{}.part", to.display()));
+    std::fs::copy(from, &part)
+        .with_context(|| format!("copying {} to {}", from.display(), part.display()))?;
+    std::fs::File::open(&part)
+        .and_then(|f| f.sync_all())
+        .with_context(|| format!("syncing {}", part.display()))?;
+    std::fs::rename(&part, to).with_context(|| format!("renaming {}", part.display()))?;
+    if !to.exists() {
+        bail!("{} vanished after its copy", to.display());
+    }
+    Ok(())
+}
+
+/// FNV-1a of a path: a short, stable name for a run's scratch directory.
+fn fnv1a(p: &Path) -> u64 {
+    p.as_os_str()
+        .as_encoded_bytes()
+        .iter()
+        .fold(0xcbf2_9ce4_8422_2325, |h, &b| {
+            (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+        })
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn statfs_names_the_network_filesystems_and_not_local_ones() {
+        assert_eq!(super::fs_name(0x6969).as_deref(), Some("NFS"));
+        assert_eq!(super::fs_name(0x0BD0_0BD0).as_deref(), Some("Lustre"));
+        // ext4, tmpfs, overlayfs, xfs, btrfs
+        for local in [0xEF53, 0x0102_1994, 0x794C_7630, 0x5846_5342, 0x9123_683E] {
+            assert_eq!(super::fs_name(local), None, "{local:x}");
+        }
+        // The build's own directory is local here.
+        if std::env::var_os(super::NETWORK_FS_ENV).is_none() {
+            let t = super::fs_type(std::path::Path::new(env!("CARGO_MANIFEST_DIR")));
+            assert!(t.is_some());
+        }
+    }
+}

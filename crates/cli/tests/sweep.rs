@@ -1,0 +1,291 @@
+//! `mdqn sweep` on this machine: seeds × penalties side by side, gathered
+//! into Fig. 8 with confidence intervals and a report; and a run on a
+//! network filesystem, whose dataset lives on scratch and is copied back.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+mod support;
+
+use support::{mdqn, run_ok};
+
+/// The experiment of these tests: a few tiny episodes.
+fn tiny(episodes: u64) -> Vec<String> {
+    let mut v: Vec<String> = [
+        "--episodes",
+        &episodes.to_string(),
+        "--steps",
+        "8",
+        "--seed",
+        "3",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    for s in [
+        "training.minibuffer=10",
+        "training.minibatch=4",
+        "training.experience_replays=2",
+        "training.checkpoint_every_minibatches=1",
+        "policy.epsilon_steps=6",
+    ] {
+        v.push("--set".into());
+        v.push(s.into());
+    }
+    v
+}
+
+fn tensors(run: &Path) -> std::collections::BTreeMap<String, (Vec<usize>, Vec<f32>)> {
+    let l = mdqn_model::checkpoint::load(&run.join("checkpoints/latest.safetensors")).unwrap();
+    mdqn_model::checkpoint::tensors_of(&l.model)
+}
+
+#[test]
+fn a_local_sweep_trains_each_penalty_and_seed_and_collects_fig_8_with_intervals() {
+    let dir = tempfile::tempdir().unwrap();
+    let base = dir.path().join("sweep");
+    let out = run_ok(
+        mdqn()
+            .args([
+                "sweep",
+                "--penalty",
+                "0,-1",
+                "--seeds",
+                "2",
+                "--eval-seeds",
+                "1",
+            ])
+            .args(tiny(2))
+            .arg("--run")
+            .arg(&base),
+    );
+    assert!(
+        out.contains("local backend: 4 agents, ") && out.contains(" at a time with "),
+        "{out}"
+    );
+    assert!(out.contains("an agent needs about 1.0 GiB"), "{out}");
+    assert!(out.contains("local backend: 4 agents in "), "{out}");
+    for (p, s) in [("0", 3), ("0", 4), ("-1", 3), ("-1", 4)] {
+        let run = base.join(format!("penalty_{p}/seed_{s}"));
+        assert!(run.join("checkpoints/latest.safetensors").exists());
+        assert!(!run.join("dataset.sqlite").exists(), "dataset kept");
+        let cfg = std::fs::read_to_string(run.join("config.toml")).unwrap();
+        assert!(cfg.contains(&format!("penalty = {p}.0")), "{cfg}");
+        assert!(cfg.contains(&format!("seed = {s}\n")), "{cfg}");
+        let attempts = std::fs::read_to_string(run.join("attempts.jsonl")).unwrap();
+        assert!(attempts.contains("\"exit\":0"), "{attempts}");
+    }
+    // Two seeds of one penalty are two agents, not one.
+    assert!(tensors(&base.join("penalty_0/seed_3")) != tensors(&base.join("penalty_0/seed_4")));
+    let csv = std::fs::read_to_string(base.join("sweep.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().collect();
+    assert_eq!(
+        rows[0],
+        "penalty,finished,tpr,tpr_ci_low,tpr_ci_high,accuracy,accuracy_ci_low,accuracy_ci_high,fpr,fpr_ci_low,fpr_ci_high"
+    );
+    assert_eq!(rows.len(), 3, "{csv}");
+    for (r, p) in rows[1..].iter().zip(["0", "-1"]) {
+        let v: Vec<&str> = r.split(',').collect();
+        assert_eq!((v[0], v[1]), (p, "2"), "{r}");
+        for k in [2, 5, 8] {
+            let (m, lo, hi): (f64, f64, f64) = (
+                v[k].parse().unwrap(),
+                v[k + 1].parse().unwrap(),
+                v[k + 2].parse().unwrap(),
+            );
+            assert!((0.0..=1.0).contains(&m) && lo <= m && m <= hi, "{r}");
+            assert!(
+                ((m - lo) - (hi - m)).abs() < 1e-3,
+                "a symmetric interval: {r}"
+            );
+        }
+    }
+    // The per-run figures are what the intervals are made of.
+    let runs = std::fs::read_to_string(base.join("sweep_runs.csv")).unwrap();
+    assert_eq!(runs.lines().count(), 5, "{runs}");
+    let tpr = |p: &str| -> Vec<f64> {
+        runs.lines()
+            .skip(1)
+            .filter(|l| l.starts_with(&format!("{p},")))
+            .map(|l| l.split(',').nth(5).unwrap().parse().unwrap())
+            .collect()
+    };
+    let t = tpr("0");
+    let first: Vec<&str> = rows[1].split(',').collect();
+    let mean: f64 = first[2].parse().unwrap();
+    assert!((mean - (t[0] + t[1]) / 2.0).abs() < 1e-3, "{t:?} {csv}");
+    let half = 12.706 * (t[0] - t[1]).abs() / 2.0;
+    let hi: f64 = first[4].parse().unwrap();
+    assert!(
+        (hi - (mean + half)).abs() < 2e-3,
+        "t(1) interval: {t:?} {csv}"
+    );
+    assert_eq!(
+        &std::fs::read(base.join("sweep.png")).unwrap()[1..4],
+        b"PNG"
+    );
+    assert!(std::fs::read_to_string(base.join("sweep.svg"))
+        .unwrap()
+        .contains("95 % CI"));
+
+    // A run gone missing and one that failed are named, with why.
+    std::fs::remove_dir_all(base.join("penalty_-1/seed_4")).unwrap();
+    let broken = base.join("penalty_-1/seed_3");
+    std::fs::write(
+        broken.join("attempts.jsonl"),
+        "{\"backend\":\"local\",\"exit\":1}\n",
+    )
+    .unwrap();
+    std::fs::write(broken.join("train.log"), "error: the disk is full\n").unwrap();
+    // (Back to an unfinished episode: its checkpoint of episode 1.)
+    std::fs::copy(
+        broken.join("checkpoints/episode_1.safetensors"),
+        broken.join("checkpoints/latest.safetensors"),
+    )
+    .unwrap();
+    let out = run_ok(
+        mdqn()
+            .args(["sweep", "--eval-seeds", "1", "--collect"])
+            .arg(&base),
+    );
+    assert!(out.contains("2 of 4 runs finished"), "{out}");
+    assert!(
+        out.contains("penalty_-1/seed_4 (missing): no run directory"),
+        "{out}"
+    );
+    assert!(
+        out.contains("penalty_-1/seed_3 (unfinished): at episode 2 of 2 (Generate): failed: exit 1: error: the disk is full"),
+        "{out}"
+    );
+    let csv = std::fs::read_to_string(base.join("sweep.csv")).unwrap();
+    assert!(csv.lines().nth(2).unwrap().starts_with("-1,0,,,"), "{csv}");
+
+    // The sweep's report links each run's own.
+    let out = run_ok(mdqn().args(["report", "--seeds", "1"]).arg(&base));
+    assert!(out.contains("report.md"), "{out}");
+    let page = std::fs::read_to_string(base.join("report/report.md")).unwrap();
+    assert!(page.contains("![Fig. 8](sweep.svg)"), "{page}");
+    assert!(
+        page.contains("[report](../penalty_0/seed_3/report/report.md)"),
+        "{page}"
+    );
+    assert!(page.contains("**Penalty 0** (2 finished seeds"), "{page}");
+    assert!(base.join("penalty_0/seed_3/report/report.md").exists());
+    assert!(base.join("report/sweep.png").exists());
+}
+
+/// Waits until `path` exists, or the child ends (then false).
+fn wait_for(path: &Path, child: &mut std::process::Child) -> bool {
+    let t0 = Instant::now();
+    while !path.exists() {
+        if child.try_wait().unwrap().is_some() {
+            return false;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(600),
+            "no {}",
+            path.display()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    true
+}
+
+#[test]
+fn a_run_on_a_network_filesystem_keeps_its_dataset_on_scratch_and_resumes_from_the_copy() {
+    let dir = tempfile::tempdir().unwrap();
+    let straight = dir.path().join("local");
+    run_ok(
+        mdqn()
+            .arg("train")
+            .args(tiny(4))
+            .args(["--eval-seeds", "0", "--run"])
+            .arg(&straight),
+    );
+    // A directory that says it is on a network filesystem (statfs cannot
+    // be made to say NFS without a server; see MDQN_NETWORK_FS).
+    let nfs = dir.path().join("nfs");
+    let run = nfs.join("run");
+    let train = |scratch: &str| -> Command {
+        let mut c = mdqn();
+        c.env("MDQN_NETWORK_FS", &nfs)
+            .arg("train")
+            .args(tiny(4))
+            .args(["--eval-seeds", "0", "--scratch"])
+            .arg(dir.path().join(scratch))
+            .arg("--run")
+            .arg(&run)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        c
+    };
+    // SIGTERM once episode 1 is done: it saves, copies back, exits 143.
+    let mut child = train("scratch1").spawn().unwrap();
+    assert!(
+        wait_for(&run.join("checkpoints/episode_1.safetensors"), &mut child),
+        "the run ended before its SIGTERM"
+    );
+    let scratch_ds: Vec<PathBuf> = std::fs::read_dir(dir.path().join("scratch1"))
+        .unwrap()
+        .map(|e| e.unwrap().path().join("dataset.sqlite"))
+        .collect();
+    assert_eq!(scratch_ds.len(), 1);
+    assert!(scratch_ds[0].exists(), "no dataset on scratch");
+    assert!(
+        !run.join("dataset.sqlite-wal").exists(),
+        "SQLite wrote a WAL on the network filesystem"
+    );
+    let kill = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    let out = child.wait_with_output().unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(out.status.code(), Some(143), "{text}");
+    assert!(text.contains("stopped by SIGTERM"), "{text}");
+    assert!(
+        text.contains("is on network (by MDQN_NETWORK_FS)")
+            && text.contains("copied the dataset back"),
+        "{text}"
+    );
+    assert!(run.join("dataset.sqlite").exists() && run.join("dataset.copy.json").exists());
+    assert!(!scratch_ds[0].exists(), "scratch kept after the copy");
+    // A hard kill (no exit copy) in a later episode: the next start goes
+    // back to the last copy's episode.
+    let mut child = train("scratch2").spawn().unwrap();
+    if wait_for(&run.join("checkpoints/episode_2.safetensors"), &mut child) {
+        std::thread::sleep(Duration::from_millis(300));
+        let _ = child.kill();
+    }
+    child.wait().unwrap();
+    let out = train("scratch3").output().unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(out.status.success(), "{text}");
+    assert!(
+        tensors(&run) == tensors(&straight),
+        "weights differ after a SIGTERM, a kill and two other scratch directories:\n{text}"
+    );
+    let episodes: Vec<u64> = std::fs::read_to_string(run.join("episodes.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["episode"]
+                .as_u64()
+                .unwrap()
+        })
+        .collect();
+    assert_eq!(episodes, [1, 2, 3, 4], "each episode logged once");
+    // The run's dataset is the whole run, readable where it was copied.
+    let info = support::dataset_info(&run);
+    assert_eq!(info["episodes"].as_array().map(Vec::len), Some(4), "{info}");
+}
