@@ -20,9 +20,10 @@ use support::{mdqn, run_ok};
 /// Whether the cluster can be started here; false (skip) or a panic (with
 /// MDQN_REQUIRE_SLURM) where not.
 fn slurm_here() -> bool {
+    // (sbatch -V needs a configuration already.)
     let have = |p: &str| {
-        Command::new(p)
-            .arg("-V")
+        Command::new("sh")
+            .args(["-c", &format!("command -v {p}")])
             .output()
             .is_ok_and(|o| o.status.success())
     };
@@ -351,12 +352,24 @@ fn a_sweep_runs_as_a_job_array_and_a_task_stopped_by_sigterm_requeues_and_resume
         std::thread::sleep(Duration::from_millis(20));
     }
     let task0 = format!("{job}_0");
-    let status = cluster
-        .cmd("scancel")
-        .args(["--signal=TERM", &task0])
-        .status()
-        .unwrap();
-    assert!(status.success());
+    // (A task just started may answer "can not be altered now, try again".)
+    let t0 = Instant::now();
+    loop {
+        let out = cluster
+            .cmd("scancel")
+            .args(["--signal=TERM", &task0])
+            .output()
+            .unwrap();
+        if out.status.success() {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "scancel --signal=TERM {task0}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
     // It saves, exits 143 and requeues itself; Slurm holds a requeued job
     // back for two minutes, which the test (as root) lifts.
     let t0 = Instant::now();
@@ -388,17 +401,24 @@ fn a_sweep_runs_as_a_job_array_and_a_task_stopped_by_sigterm_requeues_and_resume
         );
         std::thread::sleep(Duration::from_millis(300));
     }
+    // Stopped (143) and requeued, each time as the next restart, until it
+    // finished. (With Slurm's two-minute hold lifted, a requeued task was
+    // once signalled a second time; it then requeued and resumed again.)
     let a = attempts(&run0);
-    assert_eq!(a.len(), 2, "{a:?}");
-    assert_eq!(
-        (a[0]["exit"].as_i64(), a[0]["restart"].as_i64()),
-        (Some(143), Some(0))
-    );
-    assert_eq!(
-        (a[1]["exit"].as_i64(), a[1]["restart"].as_i64()),
-        (Some(0), Some(1))
-    );
-    assert_eq!(a[1]["job"], serde_json::json!(task0));
+    assert!(a.len() >= 2, "{a:?}");
+    if a.len() > 2 {
+        eprintln!(
+            "task 0 was stopped {} times:\n{}",
+            a.len() - 1,
+            cluster.logs()
+        );
+    }
+    for (k, x) in a.iter().enumerate() {
+        assert_eq!(x["restart"].as_i64(), Some(k as i64), "{a:?}");
+        assert_eq!(x["job"], serde_json::json!(task0), "{a:?}");
+        let want = if k + 1 == a.len() { 0 } else { 143 };
+        assert_eq!(x["exit"].as_i64(), Some(want), "{a:?}");
+    }
     let log = std::fs::read_to_string(base.join(format!("slurm/{job}_0.out"))).unwrap();
     assert!(log.contains("stopped by SIGTERM"), "{log}");
     assert!(log.contains("(restart 1)"), "{log}");

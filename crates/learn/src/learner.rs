@@ -287,7 +287,7 @@ impl Run {
         let latest = latest_checkpoint(dir);
         if latest.exists() && !dataset_path.exists() {
             return Err(run_err(
-                &dataset_path,
+                dataset_path,
                 format!(
                     "is missing, but {} says the run has begun: its recorded steps are the \
                      replay memory and cannot be made anew. Put the dataset back, or start \

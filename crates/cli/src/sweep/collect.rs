@@ -87,8 +87,8 @@ fn why(base: &Path, dir: &Path) -> String {
         .ok()
         .and_then(|t| {
             t.lines()
-                .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-                .last()
+                .rev()
+                .find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
         });
     let Some(last) = last else {
         return "never started".into();
@@ -167,8 +167,11 @@ fn finished_at(runs: &[Gathered], p: f64) -> Vec<&Evaluation> {
         .collect()
 }
 
+/// A measure of Fig. 8: its CSV column, its legend, and its value.
+type Fig8Measure = (&'static str, &'static str, fn(&Measures) -> f64);
+
 /// The three measures of Fig. 8.
-const FIG8: [(&str, &str, fn(&Measures) -> f64); 3] = [
+const FIG8: [Fig8Measure; 3] = [
     ("tpr", "true positive rate", |m| m.true_positive_rate),
     ("accuracy", "accuracy", |m| m.accuracy),
     ("fpr", "false positive rate", |m| m.false_positive_rate),
