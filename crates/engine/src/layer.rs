@@ -2,7 +2,7 @@
 
 use std::fmt;
 
-use crate::Tensor;
+use crate::{Precision, Tensor};
 
 /// A learnable tensor and the gradient accumulated for it.
 #[derive(Clone, Debug)]
@@ -52,7 +52,20 @@ pub trait Layer: Send + Sync + fmt::Display {
     }
 
     /// Learnable parameters, mutable, in the order of [`Layer::params`].
+    /// A layer that keeps derived copies of its weights (packed layouts)
+    /// drops them here: the values may change.
     fn params_mut(&mut self) -> Vec<&mut Param> {
         Vec::new()
     }
+
+    /// Sets every parameter gradient to zero (values unchanged).
+    fn zero_grad(&mut self) {
+        for p in self.params_mut() {
+            p.grad.fill_zero();
+        }
+    }
+
+    /// The arithmetic of the layer's products from now on; layers without
+    /// products ignore it.
+    fn set_precision(&mut self, _precision: Precision) {}
 }

@@ -15,7 +15,7 @@ pub mod layers;
 mod network;
 mod tensor;
 
-pub use kernels::Isa;
+pub use kernels::{from_bf16, to_bf16, Isa, Precision};
 pub use layer::{Layer, Param};
 pub use network::{profile_start, profile_take, Network, Sequential};
 pub use tensor::Tensor;

@@ -4,7 +4,7 @@ use std::fmt;
 use std::sync::Mutex;
 use std::time::Instant;
 
-use crate::{EngineError, Layer, Param, Tensor};
+use crate::{EngineError, Layer, Param, Precision, Tensor};
 
 /// What a learner needs from a Q-network, whatever computes it.
 ///
@@ -32,6 +32,10 @@ pub trait Network: Send + Sync + fmt::Display {
             p.grad.fill_zero();
         }
     }
+
+    /// The arithmetic of convolutions and linear layers from now on (master
+    /// weights, gradients and the optimiser stay fp32).
+    fn set_precision(&mut self, precision: Precision);
 }
 
 /// Time spent per layer (by its printed description), forward and backward,
@@ -165,6 +169,19 @@ impl Network for Sequential {
             grad = next;
         }
         Ok(())
+    }
+
+    fn zero_grad(&mut self) {
+        // Through each layer, so that packed weights survive.
+        for (_, l) in &mut self.layers {
+            l.zero_grad();
+        }
+    }
+
+    fn set_precision(&mut self, precision: Precision) {
+        for (_, l) in &mut self.layers {
+            l.set_precision(precision);
+        }
     }
 
     fn params(&self) -> Vec<(String, &Param)> {

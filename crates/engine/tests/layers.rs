@@ -3,7 +3,7 @@
 //! AVX-512 kernels and the portable kernels against each other.
 
 use mdqn_engine::layers::{Conv2d, Flatten, Linear, MaxPool2d, Relu, ToChannelsLast};
-use mdqn_engine::{Isa, Layer, Network, Sequential, Tensor};
+use mdqn_engine::{Isa, Layer, Network, Precision, Sequential, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -52,6 +52,19 @@ fn reference_conv(
     b: &[f32],
     gy: &[f32],
 ) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) {
+    reference_conv_act(c, x, w, b, gy, true)
+}
+
+/// [`reference_conv`], with or without the ReLU.
+#[allow(clippy::type_complexity)]
+fn reference_conv_act(
+    c: &ConvCase,
+    x: &[f32],
+    w: &[f32],
+    b: &[f32],
+    gy: &[f32],
+    relu: bool,
+) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) {
     let oh = (c.h + 2 * c.p - c.k) / c.s + 1;
     let ow = (c.w + 2 * c.p - c.k) / c.s + 1;
     let mut y = vec![0.0f64; c.n * c.cout * oh * ow];
@@ -80,8 +93,8 @@ fn reference_conv(
                         }
                     }
                     let yi = ((n * c.cout + co) * oh + i) * ow + j;
-                    y[yi] = acc.max(0.0);
-                    if acc > 0.0 {
+                    y[yi] = if relu { acc.max(0.0) } else { acc };
+                    if !relu || acc > 0.0 {
                         let g = gy[yi] as f64;
                         db[co] += g;
                         for (xi, wi) in taps {
@@ -469,4 +482,343 @@ fn gradients_are_identical_on_any_number_of_threads() {
     };
     assert_eq!(grads(1), grads(2));
     assert_eq!(grads(2), grads(3));
+}
+
+// --- bf16 ------------------------------------------------------------------
+
+/// `v` rounded to bf16 and back.
+fn round_bf16(v: &[f32]) -> Vec<f32> {
+    v.iter()
+        .map(|&x| mdqn_engine::from_bf16(mdqn_engine::to_bf16(x)))
+        .collect()
+}
+
+/// bf16 keeps 8 significant bits: a product of rounded operands is off by
+/// up to about 2⁻⁸ of its size, and a sum of them, relative to the largest
+/// value, by less. Within 1 % of the largest value is bf16's tolerance here.
+const BF16_TOL: f64 = 1e-2;
+
+/// The bf16 layer on `isa` against the reference: forward and input
+/// gradient equal (to fp32 accumulation) to the reference on operands
+/// rounded to bf16; without the ReLU (whose mask flips where an output
+/// near zero changes sign), all four products within bf16's tolerance of
+/// the fp32 reference. Returns whether the bf16 output differs from the
+/// fp32 layer's (it does where a bf16 kernel ran).
+fn check_conv_bf16(c: &ConvCase, isa: Isa, relu: bool) -> bool {
+    let mut rng = ChaCha8Rng::seed_from_u64(70 + c.cout as u64);
+    let x = random(&mut rng, &[c.n, c.cin, c.h, c.w], 1.0);
+    let make = |p| {
+        Conv2d::new(c.cin, c.cout, c.k, c.s, c.p, relu)
+            .with_nchw_input()
+            .with_isa(isa)
+            .with_precision(p)
+    };
+    let (mut conv, mut fp32) = (make(Precision::Bf16), make(Precision::Fp32));
+    let wd = conv.params()[0].value.dims().to_vec();
+    let (w, b) = (random(&mut rng, &wd, 0.3), random(&mut rng, &[c.cout], 0.1));
+    for l in [&mut conv, &mut fp32] {
+        let mut ps = l.params_mut();
+        ps[0].value = w.clone();
+        ps[1].value = b.clone();
+    }
+    let y = conv.forward(&x);
+    let (oh, ow) = (y.dims()[1], y.dims()[2]);
+    let gy = random(&mut rng, &[c.n, c.cout, oh, ow], 1.0);
+    let gyl = Tensor::from_vec(y.dims(), nchw_to_nhwc(gy.data(), c.n, c.cout, oh, ow)).unwrap();
+    let dx = conv.backward(&x, &y, &gyl, true).unwrap();
+    let to_nhwc64 = |v: &[f64]| {
+        let f: Vec<f32> = v.iter().map(|&a| a as f32).collect();
+        nchw_to_nhwc(&f, c.n, c.cout, oh, ow)
+            .into_iter()
+            .map(f64::from)
+            .collect::<Vec<_>>()
+    };
+    let name = |what: &str| format!("bf16 {isa} {c:?} relu {relu} {what}");
+    if !relu {
+        let (ry, rdx, rdw, rdb) =
+            reference_conv_act(c, x.data(), w.data(), b.data(), gy.data(), false);
+        assert_close(&name("y"), y.data(), &to_nhwc64(&ry), BF16_TOL);
+        assert_close(&name("dx"), dx.data(), &rdx, BF16_TOL);
+        let ps = conv.params();
+        assert_close(&name("dw"), ps[0].grad.data(), &rdw, BF16_TOL);
+        assert_close(&name("db"), ps[1].grad.data(), &rdb, BF16_TOL);
+    }
+    let y32 = fp32.forward(&x);
+    if y32 == y {
+        return false;
+    }
+    // A bf16 kernel ran: its forward and input gradient are the reference's
+    // on rounded operands (the mask of the ReLU is the rounded output's).
+    let (xr, wr, gr) = (
+        round_bf16(x.data()),
+        round_bf16(w.data()),
+        round_bf16(gy.data()),
+    );
+    let (ry, rdx, _, _) = reference_conv_act(c, &xr, &wr, b.data(), &gr, relu);
+    assert_close(
+        &name("y, rounded operands"),
+        y.data(),
+        &to_nhwc64(&ry),
+        1e-5,
+    );
+    // (Strided input gradients scatter in fp32; the network's only strided
+    // convolution is its first, which needs none.)
+    if c.s == 1 {
+        assert_close(&name("dx, rounded operands"), dx.data(), &rdx, 1e-5);
+    }
+    true
+}
+
+impl std::fmt::Debug for ConvCase {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let c = self;
+        write!(
+            f,
+            "{}x{}x{}x{} -> {} k{} s{} p{}",
+            c.n, c.cin, c.h, c.w, c.cout, c.k, c.s, c.p
+        )
+    }
+}
+
+/// Every instruction set this CPU runs, the best first.
+fn supported_isas() -> Vec<Isa> {
+    [Isa::Amx, Isa::Avx512, Isa::Portable]
+        .into_iter()
+        .filter(|i| i.supported())
+        .collect()
+}
+
+#[test]
+fn conv_in_bf16_is_within_bf16_tolerance_of_the_fp32_reference() {
+    let cases = [
+        // The network's three convolutions in miniature (C1: 72 taps a
+        // kernel row, 3 chunks of 32 with a partial one; C2 and C3), an
+        // output row shorter than a tile, and channels that fit no tile.
+        ConvCase {
+            n: 2,
+            cin: 8,
+            cout: 16,
+            h: 53,
+            w: 56,
+            k: 9,
+            s: 3,
+            p: 1,
+        },
+        ConvCase {
+            n: 2,
+            cin: 16,
+            cout: 32,
+            h: 20,
+            w: 19,
+            k: 5,
+            s: 1,
+            p: 0,
+        },
+        ConvCase {
+            n: 3,
+            cin: 32,
+            cout: 64,
+            h: 14,
+            w: 14,
+            k: 5,
+            s: 1,
+            p: 0,
+        },
+        ConvCase {
+            n: 2,
+            cin: 16,
+            cout: 48,
+            h: 9,
+            w: 7,
+            k: 3,
+            s: 1,
+            p: 1,
+        },
+        ConvCase {
+            n: 1,
+            cin: 3,
+            cout: 5,
+            h: 9,
+            w: 8,
+            k: 3,
+            s: 2,
+            p: 1,
+        },
+    ];
+    for isa in supported_isas() {
+        for c in &cases {
+            for relu in [false, true] {
+                let ran_bf16 = check_conv_bf16(c, isa, relu);
+                // bf16 kernels exist on AMX for channels in multiples of 16.
+                assert_eq!(ran_bf16, isa == Isa::Amx && c.cout % 16 == 0, "{isa} {c:?}");
+            }
+        }
+    }
+    if !Isa::Amx.supported() {
+        println!("skipped the AMX kernels: this CPU (or OS) has no AMX-BF16");
+    }
+}
+
+#[test]
+fn linear_in_bf16_is_within_bf16_tolerance_of_the_fp32_reference() {
+    // (batch, in, out): the network's FC1 and FC2 at batch 25 and 1, and a
+    // batch between one tile and two.
+    let cases = [
+        (25, 1600, 256),
+        (1, 1600, 256),
+        (25, 256, 4),
+        (1, 256, 4),
+        (20, 64, 48),
+    ];
+    for isa in supported_isas() {
+        for &(n, i, o) in &cases {
+            let mut rng = ChaCha8Rng::seed_from_u64((n * i + o) as u64);
+            let mut lin = Linear::new(i, o)
+                .with_isa(isa)
+                .with_precision(Precision::Bf16);
+            randomise(&mut lin, &mut rng);
+            let x = random(&mut rng, &[n, i], 1.0);
+            let gy = random(&mut rng, &[n, o], 1.0);
+            let y = lin.forward(&x);
+            let dx = lin.backward(&x, &y, &gy, true).unwrap();
+            let (w, b) = (lin.params()[0].value.clone(), lin.params()[1].value.clone());
+            let (w, b) = (w.data(), b.data());
+            let dot = |a: &[f32], b: &[f32]| -> f64 {
+                a.iter().zip(b).map(|(&p, &q)| p as f64 * q as f64).sum()
+            };
+            let want_y: Vec<f64> = (0..n * o)
+                .map(|k| b[k % o] as f64 + dot(&x.data()[k / o * i..][..i], &w[k % o * i..][..i]))
+                .collect();
+            let want_dx: Vec<f64> = (0..n * i)
+                .map(|k| {
+                    (0..o)
+                        .map(|r| gy.data()[k / i * o + r] as f64 * w[r * i + k % i] as f64)
+                        .sum()
+                })
+                .collect();
+            let want_dw: Vec<f64> = (0..o * i)
+                .map(|k| {
+                    (0..n)
+                        .map(|s| gy.data()[s * o + k / i] as f64 * x.data()[s * i + k % i] as f64)
+                        .sum()
+                })
+                .collect();
+            let name = |what: &str| format!("linear bf16 {isa} {n}x{i}->{o} {what}");
+            assert_close(&name("y"), y.data(), &want_y, BF16_TOL);
+            assert_close(&name("dx"), dx.data(), &want_dx, BF16_TOL);
+            assert_close(&name("dw"), lin.params()[0].grad.data(), &want_dw, 1e-5);
+            // Where the bf16 kernel ran, the products are the reference's on
+            // rounded operands.
+            if isa == Isa::Amx {
+                let (xr, wr, gr) = (round_bf16(x.data()), round_bf16(w), round_bf16(gy.data()));
+                let rounded_y: Vec<f64> = (0..n * o)
+                    .map(|k| b[k % o] as f64 + dot(&xr[k / o * i..][..i], &wr[k % o * i..][..i]))
+                    .collect();
+                let rounded_dx: Vec<f64> = (0..n * i)
+                    .map(|k| {
+                        (0..o)
+                            .map(|r| gr[k / i * o + r] as f64 * wr[r * i + k % i] as f64)
+                            .sum()
+                    })
+                    .collect();
+                if o % 16 == 0 {
+                    assert_close(&name("y, rounded operands"), y.data(), &rounded_y, 1e-5);
+                }
+                assert_close(&name("dx, rounded operands"), dx.data(), &rounded_dx, 1e-5);
+            }
+        }
+    }
+}
+
+#[test]
+fn bf16_packed_weights_follow_every_change_of_the_weights() {
+    // Packed once, reused across calls, and made again after params_mut:
+    // a changed weight changes the next output.
+    let isa = supported_isas()[0];
+    let mut rng = ChaCha8Rng::seed_from_u64(12);
+    let mut conv = Conv2d::new(16, 32, 5, 1, 0, true)
+        .with_isa(isa)
+        .with_precision(Precision::Bf16);
+    randomise(&mut conv, &mut rng);
+    let x = random(&mut rng, &[1, 12, 12, 16], 1.0);
+    let y1 = conv.forward(&x);
+    assert_eq!(
+        conv.forward(&x),
+        y1,
+        "the same weights give the same output"
+    );
+    conv.zero_grad();
+    assert_eq!(conv.forward(&x), y1, "zeroing gradients keeps the weights");
+    conv.params_mut()[1].value.data_mut()[0] += 1.0;
+    let y2 = conv.forward(&x);
+    let changed = y1
+        .data()
+        .iter()
+        .zip(y2.data())
+        .filter(|(a, b)| a != b)
+        .count();
+    assert!(changed > 0, "a changed bias reached the output");
+    // Only channel 0 changed.
+    for (k, (a, b)) in y1.data().iter().zip(y2.data()).enumerate() {
+        if k % 32 != 0 {
+            assert_eq!(a, b, "channel {} changed", k % 32);
+        }
+    }
+}
+
+#[test]
+fn isa_names_and_kernel_paths() {
+    assert_eq!(Isa::parse("AMX"), Some(Isa::Amx));
+    assert_eq!(Isa::parse("avx512"), Some(Isa::Avx512));
+    assert_eq!(Isa::parse("portable"), Some(Isa::Portable));
+    assert_eq!(Isa::parse("sse2"), None);
+    assert!(Isa::Portable.supported());
+    assert!(Isa::detect().supported());
+    assert!(Isa::Amx.path(Precision::Bf16).starts_with("AMX bf16"));
+    assert_eq!(Isa::Amx.path(Precision::Fp32), "AVX-512 fp32");
+    assert_eq!(Isa::Avx512.path(Precision::Bf16), "AVX-512 fp32");
+    assert_eq!(Isa::Portable.path(Precision::Bf16), "portable fp32");
+    assert_eq!("bf16".parse::<Precision>(), Ok(Precision::Bf16));
+    assert!("fp16".parse::<Precision>().is_err());
+}
+
+/// Run in a child process by `mdqn_isa_is_obeyed`: prints what it detected.
+#[test]
+#[ignore = "run by mdqn_isa_is_obeyed in a child process with MDQN_ISA set"]
+fn print_detected_isa() {
+    println!("detected isa: {}", Isa::detect());
+}
+
+#[test]
+fn mdqn_isa_is_obeyed() {
+    let detected = |want: &str| -> (String, String) {
+        let out = std::process::Command::new(std::env::current_exe().unwrap())
+            .args(["--ignored", "--exact", "print_detected_isa", "--nocapture"])
+            .env("MDQN_ISA", want)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "child with MDQN_ISA={want} failed");
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        let line = stdout
+            .lines()
+            .find_map(|l| l.strip_prefix("detected isa: "))
+            .unwrap_or_else(|| panic!("child printed no isa: {stdout}"));
+        (
+            line.to_string(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    let best = supported_isas()[0];
+    for isa in [Isa::Amx, Isa::Avx512, Isa::Portable] {
+        let (got, err) = detected(&isa.to_string());
+        if isa.supported() {
+            assert_eq!(got, isa.to_string());
+        } else {
+            assert_eq!(got, best.to_string(), "an unsupported ISA falls back");
+            assert!(err.contains("this CPU has no"), "{err}");
+        }
+    }
+    let (got, err) = detected("sse9");
+    assert_eq!(got, best.to_string());
+    assert!(err.contains("MDQN_ISA=sse9: unknown"), "{err}");
 }

@@ -126,3 +126,43 @@ fn weight_grad_row(isa: Isa, g: &Geom, xs: &[f32], dys: &[f32], kh: usize, dw_kh
     let _ = isa;
     portable::weight_grad_row(g, xs, dys, kh, dw_kh, 0, g.kc());
 }
+
+/// Whether `forward` in `precision` with these kernels runs in bf16 for
+/// this geometry (else the fp32 kernels run).
+pub(crate) fn bf16_fits(isa: Isa, precision: super::Precision, g: &Geom) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if isa.bf16(precision) {
+        return super::amx::fits(g);
+    }
+    let _ = (isa, precision, g);
+    false
+}
+
+/// Weights packed `[kh][kw][ci][co]` (fp32), as the bf16 kernel reads them.
+pub(crate) fn pack_bf16(g: &Geom, w: &[f32]) -> Vec<u16> {
+    assert_eq!(w.len(), g.k * g.kc() * g.cout);
+    #[cfg(target_arch = "x86_64")]
+    return super::amx::pack(g, w);
+    #[cfg(not(target_arch = "x86_64"))]
+    unreachable!("no bf16 kernel on this architecture")
+}
+
+/// [`forward`] with bf16 operands (the input as [`super::to_bf16_buf`]
+/// writes it, the weights from [`pack_bf16`]) and fp32 accumulation, where
+/// [`bf16_fits`].
+pub(crate) fn forward_bf16(
+    g: &Geom,
+    x: &[u16],
+    w: &[u16],
+    bias: &[f32],
+    relu: bool,
+    y: &mut [f32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    super::amx::forward(g, x, w, bias, relu, y);
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (g, x, w, bias, relu, y);
+        unreachable!("no bf16 kernel on this architecture")
+    }
+}

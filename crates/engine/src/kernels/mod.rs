@@ -9,9 +9,20 @@
 //! on the zero-padded output gradient with flipped weights, the input
 //! gradient; a second kernel computes the weight gradient with the taps in
 //! registers and the pixels streaming.
+//!
+//! In bf16 ([`Precision::Bf16`]) the forward kernel (and so the input
+//! gradient) and the linear layers' forward and input-gradient products take
+//! bf16 operands and accumulate in fp32 on AMX tiles (`TDPBF16PS`), where
+//! the CPU has them: 16 output pixels × 16 output channels per tile, 32 taps
+//! per instruction, the input tile read straight from the padded bf16 image
+//! with the pixel distance as the tile's row stride (no im2col). Elsewhere
+//! bf16 runs the fp32 kernels. Weight gradients, their reduction and the
+//! optimiser stay fp32.
 
 use std::sync::OnceLock;
 
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod amx;
 pub(crate) mod conv;
 pub(crate) mod portable;
 #[cfg(target_arch = "x86_64")]
@@ -20,35 +31,159 @@ pub(crate) mod x86;
 /// Which instruction set the kernels use.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Isa {
+    /// AMX tiles (`amx_bf16`, `amx_tile`, granted by the OS) for bf16
+    /// products, AVX-512F for everything else.
+    Amx,
     /// AVX-512F microkernels (x86-64, detected at run time).
     Avx512,
     /// Plain Rust loops that the compiler vectorises as it can; any CPU.
     Portable,
 }
 
+/// The arithmetic of convolutions and linear layers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Precision {
+    /// fp32 operands and accumulation.
+    #[default]
+    Fp32,
+    /// bf16 operands (weights and activations rounded to nearest even),
+    /// fp32 accumulation, fp32 results; on CPUs without a bf16 kernel
+    /// ([`Isa::Amx`]) the fp32 kernels run instead.
+    Bf16,
+}
+
+impl std::str::FromStr for Precision {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "fp32" => Ok(Precision::Fp32),
+            "bf16" => Ok(Precision::Bf16),
+            _ => Err(format!("precision {s:?}: use \"fp32\" or \"bf16\"")),
+        }
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Precision::Fp32 => "fp32",
+            Precision::Bf16 => "bf16",
+        })
+    }
+}
+
 impl Isa {
-    /// The best instruction set this CPU supports, unless the environment
-    /// variable `MDQN_ISA=portable` asks for the portable kernels.
+    /// The best instruction set this CPU supports, detected once; the
+    /// environment variable `MDQN_ISA` (`amx`, `avx512` or `portable`) asks
+    /// for another. One the CPU lacks, or an unknown name, is said once on
+    /// standard error and the best supported one is used.
     pub fn detect() -> Isa {
         static DETECTED: OnceLock<Isa> = OnceLock::new();
         *DETECTED.get_or_init(|| {
-            if std::env::var("MDQN_ISA").is_ok_and(|v| v.eq_ignore_ascii_case("portable")) {
-                return Isa::Portable;
+            let best = Isa::best();
+            let Ok(want) = std::env::var("MDQN_ISA") else {
+                return best;
+            };
+            match Isa::parse(&want) {
+                Some(isa) if isa.supported() => isa,
+                Some(isa) => {
+                    eprintln!("MDQN_ISA={want}: this CPU has no {isa}; using {best}");
+                    best
+                }
+                None => {
+                    eprintln!(
+                        "MDQN_ISA={want}: unknown; use amx, avx512 or portable; using {best}"
+                    );
+                    best
+                }
             }
-            #[cfg(target_arch = "x86_64")]
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                return Isa::Avx512;
-            }
-            Isa::Portable
         })
+    }
+
+    /// The instruction set named `amx`, `avx512` or `portable` (any case).
+    pub fn parse(name: &str) -> Option<Isa> {
+        match name.to_ascii_lowercase().as_str() {
+            "amx" => Some(Isa::Amx),
+            "avx512" => Some(Isa::Avx512),
+            "portable" => Some(Isa::Portable),
+            _ => None,
+        }
+    }
+
+    /// Whether this CPU (and, for AMX, the operating system) runs these
+    /// kernels.
+    pub fn supported(self) -> bool {
+        match self {
+            Isa::Portable => true,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Amx => std::arch::is_x86_feature_detected!("avx512f") && amx::available(),
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+
+    fn best() -> Isa {
+        [Isa::Amx, Isa::Avx512]
+            .into_iter()
+            .find(|i| i.supported())
+            .unwrap_or(Isa::Portable)
+    }
+
+    /// What the convolutions and linear layers run in `precision` with
+    /// these kernels: `AMX bf16`, `AVX-512 fp32` or `portable fp32`.
+    pub fn path(self, precision: Precision) -> &'static str {
+        match (self, precision) {
+            (Isa::Amx, Precision::Bf16) => "AMX bf16 (TDPBF16PS, fp32 accumulation)",
+            (Isa::Amx | Isa::Avx512, _) => "AVX-512 fp32",
+            (Isa::Portable, _) => "portable fp32",
+        }
+    }
+
+    /// Whether `precision` runs bf16 kernels with these instructions.
+    pub(crate) fn bf16(self, precision: Precision) -> bool {
+        self == Isa::Amx && precision == Precision::Bf16
     }
 }
 
 impl std::fmt::Display for Isa {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(match self {
+            Isa::Amx => "amx",
             Isa::Avx512 => "avx512",
             Isa::Portable => "portable",
         })
     }
+}
+
+/// `x` rounded to the nearest bf16 (ties to even), as its 16 bits.
+pub fn to_bf16(x: f32) -> u16 {
+    let b = x.to_bits();
+    if x.is_nan() {
+        return ((b >> 16) | 0x40) as u16;
+    }
+    (b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16) as u16
+}
+
+/// The value of a bf16.
+pub fn from_bf16(h: u16) -> f32 {
+    f32::from_bits((h as u32) << 16)
+}
+
+/// Extra zeros after a bf16 activation buffer: the AMX kernels read whole
+/// 32-tap chunks, and the last chunk of the last pixel may run past the
+/// image by up to 31 taps (their weights are zero).
+pub(crate) const BF16_SLACK: usize = 32;
+
+/// `src` rounded to bf16 into `dst` (resized to `src.len()` plus
+/// [`BF16_SLACK`] zeros).
+pub(crate) fn to_bf16_buf(src: &[f32], dst: &mut Vec<u16>) {
+    use rayon::prelude::*;
+    dst.clear();
+    dst.resize(src.len() + BF16_SLACK, 0);
+    dst[..src.len()]
+        .par_chunks_mut(1 << 14)
+        .zip(src.par_chunks(1 << 14))
+        .for_each(|(d, s)| d.iter_mut().zip(s).for_each(|(d, &s)| *d = to_bf16(s)));
 }

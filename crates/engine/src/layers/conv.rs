@@ -5,15 +5,39 @@ use std::fmt;
 use rayon::prelude::*;
 
 use crate::kernels::conv::{self as kconv, Geom};
-use crate::kernels::Isa;
+use crate::kernels::{to_bf16_buf, Isa, Precision};
 use crate::{Layer, Param, Tensor};
+
+/// Weights in the kernels' layouts, made when first needed after the
+/// weights last changed (they change only through `params_mut`): once per
+/// update in training, once per update of the weights in acting.
+#[derive(Default)]
+pub(crate) struct Packed {
+    /// `[kh][kw][ci][co]`, fp32, for the forward kernel.
+    pub fwd: Option<Vec<f32>>,
+    /// Flipped `[kh'][kw'][co][ci]`, fp32, for the input gradient.
+    pub flip: Option<Vec<f32>>,
+    /// `fwd` as the bf16 kernel reads it.
+    pub fwd_bf16: Option<Vec<u16>>,
+    /// `flip` as the bf16 kernel reads it.
+    pub flip_bf16: Option<Vec<u16>>,
+}
+
+impl Packed {
+    pub fn clear(&mut self) {
+        *self = Packed::default();
+    }
+}
 
 /// `nn.SpatialConvolution` on `[N, H, W, C]` tensors (channels last).
 ///
 /// Parameters are kept in PyTorch's layout (`weight [out, in, kh, kw]`,
-/// `bias [out]`); the kernels read a packed `[kh][kw][in][out]` copy made at
-/// each call, which costs a few microseconds. With `relu` set the layer
-/// computes `relu(conv(x))` and its backward applies the ReLU mask.
+/// `bias [out]`); the kernels read a packed `[kh][kw][in][out]` copy (in
+/// bf16, the tile layout), made when first needed after the weights changed.
+/// With `relu` set the layer computes `relu(conv(x))` and its backward
+/// applies the ReLU mask. In [`Precision::Bf16`] the forward product and the
+/// input gradient take bf16 operands where the kernels have them; the
+/// weight gradient stays fp32.
 pub struct Conv2d {
     cin: usize,
     cout: usize,
@@ -25,10 +49,14 @@ pub struct Conv2d {
     /// channels-last; the layout change is fused into the padding copy.
     input_nchw: bool,
     isa: Isa,
+    precision: Precision,
     weight: Param,
     bias: Param,
     /// The zero-padded input of the last forward (only when `pad > 0`).
     padded: Vec<f32>,
+    /// The last forward's input in bf16 (bf16 kernels only).
+    input_bf16: Vec<u16>,
+    packed: Packed,
 }
 
 impl Conv2d {
@@ -44,9 +72,12 @@ impl Conv2d {
             relu,
             input_nchw: false,
             isa: Isa::detect(),
+            precision: Precision::Fp32,
             weight: Param::new("weight", Tensor::zeros(&[cout, cin, k, k])),
             bias: Param::new("bias", Tensor::zeros(&[cout])),
             padded: Vec::new(),
+            input_bf16: Vec::new(),
+            packed: Packed::default(),
         }
     }
 
@@ -64,10 +95,16 @@ impl Conv2d {
         self
     }
 
+    /// Computes in `precision` (see [`Layer::set_precision`]).
+    pub fn with_precision(mut self, precision: Precision) -> Self {
+        self.precision = precision;
+        self
+    }
+
     /// Packs PyTorch-layout weights `[co][ci][kh][kw]` as `[kh][kw][ci][co]`;
     /// with `flip`, as the input-gradient kernel wants them:
     /// `[kh'][kw'][co][ci] = w[co][ci][k-1-kh'][k-1-kw']`.
-    fn packed(&self, flip: bool) -> Vec<f32> {
+    fn pack_weights(&self, flip: bool) -> Vec<f32> {
         let (ci_n, co_n, k) = (self.cin, self.cout, self.k);
         let w = self.weight.value.data();
         let mut p = vec![0.0; w.len()];
@@ -206,7 +243,14 @@ impl Layer for Conv2d {
     fn forward(&mut self, input: &Tensor) -> Tensor {
         let d = input.dims();
         let g = self.geom(d);
-        let w = self.packed(false);
+        let bf16 = kconv::bf16_fits(self.isa, self.precision, &g);
+        if self.packed.fwd.is_none() {
+            self.packed.fwd = Some(self.pack_weights(false));
+        }
+        if bf16 && self.packed.fwd_bf16.is_none() {
+            let w = kconv::pack_bf16(&g, self.packed.fwd.as_ref().expect("packed above"));
+            self.packed.fwd_bf16 = Some(w);
+        }
         let mut y = Tensor::zeros(&[g.n, g.out_h, g.out_w, g.cout]);
         let x = if self.copies_input() {
             let mut padded = std::mem::take(&mut self.padded);
@@ -220,15 +264,27 @@ impl Layer for Conv2d {
         } else {
             input.data()
         };
-        kconv::forward(
-            self.isa,
-            &g,
-            x,
-            &w,
-            self.bias.value.data(),
-            self.relu,
-            y.data_mut(),
-        );
+        if bf16 {
+            to_bf16_buf(x, &mut self.input_bf16);
+            kconv::forward_bf16(
+                &g,
+                &self.input_bf16,
+                self.packed.fwd_bf16.as_ref().expect("packed above"),
+                self.bias.value.data(),
+                self.relu,
+                y.data_mut(),
+            );
+        } else {
+            kconv::forward(
+                self.isa,
+                &g,
+                x,
+                self.packed.fwd.as_ref().expect("packed above"),
+                self.bias.value.data(),
+                self.relu,
+                y.data_mut(),
+            );
+        }
         y
     }
 
@@ -302,7 +358,18 @@ impl Layer for Conv2d {
     }
 
     fn params_mut(&mut self) -> Vec<&mut Param> {
+        // The values may change: the packed copies are made again.
+        self.packed.clear();
         vec![&mut self.weight, &mut self.bias]
+    }
+
+    fn zero_grad(&mut self) {
+        self.weight.grad.fill_zero();
+        self.bias.grad.fill_zero();
+    }
+
+    fn set_precision(&mut self, precision: Precision) {
+        self.precision = precision;
     }
 }
 
@@ -310,7 +377,7 @@ impl Conv2d {
     /// Input gradient. For stride 1 it is the forward kernel run on the output
     /// gradient padded by `k-1`, with flipped, transposed weights, cropped by
     /// the layer's padding; other strides scatter with the portable loop.
-    fn input_grad(&self, d: &[usize], g: &Geom, dy: &[f32]) -> Tensor {
+    fn input_grad(&mut self, d: &[usize], g: &Geom, dy: &[f32]) -> Tensor {
         let (n, h, w) = (d[0], d[1], d[2]);
         let mut dx = Tensor::zeros(d);
         if self.stride == 1 {
@@ -326,11 +393,24 @@ impl Conv2d {
                 1,
                 g.cin,
             );
-            let wf = self.packed(true);
+            if self.packed.flip.is_none() {
+                self.packed.flip = Some(self.pack_weights(true));
+            }
+            let wf = self.packed.flip.as_ref().expect("packed above");
             let zero = vec![0.0; g.cin];
             let (hp, wp) = (gb.out_h, gb.out_w); // = padded input size
             let mut full = vec![0.0; n * hp * wp * g.cin];
-            kconv::forward(self.isa, &gb, &dyp, &wf, &zero, false, &mut full);
+            if kconv::bf16_fits(self.isa, self.precision, &gb) {
+                if self.packed.flip_bf16.is_none() {
+                    self.packed.flip_bf16 = Some(kconv::pack_bf16(&gb, wf));
+                }
+                let wb = self.packed.flip_bf16.as_ref().expect("packed above");
+                let mut dyb = Vec::new();
+                to_bf16_buf(&dyp, &mut dyb);
+                kconv::forward_bf16(&gb, &dyb, wb, &zero, false, &mut full);
+            } else {
+                kconv::forward(self.isa, &gb, &dyp, wf, &zero, false, &mut full);
+            }
             let p = self.pad;
             let c = g.cin;
             dx.data_mut()

@@ -2,14 +2,27 @@
 
 use std::fmt;
 
+use crate::kernels::conv::{self as kconv, Geom};
+use crate::kernels::{to_bf16_buf, Isa, Precision};
 use crate::{Layer, Param, Tensor};
 
 /// `nn.Linear(in, out)`: `y = x · Wᵀ + b`, `weight [out, in]`, `bias [out]`.
+///
+/// In [`Precision::Bf16`], where the kernels have bf16 products, the
+/// forward product and the input gradient run on the convolution's bf16
+/// kernel as 1×1 convolutions over a row of `N` pixels (the samples); the
+/// weight gradient stays fp32.
 pub struct Linear {
     inputs: usize,
     outputs: usize,
+    isa: Isa,
+    precision: Precision,
     weight: Param,
     bias: Param,
+    /// `Wᵀ` (`[in][out]`) in the bf16 kernel's layout, for the forward.
+    fwd_bf16: Option<Vec<u16>>,
+    /// `W` (`[out][in]`) in the bf16 kernel's layout, for the input gradient.
+    back_bf16: Option<Vec<u16>>,
 }
 
 impl Linear {
@@ -18,10 +31,52 @@ impl Linear {
         Self {
             inputs,
             outputs,
+            isa: Isa::detect(),
+            precision: Precision::Fp32,
             weight: Param::new("weight", Tensor::zeros(&[outputs, inputs])),
             bias: Param::new("bias", Tensor::zeros(&[outputs])),
+            fwd_bf16: None,
+            back_bf16: None,
         }
     }
+
+    /// Uses the given kernels instead of the detected ones.
+    pub fn with_isa(mut self, isa: Isa) -> Self {
+        self.isa = isa;
+        self
+    }
+
+    /// Computes in `precision` (see [`Layer::set_precision`]).
+    pub fn with_precision(mut self, precision: Precision) -> Self {
+        self.precision = precision;
+        self
+    }
+
+    /// `[n, k] · [k, m]` as a 1×1 convolution over `n` pixels of `k`
+    /// channels into `m`.
+    fn as_conv(n: usize, k: usize, m: usize) -> Geom {
+        Geom::new(1, 1, n, k, 1, 1, m)
+    }
+}
+
+/// `y [n, m] = bias + x [n, k] · w`, `w` given `[k][m]` in the bf16 kernel's
+/// layout (`pack` makes it when absent).
+#[allow(clippy::too_many_arguments)]
+fn gemm_bf16(
+    n: usize,
+    k: usize,
+    m: usize,
+    x: &[f32],
+    w: &mut Option<Vec<u16>>,
+    pack: impl FnOnce() -> Vec<f32>,
+    bias: &[f32],
+    y: &mut [f32],
+) {
+    let g = Linear::as_conv(n, k, m);
+    let w = w.get_or_insert_with(|| kconv::pack_bf16(&g, &pack()));
+    let mut xb = Vec::new();
+    to_bf16_buf(x, &mut xb);
+    kconv::forward_bf16(&g, &xb, w, bias, false, y);
 }
 
 /// `c = alpha·a·b + beta·c` for row-major `a [m,k]` and `c [m,n]`, and `b`
@@ -73,6 +128,21 @@ impl Layer for Linear {
         let n = input.dims()[0];
         let (i, o) = (self.inputs, self.outputs);
         let mut y = Tensor::zeros(&[n, o]);
+        if kconv::bf16_fits(self.isa, self.precision, &Self::as_conv(n, i, o)) {
+            let w = self.weight.value.data();
+            let transpose = || {
+                let mut t = vec![0.0; i * o];
+                for (r, row) in w.chunks_exact(i).enumerate() {
+                    for (c, &v) in row.iter().enumerate() {
+                        t[c * o + r] = v;
+                    }
+                }
+                t
+            };
+            let (x, b) = (input.data(), self.bias.value.data());
+            gemm_bf16(n, i, o, x, &mut self.fwd_bf16, transpose, b, y.data_mut());
+            return y;
+        }
         for row in y.data_mut().chunks_exact_mut(o) {
             row.copy_from_slice(self.bias.value.data());
         }
@@ -121,6 +191,13 @@ impl Layer for Linear {
         }
         // dX [n, i] = dY [n, o] · W [o, i]
         let mut dx = Tensor::zeros(&[n, i]);
+        if kconv::bf16_fits(self.isa, self.precision, &Self::as_conv(n, o, i)) {
+            let w = self.weight.value.data();
+            let zero = vec![0.0; i];
+            let copy = || w.to_vec();
+            gemm_bf16(n, o, i, gy, &mut self.back_bf16, copy, &zero, dx.data_mut());
+            return Some(dx);
+        }
         sgemm(
             n,
             o,
@@ -140,7 +217,18 @@ impl Layer for Linear {
     }
 
     fn params_mut(&mut self) -> Vec<&mut Param> {
+        // The values may change: the packed copies are made again.
+        (self.fwd_bf16, self.back_bf16) = (None, None);
         vec![&mut self.weight, &mut self.bias]
+    }
+
+    fn zero_grad(&mut self) {
+        self.weight.grad.fill_zero();
+        self.bias.grad.fill_zero();
+    }
+
+    fn set_precision(&mut self, precision: Precision) {
+        self.precision = precision;
     }
 }
 
