@@ -3,13 +3,18 @@
 that `mdqn bench --compare-pytorch` runs in the same session, and a loader of
 mdqn checkpoints for checking `mdqn infer` against PyTorch.
 
-  python3 bench/pytorch_reference.py --batches 25,32,128 --iters 7 --threads 2
+  python3 bench/pytorch_reference.py --batches 25,32,128 --iters 7 --threads 2 [--precisions fp32,bf16]
   python3 bench/pytorch_reference.py --infer CKPT --state DIR [--step N]
 
 The update is the one mdqn computes: target forward on s', online forward
 and backward on s, TD error clipped to [-1, 1], per-sample gradients summed,
-the original's centred RMSProp (eps inside the square root).
+the original's centred RMSProp (eps inside the square root). In bf16 the
+forward passes run under PyTorch's own mixed precision,
+torch.autocast("cpu", dtype=torch.bfloat16) (oneDNN: AMX or AVX512_BF16
+where the CPU has them), weights, gradients and the optimiser fp32, as
+mdqn's bf16. Each figure is printed as "[precision] figure: value unit".
 """
+import contextlib
 import argparse
 import glob
 import json
@@ -64,17 +69,27 @@ class CentredRmsProp:
             p.addcdiv_(grad, denom, value=-self.lr)
 
 
+def autocast(precision):
+    """The context of a forward pass in `precision` ("fp32" or "bf16")."""
+    if precision == "bf16":
+        return torch.autocast("cpu", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
 class StreamDqn:
     def __init__(self):
         self.online = Stream()
         self.target = Stream()
         self.target.load_state_dict(self.online.state_dict())
         self.opt = CentredRmsProp(self.online.parameters())
+        self.precision = "fp32"
 
     def update(self, s, a, r, term, s2, gamma=0.99):
-        with torch.no_grad():
-            y = r + gamma * (1 - term) * self.target(s2).max(1).values
-        q = self.online(s)
+        with torch.no_grad(), autocast(self.precision):
+            next_q = self.target(s2).float()
+        y = r + gamma * (1 - term) * next_q.max(1).values
+        with autocast(self.precision):
+            q = self.online(s).float()
         qa = q.gather(1, a[:, None])[:, 0]
         td = (y - qa).clamp(-1, 1)
         self.online.zero_grad(set_to_none=False)
@@ -91,11 +106,27 @@ def random_batch(n):
     return s, a, r, term, s2
 
 
+def amx_supported():
+    """Whether PyTorch sees AMX tiles (oneDNN uses them for bf16 where so)."""
+    try:
+        return torch.cpu._is_amx_tile_supported()
+    except AttributeError:
+        return "unknown"
+
+
 def bench(args):
     torch.set_num_threads(args.threads)
     torch.manual_seed(1)
     gray, depth = StreamDqn(), StreamDqn()
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, mkldnn {torch.backends.mkldnn.is_available()}")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, mkldnn {torch.backends.mkldnn.is_available()}, "
+          f"ATen CPU capability {torch.backends.cpu.get_cpu_capability()}, AMX {amx_supported()}")
+    for precision in args.precisions.split(","):
+        gray.precision = depth.precision = precision
+        bench_precision(args, gray, depth, precision)
+
+
+def bench_precision(args, gray, depth, precision):
+    tag = f"[{precision}]"
     for b in [int(x) for x in args.batches.split(",")]:
         times = []
         for it in range(args.iters + 1):
@@ -105,18 +136,18 @@ def bench(args):
             depth.update(*bd)
             if it > 0:
                 times.append(time.perf_counter() - t)
-        print(f"train batch={b}: {b / statistics.median(times):.2f} samples/s")
+        print(f"{tag} train batch={b}: {b / statistics.median(times):.2f} samples/s")
     sg, sd = random_batch(1)[0], random_batch(1)[0]
     times = []
-    with torch.no_grad():
+    with torch.no_grad(), autocast(precision):
         for i in range(args.decisions + 3):
             t = time.perf_counter()
-            qg, qd = gray.online(sg), depth.online(sd)
+            qg, qd = gray.online(sg).float(), depth.online(sd).float()
             fused = 0.5 * torch.softmax(qg, 1) + 0.5 * torch.softmax(qd, 1)
             fused.argmax(1).item()
             if i >= 3:
                 times.append(time.perf_counter() - t)
-    print(f"decide batch=1: {statistics.median(times) * 1e3:.3f} ms")
+    print(f"{tag} decide batch=1: {statistics.median(times) * 1e3:.3f} ms")
     graw = torch.randint(0, 256, (1, 8, 240, 320)).float()
     draw = torch.randint(0, 4000, (1, 8, 240, 320)).float()
     times = []
@@ -125,12 +156,13 @@ def bench(args):
             t = time.perf_counter()
             g = F.interpolate(graw / 255, size=(198, 198), mode="bilinear", antialias=True, align_corners=False)
             d = F.interpolate(draw / 65535, size=(198, 198), mode="bilinear", antialias=True, align_corners=False)
-            qg, qd = gray.online(g), depth.online(d)
+            with autocast(precision):
+                qg, qd = gray.online(g).float(), depth.online(d).float()
             fused = 0.5 * torch.softmax(qg, 1) + 0.5 * torch.softmax(qd, 1)
             fused.argmax(1).item()
             if i >= 3:
                 times.append(time.perf_counter() - t)
-    print(f"decide from frames batch=1: {statistics.median(times) * 1e3:.3f} ms")
+    print(f"{tag} decide from frames batch=1: {statistics.median(times) * 1e3:.3f} ms")
 
 
 # --- checking `mdqn infer` ---------------------------------------------------
@@ -230,6 +262,7 @@ def main():
     p.add_argument("--iters", type=int, default=7)
     p.add_argument("--decisions", type=int, default=50)
     p.add_argument("--threads", type=int, default=os.cpu_count())
+    p.add_argument("--precisions", default="fp32", help="comma-separated: fp32, bf16 (autocast)")
     p.add_argument("--infer", help="mdqn checkpoint to load with load_state_dict")
     p.add_argument("--state", help="step directory (authors' naming)")
     p.add_argument("--step", type=int)

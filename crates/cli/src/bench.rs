@@ -10,7 +10,8 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use mdqn_engine::Tensor;
 use mdqn_model::{
-    DqnConfig, Mdqn, Minibatch, NextValues, Normalisation, RmsPropConfig, FRAMES, SIDE, STATE_LEN,
+    DqnConfig, Mdqn, Minibatch, NextValues, Normalisation, Precision, Precisions, RmsPropConfig,
+    FRAMES, SIDE, STATE_LEN,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -34,6 +35,14 @@ pub struct BenchArgs {
     /// Python interpreter for the reference.
     #[arg(long, default_value = "python3")]
     python: String,
+    /// Precisions to measure mdqn (and, with --compare-pytorch, PyTorch:
+    /// bf16 there is torch.autocast) in.
+    #[arg(long, value_delimiter = ',', default_value = "fp32,bf16")]
+    precisions: Vec<Precision>,
+    /// Rounds of every measurement, interleaved (mdqn in each precision,
+    /// then PyTorch); each figure is the median over rounds.
+    #[arg(long, default_value_t = 1)]
+    rounds: usize,
     /// Print time per layer (forward and backward) of the training runs.
     #[arg(long)]
     layers: bool,
@@ -89,12 +98,6 @@ struct Figure {
     unit: &'static str,
 }
 
-impl Figure {
-    fn line(&self) -> String {
-        format!("{}: {:.2} {}", self.key, self.value, self.unit)
-    }
-}
-
 pub fn run(args: BenchArgs) -> Result<()> {
     if args.replay > 0 {
         replay_bench(args.replay)?;
@@ -103,30 +106,95 @@ pub fn run(args: BenchArgs) -> Result<()> {
         return Ok(());
     }
     let threads = rayon::current_num_threads();
+    let isa = mdqn_engine::Isa::detect();
     println!(
-        "mdqn bench: engine kernels {}, {threads} threads, full two-stream DQN update (online forward and backward, target forward on s', centred RMSProp)",
-        mdqn_engine::Isa::detect()
+        "mdqn bench: engine kernels {isa}, {threads} threads, full two-stream DQN update (online forward and backward, target forward on s', centred RMSProp)"
     );
-    let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let mut model = Mdqn::new(1, RmsPropConfig::default());
-    let cfg = DqnConfig::default();
-    let mut figures = Vec::new();
-    let total: u64 = args
+    for &p in &args.precisions {
+        println!(
+            "mdqn {p}: convolutions and linear layers on {}",
+            isa.path(p)
+        );
+    }
+    let rounds = args.rounds.max(1);
+    if rounds > 1 || args.compare_pytorch {
+        println!(
+            "{rounds} rounds, each mdqn in every precision then PyTorch, interleaved; each figure the median over rounds of each round's median"
+        );
+    }
+    let per_precision: u64 = args
         .batches
         .iter()
         .map(|_| args.iters as u64 + 1)
         .sum::<u64>()
+        + args.iters as u64
+        + 1
         + 2 * args.decisions as u64;
-    let bar = ProgressBar::new(total)
+    let bar = ProgressBar::new(rounds as u64 * per_precision * args.precisions.len() as u64)
         .with_style(ProgressStyle::with_template("{bar:40} {pos}/{len} {msg}").expect("template"));
+    let mut table = Table::default();
+    let mut model = Mdqn::new(1, RmsPropConfig::default());
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut pytorch_missing = None;
+    for round in 0..rounds {
+        for &p in &args.precisions {
+            model.set_precision(Precisions {
+                training: p,
+                acting: p,
+            });
+            bar.set_message(format!("round {}, mdqn {p}", round + 1));
+            for f in measure(&args, &mut model, &mut rng, &bar, p)? {
+                table.add(&format!("mdqn {p}"), f);
+            }
+        }
+        if args.compare_pytorch && pytorch_missing.is_none() {
+            bar.set_message(format!("round {}, PyTorch", round + 1));
+            match bar.suspend(|| pytorch(&args, threads))? {
+                Ok(figures) => {
+                    for (column, f) in figures {
+                        table.add(&column, f);
+                    }
+                }
+                Err(why) => pytorch_missing = Some(why),
+            }
+        }
+    }
+    bar.finish_and_clear();
+    if let Some(m) = peak_rss_mib() {
+        table.add(
+            &format!("mdqn {}", args.precisions[0]),
+            Figure {
+                key: "peak memory".into(),
+                value: m,
+                unit: "MiB",
+            },
+        );
+    }
+    if let Some(why) = &pytorch_missing {
+        println!("PyTorch reference unavailable: {why}");
+    }
+    table.print();
+    Ok(())
+}
+
+/// One precision's figures: training at each batch size, with max Q̂(s′)
+/// precomputed, and decisions.
+fn measure(
+    args: &BenchArgs,
+    model: &mut Mdqn,
+    rng: &mut ChaCha8Rng,
+    bar: &ProgressBar,
+    precision: Precision,
+) -> Result<Vec<Figure>> {
+    let cfg = DqnConfig::default();
+    let mut figures = Vec::new();
     for &b in &args.batches {
         if args.layers {
             mdqn_engine::profile_start();
         }
-        bar.set_message(format!("train batch={b}"));
         let mut times = Vec::new();
         for it in 0..=args.iters {
-            let (g, d) = (minibatch(&mut rng, b), minibatch(&mut rng, b));
+            let (g, d) = (minibatch(rng, b), minibatch(rng, b));
             let t = Instant::now();
             model.update(Some(g), Some(d), &cfg)?;
             if it > 0 {
@@ -138,7 +206,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
             let rows = mdqn_engine::profile_take();
             let n = (args.iters + 1) as f64;
             bar.suspend(|| {
-                println!("per layer, batch={b}, ms per update of both streams (forward incl. target, backward):");
+                println!("per layer, {precision}, batch={b}, ms per update of both streams (forward incl. target, backward):");
                 for (layer, f, bw) in rows {
                     println!("  {layer:<52} {:>8.2} {:>8.2}", f / n * 1e3, bw / n * 1e3);
                 }
@@ -155,7 +223,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     if let Some(&b) = args.batches.first() {
         let mut times = Vec::new();
         for it in 0..=args.iters {
-            let (mut g, mut d) = (minibatch(&mut rng, b), minibatch(&mut rng, b));
+            let (mut g, mut d) = (minibatch(rng, b), minibatch(rng, b));
             g.next = NextValues::MaxQ(vec![0.5; b]);
             d.next = NextValues::MaxQ(vec![0.5; b]);
             let t = Instant::now();
@@ -163,6 +231,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
             if it > 0 {
                 times.push(t.elapsed().as_secs_f64());
             }
+            bar.inc(1);
         }
         figures.push(Figure {
             key: format!("train batch={b} (max Q(s') precomputed)"),
@@ -171,8 +240,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         });
     }
     // Decision: both streams on one state, network only.
-    bar.set_message("decide");
-    let (sg, sd) = (random_states(&mut rng, 1), random_states(&mut rng, 1));
+    let (sg, sd) = (random_states(rng, 1), random_states(rng, 1));
     let mut times = Vec::new();
     for i in 0..args.decisions + 3 {
         let (g, d) = (sg.clone(), sd.clone());
@@ -190,7 +258,6 @@ pub fn run(args: BenchArgs) -> Result<()> {
     });
     // Decision from raw camera frames: eight 320×240 grey (u8) and depth
     // (u16 mm) frames, scaled to 198×198, then both streams.
-    bar.set_message("decide from frames");
     let gray_raw: Vec<Vec<u16>> = (0..FRAMES)
         .map(|_| (0..320 * 240).map(|_| rng.random_range(0..256)).collect())
         .collect();
@@ -218,34 +285,103 @@ pub fn run(args: BenchArgs) -> Result<()> {
             bar.inc(1);
         }
     }
-    bar.finish_and_clear();
     figures.push(Figure {
         key: "decide from frames batch=1".into(),
         value: median(times) * 1e3,
         unit: "ms",
     });
-    if let Some(m) = peak_rss_mib() {
-        figures.push(Figure {
-            key: "peak memory".into(),
-            value: m,
-            unit: "MiB",
-        });
-    }
-    for f in &figures {
-        println!("{}", f.line());
-    }
-    if args.compare_pytorch {
-        compare(&args, threads, &figures)?;
-    }
-    Ok(())
+    Ok(figures)
 }
 
-fn compare(args: &BenchArgs, threads: usize, ours: &[Figure]) -> Result<()> {
+/// Every round's value of each figure, by column (`mdqn bf16`,
+/// `pytorch fp32`, …), in order of first appearance.
+#[derive(Default)]
+struct Table {
+    columns: Vec<String>,
+    rows: Vec<(String, &'static str)>,
+    values: std::collections::HashMap<(String, String), Vec<f64>>,
+}
+
+impl Table {
+    fn add(&mut self, column: &str, f: Figure) {
+        if !self.columns.iter().any(|c| c == column) {
+            self.columns.push(column.to_string());
+        }
+        if !self.rows.iter().any(|r| r.0 == f.key) {
+            self.rows.push((f.key.clone(), f.unit));
+        }
+        self.values
+            .entry((column.to_string(), f.key))
+            .or_default()
+            .push(f.value);
+    }
+
+    fn get(&self, column: &str, key: &str) -> Option<f64> {
+        let v = self.values.get(&(column.to_string(), key.to_string()))?;
+        Some(median(v.clone()))
+    }
+
+    /// One line per figure (`column figure: value unit`), then the table
+    /// with mdqn bf16's ratio to each PyTorch column (> 1: mdqn better).
+    fn print(&self) {
+        for (key, unit) in &self.rows {
+            for c in &self.columns {
+                if let Some(v) = self.get(c, key) {
+                    println!("{c} {key}: {v:.2} {unit}");
+                }
+            }
+        }
+        let best = ["mdqn bf16", "mdqn fp32"]
+            .into_iter()
+            .find(|c| self.columns.iter().any(|x| x == c));
+        let theirs: Vec<&String> = self
+            .columns
+            .iter()
+            .filter(|c| c.starts_with("pytorch"))
+            .collect();
+        let mut header = format!("{:<40}", "figure");
+        for c in &self.columns {
+            header += &format!(" {c:>13}");
+        }
+        if let Some(b) = best {
+            for t in &theirs {
+                header += &format!(
+                    " {:>20}",
+                    format!("{} / {}", b.trim_start_matches("mdqn "), t)
+                );
+            }
+        }
+        println!("{header}");
+        for (key, unit) in &self.rows {
+            let mut line = format!("{:<40}", format!("{key} ({unit})"));
+            for c in &self.columns {
+                line += &match self.get(c, key) {
+                    Some(v) => format!(" {v:>13.2}"),
+                    None => format!(" {:>13}", "-"),
+                };
+            }
+            if let Some(b) = best {
+                for t in &theirs {
+                    let ratio = match (self.get(b, key), self.get(t, key)) {
+                        // Ratio > 1 means mdqn is better: higher throughput, lower latency.
+                        (Some(m), Some(p)) if *unit == "samples/s" => format!("{:.2}x", m / p),
+                        (Some(m), Some(p)) => format!("{:.2}x", p / m),
+                        _ => "-".into(),
+                    };
+                    line += &format!(" {ratio:>20}");
+                }
+            }
+            println!("{line}");
+        }
+    }
+}
+
+/// One run of the PyTorch reference in every precision asked: its figures
+/// by column (`pytorch fp32`, …), or why it could not run.
+#[allow(clippy::type_complexity)]
+fn pytorch(args: &BenchArgs, threads: usize) -> Result<Result<Vec<(String, Figure)>, String>> {
     let batches: Vec<String> = args.batches.iter().map(|b| b.to_string()).collect();
-    println!(
-        "running the PyTorch reference ({}) …",
-        args.reference.display()
-    );
+    let precisions: Vec<String> = args.precisions.iter().map(|p| p.to_string()).collect();
     let out = Command::new(&args.python)
         .arg(&args.reference)
         .arg("--batches")
@@ -256,51 +392,45 @@ fn compare(args: &BenchArgs, threads: usize, ours: &[Figure]) -> Result<()> {
         .arg(args.decisions.to_string())
         .arg("--threads")
         .arg(threads.to_string())
+        .arg("--precisions")
+        .arg(precisions.join(","))
         .output()
         .with_context(|| format!("starting {} {}", args.python, args.reference.display()))?;
     let text = String::from_utf8_lossy(&out.stdout);
     if !out.status.success() {
         let err = String::from_utf8_lossy(&out.stderr);
-        println!(
-            "PyTorch reference unavailable ({}): {}",
+        return Ok(Err(format!(
+            "{} {} ({}): {}",
+            args.python,
+            args.reference.display(),
             out.status,
             err.lines().last().unwrap_or("no message")
-        );
-        return Ok(());
+        )));
     }
-    let mut theirs = std::collections::HashMap::new();
+    let mut figures = Vec::new();
     for line in text.lines() {
-        if let Some((k, rest)) = line.split_once(": ") {
-            if let Some(v) = rest
-                .split_whitespace()
-                .next()
-                .and_then(|v| v.parse::<f64>().ok())
-            {
-                theirs.insert(k.trim().to_string(), v);
-            }
-        } else if !line.trim().is_empty() {
-            println!("pytorch: {line}");
-        }
-    }
-    println!(
-        "{:<28} {:>12} {:>12} {:>8}",
-        "figure", "mdqn", "pytorch", "ratio"
-    );
-    for f in ours {
-        if let Some(&t) = theirs.get(&f.key) {
-            // Ratio > 1 means mdqn is better: higher throughput, lower latency.
-            let ratio = if f.unit == "samples/s" {
-                f.value / t
-            } else {
-                t / f.value
+        // "[bf16] train batch=25: 123.4 samples/s"
+        let parsed = line.strip_prefix('[').and_then(|l| {
+            let (precision, rest) = l.split_once("] ")?;
+            let (key, rest) = rest.split_once(": ")?;
+            let mut words = rest.split_whitespace();
+            let value = words.next()?.parse::<f64>().ok()?;
+            let unit = match words.next()? {
+                "samples/s" => "samples/s",
+                "ms" => "ms",
+                _ => return None,
             };
-            println!(
-                "{:<28} {:>12.2} {:>12.2} {:>7.2}x  ({})",
-                f.key, f.value, t, ratio, f.unit
-            );
+            Some((precision.to_string(), key.to_string(), value, unit))
+        });
+        match parsed {
+            Some((precision, key, value, unit)) => {
+                figures.push((format!("pytorch {precision}"), Figure { key, value, unit }))
+            }
+            None if !line.trim().is_empty() => println!("pytorch: {line}"),
+            None => {}
         }
     }
-    Ok(())
+    Ok(Ok(figures))
 }
 
 /// A synthetic camera frame: a lit wall gradient, a blob that moves with

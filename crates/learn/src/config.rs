@@ -31,7 +31,8 @@ section!(Policy {
     epsilon_end: f64,
     epsilon_steps: u64,
     random_actions: String,
-    fusion: String
+    fusion: String,
+    precision: String
 });
 section!(Training {
     experience_replays: u64,
@@ -46,6 +47,7 @@ section!(Training {
     decay: f32,
     rms_epsilon: f32,
     precompute_targets: bool,
+    precision: String,
     checkpoint_every_minibatches: u64,
 });
 section!(Memory {
@@ -236,6 +238,12 @@ impl ExperimentConfig {
             &self.policy.fusion,
             &["softmax", "sum-ratio"],
         )?;
+        for (name, v) in [
+            ("training.precision", &self.training.precision),
+            ("policy.precision", &self.policy.precision),
+        ] {
+            one_of(name, v, &["fp32", "bf16"])?;
+        }
         one_of(
             "training.gradient",
             &self.training.gradient,
@@ -399,6 +407,15 @@ impl ExperimentConfig {
             mdqn_model::Normalisation::SumRatio
         } else {
             mdqn_model::Normalisation::Softmax
+        }
+    }
+
+    /// The arithmetic of the networks' products in training and in acting.
+    pub fn precisions(&self) -> mdqn_model::Precisions {
+        let parse = |v: &str| v.parse().expect("checked when the experiment was read");
+        mdqn_model::Precisions {
+            training: parse(&self.training.precision),
+            acting: parse(&self.policy.precision),
         }
     }
 

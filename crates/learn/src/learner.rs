@@ -305,6 +305,8 @@ impl Run {
         if latest.exists() {
             check_progress(&latest, &progress, &cfg, &dataset)?;
         }
+        let mut model = model;
+        model.set_precision(cfg.precisions());
         // A finished run whose experiment was extended goes on to its next day.
         let progress = match progress.phase {
             Phase::Done if progress.episode < cfg.experiment.episodes => Progress {

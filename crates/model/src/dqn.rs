@@ -1,7 +1,7 @@
 //! One stream's DQN: online and target networks, and the update on a
 //! minibatch.
 
-use mdqn_engine::{EngineError, Network, Tensor};
+use mdqn_engine::{EngineError, Network, Precision, Tensor};
 
 use crate::arch::{self, ACTIONS};
 use crate::fusion::argmax;
@@ -75,6 +75,17 @@ pub struct UpdateStats {
     pub mean_max_q: f32,
 }
 
+/// The arithmetic of the networks' products in each use (master weights,
+/// gradients and RMSProp are fp32 in both).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Precisions {
+    /// Updates: the target network on s′ and the online network forward
+    /// and backward.
+    pub training: Precision,
+    /// Decisions: the online network on one state.
+    pub acting: Precision,
+}
+
 /// One stream's DQN: the online network, its frozen target copy and the
 /// optimiser's state.
 pub struct StreamDqn {
@@ -84,6 +95,8 @@ pub struct StreamDqn {
     pub target: Box<dyn Network>,
     /// RMSProp state for `online`.
     pub optimizer: RmsProp,
+    /// The precision of updates and of decisions.
+    pub precision: Precisions,
 }
 
 impl StreamDqn {
@@ -98,6 +111,7 @@ impl StreamDqn {
             online,
             target,
             optimizer,
+            precision: Precisions::default(),
         }
     }
 
@@ -106,13 +120,16 @@ impl StreamDqn {
         copy_params(self.online.as_ref(), self.target.as_mut());
     }
 
-    /// Q-values `[N, 4]` of the online network.
+    /// Q-values `[N, 4]` of the online network, in the acting precision.
     pub fn q_values(&mut self, states: Tensor) -> Result<Tensor, EngineError> {
+        self.online.set_precision(self.precision.acting);
         self.online.forward(states).cloned()
     }
 
-    /// `max_a Q̂(s′, a)` of the target network for each state.
+    /// `max_a Q̂(s′, a)` of the target network for each state, in the
+    /// training precision.
     pub fn target_max_q(&mut self, states: Tensor) -> Result<Vec<f32>, EngineError> {
+        self.target.set_precision(self.precision.training);
         let q = self.target.forward(states)?;
         Ok(q.data()
             .chunks_exact(ACTIONS)
@@ -150,6 +167,7 @@ impl StreamDqn {
                 next_max.len()
             )));
         }
+        self.online.set_precision(self.precision.training);
         let q = self.online.forward(batch.states)?;
         let mut grad = Tensor::zeros(q.dims());
         let scale = match cfg.reduction {

@@ -3,7 +3,7 @@
 use mdqn_engine::{EngineError, Tensor};
 
 use crate::arch::ACTIONS;
-use crate::dqn::{DqnConfig, Minibatch, StreamDqn, UpdateStats};
+use crate::dqn::{DqnConfig, Minibatch, Precisions, StreamDqn, UpdateStats};
 use crate::fusion::{fuse, Fused, Normalisation};
 use crate::optim::RmsPropConfig;
 
@@ -148,6 +148,12 @@ impl Mdqn {
         );
         self.counters.updates += 1;
         Ok([g?, d?])
+    }
+
+    /// The precision of both streams' updates and decisions.
+    pub fn set_precision(&mut self, precision: Precisions) {
+        self.gray.precision = precision;
+        self.depth.precision = precision;
     }
 
     /// θ⁻ ← θ for both streams.
