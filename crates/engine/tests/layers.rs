@@ -554,7 +554,9 @@ fn check_conv_bf16(c: &ConvCase, isa: Isa, relu: bool) -> bool {
         round_bf16(w.data()),
         round_bf16(gy.data()),
     );
-    let (ry, rdx, _, _) = reference_conv_act(c, &xr, &wr, b.data(), &gr, relu);
+    let (ry, rdx, rdw, _) = reference_conv_act(c, &xr, &wr, b.data(), &gr, relu);
+    let dw = conv.params()[0].grad.data().to_vec();
+    assert_close(&name("dw, rounded operands"), &dw, &rdw, 1e-5);
     assert_close(
         &name("y, rounded operands"),
         y.data(),

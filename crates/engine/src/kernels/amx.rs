@@ -301,3 +301,132 @@ pub(crate) fn forward(g: &Geom, x: &[u16], wb: &[u16], bias: &[f32], relu: bool,
             }
         });
 }
+
+/// Whether the AMX weight-gradient kernel has an instance for this geometry.
+pub(crate) fn weight_grad_fits(g: &Geom) -> bool {
+    g.cout.is_multiple_of(16) && g.out_w > 0 && g.out_h > 0
+}
+
+/// Adds to `dw` (packed `[kh][kw][ci][co]`) the weight gradient
+/// `Σ_{n,oh,ow} x[n, oh·s+kh, ow·s+kw, ci] · dy[n, oh, ow, co]` with bf16
+/// operands and fp32 accumulation.
+///
+/// Tiles: `C[(kh, ci)][co] += A[(kh, ci)][ow] · B[ow][co]` for each `kw`,
+/// the products running over the output pixels of each output row, 32 at
+/// a time. `A` reads the input transposed to `[row][ci][column phase][j]`
+/// (column `j·s + phase`), where the rows `(kh, ci)` are equally spaced and
+/// each runs over consecutive output pixels; `B` is the output gradient in
+/// pixel pairs. One task per sample, each into its own slab, the slabs
+/// summed in sample order: reproducible whatever the threads.
+pub(crate) fn weight_grad(g: &Geom, x: &[f32], dy: &[f32], dw: &mut [f32]) {
+    assert!(
+        available() && weight_grad_fits(g),
+        "AMX kernel called without AMX"
+    );
+    assert_eq!(x.len(), g.n * g.in_sample());
+    assert_eq!(dy.len(), g.n * g.out_sample());
+    assert_eq!(dw.len(), g.k * g.kc() * g.cout);
+    let (s, cin, cout, k) = (g.s, g.cin, g.cout, g.k);
+    let nchunk = g.out_w.div_ceil(K);
+    // Columns of one phase of a transposed row, with room for the last
+    // chunk's reads past the output row (their gradients are zero).
+    let wj = g.in_w.div_ceil(s).max((k - 1) / s + nchunk * K);
+    let row_t = cin * s * wj;
+    let rows = k * cin; // (kh, ci)
+    let nqb = rows.div_ceil(16);
+    let m_last = rows - 16 * (nqb - 1);
+    let ncb = cout / 16;
+    let mut partial = vec![0.0f32; g.n * dw.len()];
+    partial
+        .par_chunks_mut(dw.len())
+        .enumerate()
+        .for_each(|(n, slab)| {
+            let xs = &x[n * g.in_sample()..(n + 1) * g.in_sample()];
+            let dys = &dy[n * g.out_sample()..(n + 1) * g.out_sample()];
+            // Input transposed: [row][ci][phase][j], zero past the image.
+            let mut xt = vec![0u16; g.in_h * row_t];
+            for r in 0..g.in_h {
+                for col in 0..g.in_w {
+                    let (j, ph) = (col / s, col % s);
+                    let src = &xs[(r * g.in_w + col) * cin..][..cin];
+                    for (ci, &v) in src.iter().enumerate() {
+                        xt[r * row_t + (ci * s + ph) * wj + j] = super::to_bf16(v);
+                    }
+                }
+            }
+            // Output gradient in pixel pairs: [oh][chunk][cb][pair][co][2].
+            let mut dyv = vec![0u16; g.out_h * nchunk * ncb * 512];
+            for oh in 0..g.out_h {
+                for ow in 0..g.out_w {
+                    let (c, p) = (ow / K, ow % K);
+                    let src = &dys[(oh * g.out_w + ow) * cout..][..cout];
+                    for cb in 0..ncb {
+                        let tile = ((oh * nchunk + c) * ncb + cb) * 512;
+                        for nn in 0..16 {
+                            dyv[tile + ((p / 2) * 16 + nn) * 2 + p % 2] =
+                                super::to_bf16(src[cb * 16 + nn]);
+                        }
+                    }
+                }
+            }
+            let mut cfg = TileConfig::new(16);
+            cfg.rows[1] = m_last as u8;
+            cfg.rows[5] = m_last as u8;
+            let mut tile = [0.0f32; 256];
+            // SAFETY: AMX is available (asserted). A reads rows
+            // (oh·s·cin + q)·(s·wj) + phase·wj + kw/s + 32·chunk .. +32,
+            // inside `xt` by the choice of wj; B reads whole tiles of
+            // `dyv`; C is stored into `tile`.
+            unsafe {
+                asm!("ldtilecfg [{}]", in(reg) &cfg as *const TileConfig, options(nostack, readonly));
+                let sa = 2 * s * wj;
+                for kw in 0..k {
+                    let col0 = (kw % s) * wj + kw / s;
+                    for qb in 0..nqb {
+                        let full = qb + 1 < nqb || m_last == 16;
+                        for cb in 0..ncb {
+                            if full {
+                                asm!("tilezero tmm0", options(nostack, nomem));
+                            } else {
+                                asm!("tilezero tmm1", options(nostack, nomem));
+                            }
+                            for oh in 0..g.out_h {
+                                let arow = (oh * s * cin + qb * 16) * s * wj + col0;
+                                for c in 0..nchunk {
+                                    let a = xt.as_ptr().add(arow + c * K) as *const u8;
+                                    let b = dyv.as_ptr().add(((oh * nchunk + c) * ncb + cb) * 512)
+                                        as *const u8;
+                                    tload!(6, b, 64usize);
+                                    if full {
+                                        tload!(4, a, sa);
+                                        tdp!(0, 4, 6);
+                                    } else {
+                                        tload!(5, a, sa);
+                                        tdp!(1, 5, 6);
+                                    }
+                                }
+                            }
+                            let tp = tile.as_mut_ptr();
+                            let m = if full {
+                                tstore!(0, tp, 64usize);
+                                16
+                            } else {
+                                tstore!(1, tp, 64usize);
+                                m_last
+                            };
+                            for r in 0..m {
+                                let q = qb * 16 + r;
+                                let (kh, ci) = (q / cin, q % cin);
+                                let d = &mut slab[((kh * k + kw) * cin + ci) * cout + cb * 16..][..16];
+                                d.iter_mut().zip(&tile[r * 16..][..16]).for_each(|(d, v)| *d += v);
+                            }
+                        }
+                    }
+                }
+                asm!("tilerelease", options(nostack, nomem));
+            }
+        });
+    for p in partial.chunks_exact(dw.len()) {
+        dw.iter_mut().zip(p).for_each(|(d, v)| *d += v);
+    }
+}

@@ -166,3 +166,21 @@ pub(crate) fn forward_bf16(
         unreachable!("no bf16 kernel on this architecture")
     }
 }
+
+/// [`weight_grad`] with bf16 operands and fp32 accumulation where the
+/// kernels have it for `precision` and this geometry; else fp32.
+pub(crate) fn weight_grad_in(
+    isa: Isa,
+    precision: super::Precision,
+    g: &Geom,
+    x: &[f32],
+    dy: &[f32],
+    dw: &mut [f32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if isa.bf16(precision) && super::amx::weight_grad_fits(g) {
+        return super::amx::weight_grad(g, x, dy, dw);
+    }
+    let _ = precision;
+    weight_grad(isa, g, x, dy, dw);
+}

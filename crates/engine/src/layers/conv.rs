@@ -36,8 +36,8 @@ impl Packed {
 /// bf16, the tile layout), made when first needed after the weights changed.
 /// With `relu` set the layer computes `relu(conv(x))` and its backward
 /// applies the ReLU mask. In [`Precision::Bf16`] the forward product and the
-/// input gradient take bf16 operands where the kernels have them; the
-/// weight gradient stays fp32.
+/// input gradient and the weight gradient take bf16 operands where the
+/// kernels have them (accumulation and the sum over the batch in fp32).
 pub struct Conv2d {
     cin: usize,
     cout: usize,
@@ -319,7 +319,7 @@ impl Layer for Conv2d {
             input.data()
         };
         let mut dwp = vec![0.0; self.weight.value.len()];
-        kconv::weight_grad(self.isa, &g, x, &dy, &mut dwp);
+        kconv::weight_grad_in(self.isa, self.precision, &g, x, &dy, &mut dwp);
         let (ci_n, co_n, k) = (self.cin, self.cout, self.k);
         let dw = self.weight.grad.data_mut();
         for co in 0..co_n {
