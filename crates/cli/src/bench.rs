@@ -144,6 +144,16 @@ pub fn run(args: BenchArgs) -> Result<()> {
             });
             bar.set_message(format!("round {}, mdqn {p}", round + 1));
             for f in measure(&args, &mut model, &mut rng, &bar, p)? {
+                // Said as measured, so that a stopped run keeps its figures.
+                bar.suspend(|| {
+                    println!(
+                        "round {}: mdqn {p} {}: {:.2} {}",
+                        round + 1,
+                        f.key,
+                        f.value,
+                        f.unit
+                    )
+                });
                 table.add(&format!("mdqn {p}"), f);
             }
         }
@@ -152,6 +162,13 @@ pub fn run(args: BenchArgs) -> Result<()> {
             match bar.suspend(|| pytorch(&args, threads))? {
                 Ok(figures) => {
                     for (column, f) in figures {
+                        println!(
+                            "round {}: {column} {}: {:.2} {}",
+                            round + 1,
+                            f.key,
+                            f.value,
+                            f.unit
+                        );
                         table.add(&column, f);
                     }
                 }

@@ -154,6 +154,16 @@ pub fn measure_oracle(set: &[TestState], worlds: &[Simulator], cfg: &OracleConfi
     o
 }
 
+/// A checkpoint's model, deciding in the precision its run acted in.
+pub(crate) fn load_acting(path: &Path) -> Result<mdqn_model::Mdqn> {
+    let loaded = checkpoint::load(path)?;
+    let settings = mdqn_learn::CheckpointSettings::of(&loaded.metadata)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let mut m = loaded.model;
+    m.set_precision(settings.precision);
+    Ok(m)
+}
+
 /// The experiment file a checkpoint's run holds, if it is in one
 /// (RUN/checkpoints/<name>.safetensors).
 fn run_config_of(ckpt: &Path) -> Option<PathBuf> {
@@ -224,7 +234,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     };
     let decided = match &args.checkpoint {
         Some(path) => {
-            let mut m = checkpoint::load(path)?.model;
+            let mut m = load_acting(path)?;
             let d = eval::decide(&mut m, &set, args.fusion)?;
             Some((eval::judge(&d, &set), d))
         }
@@ -325,7 +335,7 @@ pub fn curve(
 ) -> Result<Vec<CurvePoint>> {
     let mut points = Vec::new();
     for (k, p) in episode_checkpoints(run)? {
-        let mut m = checkpoint::load(&p)?.model;
+        let mut m = load_acting(&p)?;
         let decisions = eval::decide(&mut m, set, fusion)?;
         let test = eval::judge(&decisions, set);
         let validation = validation

@@ -308,6 +308,8 @@ fn infer(
     let settings = CheckpointSettings::of(&loaded.metadata)
         .map_err(|e| anyhow::anyhow!("{}: {e}", ckpt.display()))?;
     let mut model = loaded.model;
+    // The arithmetic the run acted with, so that infer gives its Q-values.
+    model.set_precision(settings.precision);
     let fusion = fusion.unwrap_or(settings.fusion);
     let pre = settings.preprocessor;
     let gray_steps = mdqn_frames::steps_in(dir, Camera::Gray)?;

@@ -16,7 +16,7 @@ use mdqn_learn::oracle::{Oracle, Relevant};
 
 use crate::eval::{CurvePoint, RolloutArgs};
 use mdqn_model::fusion::Normalisation;
-use mdqn_model::{checkpoint, FRAMES, SIDE};
+use mdqn_model::{FRAMES, SIDE};
 
 /// Options of `mdqn report`.
 #[derive(Args)]
@@ -178,12 +178,11 @@ pub fn report(args: ReportArgs) -> Result<()> {
     }
     md += &last_episodes_summary(&curve, 5);
     md += &episode_log(&args.run)?;
-    let mut model = checkpoint::load(
+    let mut model = crate::eval::load_acting(
         &args
             .run
             .join(format!("checkpoints/episode_{last}.safetensors")),
-    )?
-    .model;
+    )?;
     writeln!(md, "\n## Example decisions (Fig. 5)\n\nFirst and last grey and depth frame of a state, the fused Q-values normalised, the chosen action filled, the appropriate ones ticked.\n")?;
     writeln!(md, "| scenario | grey (first, last) | depth (first, last) | fused Q-values | decision |\n|---|---|---|---|---|")?;
     for (i, s) in examples(&set).into_iter().enumerate() {

@@ -247,7 +247,7 @@ fn run_config(args: &TrainArgs, dir: &std::path::Path) -> Result<ExperimentConfi
     if !stored_path.exists() {
         return args.experiment.config(args.penalty);
     }
-    let stored = ExperimentConfig::from_file(&stored_path)?;
+    let stored = ExperimentConfig::from_recorded_file(&stored_path)?;
     let wanted = args.experiment.over(stored.clone(), args.penalty)?;
     // (Writing TensorBoard events or not changes nothing of the run.)
     let diff: Vec<_> = stored
@@ -300,7 +300,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let (mut env, stopper) = environment(&cfg)?;
     let mut run =
         Run::open(&dir, cfg).with_context(|| format!("opening the run in {}", dir.display()))?;
-    let cfg = ExperimentConfig::from_file(&dir.join("config.toml"))?;
+    let cfg = ExperimentConfig::from_recorded_file(&dir.join("config.toml"))?;
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();
@@ -352,6 +352,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
             // Table I of the final agent on held-out simulator states.
             let set = crate::eval::test_set("sim", args.eval_seeds)?;
             let mut m = checkpoint::load(&dir.join("checkpoints/latest.safetensors"))?.model;
+            m.set_precision(cfg.precisions());
             let e = eval::evaluate(&mut m, &set, cfg.fusion())?;
             println!("Table I on {} held-out simulator states:", set.len());
             print!("{}", eval::table(&e));
@@ -399,7 +400,7 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
         let cfg = args.experiment.config(Some(p))?;
         println!("== penalty {p}: {}", dir.display());
         let mut run = Run::open(&dir, cfg)?;
-        let cfg = ExperimentConfig::from_file(&dir.join("config.toml"))?;
+        let cfg = ExperimentConfig::from_recorded_file(&dir.join("config.toml"))?;
         let (mut env, _) = environment(&cfg)?;
         run.run(env.as_mut(), &|| false)?;
         if run.progress().phase == mdqn_learn::learner::Phase::Done && !args.keep_datasets {
@@ -418,6 +419,7 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
             }
         }
         let mut m = checkpoint::load(&dir.join("checkpoints/latest.safetensors"))?.model;
+        m.set_precision(cfg.precisions());
         let e = eval::evaluate(&mut m, &set, cfg.fusion())?;
         println!(
             "penalty {p}: TPR {:.1}%, accuracy {:.1}%",

@@ -6,7 +6,7 @@
 use std::collections::BTreeMap;
 
 use mdqn_frames::Preprocessor;
-use mdqn_model::{Normalisation, Provenance};
+use mdqn_model::{Normalisation, Precisions, Provenance};
 
 use crate::config::ExperimentConfig;
 
@@ -24,6 +24,9 @@ pub struct CheckpointSettings {
     pub fusion: Normalisation,
     /// Where each stream comes from.
     pub provenance: Provenance,
+    /// The precision its run trained and acted in (fp32 where it records
+    /// none).
+    pub precision: Precisions,
     /// What was assumed because the checkpoint does not record it.
     pub assumed: Vec<String>,
 }
@@ -35,7 +38,7 @@ impl CheckpointSettings {
     pub fn of(metadata: &BTreeMap<String, String>) -> Result<CheckpointSettings, String> {
         let experiment = match metadata.get(EXPERIMENT_KEY) {
             Some(t) => Some(
-                ExperimentConfig::from_toml(t)
+                ExperimentConfig::from_recorded_toml(t)
                     .map_err(|e| format!("metadata entry {EXPERIMENT_KEY}: {e}"))?,
             ),
             None => None,
@@ -60,9 +63,13 @@ impl CheckpointSettings {
         let fusion = experiment
             .as_ref()
             .map_or(Normalisation::Softmax, ExperimentConfig::fusion);
+        let precision = experiment
+            .as_ref()
+            .map_or(Precisions::default(), ExperimentConfig::precisions);
         Ok(CheckpointSettings {
             preprocessor,
             fusion,
+            precision,
             provenance: Provenance::from_metadata(metadata)?,
             assumed,
         })

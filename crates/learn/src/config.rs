@@ -149,6 +149,39 @@ impl ExperimentConfig {
         Self::from_toml(&text).map_err(err)
     }
 
+    /// Reads the experiment a run recorded (its `config.toml`, or a
+    /// checkpoint's `experiment` entry). Unlike a new experiment file, a
+    /// precision it does not name was fp32: it was recorded before bf16
+    /// existed.
+    pub fn from_recorded_file(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        Self::from_recorded_toml(&text).map_err(|message| ConfigError {
+            path: path.display().to_string(),
+            message,
+        })
+    }
+
+    /// [`ExperimentConfig::from_recorded_file`] on the text.
+    pub fn from_recorded_toml(text: &str) -> Result<Self, String> {
+        let mut cfg = Self::from_toml(text)?;
+        let user: toml::Table = toml::from_str(text).map_err(|e| e.to_string())?;
+        let names = |section: &str| {
+            user.get(section)
+                .and_then(|s| s.as_table())
+                .is_some_and(|t| t.contains_key("precision"))
+        };
+        if !names("training") {
+            cfg.training.precision = "fp32".into();
+        }
+        if !names("policy") {
+            cfg.policy.precision = "fp32".into();
+        }
+        Ok(cfg)
+    }
+
     /// Parses TOML over the paper's values.
     pub fn from_toml(text: &str) -> Result<Self, String> {
         let base = mdqn_sim::config::overlay(PAPER, text)?;

@@ -256,7 +256,7 @@ impl Run {
             ));
         }
         let cfg = if cfg_path.exists() {
-            crate::config::ExperimentConfig::from_file(&cfg_path)
+            crate::config::ExperimentConfig::from_recorded_file(&cfg_path)
                 .map_err(|e| run_err(&cfg_path, e.message))?
         } else {
             let text = format!(

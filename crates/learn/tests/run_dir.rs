@@ -219,3 +219,36 @@ fn a_finished_run_extended_by_a_day_equals_a_run_of_two_days() {
     assert_eq!(a.1, b.1, "counters");
     assert!(a.0 == b.0, "weights differ from the straight run's");
 }
+
+#[test]
+fn precisions_are_checked_recorded_in_the_run_and_reach_the_model() {
+    let mut c = ExperimentConfig::default();
+    let err = c.set("training.precision=\"fp16\"").unwrap_err();
+    assert!(
+        err.contains("training.precision = \"fp16\"; use one of [\"fp32\", \"bf16\"]"),
+        "{err}"
+    );
+    let err = c.set("policy.precision=\"half\"").unwrap_err();
+    assert!(err.contains("policy.precision"), "{err}");
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = small();
+    cfg.set_all(&["training.precision=\"fp32\"", "policy.precision=\"bf16\""])
+        .unwrap();
+    let want = mdqn_model::Precisions {
+        training: mdqn_model::Precision::Fp32,
+        acting: mdqn_model::Precision::Bf16,
+    };
+    {
+        let run = Run::open(dir.path(), cfg).unwrap().quiet();
+        assert_eq!(run.model().gray.precision, want);
+        assert_eq!(run.model().depth.precision, want);
+    }
+    let stored = std::fs::read_to_string(dir.path().join("config.toml")).unwrap();
+    let stored = ExperimentConfig::from_toml(&stored).unwrap();
+    assert_eq!(stored.precisions(), want);
+    // Reopened, the run keeps its own.
+    let run = Run::open(dir.path(), ExperimentConfig::default())
+        .unwrap()
+        .quiet();
+    assert_eq!(run.model().gray.precision, want);
+}
