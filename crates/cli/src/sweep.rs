@@ -207,7 +207,7 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
 fn prepare(dir: &Path, cfg: &ExperimentConfig) -> Result<()> {
     let path = dir.join(learner::CONFIG_FILE);
     if path.exists() {
-        let stored = ExperimentConfig::from_file(&path)?;
+        let stored = ExperimentConfig::from_recorded_file(&path)?;
         let diff: Vec<String> = stored
             .differences(cfg)
             .into_iter()

@@ -273,7 +273,7 @@ fn run_config(args: &TrainArgs, dir: &std::path::Path) -> Result<ExperimentConfi
     if !stored_path.exists() {
         return args.experiment.config(args.penalty);
     }
-    let stored = ExperimentConfig::from_file(&stored_path)?;
+    let stored = ExperimentConfig::from_recorded_file(&stored_path)?;
     let wanted = args.experiment.over(stored.clone(), args.penalty)?;
     // (Writing TensorBoard events or not, or where a sweep submits its
     // jobs, changes nothing of the run.)
@@ -344,7 +344,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         }
     };
     let mut run = opened.with_context(|| format!("opening the run in {}", dir.display()))?;
-    let cfg = ExperimentConfig::from_file(&dir.join(mdqn_learn::learner::CONFIG_FILE))?;
+    let cfg = ExperimentConfig::from_recorded_file(&dir.join(mdqn_learn::learner::CONFIG_FILE))?;
     catch_sigterm();
     let stop = Arc::new(AtomicBool::new(false));
     {
@@ -423,6 +423,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
             // Table I of the final agent on held-out simulator states.
             let set = crate::eval::test_set("sim", args.eval_seeds)?;
             let mut m = checkpoint::load(&dir.join("checkpoints/latest.safetensors"))?.model;
+            m.set_precision(cfg.precisions());
             let e = eval::evaluate(&mut m, &set, cfg.fusion())?;
             println!("Table I on {} held-out simulator states:", set.len());
             print!("{}", eval::table(&e));

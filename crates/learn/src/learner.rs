@@ -297,7 +297,7 @@ impl Run {
             ));
         }
         let cfg = if cfg_path.exists() {
-            crate::config::ExperimentConfig::from_file(&cfg_path)
+            crate::config::ExperimentConfig::from_recorded_file(&cfg_path)
                 .map_err(|e| run_err(&cfg_path, e.message))?
         } else {
             let text = format!(
@@ -346,6 +346,8 @@ impl Run {
         if latest.exists() {
             check_progress(&latest, &progress, &cfg, &dataset)?;
         }
+        let mut model = model;
+        model.set_precision(cfg.precisions());
         // A finished run whose experiment was extended goes on to its next day.
         let progress = match progress.phase {
             Phase::Done if progress.episode < cfg.experiment.episodes => Progress {

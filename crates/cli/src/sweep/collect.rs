@@ -119,7 +119,7 @@ fn gather(base: &Path, plan: &Plan, eval_seeds: u64) -> Result<Vec<Gathered>> {
             None => State::Missing(why(base, &dir)),
             Some(p) if p.phase == Phase::Done => State::Finished,
             Some(p) => {
-                let of = ExperimentConfig::from_file(&dir.join(learner::CONFIG_FILE))
+                let of = ExperimentConfig::from_recorded_file(&dir.join(learner::CONFIG_FILE))
                     .map_or(String::new(), |c| format!(" of {}", c.experiment.episodes));
                 State::Unfinished(format!(
                     "at episode {}{of} ({:?}): {}",
@@ -130,11 +130,12 @@ fn gather(base: &Path, plan: &Plan, eval_seeds: u64) -> Result<Vec<Gathered>> {
             }
         };
         let eval = if progress.is_some() {
-            let cfg = ExperimentConfig::from_file(&dir.join(learner::CONFIG_FILE))?;
+            let cfg = ExperimentConfig::from_recorded_file(&dir.join(learner::CONFIG_FILE))?;
             let ckpt = learner::latest_checkpoint(&dir);
             let mut m = checkpoint::load(&ckpt)
                 .with_context(|| format!("loading {}", ckpt.display()))?
                 .model;
+            m.set_precision(cfg.precisions());
             Some(eval::evaluate(&mut m, &set, cfg.fusion())?)
         } else {
             None
