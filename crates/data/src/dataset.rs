@@ -34,9 +34,15 @@
 //!
 //! From Python: `pandas.read_sql("select * from steps", sqlite3.connect(path))`.
 //!
-//! The database runs in WAL mode with `synchronous = FULL`: a step is on disk
-//! when [`Dataset::record_step`] returns, and a process killed at any moment
-//! loses at most the step it was writing.
+//! The database runs in WAL mode with `synchronous = FULL` unless told
+//! otherwise ([`Durability`]): a step is on disk when
+//! [`Dataset::record_step`] returns, and a process killed at any moment, or a
+//! power cut, loses at most the step it was writing. With
+//! [`Durability::Normal`] a killed process still loses at most that step,
+//! but a power cut or an operating system crash may also lose the steps
+//! committed since the WAL was last checkpointed (SQLite does so every
+//! 1000 pages, a few steps of frames; [`Dataset::sync`] at once), never the
+//! consistency of the file.
 
 use std::path::{Path, PathBuf};
 
@@ -288,6 +294,31 @@ pub struct EpisodeSummary {
     pub reward_sum: f64,
 }
 
+/// What a committed step survives (SQLite's `synchronous` in WAL mode).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Durability {
+    /// `synchronous = FULL`: each commit waits for its fsync; a step
+    /// committed survives a killed process and a power cut.
+    #[default]
+    Full,
+    /// `synchronous = NORMAL`: commits go to the WAL without waiting for
+    /// the disk (it is synced when checkpointed); a step committed survives
+    /// a killed process, but a power cut or an operating system crash may
+    /// lose the steps since the last checkpoint of the WAL (the file stays
+    /// consistent: a resumed simulator run makes them again, identically).
+    Normal,
+}
+
+impl Durability {
+    fn pragma(self) -> &'static str {
+        match self {
+            Durability::Full => "PRAGMA synchronous = FULL",
+            Durability::Normal => "PRAGMA synchronous = NORMAL",
+        }
+    }
+}
+
 /// A dataset file.
 pub struct Dataset {
     conn: Connection,
@@ -324,6 +355,45 @@ impl PreparedState<'_> {
             .filter_map(|(cam, px)| px.map(|px| (cam, encode_state(px, self.side))))
             .collect()
     }
+
+    /// Its states compressed as the `states` cache stores them (both
+    /// cameras in parallel), for [`Dataset::record_step_compressed`] and a
+    /// replay memory that keeps them so.
+    pub fn compress(&self) -> CompressedState {
+        let (gray, depth) = rayon::join(
+            || self.gray.map(|px| encode_state(px, self.side)),
+            || self.depth.map(|px| encode_state(px, self.side)),
+        );
+        CompressedState {
+            preprocessing: self.preprocessing.to_string(),
+            side: self.side,
+            gray,
+            depth,
+        }
+    }
+}
+
+/// A step's preprocessed states compressed by [`PreparedState::compress`]
+/// (the `states` table's codec `zstd-delta+blake3`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct CompressedState {
+    /// How the frames were preprocessed.
+    pub preprocessing: String,
+    /// Side of each square frame.
+    pub side: usize,
+    /// The grey state compressed, if recorded.
+    pub gray: Option<Vec<u8>>,
+    /// The depth state compressed, if recorded.
+    pub depth: Option<Vec<u8>>,
+}
+
+impl CompressedState {
+    fn cameras(&self) -> Vec<(&'static str, &[u8])> {
+        [("gray", &self.gray), ("depth", &self.depth)]
+            .into_iter()
+            .filter_map(|(cam, b)| b.as_deref().map(|b| (cam, b)))
+            .collect()
+    }
 }
 
 /// Bytes of the checksum that leads each stored state.
@@ -338,10 +408,16 @@ fn state_sum(state: &[u8]) -> [u8; STATE_SUM_BYTES] {
 
 /// A state as [`STATE_CODEC`] stores it: its checksum, then its planes
 /// compressed.
-fn encode_state(state: &[u8], side: usize) -> Vec<u8> {
+pub fn encode_state(state: &[u8], side: usize) -> Vec<u8> {
     let mut out = state_sum(state).to_vec();
     out.extend(codec::encode_plane(state, side));
     out
+}
+
+/// The compressed planes of an [`encode_state`] blob (after its checksum),
+/// for [`codec::decode_plane`]; `None` when it is too short to hold one.
+pub fn state_planes(blob: &[u8]) -> Option<&[u8]> {
+    blob.get(STATE_SUM_BYTES..)
 }
 
 /// One camera's stored preprocessed state, still compressed.
@@ -365,6 +441,12 @@ const STATE_CODEC: &str = "zstd-delta+blake3";
 const STATE_CODEC_UNCHECKED: &str = "zstd-delta";
 
 impl EncodedState {
+    /// Whether its bytes are an [`encode_state`] blob (the current codec,
+    /// with its checksum), which a compressed replay memory keeps as it is.
+    pub fn is_current_codec(&self) -> bool {
+        self.codec == STATE_CODEC
+    }
+
     /// Decodes it into `frames` stacked frames; `path` names the dataset in
     /// errors.
     pub fn decode(&self, path: &Path, frames: usize) -> Result<Vec<u8>, DataError> {
@@ -546,6 +628,23 @@ impl Dataset {
         conn.busy_timeout(std::time::Duration::from_secs(10))
     }
 
+    /// Sets what commits from now on survive (a new connection has
+    /// [`Durability::Full`]).
+    pub fn set_durability(&mut self, durability: Durability) -> Result<(), DataError> {
+        self.conn
+            .execute_batch(durability.pragma())
+            .map_err(self.sql_err())
+    }
+
+    /// Puts every committed step on disk whatever the durability (a WAL
+    /// checkpoint, which syncs the log and the file): before anything
+    /// outside the dataset, a checkpoint of the learner say, counts on them.
+    pub fn sync(&self) -> Result<(), DataError> {
+        self.conn
+            .query_row("PRAGMA wal_checkpoint(FULL)", [], |_| Ok(()))
+            .map_err(self.sql_err())
+    }
+
     /// The file.
     pub fn path(&self) -> &Path {
         &self.path
@@ -609,6 +708,19 @@ impl Dataset {
         prepared: Option<&PreparedState>,
         judgement: Option<&Judgement>,
     ) -> Result<(), DataError> {
+        let compressed = prepared.map(|p| p.compress());
+        self.record_step_compressed(rec, compressed.as_ref(), judgement)
+    }
+
+    /// [`Dataset::record_step_prepared`] with the states already compressed
+    /// (by [`PreparedState::compress`]: a caller that keeps them compressed
+    /// compresses once).
+    pub fn record_step_compressed(
+        &mut self,
+        rec: &StepRecord,
+        states: Option<&CompressedState>,
+        judgement: Option<&Judgement>,
+    ) -> Result<(), DataError> {
         if let Some(j) = judgement {
             self.check_judgement(rec.episode, rec.step, j)?;
         }
@@ -648,7 +760,6 @@ impl Dataset {
                 .map(|(cam, i, f)| (cam, i, frame_hash(f), f, codec::encode(f, codec)))
                 .collect()
         };
-        let states = prepared.map(|p| (p.preprocessing, p.side, p.encode()));
         let path = self.path.clone();
         let e = |source| DataError::Sqlite {
             path: path.clone(),
@@ -703,8 +814,16 @@ impl Dataset {
                     .map_err(e)?;
             }
         }
-        if let Some((prep, side, encoded)) = &states {
-            insert_states(&tx, rec.episode, rec.step, prep, *side, encoded).map_err(e)?;
+        if let Some(st) = states {
+            insert_states(
+                &tx,
+                rec.episode,
+                rec.step,
+                &st.preprocessing,
+                st.side,
+                &st.cameras(),
+            )
+            .map_err(e)?;
         }
         if let Some(j) = judgement {
             insert_judgement(&tx, rec.episode, rec.step, j).map_err(e)?;
@@ -802,7 +921,8 @@ impl Dataset {
         };
         let tx = self.conn.transaction().map_err(e)?;
         for ((episode, step, p), enc) in states.iter().zip(&encoded) {
-            insert_states(&tx, *episode, *step, p.preprocessing, p.side, enc).map_err(e)?;
+            let enc: Vec<(&str, &[u8])> = enc.iter().map(|(c, b)| (*c, &b[..])).collect();
+            insert_states(&tx, *episode, *step, p.preprocessing, p.side, &enc).map_err(e)?;
         }
         tx.commit().map_err(e)
     }
@@ -1262,7 +1382,7 @@ fn insert_states(
     step: i64,
     preprocessing: &str,
     side: usize,
-    encoded: &[(&str, Vec<u8>)],
+    encoded: &[(&str, &[u8])],
 ) -> rusqlite::Result<()> {
     let mut ins = tx.prepare_cached(
         "INSERT OR REPLACE INTO states (episode, step, camera, preprocessing, side, codec, data) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",

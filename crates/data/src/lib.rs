@@ -17,7 +17,7 @@ pub mod replay;
 pub mod reward;
 
 pub use dataset::{
-    DataError, Dataset, DecisionRecord, EncodedFrame, EncodedState, EpisodeMeta, EpisodeSummary,
-    Judgement, PreparedState, StepRecord,
+    CompressedState, DataError, Dataset, DecisionRecord, Durability, EncodedFrame, EncodedState,
+    EpisodeMeta, EpisodeSummary, Judgement, PreparedState, StepRecord,
 };
 pub use reward::RewardRule;

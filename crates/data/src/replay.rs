@@ -9,14 +9,19 @@
 //!
 //! Sampling follows the paper: a minibuffer of distinct transitions drawn at
 //! random, then consumed in minibatches without replacement.
+//!
+//! States are held as [`Storage`] says: compressed as the dataset's `states`
+//! cache stores them (left-delta and zstd, about 3.6 times smaller; the
+//! default), decoded as each minibatch is assembled, or raw.
 
+use std::borrow::Cow;
 use std::collections::VecDeque;
 
 use mdqn_frames::{preprocess_u8, DepthRange, Frame};
 use rand::seq::{index, SliceRandom};
 use rand::Rng;
 
-use crate::dataset::{DataError, Dataset, PreparedState};
+use crate::dataset::{encode_state, state_planes, DataError, Dataset, PreparedState};
 use crate::reward::RewardRule;
 
 /// Side of a preprocessed frame.
@@ -25,6 +30,20 @@ pub const SIDE: usize = 198;
 pub const FRAMES: usize = 8;
 /// Bytes of one camera's preprocessed state.
 pub const STATE_BYTES: usize = FRAMES * SIDE * SIDE;
+
+/// How the replay memory holds its states.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Storage {
+    /// The network's 8-bit pixels as they are: 627 KB a step for both
+    /// cameras, nothing to decode.
+    Raw,
+    /// Each state as the dataset's `states` cache stores it (codec
+    /// `zstd-delta+blake3`: left-delta, zstd, its checksum), about 172 KB a
+    /// step, decoded when its minibatch is assembled.
+    #[default]
+    Compressed,
+}
 
 /// Settings of the replay memory.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -35,6 +54,8 @@ pub struct ReplayConfig {
     pub day_end_terminal: bool,
     /// How 16-bit depth becomes 8 bits.
     pub depth_range: DepthRange,
+    /// How states are held.
+    pub storage: Storage,
 }
 
 impl Default for ReplayConfig {
@@ -43,6 +64,7 @@ impl Default for ReplayConfig {
             capacity: 30_000,
             day_end_terminal: true,
             depth_range: DepthRange::default(),
+            storage: Storage::default(),
         }
     }
 }
@@ -111,6 +133,10 @@ impl StoredStep {
     }
 }
 
+/// A step's (grey, depth) states compressed as the dataset's `states`
+/// cache stores them, where the caller has them.
+pub type CompressedStates = [Option<Vec<u8>>; 2];
+
 /// Which camera's states a batch holds.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Camera {
@@ -150,15 +176,16 @@ impl Minibuffer {
     }
 }
 
-/// A stored step as the memory holds it (its states borrowed).
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// A stored step as the memory holds it (its states borrowed, or decoded
+/// from a compressed memory).
+#[derive(Clone, Debug, PartialEq)]
 pub struct StepRef<'a> {
     /// Episode it belongs to.
     pub episode: i64,
     /// Grey state (`STATE_BYTES`), if recorded.
-    pub gray: Option<&'a [u8]>,
+    pub gray: Option<Cow<'a, [u8]>>,
     /// Depth state, if recorded.
-    pub depth: Option<&'a [u8]>,
+    pub depth: Option<Cow<'a, [u8]>>,
     /// Action taken.
     pub action: u8,
     /// Learning reward.
@@ -172,8 +199,8 @@ impl StepRef<'_> {
     pub fn to_owned(&self) -> StoredStep {
         StoredStep {
             episode: self.episode,
-            gray: self.gray.map(Box::from),
-            depth: self.depth.map(Box::from),
+            gray: self.gray.as_deref().map(Box::from),
+            depth: self.depth.as_deref().map(Box::from),
             action: self.action,
             reward: self.reward,
             ends_episode: self.ends_episode,
@@ -240,6 +267,128 @@ impl Slab {
     }
 }
 
+/// One camera's states, by slot.
+#[derive(Clone, Debug)]
+enum Store {
+    Raw(Slab),
+    /// Each slot's [`encode_state`] blob.
+    Compressed(Vec<Option<Box<[u8]>>>),
+}
+
+impl Default for Store {
+    fn default() -> Store {
+        Store::Raw(Slab::default())
+    }
+}
+
+const INV_255: f32 = 1.0 / 255.0;
+
+thread_local! {
+    /// A decoding thread's zstd context and plane, reused for every state.
+    static DECODER: std::cell::RefCell<Option<(zstd::bulk::Decompressor<'static>, Vec<u8>)>> =
+        const { std::cell::RefCell::new(None) };
+}
+
+/// Decodes an [`encode_state`] blob of this process's making into `f`'s
+/// view of the plane's deltas (the left-delta is undone by `f`).
+fn with_deltas<R>(blob: &[u8], f: impl FnOnce(&[u8]) -> R) -> R {
+    DECODER.with(|d| {
+        let mut d = d.borrow_mut();
+        let (dec, plane) = d.get_or_insert_with(|| {
+            (
+                zstd::bulk::Decompressor::new().expect("a zstd context"),
+                vec![0; STATE_BYTES],
+            )
+        });
+        // The blob was made by this process (or checked against its
+        // checksum when loaded): it cannot fail to decode.
+        let planes = state_planes(blob).expect("a compressed state holds its checksum");
+        let n = dec
+            .decompress_to_buffer(planes, &mut plane[..])
+            .expect("a compressed state of the memory decodes");
+        assert_eq!(n, STATE_BYTES, "a compressed state of the memory's size");
+        f(plane)
+    })
+}
+
+impl Store {
+    fn new(storage: Storage, slots: usize) -> Store {
+        match storage {
+            Storage::Raw => Store::Raw(Slab::new(slots)),
+            Storage::Compressed => Store::Compressed(Vec::new()),
+        }
+    }
+
+    /// Stores a state; `blob` is its [`encode_state`] form where the caller
+    /// has it already.
+    fn put(&mut self, slot: usize, state: &[u8], blob: Option<Vec<u8>>) {
+        match self {
+            Store::Raw(slab) => slab.put(slot, state),
+            Store::Compressed(blobs) => {
+                let blob = blob.unwrap_or_else(|| encode_state(state, SIDE));
+                if blobs.len() <= slot {
+                    blobs.resize_with(slot + 1, || None);
+                }
+                blobs[slot] = Some(blob.into_boxed_slice());
+            }
+        }
+    }
+
+    fn blob(blobs: &[Option<Box<[u8]>>], slot: usize) -> &[u8] {
+        blobs[slot].as_deref().expect("a stored state in its slot")
+    }
+
+    fn get(&self, slot: usize) -> Cow<'_, [u8]> {
+        match self {
+            Store::Raw(slab) => Cow::Borrowed(slab.get(slot)),
+            Store::Compressed(blobs) => {
+                let mut out = vec![0u8; STATE_BYTES];
+                with_deltas(Self::blob(blobs, slot), |d| {
+                    for (o, row) in out.chunks_mut(SIDE).zip(d.chunks(SIDE)) {
+                        let mut acc = 0u8;
+                        for (o, &v) in o.iter_mut().zip(row) {
+                            acc = acc.wrapping_add(v);
+                            *o = acc;
+                        }
+                    }
+                });
+                Cow::Owned(out)
+            }
+        }
+    }
+
+    /// The state in [0, 1] (v / 255, as a minibatch holds it), into `out`.
+    fn to_unit(&self, slot: usize, out: &mut [f32]) {
+        match self {
+            Store::Raw(slab) => {
+                for (d, &v) in out.iter_mut().zip(slab.get(slot)) {
+                    *d = v as f32 * INV_255;
+                }
+            }
+            // The left-delta undone and the pixels scaled in one pass.
+            Store::Compressed(blobs) => with_deltas(Self::blob(blobs, slot), |d| {
+                for (o, row) in out.chunks_mut(SIDE).zip(d.chunks(SIDE)) {
+                    let mut acc = 0u8;
+                    for (o, &v) in o.iter_mut().zip(row) {
+                        acc = acc.wrapping_add(v);
+                        *o = acc as f32 * INV_255;
+                    }
+                }
+            }),
+        }
+    }
+
+    fn bytes(&self) -> usize {
+        match self {
+            Store::Raw(slab) => slab.bytes(),
+            Store::Compressed(blobs) => {
+                blobs.iter().flatten().map(|b| b.len()).sum::<usize>()
+                    + blobs.len() * std::mem::size_of::<Option<Box<[u8]>>>()
+            }
+        }
+    }
+}
+
 /// Asks for transparent huge pages on a chunk: filling memory of many
 /// gigabytes costs hundreds of thousands of 4 KiB page faults otherwise.
 #[cfg(target_os = "linux")]
@@ -269,8 +418,8 @@ fn huge_pages(_chunk: &mut [u8]) {}
 pub struct ReplayMemory {
     config: Option<ReplayConfig>,
     steps: VecDeque<Entry>,
-    gray: Slab,
-    depth: Slab,
+    gray: Store,
+    depth: Store,
     /// Steps ever pushed: the next step's slot is this modulo N + 1.
     pushed: usize,
 }
@@ -280,8 +429,8 @@ impl ReplayMemory {
     pub fn new(config: ReplayConfig) -> Self {
         Self {
             config: Some(config),
-            gray: Slab::new(config.capacity + 1),
-            depth: Slab::new(config.capacity + 1),
+            gray: Store::new(config.storage, config.capacity + 1),
+            depth: Store::new(config.storage, config.capacity + 1),
             ..Default::default()
         }
     }
@@ -313,6 +462,15 @@ impl ReplayMemory {
 
     /// Adds a step; the oldest go once more than N transitions are held.
     pub fn push(&mut self, step: StoredStep) {
+        self.push_compressed(step, [None, None]);
+    }
+
+    /// [`ReplayMemory::push`], with the step's (grey, depth) states already
+    /// compressed as the dataset's `states` cache stores them (by
+    /// [`PreparedState::compress`](crate::PreparedState::compress), or
+    /// loaded and checked): a compressed memory keeps them as they are.
+    pub fn push_compressed(&mut self, step: StoredStep, compressed: CompressedStates) {
+        let [gray_blob, depth_blob] = compressed;
         // N transitions need at most N + 1 steps (the last one's next state);
         // the oldest step's slot is the one the new step takes.
         let slots = self.cfg().capacity + 1;
@@ -322,10 +480,10 @@ impl ReplayMemory {
             self.steps.pop_front();
         }
         if let Some(g) = &step.gray {
-            self.gray.put(slot, g);
+            self.gray.put(slot, g, gray_blob);
         }
         if let Some(d) = &step.depth {
-            self.depth.put(slot, d);
+            self.depth.put(slot, d, depth_blob);
         }
         self.steps.push_back(Entry {
             episode: step.episode,
@@ -369,12 +527,22 @@ impl ReplayMemory {
         }
     }
 
-    /// One camera's state at a position.
-    pub fn state(&self, pos: usize, camera: Camera) -> Option<&[u8]> {
+    /// One camera's state at a position (decoded, in a compressed memory).
+    pub fn state(&self, pos: usize, camera: Camera) -> Option<Cow<'_, [u8]>> {
         let e = &self.steps[pos];
         match camera {
             Camera::Gray => e.gray.then(|| self.gray.get(e.slot)),
             Camera::Depth => e.depth.then(|| self.depth.get(e.slot)),
+        }
+    }
+
+    /// Whether the step at a position holds a state of `camera` (nothing
+    /// is decoded).
+    pub fn has_state(&self, pos: usize, camera: Camera) -> bool {
+        let e = &self.steps[pos];
+        match camera {
+            Camera::Gray => e.gray,
+            Camera::Depth => e.depth,
         }
     }
 
@@ -412,23 +580,29 @@ impl ReplayMemory {
             rewards: Vec::with_capacity(n),
             terminal: Vec::with_capacity(n),
         };
-        const INV: f32 = 1.0 / 255.0;
+        let (store, has): (&Store, fn(&Entry) -> bool) = match camera {
+            Camera::Gray => (&self.gray, |e| e.gray),
+            Camera::Depth => (&self.depth, |e| e.depth),
+        };
         for (i, &p) in positions.iter().enumerate() {
             let s = &self.steps[p];
             let term = self.terminal(p);
-            for (d, &v) in b.states[i * STATE_BYTES..(i + 1) * STATE_BYTES]
-                .iter_mut()
-                .zip(self.state(p, camera)?)
-            {
-                *d = v as f32 * INV;
+            if !has(s) {
+                return None;
             }
+            store.to_unit(
+                s.slot,
+                &mut b.states[i * STATE_BYTES..(i + 1) * STATE_BYTES],
+            );
             if with_next && !term {
-                for (d, &v) in b.next_states[i * STATE_BYTES..(i + 1) * STATE_BYTES]
-                    .iter_mut()
-                    .zip(self.state(p + 1, camera)?)
-                {
-                    *d = v as f32 * INV;
+                let next = &self.steps[p + 1];
+                if !has(next) {
+                    return None;
                 }
+                store.to_unit(
+                    next.slot,
+                    &mut b.next_states[i * STATE_BYTES..(i + 1) * STATE_BYTES],
+                );
             }
             b.actions.push(s.action as usize);
             b.rewards.push(s.reward);
@@ -437,8 +611,9 @@ impl ReplayMemory {
         Some(b)
     }
 
-    /// Bytes held per transition: the slabs' states (whole chunks, of the
-    /// slots in use once the memory is full) and each step's bookkeeping.
+    /// Bytes held per transition: the states (raw: the slabs' whole chunks,
+    /// of the slots in use once the memory is full; compressed: the blobs)
+    /// and each step's bookkeeping.
     pub fn bytes_per_transition(&self) -> f64 {
         let n = self.steps.len().max(1);
         let bytes = self.gray.bytes() + self.depth.bytes() + n * std::mem::size_of::<Entry>();
@@ -505,8 +680,8 @@ impl ReplayMemory {
                     .recv()
                     .expect("a loading thread ended early")?;
                 loaded += stored.len();
-                for s in stored {
-                    self.push(s);
+                for (s, blobs) in stored {
+                    self.push_compressed(s, blobs);
                 }
                 progress(loaded);
             }
@@ -543,51 +718,68 @@ fn read_chunk(ds: &Dataset, chunk: &[(i64, i64)], prep: &str) -> Result<Vec<RawS
     Ok(raw)
 }
 
+/// A step decoded from a dataset, with the (grey, depth) states as the
+/// dataset held them where they were in the current codec.
+type DecodedStep = (StoredStep, CompressedStates);
+
 /// Decodes steps read from a dataset, in parallel.
 fn decode_chunk(
     raw: Vec<RawStep>,
     path: &std::path::Path,
     rule: Option<&RewardRule>,
     range: &DepthRange,
-) -> Result<Vec<StoredStep>, DataError> {
+) -> Result<Vec<DecodedStep>, DataError> {
     use rayon::prelude::*;
-    raw.par_iter()
-        .map(|(ep, r, states, (g, d))| -> Result<StoredStep, DataError> {
-            let reward = rule.map_or(r.reward, |rule| {
-                rule.reward(r.raw_reward, r.action as usize)
-            });
-            let mut step = if states.is_empty() {
-                let decode = |fs: &Vec<crate::EncodedFrame>| {
-                    fs.iter()
-                        .map(|f| f.decode(path))
-                        .collect::<Result<Vec<_>, _>>()
-                };
-                StoredStep::from_frames(*ep, &decode(g)?, &decode(d)?, 0, 0.0, false, range)
-            } else {
-                let mut step = StoredStep {
-                    episode: *ep,
-                    gray: None,
-                    depth: None,
-                    action: 0,
-                    reward: 0.0,
-                    ends_episode: false,
-                };
-                for st in states {
-                    let px = Some(st.decode(path, FRAMES)?.into_boxed_slice());
-                    match st.camera.as_str() {
-                        "gray" => step.gray = px,
-                        _ => step.depth = px,
+    raw.into_par_iter()
+        .map(
+            |(ep, r, states, (g, d))| -> Result<DecodedStep, DataError> {
+                let mut blobs = [None, None];
+                let reward = rule.map_or(r.reward, |rule| {
+                    rule.reward(r.raw_reward, r.action as usize)
+                });
+                let mut step = if states.is_empty() {
+                    let decode = |fs: &Vec<crate::EncodedFrame>| {
+                        fs.iter()
+                            .map(|f| f.decode(path))
+                            .collect::<Result<Vec<_>, _>>()
+                    };
+                    StoredStep::from_frames(ep, &decode(&g)?, &decode(&d)?, 0, 0.0, false, range)
+                } else {
+                    let mut step = StoredStep {
+                        episode: ep,
+                        gray: None,
+                        depth: None,
+                        action: 0,
+                        reward: 0.0,
+                        ends_episode: false,
+                    };
+                    for st in states {
+                        // (Decoding checks it against its checksum.)
+                        let px = Some(st.decode(path, FRAMES)?.into_boxed_slice());
+                        let i = match st.camera.as_str() {
+                            "gray" => {
+                                step.gray = px;
+                                0
+                            }
+                            _ => {
+                                step.depth = px;
+                                1
+                            }
+                        };
+                        if st.is_current_codec() && st.side == SIDE {
+                            blobs[i] = Some(st.data);
+                        }
                     }
-                }
-                step
-            };
-            step.action = r.action;
-            step.reward = reward as f32;
-            // As recorded: a day still being recorded (a run that stopped)
-            // has not ended yet.
-            step.ends_episode = r.terminal;
-            Ok(step)
-        })
+                    step
+                };
+                step.action = r.action;
+                step.reward = reward as f32;
+                // As recorded: a day still being recorded (a run that stopped)
+                // has not ended yet.
+                step.ends_episode = r.terminal;
+                Ok((step, blobs))
+            },
+        )
         .collect()
 }
 
@@ -617,7 +809,7 @@ pub fn prepare_states(
         let rows: Vec<_> = chunk
             .iter()
             .zip(&steps)
-            .map(|(&(ep, s), st)| (ep, s, st.prepared(&prep)))
+            .map(|(&(ep, s), (st, _))| (ep, s, st.prepared(&prep)))
             .collect();
         ds.add_states(&rows)?;
         done += chunk.len();

@@ -424,3 +424,66 @@ fn a_corrupt_prepared_state_is_reported_with_the_file_and_step() {
     assert!(err.contains(&path.display().to_string()), "{err}");
     assert!(err.contains("episode 1, step 2"), "{err}");
 }
+
+#[test]
+fn a_compressed_memory_holds_and_batches_exactly_what_a_raw_one_does() {
+    use mdqn_data::replay::Storage;
+    let dir = tempfile::tempdir().unwrap();
+    // Recorded with their states (kept as loaded) and without (compressed
+    // by the memory itself).
+    for prepared in [true, false] {
+        let sub = dir.path().join(format!("prepared_{prepared}"));
+        std::fs::create_dir(&sub).unwrap();
+        let ds = recorded(&sub, 6, prepared);
+        let cfg = |storage| ReplayConfig {
+            storage,
+            ..ReplayConfig::default()
+        };
+        let mut raw = ReplayMemory::new(cfg(Storage::Raw));
+        let mut packed = ReplayMemory::new(cfg(Storage::Compressed));
+        raw.load(&ds, &[], None, |_| {}).unwrap();
+        packed.load(&ds, &[], None, |_| {}).unwrap();
+        assert_eq!(packed.len_steps(), 6);
+        for p in 0..6 {
+            assert_eq!(packed.step(p), raw.step(p), "step {p}");
+        }
+        for cam in [Camera::Gray, Camera::Depth] {
+            let positions = [4, 0, 2, 5];
+            assert_eq!(packed.batch(&positions, cam), raw.batch(&positions, cam));
+            assert_eq!(
+                packed.batch_without_next(&positions, cam),
+                raw.batch_without_next(&positions, cam)
+            );
+        }
+        // Frames of a camera scene: several times smaller.
+        let (r, c) = (raw.bytes_per_transition(), packed.bytes_per_transition());
+        assert!(c < r / 2.0, "compressed {c} bytes a transition, raw {r}");
+    }
+    // Pushed steps, their slots reused once the memory is full.
+    let cfg = |storage| ReplayConfig {
+        capacity: 3,
+        storage,
+        ..ReplayConfig::default()
+    };
+    let (mut raw, mut packed) = (
+        ReplayMemory::new(cfg(Storage::Raw)),
+        ReplayMemory::new(cfg(Storage::Compressed)),
+    );
+    for i in 0..7u8 {
+        let mut s = stored(1 + i as i64 / 3, i % 4, i % 3 == 2, i * 30);
+        // Rows with structure, not one value.
+        for (k, v) in s.gray.as_mut().unwrap().iter_mut().enumerate() {
+            *v = (k as u8).wrapping_mul(i + 1) ^ (k / 198) as u8;
+        }
+        raw.push(s.clone());
+        packed.push(s);
+    }
+    assert_eq!(packed.len_steps(), 4);
+    for p in 0..4 {
+        assert_eq!(packed.step(p), raw.step(p), "step {p}");
+    }
+    assert_eq!(
+        packed.batch(&[0, 1, 2], Camera::Gray),
+        raw.batch(&[0, 1, 2], Camera::Gray)
+    );
+}

@@ -24,7 +24,8 @@ section!(Experiment {
     interaction_period_s: f64,
     seed: u64,
     streams: String,
-    tensorboard: bool
+    tensorboard: bool,
+    durability: DurabilitySetting
 });
 section!(Policy {
     epsilon_start: f64,
@@ -53,7 +54,8 @@ section!(Memory {
     day_end_terminal: bool,
     depth_near_mm: f32,
     depth_far_mm: f32,
-    record_states: bool
+    record_states: bool,
+    storage: mdqn_data::replay::Storage
 });
 section!(Reward {
     threshold: f64,
@@ -97,6 +99,19 @@ section!(Pepper {
     tls_fingerprint: String,
     tls_insecure: bool
 });
+
+/// `experiment.durability`: what each recorded step survives.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DurabilitySetting {
+    /// `full` on a robot (its data cannot be made again), `normal` in the
+    /// simulator (a lost step is made again, identically, on resumption).
+    Auto,
+    /// Every step survives a killed process and a power cut.
+    Full,
+    /// Every step survives a killed process; a power cut may lose the last.
+    Normal,
+}
 
 /// A whole experiment.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
@@ -383,6 +398,18 @@ impl ExperimentConfig {
             within(name, v, non_negative, "seconds ≥ 0")?;
         }
         Ok(())
+    }
+
+    /// What each recorded step of this experiment survives.
+    pub fn durability(&self) -> mdqn_data::Durability {
+        match self.experiment.durability {
+            DurabilitySetting::Full => mdqn_data::Durability::Full,
+            DurabilitySetting::Normal => mdqn_data::Durability::Normal,
+            DurabilitySetting::Auto if self.environment.kind == "simulator" => {
+                mdqn_data::Durability::Normal
+            }
+            DurabilitySetting::Auto => mdqn_data::Durability::Full,
+        }
     }
 
     /// How this experiment's frames become the network's input.

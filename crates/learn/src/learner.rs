@@ -23,7 +23,9 @@ use std::time::Instant;
 
 use crate::tensorboard::EventWriter;
 use indicatif::{ProgressBar, ProgressStyle};
-use mdqn_data::replay::{Camera, ReplayConfig, ReplayMemory, StoredStep, STATE_BYTES};
+use mdqn_data::replay::{
+    Batch, Camera, CompressedStates, ReplayConfig, ReplayMemory, Storage, StoredStep, STATE_BYTES,
+};
 use mdqn_data::{Dataset, DecisionRecord, EpisodeMeta, Judgement, RewardRule, StepRecord};
 use mdqn_engine::Tensor;
 use mdqn_env::{mix_seed as mix, Action, Environment, Observation};
@@ -225,6 +227,7 @@ impl Run {
             capacity: cfg.memory.capacity,
             day_end_terminal: cfg.memory.day_end_terminal,
             depth_range: cfg.preprocessor().depth,
+            storage: cfg.memory.storage,
         }
     }
 
@@ -266,7 +269,8 @@ impl Run {
             std::fs::write(&cfg_path, text).map_err(|e| run_err(&cfg_path, e.to_string()))?;
             cfg
         };
-        let dataset = Dataset::open_or_create(&dataset_path)?;
+        let mut dataset = Dataset::open_or_create(&dataset_path)?;
+        dataset.set_durability(cfg.durability())?;
         let (model, progress, tally, finished) = if latest.exists() {
             let l = checkpoint::load(&latest)?;
             let progress: Progress = l
@@ -480,6 +484,10 @@ impl Run {
                 if !self.generation_phase(env, stop)? {
                     break;
                 }
+                // The checkpoint below says the day is whole: with
+                // `durability = "normal"` its last steps may not be on disk
+                // yet.
+                self.dataset.sync()?;
                 self.progress.phase = Phase::Train {
                     replay: 0,
                     minibatch: 0,
@@ -725,92 +733,142 @@ impl Run {
         };
         // (A day whose period ran out while mdqn was stopped ends with the
         // next step, so that its last recorded step is terminal.)
+        // Each step is compressed and committed by a thread with its own
+        // connection while the next one is decided and simulated; a step
+        // counts (enters the replay memory) once its commit has returned,
+        // and the phase ends only when the last one has.
+        let mut writer = Dataset::open(self.dataset.path())?;
+        writer.set_durability(self.cfg.durability())?;
+        let record_states = self.cfg.memory.record_states;
+        let compress = record_states || self.cfg.memory.storage == Storage::Compressed;
+        let (use_g, use_d) = self.streams();
         let (mut succ, mut fail) = (0u64, 0u64);
-        for step in done.len() as u64 + 1..=t_max {
-            if stop() {
-                bar.abandon();
-                return Ok(false);
-            }
-            let (action, decision, mut stored) = self.choose(&obs)?;
-            let started = unix_now();
-            let day_start = *day_start.get_or_insert(started);
-            let values: &[f32] = if decision.greedy {
-                &decision.q_fused
-            } else {
-                &[]
+        let (finished, last) = std::thread::scope(|scope| -> Result<_, LearnError> {
+            let (job_tx, job_rx) = std::sync::mpsc::sync_channel::<Commit>(1);
+            let (done_tx, done_rx) = std::sync::mpsc::sync_channel(1);
+            let prep = &prep;
+            scope.spawn(move || {
+                for job in job_rx {
+                    let r = job.commit(&mut writer, prep, record_states, compress);
+                    if done_tx.send(r).is_err() {
+                        return;
+                    }
+                }
+            });
+            let mut in_flight = false;
+            // The step in flight counts once committed.
+            let settle = |memory: &mut ReplayMemory, in_flight: &mut bool| {
+                if std::mem::take(in_flight) {
+                    let (stored, blobs) = done_rx
+                        .recv()
+                        .expect("the committing thread answers each step")?;
+                    memory.push_compressed(stored, blobs);
+                }
+                Ok::<(), LearnError>(())
             };
-            env.decided(action, values);
-            let out = env.step(action)?;
-            // The step's end, as recorded, is what the day's clock reads.
-            let ended = unix_now();
-            let reward = rule.reward(out.raw_reward, action.index());
-            let out_of_time = period > 0.0 && ended - day_start >= period;
-            let terminal = out.episode_end || step == t_max || out_of_time;
-            let (use_g, use_d) = self.streams();
-            let prepared = self
-                .cfg
-                .memory
-                .record_states
-                .then(|| stored.prepared(&prep));
-            self.dataset.record_step_prepared(
-                &StepRecord {
-                    episode: e as i64,
-                    step: step as i64,
-                    gray: if use_g { obs.gray.clone() } else { Vec::new() },
-                    depth: if use_d { obs.depth.clone() } else { Vec::new() },
-                    action: action.index() as u8,
-                    raw_reward: out.raw_reward,
-                    reward,
-                    terminal,
-                    started_at: Some(started),
-                    ended_at: Some(ended),
-                    decision: Some(decision.clone()),
-                },
-                prepared.as_ref(),
-                truth
-                    .as_ref()
-                    .map(|t| Judgement {
+            let mut last = None;
+            let mut steps = done.len() as u64 + 1..=t_max;
+            let finished = loop {
+                let Some(step) = steps.next() else {
+                    break true;
+                };
+                if stop() {
+                    break false;
+                }
+                let (action, decision, mut stored) = self.choose(&obs)?;
+                let started = unix_now();
+                let day_start = *day_start.get_or_insert(started);
+                let values: &[f32] = if decision.greedy {
+                    &decision.q_fused
+                } else {
+                    &[]
+                };
+                env.decided(action, values);
+                let out = env.step(action)?;
+                // The step's end, as recorded, is what the day's clock reads.
+                let ended = unix_now();
+                let reward = rule.reward(out.raw_reward, action.index());
+                let out_of_time = period > 0.0 && ended - day_start >= period;
+                let terminal = out.episode_end || step == t_max || out_of_time;
+                stored.episode = e as i64;
+                stored.action = action.index() as u8;
+                stored.reward = reward as f32;
+                stored.ends_episode = terminal;
+                let job = Commit {
+                    record: StepRecord {
+                        episode: e as i64,
+                        step: step as i64,
+                        gray: if use_g {
+                            std::mem::take(&mut obs.gray)
+                        } else {
+                            Vec::new()
+                        },
+                        depth: if use_d {
+                            std::mem::take(&mut obs.depth)
+                        } else {
+                            Vec::new()
+                        },
+                        action: action.index() as u8,
+                        raw_reward: out.raw_reward,
+                        reward,
+                        terminal,
+                        started_at: Some(started),
+                        ended_at: Some(ended),
+                        decision: Some(decision.clone()),
+                    },
+                    stored,
+                    judgement: truth.as_ref().map(|t| Judgement {
                         judge: "simulator".into(),
                         appropriate: t.appropriate.0,
                         note: t.reason.clone(),
-                    })
-                    .as_ref(),
-            )?;
-            stored.episode = e as i64;
-            stored.action = action.index() as u8;
-            stored.reward = reward as f32;
-            stored.ends_episode = terminal;
-            self.memory.push(stored);
-            self.model.counters.steps += 1;
-            let handshake = action == Action::Handshake;
-            succ += (handshake && out.raw_reward > rule.threshold) as u64;
-            fail += (handshake && out.raw_reward < 0.0) as u64;
-            bar.set_position(if period > 0.0 {
-                (unix_now() - day_start) as u64
-            } else {
-                step
-            });
-            bar.set_message(format!(
-                "ε {:.3}  handshakes {succ} ok / {fail} failed",
-                decision.epsilon
-            ));
-            if step.is_multiple_of(50) || terminal {
-                log_scalars(
-                    &mut self.events,
-                    self.model.counters.steps,
-                    &[
-                        ("generation/epsilon", decision.epsilon as f32),
-                        ("generation/handshakes_ok_today", succ as f32),
-                        ("generation/handshakes_failed_today", fail as f32),
-                    ],
-                );
-            }
-            obs = out.observation;
-            truth = out.truth;
-            if terminal {
-                self.tally.generation_steps = step;
-                break;
-            }
+                    }),
+                };
+                // The step before must have committed before this one goes.
+                settle(&mut self.memory, &mut in_flight)?;
+                job_tx
+                    .send(job)
+                    .expect("the committing thread takes each step");
+                in_flight = true;
+                self.model.counters.steps += 1;
+                let handshake = action == Action::Handshake;
+                succ += (handshake && out.raw_reward > rule.threshold) as u64;
+                fail += (handshake && out.raw_reward < 0.0) as u64;
+                bar.set_position(if period > 0.0 {
+                    (unix_now() - day_start) as u64
+                } else {
+                    step
+                });
+                bar.set_message(format!(
+                    "ε {:.3}  handshakes {succ} ok / {fail} failed",
+                    decision.epsilon
+                ));
+                if step.is_multiple_of(50) || terminal {
+                    log_scalars(
+                        &mut self.events,
+                        self.model.counters.steps,
+                        &[
+                            ("generation/epsilon", decision.epsilon as f32),
+                            ("generation/handshakes_ok_today", succ as f32),
+                            ("generation/handshakes_failed_today", fail as f32),
+                        ],
+                    );
+                }
+                obs = out.observation;
+                truth = out.truth;
+                if terminal {
+                    last = Some(step);
+                    break true;
+                }
+            };
+            settle(&mut self.memory, &mut in_flight)?;
+            Ok((finished, last))
+        })?;
+        if !finished {
+            bar.abandon();
+            return Ok(false);
+        }
+        if let Some(step) = last {
+            self.tally.generation_steps = step;
         }
         self.tally.generation_seconds += clock.elapsed().as_secs_f64();
         bar.finish_and_clear();
@@ -834,8 +892,10 @@ impl Run {
     /// the target networks are frozen for the whole phase. A state without
     /// this camera has none (`None`), and a minibatch that needs it is not
     /// trained, as when the targets are computed in each update.
+    /// The states are decoded one batch ahead, by a thread of their own.
     fn precompute_targets(
         &mut self,
+        memory: &ReplayMemory,
         kind: StreamKind,
         positions: &[usize],
     ) -> Result<Vec<Option<f32>>, LearnError> {
@@ -844,29 +904,51 @@ impl Run {
         } else {
             Camera::Depth
         };
-        let mut out = vec![None; self.memory.len_steps()];
+        let mut out = vec![None; memory.len_steps()];
         let present: Vec<usize> = positions
             .iter()
             .copied()
-            .filter(|&p| self.memory.state(p, cam).is_some())
+            .filter(|&p| memory.has_state(p, cam))
             .collect();
-        for chunk in present.chunks(32) {
-            let mut data = Vec::with_capacity(chunk.len() * STATE_BYTES);
-            for &p in chunk {
-                let st = self.memory.state(p, cam).expect("filtered above");
-                data.extend(st.iter().map(|&v| v as f32 / 255.0));
-            }
-            let t = Tensor::from_vec(&[chunk.len(), FRAMES, SIDE, SIDE], data)?;
-            let q = self.model.stream_mut(kind).target_max_q(t)?;
-            for (&p, v) in chunk.iter().zip(q) {
-                out[p] = Some(v);
-            }
-        }
+        let chunks: Vec<&[usize]> = present.chunks(32).collect();
+        let model = &mut self.model;
+        pipelined(
+            chunks,
+            |chunk| {
+                let mut data = Vec::with_capacity(chunk.len() * STATE_BYTES);
+                for &p in *chunk {
+                    let st = memory.state(p, cam).expect("filtered above");
+                    data.extend(st.iter().map(|&v| v as f32 / 255.0));
+                }
+                data
+            },
+            |chunk, data| -> Result<bool, LearnError> {
+                let t = Tensor::from_vec(&[chunk.len(), FRAMES, SIDE, SIDE], data)?;
+                let q = model.stream_mut(kind).target_max_q(t)?;
+                for (&p, v) in chunk.iter().zip(q) {
+                    out[p] = Some(v);
+                }
+                Ok(true)
+            },
+        )?;
         Ok(out)
     }
 
-    /// The training phase; false when stopped.
+    /// The training phase; false when stopped. The memory is lent out of
+    /// the run for the phase, so that a thread of its own can assemble
+    /// (and decode) the next minibatch while the current one trains.
     fn training_phase(&mut self, stop: &dyn Fn() -> bool) -> Result<bool, LearnError> {
+        let memory = std::mem::take(&mut self.memory);
+        let done = self.train_from(&memory, stop);
+        self.memory = memory;
+        done
+    }
+
+    fn train_from(
+        &mut self,
+        memory: &ReplayMemory,
+        stop: &dyn Fn() -> bool,
+    ) -> Result<bool, LearnError> {
         let Phase::Train {
             replay: r0,
             minibatch: b0,
@@ -887,7 +969,7 @@ impl Run {
             },
             rmsprop: Self::rmsprop(&self.cfg),
         };
-        if self.memory.is_empty() {
+        if memory.is_empty() {
             return Ok(true);
         }
         // The phase's minibuffers, drawn from their own seeds: their next
@@ -898,7 +980,7 @@ impl Run {
             .map(|r| {
                 let mut rng =
                     ChaCha8Rng::seed_from_u64(mix(self.cfg.experiment.seed, mix(e, 0x7E9 + r)));
-                self.memory.minibuffer(tr.minibuffer, &mut rng)
+                memory.minibuffer(tr.minibuffer, &mut rng)
             })
             .collect();
         let clock = Instant::now();
@@ -907,19 +989,19 @@ impl Run {
             let mut next: Vec<usize> = minibuffers
                 .iter()
                 .flat_map(|mb| mb.positions.iter())
-                .filter(|&&p| !self.memory.terminal(p))
+                .filter(|&&p| !memory.terminal(p))
                 .map(|&p| p + 1)
                 .collect();
             next.sort_unstable();
             next.dedup();
             (
                 if use_g {
-                    Some(self.precompute_targets(StreamKind::Gray, &next)?)
+                    Some(self.precompute_targets(memory, StreamKind::Gray, &next)?)
                 } else {
                     None
                 },
                 if use_d {
-                    Some(self.precompute_targets(StreamKind::Depth, &next)?)
+                    Some(self.precompute_targets(memory, StreamKind::Depth, &next)?)
                 } else {
                     None
                 },
@@ -928,13 +1010,14 @@ impl Run {
             (None, None)
         };
         self.tally.target_seconds += clock.elapsed().as_secs_f64();
-        let per_replay =
-            (tr.minibuffer.min(self.memory.len()) as u64).div_ceil(tr.minibatch as u64);
+        let per_replay = (tr.minibuffer.min(memory.len()) as u64).div_ceil(tr.minibatch as u64);
         let bar = self.bar(
             tr.experience_replays * per_replay,
             &format!("day {e} training"),
         );
         bar.set_position(r0 * per_replay + b0);
+        // The phase's work in order: each minibatch, and each replay's end.
+        let mut jobs = Vec::new();
         for (r, mb) in (0..tr.experience_replays)
             .zip(&minibuffers)
             .skip(r0 as usize)
@@ -945,58 +1028,53 @@ impl Run {
                 .enumerate()
                 .skip(start as usize)
             {
+                jobs.push(Job::Minibatch(r, b as u64, positions));
+            }
+            jobs.push(Job::EndOfReplay(r));
+        }
+        // Assembled (and decoded) by a thread of their own, one ahead; with
+        // max Q̂(s′) precomputed the next states are not needed.
+        let assemble = |job: &Job| -> [Option<Batch>; 2] {
+            let Job::Minibatch(_, _, positions) = job else {
+                return [None, None];
+            };
+            let one = |used: bool, cam: Camera, pre: &Option<Vec<Option<f32>>>| {
+                if !used {
+                    None
+                } else if pre.is_some() {
+                    memory.batch_without_next(positions, cam)
+                } else {
+                    memory.batch(positions, cam)
+                }
+            };
+            [
+                one(use_g, Camera::Gray, &tg),
+                one(use_d, Camera::Depth, &td),
+            ]
+        };
+        let done = pipelined(
+            jobs,
+            assemble,
+            |job, [bg, bd]| -> Result<bool, LearnError> {
+                let (r, b, positions) = match job {
+                    Job::Minibatch(r, b, positions) => (r, b, positions),
+                    Job::EndOfReplay(r) => {
+                        self.progress.phase = Phase::Train {
+                            replay: r + 1,
+                            minibatch: 0,
+                        };
+                        self.tally.training_seconds =
+                            trained_before + clock.elapsed().as_secs_f64();
+                        self.save("latest")?;
+                        return Ok(true);
+                    }
+                };
                 if stop() {
                     bar.abandon();
                     return Ok(false);
                 }
-                let make = |cam: Camera,
-                            pre: &Option<Vec<Option<f32>>>|
-                 -> Result<Option<Minibatch>, LearnError> {
-                    // With max Q̂(s′) precomputed the next states are not needed.
-                    let batch = if pre.is_some() {
-                        self.memory.batch_without_next(positions, cam)
-                    } else {
-                        self.memory.batch(positions, cam)
-                    };
-                    let Some(batch) = batch else {
-                        return Ok(None);
-                    };
-                    let k = batch.actions.len();
-                    let next = match pre {
-                        Some(v) => {
-                            let q: Option<Vec<f32>> = positions
-                                .iter()
-                                .zip(&batch.terminal)
-                                .map(|(&p, &t)| if t { Some(0.0) } else { v[p + 1] })
-                                .collect();
-                            let Some(q) = q else {
-                                return Ok(None);
-                            };
-                            NextValues::MaxQ(q)
-                        }
-                        None => NextValues::States(Tensor::from_vec(
-                            &[k, FRAMES, SIDE, SIDE],
-                            batch.next_states,
-                        )?),
-                    };
-                    Ok(Some(Minibatch {
-                        states: Tensor::from_vec(&[k, FRAMES, SIDE, SIDE], batch.states)?,
-                        actions: batch.actions,
-                        rewards: batch.rewards,
-                        terminal: batch.terminal,
-                        next,
-                    }))
-                };
-                let g = if use_g {
-                    make(Camera::Gray, &tg)?
-                } else {
-                    None
-                };
-                let d = if use_d {
-                    make(Camera::Depth, &td)?
-                } else {
-                    None
-                };
+                let g = minibatch(bg, positions, &tg)?;
+                let d = minibatch(bd, positions, &td)?;
                 let stats = self.model.update(g, d, &cfg)?;
                 for (i, s) in stats.iter().enumerate() {
                     if let Some(s) = s {
@@ -1020,9 +1098,9 @@ impl Run {
                 ));
                 self.progress.phase = Phase::Train {
                     replay: r,
-                    minibatch: b as u64 + 1,
+                    minibatch: b + 1,
                 };
-                if (b as u64 + 1).is_multiple_of(tr.checkpoint_every_minibatches.max(1)) {
+                if (b + 1).is_multiple_of(tr.checkpoint_every_minibatches.max(1)) {
                     self.save("latest")?;
                     log_scalars(
                         &mut self.events,
@@ -1035,18 +1113,121 @@ impl Run {
                         ],
                     );
                 }
-            }
-            self.progress.phase = Phase::Train {
-                replay: r + 1,
-                minibatch: 0,
-            };
-            self.tally.training_seconds = trained_before + clock.elapsed().as_secs_f64();
-            self.save("latest")?;
+                Ok(true)
+            },
+        )?;
+        if !done {
+            return Ok(false);
         }
         bar.finish_and_clear();
         self.tally.training_seconds = trained_before + clock.elapsed().as_secs_f64();
         Ok(true)
     }
+}
+
+/// A step of the data-generation phase on its way to the dataset.
+struct Commit {
+    record: StepRecord,
+    /// Its preprocessed states, for the replay memory.
+    stored: StoredStep,
+    judgement: Option<Judgement>,
+}
+
+impl Commit {
+    /// Compresses its states where they are recorded or kept compressed,
+    /// commits it, and hands back what the replay memory takes.
+    fn commit(
+        self,
+        ds: &mut Dataset,
+        preprocessing: &str,
+        record_states: bool,
+        compress: bool,
+    ) -> Result<(StoredStep, CompressedStates), LearnError> {
+        let compressed = compress.then(|| self.stored.prepared(preprocessing).compress());
+        ds.record_step_compressed(
+            &self.record,
+            compressed.as_ref().filter(|_| record_states),
+            self.judgement.as_ref(),
+        )?;
+        let blobs = compressed.map_or([None, None], |c| [c.gray, c.depth]);
+        Ok((self.stored, blobs))
+    }
+}
+
+/// A piece of a training phase's work, in order.
+enum Job<'a> {
+    /// Replay r's minibatch b, of these transitions.
+    Minibatch(u64, u64, &'a [usize]),
+    /// Replay r is done.
+    EndOfReplay(u64),
+}
+
+/// A stream's minibatch from its assembled batch and, where precomputed,
+/// the max Q̂(s′) of every state; `None` where the camera is missing.
+fn minibatch(
+    batch: Option<Batch>,
+    positions: &[usize],
+    pre: &Option<Vec<Option<f32>>>,
+) -> Result<Option<Minibatch>, LearnError> {
+    let Some(batch) = batch else {
+        return Ok(None);
+    };
+    let k = batch.actions.len();
+    let next = match pre {
+        Some(v) => {
+            let q: Option<Vec<f32>> = positions
+                .iter()
+                .zip(&batch.terminal)
+                .map(|(&p, &t)| if t { Some(0.0) } else { v[p + 1] })
+                .collect();
+            let Some(q) = q else {
+                return Ok(None);
+            };
+            NextValues::MaxQ(q)
+        }
+        None => NextValues::States(Tensor::from_vec(
+            &[k, FRAMES, SIDE, SIDE],
+            batch.next_states,
+        )?),
+    };
+    Ok(Some(Minibatch {
+        states: Tensor::from_vec(&[k, FRAMES, SIDE, SIDE], batch.states)?,
+        actions: batch.actions,
+        rewards: batch.rewards,
+        terminal: batch.terminal,
+        next,
+    }))
+}
+
+/// Runs `make` on each item in order on a thread of its own, at most one
+/// item ahead of `consume`, which gets each item with what `make` made of
+/// it: a minibatch's states are assembled (and decoded) while the one before
+/// trains, and the results are exactly those of doing it in turn. `consume`
+/// returning false (stopped) or an error ends it early; that is returned.
+pub fn pipelined<I: Send, T: Send, E>(
+    items: Vec<I>,
+    make: impl Fn(&I) -> T + Sync,
+    mut consume: impl FnMut(I, T) -> Result<bool, E>,
+) -> Result<bool, E> {
+    std::thread::scope(|scope| {
+        // One made and waiting, one being made.
+        let (tx, rx) = std::sync::mpsc::sync_channel(1);
+        let make = &make;
+        scope.spawn(move || {
+            for item in items {
+                let made = make(&item);
+                if tx.send((item, made)).is_err() {
+                    return;
+                }
+            }
+        });
+        for (item, made) in rx {
+            if !consume(item, made)? {
+                return Ok(false);
+            }
+        }
+        Ok(true)
+    })
 }
 
 /// Refuses a checkpoint whose position does not fit the experiment or the

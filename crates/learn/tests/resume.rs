@@ -141,6 +141,40 @@ fn stopped_and_resumed_runs_equal_an_uninterrupted_one() {
     }
 }
 
+#[test]
+fn raw_and_compressed_memories_and_both_durabilities_train_the_same() {
+    let base = tempfile::tempdir().unwrap();
+    let mut states = Vec::new();
+    for (storage, durability) in [("raw", "full"), ("compressed", "normal")] {
+        let dir = base.path().join(storage);
+        let mut cfg = small();
+        cfg.set(&format!("memory.storage=\"{storage}\"")).unwrap();
+        cfg.set(&format!("experiment.durability=\"{durability}\""))
+            .unwrap();
+        let mut run = Run::open(&dir, cfg.clone()).unwrap().quiet();
+        run.run(&mut env(&cfg), &|| false).unwrap();
+        assert_eq!(run.progress().phase, Phase::Done);
+        drop(run);
+        states.push(state(&dir));
+    }
+    assert!(states[0].1.updates > 0);
+    assert_eq!(states[0].2, states[1].2, "the recorded steps differ");
+    assert_eq!(states[0].1, states[1].1, "counters differ");
+    assert!(
+        states[0].0 == states[1].0,
+        "weights or optimiser state differ"
+    );
+    // A robot's data cannot be made again: FULL unless told otherwise.
+    let mut c = ExperimentConfig::default();
+    assert_eq!(c.durability(), mdqn_data::Durability::Normal);
+    c.set("environment.kind=\"pepper\"").unwrap();
+    assert_eq!(c.durability(), mdqn_data::Durability::Full);
+    assert!(ExperimentConfig::default()
+        .set("memory.storage=\"zip\"")
+        .unwrap_err()
+        .contains("compressed"));
+}
+
 fn figures(dir: &Path) -> Vec<EpisodeFigures> {
     std::fs::read_to_string(dir.join("episodes.jsonl"))
         .unwrap()

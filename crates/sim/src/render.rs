@@ -201,16 +201,19 @@ pub fn coverage(scene: &Scene, cam: Camera) -> Vec<Coverage> {
     let f = cam.focal();
     let axes = head_axes(scene.head);
     let o = [0.0, cam.height, 0.0];
-    let n = WIDTH * HEIGHT;
-    let (mut dx, mut dy, mut dz) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
-    fill_rays(&axes, f, &mut dx, &mut dy, &mut dz);
-    let mut buf = Buffers {
-        z: vec![0.0; n],
-        albedo: vec![0.0; n],
-        loss: vec![0.0; n],
-        shade: vec![0.0; n],
+    // The thread's own rays and buffers, reused: `fill_rays` and `room`
+    // overwrite every pixel, so nothing of the last call shows through.
+    let mut scratch = COVERAGE_SCRATCH
+        .with(|s| s.borrow_mut().take())
+        .unwrap_or_else(Scratch::new);
+    let Scratch {
+        dx, dy, dz, buf, ..
+    } = &mut scratch;
+    let (dx, dy, dz): (&[f32], &[f32], &[f32]) = {
+        fill_rays(&axes, f, dx, dy, dz);
+        (dx, dy, dz)
     };
-    room(scene.place, scene.light, o, &dx, &dy, &dz, &mut buf);
+    room(scene.place, scene.light, o, dx, dy, dz, buf);
     buf.albedo.fill(NOBODY);
     for mut s in scene
         .place
@@ -219,20 +222,20 @@ pub fn coverage(scene: &Scene, cam: Camera) -> Vec<Coverage> {
         .filter_map(|s| prepare(s, o, &axes, f))
     {
         s.albedo = NOBODY;
-        draw_box(&s, &dx, &dy, &dz, &mut buf);
+        draw_box(&s, dx, dy, dz, buf);
     }
     for (i, p) in scene.people.iter().enumerate() {
         let body = p.body(scene.place.floor_at(p.pos[0], p.pos[1]));
         for (k, part) in body.parts.iter().enumerate() {
             if let Some(mut s) = prepare(part, o, &axes, f) {
                 s.albedo = label(i, (k >= body.held_from) as usize);
-                draw_box(&s, &dx, &dy, &dz, &mut buf);
+                draw_box(&s, dx, dy, dz, buf);
             }
         }
         if let Some(mut h) = prepare_head(p, &body, o, &axes, f) {
             h.skin = label(i, 2);
             h.hair = label(i, 3);
-            draw_head(&h, o, &dx, &dy, &dz, &mut buf);
+            draw_head(&h, o, dx, dy, dz, buf);
         }
     }
     let mut out = vec![Coverage::default(); scene.people.len()];
@@ -248,6 +251,7 @@ pub fn coverage(scene: &Scene, cam: Camera) -> Vec<Coverage> {
             }
         }
     }
+    COVERAGE_SCRATCH.with(|s| *s.borrow_mut() = Some(scratch));
     out
 }
 
@@ -347,6 +351,10 @@ impl Buffers {
     }
 }
 
+/// What a whole frame's geometry was drawn for: the background's key and
+/// a hash of the people.
+type FullKey = ([u32; 10], u64);
+
 /// Per-thread buffers of a frame: ray directions and the frame's buffers.
 struct Scratch {
     dx: Vec<f32>,
@@ -360,11 +368,44 @@ struct Scratch {
     /// The whole frame's geometry as last drawn for each camera, with the
     /// background key and a hash of the people drawn: a still scene seen by
     /// a still head is copied (the sensor noise is drawn afresh anyway).
-    full: [Option<([u32; 10], u64, Buffers)>; 2],
+    full: [Option<(FullKey, Buffers)>; 2],
 }
 
 thread_local! {
     static SCRATCH: std::cell::RefCell<Option<Scratch>> = const { std::cell::RefCell::new(None) };
+    /// [`coverage`]'s own (its labels would spoil the rendering caches).
+    static COVERAGE_SCRATCH: std::cell::RefCell<Option<Scratch>> = const { std::cell::RefCell::new(None) };
+}
+
+impl Scratch {
+    fn new() -> Scratch {
+        let n = WIDTH * HEIGHT;
+        Scratch {
+            dx: vec![0.0; n],
+            dy: vec![0.0; n],
+            dz: vec![0.0; n],
+            buf: Buffers {
+                z: vec![0.0; n],
+                albedo: vec![0.0; n],
+                loss: vec![0.0; n],
+                shade: vec![0.0; n],
+            },
+            background: [None, None],
+            full: [None, None],
+        }
+    }
+}
+
+/// Keeps a copy of `buf` in a cache slot, under `key`: into the slot's own
+/// buffers where it has them (a fresh copy would cost page faults).
+fn keep<K>(slot: &mut Option<(K, Buffers)>, key: K, buf: &Buffers) {
+    match slot {
+        Some((k, b)) => {
+            *k = key;
+            b.copy_from(buf);
+        }
+        None => *slot = Some((key, buf.clone())),
+    }
 }
 
 /// The frame's buffers: distance along the optical axis, reflectance, the
@@ -416,26 +457,13 @@ fn render_camera_impl(scene: &Scene, cam: Camera, seed: u32, depth: bool) -> Fra
     let [yaw, pitch] = scene.head;
     let axes = head_axes(scene.head);
     let o = [0.0, cam.height, 0.0];
-    let n = WIDTH * HEIGHT;
     // Ray directions, component by component (the forward component along
     // the optical axis is 1, so a ray's t is the depth along that axis).
     // Buffers are kept per thread: fresh ones would cost page faults at
     // every frame.
     let mut scratch = SCRATCH
         .with(|s| s.borrow_mut().take())
-        .unwrap_or_else(|| Scratch {
-            dx: vec![0.0; n],
-            dy: vec![0.0; n],
-            dz: vec![0.0; n],
-            buf: Buffers {
-                z: vec![0.0; n],
-                albedo: vec![0.0; n],
-                loss: vec![0.0; n],
-                shade: vec![0.0; n],
-            },
-            background: [None, None],
-            full: [None, None],
-        });
+        .unwrap_or_else(Scratch::new);
     let Scratch {
         dx,
         dy,
@@ -488,10 +516,7 @@ fn render_camera_impl(scene: &Scene, cam: Camera, seed: u32, depth: bool) -> Fra
     }
     let people_hash = h;
     let full_slot = &mut full[depth as usize];
-    if let Some((_, _, fb)) = full_slot
-        .as_ref()
-        .filter(|(k, ph, _)| *k == key && *ph == people_hash)
-    {
+    if let Some((_, fb)) = full_slot.as_ref().filter(|(k, _)| *k == (key, people_hash)) {
         buf.copy_from(fb);
     } else {
         let slot = &mut background[depth as usize];
@@ -507,7 +532,7 @@ fn render_camera_impl(scene: &Scene, cam: Camera, seed: u32, depth: bool) -> Fra
                 {
                     draw_box(&s, dx, dy, dz, buf);
                 }
-                *slot = Some((key, buf.clone()));
+                keep(slot, key, buf);
             }
         }
         for s in &solids {
@@ -516,7 +541,7 @@ fn render_camera_impl(scene: &Scene, cam: Camera, seed: u32, depth: bool) -> Fra
         for hd in &heads {
             draw_head(hd, o, dx, dy, dz, buf);
         }
-        *full_slot = Some((key, people_hash, buf.clone()));
+        keep(full_slot, (key, people_hash), buf);
     }
     let pixels = if depth {
         depth_sensor(buf, seed)
