@@ -11,7 +11,7 @@
 //! random, then consumed in minibatches without replacement.
 //!
 //! States are held as [`Storage`] says: compressed as the dataset's `states`
-//! cache stores them (left-delta and zstd, about 3.6 times smaller; the
+//! cache stores them (left-delta and zstd, about 3.3 times smaller; the
 //! default), decoded as each minibatch is assembled, or raw.
 
 use std::borrow::Cow;
@@ -39,8 +39,8 @@ pub enum Storage {
     /// cameras, nothing to decode.
     Raw,
     /// Each state as the dataset's `states` cache stores it (codec
-    /// `zstd-delta+blake3`: left-delta, zstd, its checksum), about 172 KB a
-    /// step, decoded when its minibatch is assembled.
+    /// `zstd-delta+blake3`: left-delta, zstd, its checksum), about 190 KB a
+    /// step of simulated scenes, decoded when its minibatch is assembled.
     #[default]
     Compressed,
 }
@@ -357,25 +357,31 @@ impl Store {
         }
     }
 
-    /// The state in [0, 1] (v / 255, as a minibatch holds it), into `out`.
-    fn to_unit(&self, slot: usize, out: &mut [f32]) {
+    /// The state as `f` makes each pixel a float, into `out`.
+    #[inline(always)]
+    fn to_floats(&self, slot: usize, out: &mut [f32], f: impl Fn(u8) -> f32) {
         match self {
             Store::Raw(slab) => {
                 for (d, &v) in out.iter_mut().zip(slab.get(slot)) {
-                    *d = v as f32 * INV_255;
+                    *d = f(v);
                 }
             }
-            // The left-delta undone and the pixels scaled in one pass.
+            // The left-delta undone and the pixels converted in one pass.
             Store::Compressed(blobs) => with_deltas(Self::blob(blobs, slot), |d| {
                 for (o, row) in out.chunks_mut(SIDE).zip(d.chunks(SIDE)) {
                     let mut acc = 0u8;
                     for (o, &v) in o.iter_mut().zip(row) {
                         acc = acc.wrapping_add(v);
-                        *o = acc as f32 * INV_255;
+                        *o = f(acc);
                     }
                 }
             }),
         }
+    }
+
+    /// The state in [0, 1] (v · (1/255), as a minibatch holds it).
+    fn to_unit(&self, slot: usize, out: &mut [f32]) {
+        self.to_floats(slot, out, |v| v as f32 * INV_255);
     }
 
     fn bytes(&self) -> usize {
@@ -544,6 +550,27 @@ impl ReplayMemory {
             Camera::Gray => e.gray,
             Camera::Depth => e.depth,
         }
+    }
+
+    /// One camera's state at a position as `f` makes each pixel a float,
+    /// into `out` (`STATE_BYTES` long), decoded without a copy in a
+    /// compressed memory; false where the step has no such state.
+    pub fn state_floats(
+        &self,
+        pos: usize,
+        camera: Camera,
+        out: &mut [f32],
+        f: impl Fn(u8) -> f32,
+    ) -> bool {
+        let e = &self.steps[pos];
+        let (store, has) = match camera {
+            Camera::Gray => (&self.gray, e.gray),
+            Camera::Depth => (&self.depth, e.depth),
+        };
+        if has {
+            store.to_floats(e.slot, &mut out[..STATE_BYTES], f);
+        }
+        has
     }
 
     /// Whether every step holds a state of `camera`.

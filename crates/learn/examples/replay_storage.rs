@@ -66,10 +66,10 @@ fn phase(memory: &ReplayMemory, model: &mut Mdqn, positions: &[usize]) -> Result
         pipelined(
             chunks,
             |chunk| {
-                let mut data = Vec::with_capacity(chunk.len() * STATE_BYTES);
-                for &p in *chunk {
-                    let st = memory.state(p, cam).expect("both cameras recorded");
-                    data.extend(st.iter().map(|&v| v as f32 / 255.0));
+                let mut data = vec![0.0; chunk.len() * STATE_BYTES];
+                for (&p, out) in chunk.iter().zip(data.chunks_mut(STATE_BYTES)) {
+                    let present = memory.state_floats(p, cam, out, |v| v as f32 / 255.0);
+                    debug_assert!(present, "both cameras recorded");
                 }
                 data
             },

@@ -915,10 +915,10 @@ impl Run {
         pipelined(
             chunks,
             |chunk| {
-                let mut data = Vec::with_capacity(chunk.len() * STATE_BYTES);
-                for &p in *chunk {
-                    let st = memory.state(p, cam).expect("filtered above");
-                    data.extend(st.iter().map(|&v| v as f32 / 255.0));
+                let mut data = vec![0.0; chunk.len() * STATE_BYTES];
+                for (&p, out) in chunk.iter().zip(data.chunks_mut(STATE_BYTES)) {
+                    let present = memory.state_floats(p, cam, out, |v| v as f32 / 255.0);
+                    debug_assert!(present, "filtered above");
                 }
                 data
             },
