@@ -243,31 +243,9 @@ fn infer_matches_pytorch_loading_the_same_checkpoint() {
 }
 
 fn train_args(run: &Path) -> Vec<String> {
-    let mut v: Vec<String> = [
-        "train",
-        "--episodes",
-        "3",
-        "--steps",
-        "8",
-        "--seed",
-        "3",
-        "--eval-seeds",
-        "1",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
-    for s in [
-        "training.minibuffer=10",
-        "training.minibatch=4",
-        "training.experience_replays=2",
-        "training.checkpoint_every_minibatches=1",
-        "policy.epsilon_steps=6",
-    ] {
-        v.push("--set".into());
-        v.push(s.into());
-    }
-    v.push("--run".into());
+    let mut v = vec!["train".to_string()];
+    v.extend(support::tiny_experiment(3));
+    v.extend(["--eval-seeds", "1", "--run"].map(String::from));
     v.push(run.display().to_string());
     v
 }

@@ -257,21 +257,7 @@ PartitionName=debug Nodes=localhost Default=YES MaxTime=INFINITE State=UP
 /// The experiment of the test: tiny episodes, enough of them that a SIGTERM
 /// after the first finds the task still running.
 fn tiny() -> Vec<String> {
-    let mut v: Vec<String> = ["--episodes", "5", "--steps", "8", "--seed", "3"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-    for s in [
-        "training.minibuffer=10",
-        "training.minibatch=4",
-        "training.experience_replays=2",
-        "training.checkpoint_every_minibatches=1",
-        "policy.epsilon_steps=6",
-    ] {
-        v.push("--set".into());
-        v.push(s.into());
-    }
-    v
+    support::tiny_experiment(5)
 }
 
 fn attempts(run: &Path) -> Vec<serde_json::Value> {

@@ -12,28 +12,7 @@ use support::{mdqn, run_ok};
 
 /// The experiment of these tests: a few tiny episodes.
 fn tiny(episodes: u64) -> Vec<String> {
-    let mut v: Vec<String> = [
-        "--episodes",
-        &episodes.to_string(),
-        "--steps",
-        "8",
-        "--seed",
-        "3",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
-    for s in [
-        "training.minibuffer=10",
-        "training.minibatch=4",
-        "training.experience_replays=2",
-        "training.checkpoint_every_minibatches=1",
-        "policy.epsilon_steps=6",
-    ] {
-        v.push("--set".into());
-        v.push(s.into());
-    }
-    v
+    support::tiny_experiment(episodes)
 }
 
 fn tensors(run: &Path) -> std::collections::BTreeMap<String, (Vec<usize>, Vec<f32>)> {

@@ -71,3 +71,31 @@ pub fn authors_files() -> Option<std::path::PathBuf> {
     eprintln!("skipped: the authors' files are not in {}", dir.display());
     None
 }
+
+/// The tiny experiment of the run tests: `episodes` days of 8 steps, seed 3,
+/// minibuffers of 10 and minibatches of 4, two experience replays, a
+/// checkpoint after every minibatch (so that kills land everywhere).
+pub fn tiny_experiment(episodes: u64) -> Vec<String> {
+    let mut v: Vec<String> = [
+        "--episodes",
+        &episodes.to_string(),
+        "--steps",
+        "8",
+        "--seed",
+        "3",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    for s in [
+        "training.minibuffer=10",
+        "training.minibatch=4",
+        "training.experience_replays=2",
+        "training.checkpoint_every_minibatches=1",
+        "policy.epsilon_steps=6",
+    ] {
+        v.push("--set".into());
+        v.push(s.into());
+    }
+    v
+}
