@@ -5,6 +5,13 @@ mdqn checkpoints for checking `mdqn infer` against PyTorch.
 
   python3 bench/pytorch_reference.py --batches 25,32,128 --iters 7 --threads 2 [--precisions fp32,bf16]
   python3 bench/pytorch_reference.py --infer CKPT --state DIR [--step N]
+  python3 bench/pytorch_reference.py --update CKPT --batch BATCH --out OUT
+
+--update applies one update of each stream to an mdqn checkpoint (online,
+target and RMSProp state) on the minibatch in BATCH (safetensors:
+gray.s, gray.s2, depth.s, depth.s2 [N, 8, 198, 198], actions, rewards,
+terminal [N]) and writes the online weights and RMSProp state after it to
+OUT under the checkpoint's names, for comparing with mdqn's own update.
 
 The update is the one mdqn computes: target forward on s', online forward
 and backward on s, TD error clipped to [-1, 1], per-sample gradients summed,
@@ -256,6 +263,27 @@ def infer(args):
     print(json.dumps(out))
 
 
+def update(args):
+    from safetensors.torch import load_file, save_file
+    sd, batch = load_file(args.update), load_file(args.batch)
+    out = {}
+    for stream in ("gray", "depth"):
+        dqn = StreamDqn()
+        for net, prefix in ((dqn.online, stream + "."), (dqn.target, "target." + stream + ".")):
+            net.load_state_dict({k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)})
+        names = [n for n, _ in dqn.online.named_parameters()]
+        for i, n in enumerate(names):
+            dqn.opt.g[i].copy_(sd[f"optim.{stream}.{n}.mean_grad"])
+            dqn.opt.g2[i].copy_(sd[f"optim.{stream}.{n}.mean_square"])
+        dqn.update(batch[stream + ".s"], batch["actions"].long(), batch["rewards"],
+                   batch["terminal"], batch[stream + ".s2"], gamma=args.gamma)
+        for i, (n, p) in enumerate(dqn.online.named_parameters()):
+            out[f"{stream}.{n}"] = p.detach().contiguous()
+            out[f"optim.{stream}.{n}.mean_grad"] = dqn.opt.g[i].contiguous()
+            out[f"optim.{stream}.{n}.mean_square"] = dqn.opt.g2[i].contiguous()
+    save_file(out, args.out)
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--batches", default="25,32,128")
@@ -266,8 +294,14 @@ def main():
     p.add_argument("--infer", help="mdqn checkpoint to load with load_state_dict")
     p.add_argument("--state", help="step directory (authors' naming)")
     p.add_argument("--step", type=int)
+    p.add_argument("--update", help="mdqn checkpoint to apply one update to")
+    p.add_argument("--batch", help="minibatch of --update (safetensors)")
+    p.add_argument("--out", help="where --update writes the weights after it")
+    p.add_argument("--gamma", type=float, default=0.99)
     args = p.parse_args()
-    if args.infer:
+    if args.update:
+        update(args)
+    elif args.infer:
         infer(args)
     else:
         bench(args)

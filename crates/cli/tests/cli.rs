@@ -242,6 +242,162 @@ fn infer_matches_pytorch_loading_the_same_checkpoint() {
     }
 }
 
+/// A minibatch of `n` transitions for both streams, as mdqn's library and
+/// the reference script's `--update` read it.
+struct Batch {
+    states: [Vec<f32>; 2],
+    next: [Vec<f32>; 2],
+    actions: Vec<usize>,
+    rewards: Vec<f32>,
+    terminal: Vec<bool>,
+}
+
+impl Batch {
+    fn random(n: usize, seed: u64) -> Batch {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let len = n * mdqn_model::STATE_LEN;
+        let mut image = || -> Vec<f32> {
+            (0..len)
+                .map(|_| rng.random_range(0..=255u8) as f32 / 255.0)
+                .collect()
+        };
+        let states = [image(), image()];
+        let next = [image(), image()];
+        // Rewards past the clip (3.0) so that clipped and unclipped errors both occur.
+        let rewards = [1.0, -0.1, 0.0, 3.0, -3.0];
+        Batch {
+            states,
+            next,
+            actions: (0..n).map(|i| i % 4).collect(),
+            rewards: (0..n).map(|i| rewards[i % rewards.len()]).collect(),
+            terminal: (0..n).map(|i| i % 3 == 2).collect(),
+        }
+    }
+
+    fn minibatch(&self, k: usize) -> mdqn_model::Minibatch {
+        let n = self.actions.len();
+        let dims = [n, 8, 198, 198];
+        mdqn_model::Minibatch {
+            states: mdqn_engine::Tensor::from_vec(&dims, self.states[k].clone()).unwrap(),
+            actions: self.actions.clone(),
+            rewards: self.rewards.clone(),
+            terminal: self.terminal.clone(),
+            next: mdqn_model::NextValues::States(
+                mdqn_engine::Tensor::from_vec(&dims, self.next[k].clone()).unwrap(),
+            ),
+        }
+    }
+
+    fn write(&self, path: &Path) {
+        use safetensors::tensor::{Dtype, TensorView};
+        let n = self.actions.len();
+        let f32s = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+        let mut entries: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+        for (k, name) in ["gray", "depth"].iter().enumerate() {
+            for (what, v) in [("s", &self.states[k]), ("s2", &self.next[k])] {
+                entries.push((
+                    format!("{name}.{what}"),
+                    Dtype::F32,
+                    vec![n, 8, 198, 198],
+                    f32s(v),
+                ));
+            }
+        }
+        let actions: Vec<u8> = self
+            .actions
+            .iter()
+            .flat_map(|&a| (a as i64).to_le_bytes())
+            .collect();
+        entries.push(("actions".into(), Dtype::I64, vec![n], actions));
+        entries.push(("rewards".into(), Dtype::F32, vec![n], f32s(&self.rewards)));
+        let terminal: Vec<f32> = self.terminal.iter().map(|&t| t as u8 as f32).collect();
+        entries.push(("terminal".into(), Dtype::F32, vec![n], f32s(&terminal)));
+        let views: Vec<(String, TensorView)> = entries
+            .iter()
+            .map(|(k, t, d, b)| (k.clone(), TensorView::new(*t, d.clone(), b).unwrap()))
+            .collect();
+        safetensors::serialize_to_file(views, None, path).unwrap();
+    }
+}
+
+#[test]
+fn one_update_equals_pytorchs() {
+    if !support::python_has("torch, safetensors, numpy", Some("MDQN_REQUIRE_TORCH")) {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = mdqn_model::DqnConfig::default();
+    let mut m = mdqn_model::Mdqn::new(5, cfg.rmsprop);
+    // A first update, so that RMSProp's running averages are not zero.
+    let first = Batch::random(3, 1);
+    m.update(Some(first.minibatch(0)), Some(first.minibatch(1)), &cfg)
+        .unwrap();
+    let before = dir.path().join("before.safetensors");
+    mdqn_model::checkpoint::save(&m, &before, &Default::default()).unwrap();
+    let batch = Batch::random(5, 2);
+    let batch_file = dir.path().join("batch.safetensors");
+    batch.write(&batch_file);
+    m.update(Some(batch.minibatch(0)), Some(batch.minibatch(1)), &cfg)
+        .unwrap();
+    let theirs_file = dir.path().join("theirs.safetensors");
+    run_ok(
+        Command::new("python3")
+            .arg(repo_root().join("bench/pytorch_reference.py"))
+            .arg("--update")
+            .arg(&before)
+            .arg("--batch")
+            .arg(&batch_file)
+            .arg("--out")
+            .arg(&theirs_file),
+    );
+    let bytes = std::fs::read(&theirs_file).unwrap();
+    let theirs = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let ours = mdqn_model::checkpoint::tensors_of(&m);
+    let old =
+        mdqn_model::checkpoint::tensors_of(&mdqn_model::checkpoint::load(&before).unwrap().model);
+    let mut compared = 0;
+    for (name, view) in theirs.tensors() {
+        let (dims, want) = &ours[&name];
+        assert_eq!(view.shape(), dims.as_slice(), "{name}");
+        let got: Vec<f32> = view
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+            .collect();
+        let tol = if name.starts_with("optim.") {
+            // Running averages of gradients (and their squares): relative.
+            1e-4 * want.iter().fold(0f32, |a, v| a.max(v.abs())).max(1e-12)
+        } else {
+            1e-5
+        };
+        let worst = want
+            .iter()
+            .zip(&got)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(
+            worst <= tol,
+            "{name}: mdqn and PyTorch differ by {worst} (tolerance {tol})"
+        );
+        compared += 1;
+    }
+    // 5 parameters' weight and bias, and two running averages each, per stream.
+    assert_eq!(compared, 2 * 10 * 3);
+    // The update moved the weights (the comparison is not of two unchanged copies).
+    let moved = ours
+        .iter()
+        .filter(|(k, _)| k.starts_with("gray."))
+        .map(|(k, (_, v))| {
+            v.iter()
+                .zip(&old[k].1)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0f32, f32::max)
+        })
+        .fold(0f32, f32::max);
+    assert!(moved > 1e-5, "the update moved no weight ({moved})");
+}
+
 fn train_args(run: &Path) -> Vec<String> {
     let mut v = vec!["train".to_string()];
     v.extend(support::tiny_experiment(3));
