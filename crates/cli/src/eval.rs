@@ -7,10 +7,10 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use mdqn_frames::DepthRange;
+use mdqn_frames::{DepthRange, Preprocessor};
 use mdqn_learn::eval::{self, Decisions, Evaluation, TestState};
 use mdqn_learn::oracle::{Discount, Oracle, OracleConfig, Relevant};
-use mdqn_learn::{ExperimentConfig, Run};
+use mdqn_learn::{CheckpointSettings, ExperimentConfig, Run};
 use mdqn_model::checkpoint;
 use mdqn_model::fusion::Normalisation;
 use mdqn_sim::Simulator;
@@ -36,9 +36,10 @@ pub struct EvalArgs {
     /// checkpoint (0: none).
     #[arg(long, default_value_t = 10)]
     validation_seeds: u64,
-    /// Fusion normalisation.
-    #[arg(long, default_value = "softmax")]
-    fusion: Normalisation,
+    /// Fusion normalisation (default: the one the checkpoint's run acted
+    /// with).
+    #[arg(long)]
+    fusion: Option<Normalisation>,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -90,17 +91,19 @@ impl RolloutArgs {
     }
 }
 
-/// The test set `test` names: `sim`, or the path of a judged dataset.
-pub fn test_set(test: &str, seeds: u64) -> Result<Vec<TestState>> {
+/// The test set `test` names: `sim`, or the path of a judged dataset,
+/// its states preprocessed with `depth` (the networks' own: a checkpoint's
+/// recorded preprocessing, or its run's).
+pub fn test_set(test: &str, seeds: u64, depth: &DepthRange) -> Result<Vec<TestState>> {
     if test == "sim" {
-        return Ok(eval::simulator_test_set(seeds, &DepthRange::default())?);
+        return Ok(eval::simulator_test_set(seeds, depth)?);
     }
     let path = Path::new(test);
     if !path.exists() {
         bail!("test set {test:?}: use `sim` or the path of a judged dataset");
     }
     let ds = mdqn_data::Dataset::open_read_only(path)?;
-    let (set, skipped) = eval::dataset_test_set(&ds, &DepthRange::default())?;
+    let (set, skipped) = eval::dataset_test_set(&ds, depth)?;
     println!(
         "test set {test}: {} judged states{}",
         set.len(),
@@ -114,23 +117,23 @@ pub fn test_set(test: &str, seeds: u64) -> Result<Vec<TestState>> {
 }
 
 /// The simulator test set with the simulator in each state (for the oracle).
-pub fn test_set_with_worlds(seeds: u64) -> Result<(Vec<TestState>, Vec<Simulator>)> {
+pub fn test_set_with_worlds(
+    seeds: u64,
+    depth: &DepthRange,
+) -> Result<(Vec<TestState>, Vec<Simulator>)> {
     Ok(eval::simulator_set_with_worlds(
         eval::TEST_SEED_BASE,
         seeds,
-        &DepthRange::default(),
+        depth,
     )?)
 }
 
 /// The validation set of `seeds` seeds per scenario (`None` for 0).
-pub fn validation_set(seeds: u64) -> Result<Option<Vec<TestState>>> {
+pub fn validation_set(seeds: u64, depth: &DepthRange) -> Result<Option<Vec<TestState>>> {
     if seeds == 0 {
         return Ok(None);
     }
-    Ok(Some(eval::simulator_validation_set(
-        seeds,
-        &DepthRange::default(),
-    )?))
+    Ok(Some(eval::simulator_validation_set(seeds, depth)?))
 }
 
 /// What the validation set is, in words.
@@ -154,14 +157,44 @@ pub fn measure_oracle(set: &[TestState], worlds: &[Simulator], cfg: &OracleConfi
     o
 }
 
-/// A checkpoint's model, deciding in the precision its run acted in.
-pub(crate) fn load_acting(path: &Path) -> Result<mdqn_model::Mdqn> {
+/// A checkpoint's model, deciding in the precision its run acted in, and
+/// what it records of its preprocessing and fusion.
+pub(crate) fn load_acting(path: &Path) -> Result<(mdqn_model::Mdqn, CheckpointSettings)> {
     let loaded = checkpoint::load(path)?;
-    let settings = mdqn_learn::CheckpointSettings::of(&loaded.metadata)
+    let settings = CheckpointSettings::of(&loaded.metadata)
         .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let mut m = loaded.model;
     m.set_precision(settings.precision);
-    Ok(m)
+    Ok((m, settings))
+}
+
+/// The preprocessing and fusion a run's networks were trained and acted
+/// with: its recorded experiment, else its last checkpoint's metadata.
+pub fn run_settings(run: &Path) -> Result<(Preprocessor, Normalisation)> {
+    let config = run.join(mdqn_learn::learner::CONFIG_FILE);
+    if config.exists() {
+        let cfg = ExperimentConfig::from_recorded_file(&config)?;
+        return Ok((cfg.preprocessor(), cfg.fusion()));
+    }
+    let (_, last) = episode_checkpoints(run)?
+        .pop()
+        .expect("episode_checkpoints is never empty");
+    let (_, s) = load_acting(&last)?;
+    Ok((s.preprocessor, s.fusion))
+}
+
+/// Refuses a checkpoint whose recorded preprocessing is not the one the
+/// test states were made with.
+fn same_preprocessing(path: &Path, recorded: &Preprocessor, set: &Preprocessor) -> Result<()> {
+    if recorded != set {
+        bail!(
+            "{}: its networks were trained on states preprocessed as {}, but the test states were made as {}; evaluate each run's checkpoints on their own",
+            path.display(),
+            recorded.to_note(),
+            set.to_note()
+        );
+    }
+    Ok(())
 }
 
 /// The experiment file a checkpoint's run holds, if it is in one
@@ -197,9 +230,11 @@ impl EvalArgs {
 pub fn eval(args: EvalArgs) -> Result<()> {
     let set_name = &args.test;
     if let Some(run) = &args.curve {
-        let set = test_set(set_name, args.seeds)?;
-        let validation = validation_set(args.validation_seeds)?;
-        let points = curve(run, &set, validation.as_deref(), args.fusion)?;
+        let (pre, fusion) = run_settings(run)?;
+        let fusion = args.fusion.unwrap_or(fusion);
+        let set = test_set(set_name, args.seeds, &pre.depth)?;
+        let validation = validation_set(args.validation_seeds, &pre.depth)?;
+        let points = curve(run, &pre, &set, validation.as_deref(), fusion)?;
         let last = points.last().expect("curve has a checkpoint");
         println!("Table I of the last episode ({}):", last.episode);
         print!("{}", eval::table(&last.test));
@@ -214,6 +249,18 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         }
         return Ok(());
     }
+    // The checkpoint first: the test states are made with its preprocessing.
+    let acting = match &args.checkpoint {
+        Some(path) => Some(load_acting(path)?),
+        None => None,
+    };
+    let pre = match &acting {
+        Some((_, s)) => s.preprocessor,
+        None => match &args.config {
+            Some(p) => ExperimentConfig::from_file(p)?.preprocessor(),
+            None => Preprocessor::default(),
+        },
+    };
     let (set, oracle) = if args.oracle {
         if set_name != "sim" {
             bail!("--oracle rolls out the simulator's worlds: use it with --test sim");
@@ -226,16 +273,22 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         if !args.json {
             println!("oracle's reward and γ from {from}");
         }
-        let (set, worlds) = test_set_with_worlds(args.seeds)?;
+        let (set, worlds) = test_set_with_worlds(args.seeds, &pre.depth)?;
         let o = measure_oracle(&set, &worlds, &ocfg);
         (set, Some(o))
     } else {
-        (test_set(set_name, args.seeds)?, None)
+        (test_set(set_name, args.seeds, &pre.depth)?, None)
     };
-    let decided = match &args.checkpoint {
-        Some(path) => {
-            let mut m = load_acting(path)?;
-            let d = eval::decide(&mut m, &set, args.fusion)?;
+    let decided = match acting {
+        Some((mut m, settings)) => {
+            let fusion = args.fusion.unwrap_or(settings.fusion);
+            if !args.json {
+                println!(
+                    "test states preprocessed as the checkpoint records ({} frames of {}², depth {}–{} mm); fusion {fusion}",
+                    pre.frames, pre.side, pre.depth.near_mm, pre.depth.far_mm
+                );
+            }
+            let d = eval::decide(&mut m, &set, fusion)?;
             Some((eval::judge(&d, &set), d))
         }
         None => None,
@@ -329,13 +382,15 @@ pub fn chosen(points: &[CurvePoint]) -> Option<&CurvePoint> {
 /// `curve.svg` and `curve.png` into it.
 pub fn curve(
     run: &Path,
+    pre: &Preprocessor,
     set: &[TestState],
     validation: Option<&[TestState]>,
     fusion: Normalisation,
 ) -> Result<Vec<CurvePoint>> {
     let mut points = Vec::new();
     for (k, p) in episode_checkpoints(run)? {
-        let mut m = load_acting(&p)?;
+        let (mut m, settings) = load_acting(&p)?;
+        same_preprocessing(&p, &settings.preprocessor, pre)?;
         let decisions = eval::decide(&mut m, set, fusion)?;
         let test = eval::judge(&decisions, set);
         let validation = validation

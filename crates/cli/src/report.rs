@@ -15,7 +15,6 @@ use mdqn_learn::eval::{self, TestState};
 use mdqn_learn::oracle::{Oracle, Relevant};
 
 use crate::eval::{CurvePoint, RolloutArgs};
-use mdqn_model::fusion::Normalisation;
 use mdqn_model::{FRAMES, SIDE};
 
 /// Options of `mdqn report`.
@@ -56,22 +55,23 @@ pub fn report(args: ReportArgs) -> Result<()> {
         (Some(c), true) => args.rollouts.oracle(c)?,
         _ => None,
     };
+    // The states as the run's networks saw them, fused as it acted.
+    let (pre, fusion) = crate::eval::run_settings(&args.run)?;
     let (set, worlds) = if oracle_cfg.is_some() {
-        crate::eval::test_set_with_worlds(args.seeds)?
+        crate::eval::test_set_with_worlds(args.seeds, &pre.depth)?
     } else {
-        (crate::eval::test_set(&args.test, args.seeds)?, Vec::new())
+        (
+            crate::eval::test_set(&args.test, args.seeds, &pre.depth)?,
+            Vec::new(),
+        )
     };
     let judged_by = if args.test == "sim" {
         "held-out simulator states".to_string()
     } else {
         format!("judged states of {}", args.test)
     };
-    let validation = crate::eval::validation_set(args.validation_seeds)?;
-    // The fusion the run acted with.
-    let fusion = cfg
-        .as_ref()
-        .map_or(Normalisation::Softmax, mdqn_learn::ExperimentConfig::fusion);
-    let curve = crate::eval::curve(&args.run, &set, validation.as_deref(), fusion)?;
+    let validation = crate::eval::validation_set(args.validation_seeds, &pre.depth)?;
+    let curve = crate::eval::curve(&args.run, &pre, &set, validation.as_deref(), fusion)?;
     let last_point = curve.last().context("the run has no episode checkpoint")?;
     let (last, e) = (last_point.episode, &last_point.test);
     let chosen = crate::eval::chosen(&curve);
@@ -182,7 +182,7 @@ pub fn report(args: ReportArgs) -> Result<()> {
     }
     md += &last_episodes_summary(&curve, 5);
     md += &episode_log(&args.run)?;
-    let mut model = crate::eval::load_acting(
+    let (mut model, _) = crate::eval::load_acting(
         &args
             .run
             .join(format!("checkpoints/episode_{last}.safetensors")),

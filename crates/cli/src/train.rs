@@ -421,7 +421,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         println!("done: checkpoints in {}", dir.join("checkpoints").display());
         if cfg.environment.kind == "simulator" && args.eval_seeds > 0 {
             // Table I of the final agent on held-out simulator states.
-            let set = crate::eval::test_set("sim", args.eval_seeds)?;
+            let set = crate::eval::test_set("sim", args.eval_seeds, &cfg.preprocessor().depth)?;
             let mut m = checkpoint::load(&dir.join("checkpoints/latest.safetensors"))?.model;
             m.set_precision(cfg.precisions());
             let e = eval::evaluate(&mut m, &set, cfg.fusion())?;

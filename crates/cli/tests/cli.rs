@@ -786,3 +786,65 @@ fn sim_calibrate_sets_the_random_policy_beside_the_real_logs() {
     }
     assert!(out.contains("3231 handshakes"), "{out}");
 }
+
+#[test]
+fn eval_makes_test_states_as_the_checkpoint_records() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    run_ok(
+        mdqn()
+            .arg("train")
+            .args(support::tiny_experiment(1))
+            .args(["--eval-seeds", "0"])
+            .args(["--set", "memory.depth_far_mm=2000"])
+            .args(["--set", "policy.fusion=sum-ratio", "--run"])
+            .arg(&run),
+    );
+    let ckpt = run.join("checkpoints/latest.safetensors");
+    let out = run_ok(
+        mdqn()
+            .args(["eval", "--seeds", "1", "--checkpoint"])
+            .arg(&ckpt),
+    );
+    assert!(
+        out.contains("depth 400–2000 mm); fusion sum-ratio"),
+        "{out}"
+    );
+    let json: serde_json::Value = serde_json::from_str(&run_ok(
+        mdqn()
+            .args(["eval", "--seeds", "1", "--json", "--checkpoint"])
+            .arg(&ckpt),
+    ))
+    .unwrap();
+    // The library, on states made with the run's own depth range, fused as it acted.
+    let loaded = mdqn_model::checkpoint::load(&ckpt).unwrap();
+    let settings = mdqn_learn::CheckpointSettings::of(&loaded.metadata).unwrap();
+    assert_eq!(settings.preprocessor.depth.far_mm, 2000.0);
+    assert_eq!(settings.fusion, mdqn_model::Normalisation::SumRatio);
+    let mut m = loaded.model;
+    m.set_precision(settings.precision);
+    let set = mdqn_learn::eval::simulator_test_set(1, &settings.preprocessor.depth).unwrap();
+    let e = mdqn_learn::eval::evaluate(&mut m, &set, settings.fusion).unwrap();
+    assert_eq!(json["evaluation"], serde_json::to_value(&e).unwrap());
+    // A run whose recorded experiment no longer matches its checkpoints is refused.
+    let config = run.join("config.toml");
+    let text = std::fs::read_to_string(&config).unwrap();
+    std::fs::write(
+        &config,
+        text.replace("depth_far_mm = 2000.0", "depth_far_mm = 2500.0"),
+    )
+    .unwrap();
+    let out = mdqn()
+        .args(["eval", "--seeds", "1", "--validation-seeds", "0", "--curve"])
+        .arg(&run)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success()
+            && err.contains(
+                "episode_0.safetensors: its networks were trained on states preprocessed as"
+            ),
+        "{err}"
+    );
+}

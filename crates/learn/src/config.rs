@@ -241,23 +241,30 @@ impl ExperimentConfig {
             .trim()
             .split_once('.')
             .ok_or_else(|| format!("{key:?}: expected section.key"))?;
-        let text = format!("[{section}]\n{field} = {}\n", value.trim());
+        let (section, field, raw) = (section.trim(), field.trim(), value.trim());
         let current = toml::to_string(self).map_err(|e| e.to_string())?;
         let mut base: toml::Table = toml::from_str(&current).map_err(|e| e.to_string())?;
-        let user: toml::Table =
-            toml::from_str(&text).map_err(|e| format!("{assignment:?}: {e}"))?;
-        for (k, v) in user {
-            if let (Some(toml::Value::Table(b)), toml::Value::Table(u)) = (base.get_mut(&k), v) {
-                for (f, val) in u {
-                    if !b.contains_key(&f) {
-                        return Err(format!("no setting {k}.{f}"));
-                    }
-                    b.insert(f, val);
-                }
-            } else {
-                return Err(format!("no section [{k}]"));
-            }
-        }
+        let sections: Vec<String> = base.keys().cloned().collect();
+        let Some(toml::Value::Table(b)) = base.get_mut(section) else {
+            return Err(format!(
+                "no section [{section}]{}",
+                nearest(section, &sections)
+            ));
+        };
+        let Some(old) = b.get(field) else {
+            let fields: Vec<String> = b.keys().map(|f| format!("{section}.{f}")).collect();
+            return Err(format!(
+                "no setting {section}.{field}{}",
+                nearest(&format!("{section}.{field}"), &fields)
+            ));
+        };
+        // A TOML value; for a text setting, bare text too (`policy.fusion=sum-ratio`).
+        let val = match toml::from_str::<toml::Table>(&format!("v = {raw}\n")) {
+            Ok(mut t) => t.remove("v").expect("parsed v"),
+            Err(_) if old.is_str() => toml::Value::String(raw.to_string()),
+            Err(e) => return Err(format!("{assignment:?}: {e}")),
+        };
+        b.insert(field.to_string(), val);
         *self = toml::Value::Table(base)
             .try_into()
             .map_err(|e: toml::de::Error| format!("{assignment:?}: {e}"))?;
@@ -518,5 +525,54 @@ impl ExperimentConfig {
     /// The TOML text of this configuration.
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("serialisable")
+    }
+}
+
+/// ", did you mean X?" for the candidate nearest `name` (by edit distance),
+/// if one is near enough; else nothing.
+fn nearest(name: &str, candidates: &[String]) -> String {
+    fn distance(a: &str, b: &str) -> usize {
+        let b: Vec<char> = b.chars().collect();
+        let mut row: Vec<usize> = (0..=b.len()).collect();
+        for (i, ca) in a.chars().enumerate() {
+            let mut prev = row[0];
+            row[0] = i + 1;
+            for (j, &cb) in b.iter().enumerate() {
+                let here = row[j + 1];
+                row[j + 1] = (prev + usize::from(ca != cb)).min(row[j] + 1).min(here + 1);
+                prev = here;
+            }
+        }
+        row[b.len()]
+    }
+    candidates
+        .iter()
+        .map(|c| (distance(name, c), c))
+        .min()
+        .filter(|(d, _)| *d <= name.chars().count().div_ceil(3).max(2))
+        .map_or(String::new(), |(_, c)| format!("; did you mean {c}?"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::ExperimentConfig;
+
+    #[test]
+    fn text_settings_take_bare_text_and_unknown_keys_suggest_the_nearest() {
+        let mut c = ExperimentConfig::default();
+        c.set("policy.fusion=sum-ratio").unwrap();
+        assert_eq!(c.policy.fusion, "sum-ratio");
+        c.set("policy.fusion = \"softmax\"").unwrap();
+        assert_eq!(c.policy.fusion, "softmax");
+        let e = c.set("policy.fusoin=softmax").unwrap_err();
+        assert!(e.contains("did you mean policy.fusion?"), "{e}");
+        let e = c.set("polcy.fusion=softmax").unwrap_err();
+        assert!(e.contains("did you mean policy?"), "{e}");
+        let e = c.set("training.gamma=fast").unwrap_err();
+        assert!(e.contains("training.gamma=fast"), "{e}");
+        assert!(c
+            .set("policy.zzzzzzzz=1")
+            .unwrap_err()
+            .ends_with("no setting policy.zzzzzzzz"));
     }
 }

@@ -39,6 +39,15 @@ impl std::str::FromStr for Normalisation {
     }
 }
 
+impl std::fmt::Display for Normalisation {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Softmax => "softmax",
+            Self::SumRatio => "sum-ratio",
+        })
+    }
+}
+
 /// A fused decision's values.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Fused {

@@ -109,7 +109,9 @@ fn why(base: &Path, dir: &Path) -> String {
 
 /// Gathers every run of the plan.
 fn gather(base: &Path, plan: &Plan, eval_seeds: u64) -> Result<Vec<Gathered>> {
-    let set = crate::eval::test_set("sim", eval_seeds)?;
+    // One test set per preprocessing among the runs (a sweep of one
+    // experiment has one), each made as that run's networks saw states.
+    let mut sets: Vec<(mdqn_frames::Preprocessor, Vec<eval::TestState>)> = Vec::new();
     let mut out = Vec::new();
     for a in &plan.runs {
         let dir = base.join(&a.dir);
@@ -136,7 +138,15 @@ fn gather(base: &Path, plan: &Plan, eval_seeds: u64) -> Result<Vec<Gathered>> {
                 .with_context(|| format!("loading {}", ckpt.display()))?
                 .model;
             m.set_precision(cfg.precisions());
-            Some(eval::evaluate(&mut m, &set, cfg.fusion())?)
+            let pre = cfg.preprocessor();
+            let k = match sets.iter().position(|(p, _)| *p == pre) {
+                Some(k) => k,
+                None => {
+                    sets.push((pre, crate::eval::test_set("sim", eval_seeds, &pre.depth)?));
+                    sets.len() - 1
+                }
+            };
+            Some(eval::evaluate(&mut m, &sets[k].1, cfg.fusion())?)
         } else {
             None
         };
