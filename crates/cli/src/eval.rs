@@ -24,6 +24,10 @@ pub struct EvalArgs {
     /// Evaluate every episode's checkpoint of a run (the paper's Fig. 4).
     #[arg(long, conflicts_with = "oracle")]
     curve: Option<PathBuf>,
+    /// Where `--curve` writes curve.csv, curve.svg and curve.png (default:
+    /// the run directory).
+    #[arg(long, requires = "curve")]
+    out: Option<PathBuf>,
     /// Test set: `sim` (the scenario catalogue with held-out seeds), or a
     /// dataset whose states were judged (`mdqn dataset judge`, or recorded
     /// from the simulator with its ground truth).
@@ -234,7 +238,9 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         let fusion = args.fusion.unwrap_or(fusion);
         let set = test_set(set_name, args.seeds, &pre.depth)?;
         let validation = validation_set(args.validation_seeds, &pre.depth)?;
-        let points = curve(run, &pre, &set, validation.as_deref(), fusion)?;
+        let out = args.out.as_deref().unwrap_or(run);
+        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+        let points = curve(run, out, &pre, &set, validation.as_deref(), fusion)?;
         let last = points.last().expect("curve has a checkpoint");
         println!("Table I of the last episode ({}):", last.episode);
         print!("{}", eval::table(&last.test));
@@ -379,9 +385,10 @@ pub fn chosen(points: &[CurvePoint]) -> Option<&CurvePoint> {
 
 /// Evaluates every episode's checkpoint of a run on the test set (the
 /// paper's Fig. 4) and on the validation set, and writes `curve.csv`,
-/// `curve.svg` and `curve.png` into it.
+/// `curve.svg` and `curve.png` into `out`.
 pub fn curve(
     run: &Path,
+    out: &Path,
     pre: &Preprocessor,
     set: &[TestState],
     validation: Option<&[TestState]>,
@@ -432,7 +439,7 @@ pub fn curve(
         y: "accuracy (%)",
         series,
     };
-    figure.write(run, "curve", &pts)?;
+    figure.write(out, "curve", &pts)?;
     Ok(points)
 }
 

@@ -133,6 +133,7 @@ pub fn read_grades(path: &Path, judge: &str) -> Result<(Vec<Graded>, usize)> {
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let mut out = Vec::new();
     let mut ungraded = 0;
+    let mut rows: std::collections::BTreeMap<(i64, i64), usize> = Default::default();
     for (i, line) in text.lines().enumerate() {
         let line = line.trim();
         if line.is_empty() || (i == 0 && line.starts_with("episode")) {
@@ -149,6 +150,12 @@ pub fn read_grades(path: &Path, judge: &str) -> Result<(Vec<Graded>, usize)> {
                 .with_context(|| format!("{}: {what} {v:?} is not a number", at()))
         };
         let (e, s) = (num(f[0], "episode")?, num(f[1], "step")?);
+        if let Some(first) = rows.insert((e, s), i + 1) {
+            bail!(
+                "{}: day {e}, step {s} is graded again (first on line {first}); keep one row per state",
+                at()
+            );
+        }
         match parse_actions(f[2]).map_err(|m| anyhow::anyhow!("{}: {m}", at()))? {
             None => ungraded += 1,
             Some(appropriate) => out.push((
@@ -300,4 +307,27 @@ pub fn agreement(dataset: &Path) -> Result<()> {
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::read_grades;
+
+    #[test]
+    fn a_state_graded_twice_is_refused_naming_both_lines() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("grades.csv");
+        std::fs::write(
+            &f,
+            "episode,step,actions,note\n1,5,wait,\n1,6,look,\n1,5,handshake,\n",
+        )
+        .unwrap();
+        let e = format!("{:#}", read_grades(&f, "ann").unwrap_err());
+        assert!(
+            e.contains("grades.csv:4: day 1, step 5 is graded again (first on line 2)"),
+            "{e}"
+        );
+        std::fs::write(&f, "episode,step,actions,note\n1,5,wait,\n1,6,look,\n").unwrap();
+        assert_eq!(read_grades(&f, "ann").unwrap().0.len(), 2);
+    }
 }

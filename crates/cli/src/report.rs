@@ -71,7 +71,7 @@ pub fn report(args: ReportArgs) -> Result<()> {
         format!("judged states of {}", args.test)
     };
     let validation = crate::eval::validation_set(args.validation_seeds, &pre.depth)?;
-    let curve = crate::eval::curve(&args.run, &pre, &set, validation.as_deref(), fusion)?;
+    let curve = crate::eval::curve(&args.run, &out, &pre, &set, validation.as_deref(), fusion)?;
     let last_point = curve.last().context("the run has no episode checkpoint")?;
     let (last, e) = (last_point.episode, &last_point.test);
     let chosen = crate::eval::chosen(&curve);
@@ -145,10 +145,6 @@ pub fn report(args: ReportArgs) -> Result<()> {
             100.0 * e.gray.per_scenario[k],
             100.0 * e.depth.per_scenario[k]
         )?;
-    }
-    for f in ["curve.svg", "curve.png"] {
-        std::fs::copy(args.run.join(f), out.join(f))
-            .with_context(|| format!("copying {} into {}", f, out.display()))?;
     }
     writeln!(
         md,

@@ -448,10 +448,10 @@ fn train_killed_at_random_moments_resumes_to_the_same_weights() {
         12 * 6,
         "four frames and a bar chart (SVG and PNG) per scenario"
     );
-    for f in ["curve.csv", "report/curve.svg", "report/curve.png"] {
+    for f in ["report/curve.csv", "report/curve.svg", "report/curve.png"] {
         assert!(straight.join(f).exists(), "no {f}");
     }
-    let csv = std::fs::read_to_string(straight.join("curve.csv")).unwrap();
+    let csv = std::fs::read_to_string(straight.join("report/curve.csv")).unwrap();
     assert!(
         csv.starts_with("episode,mdqn,grey,depth,validation_mdqn\n"),
         "{csv}"
@@ -847,4 +847,85 @@ fn eval_makes_test_states_as_the_checkpoint_records() {
             ),
         "{err}"
     );
+}
+
+#[test]
+fn a_run_on_read_only_storage_can_be_read_and_reported_elsewhere() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    run_ok(
+        mdqn()
+            .arg("train")
+            .args(support::tiny_experiment(1))
+            .args(["--eval-seeds", "0", "--run"])
+            .arg(&run),
+    );
+    // A copy whose write-ahead log still holds commits (junk stands for them).
+    let logged = dir.path().join("logged");
+    std::fs::create_dir(&logged).unwrap();
+    std::fs::copy(run.join("dataset.sqlite"), logged.join("dataset.sqlite")).unwrap();
+    std::fs::write(logged.join("dataset.sqlite-wal"), [1u8; 64]).unwrap();
+    let elsewhere = dir.path().join("elsewhere");
+    let exe = env!("CARGO_BIN_EXE_mdqn");
+    let ds = run.join("dataset.sqlite");
+    let ckpt = run.join("checkpoints/latest.safetensors");
+    // Mounted read-only in a mount namespace of its own, as a lab's shared
+    // archive or a DVD would be.
+    let script = format!(
+        "set -e; for d in '{run}' '{logged}'; do mount --bind \"$d\" \"$d\"; mount -o remount,bind,ro \"$d\"; done; \
+         ! touch '{run}/probe' 2>/dev/null; \
+         '{exe}' dataset info '{ds}'; '{exe}' dataset verify '{ds}'; \
+         '{exe}' eval --checkpoint '{ckpt}' --test '{ds}'; \
+         '{exe}' report '{run}' --out '{elsewhere}' --seeds 1 --validation-seeds 0 --rollouts 0; \
+         if '{exe}' dataset info '{logged}/dataset.sqlite' 2>'{elsewhere}/err'; then exit 9; fi; cat '{elsewhere}/err'",
+        run = run.display(),
+        logged = logged.display(),
+        ds = ds.display(),
+        ckpt = ckpt.display(),
+        elsewhere = elsewhere.display(),
+    );
+    let in_namespace = |script: &str| {
+        Command::new("unshare")
+            .args(["-m", "--propagation", "private", "--", "sh", "-c", script])
+            .output()
+    };
+    // Whether this machine lets a test make a read-only mount at all.
+    let probe = format!(
+        "mount --bind '{d}' '{d}' && mount -o remount,bind,ro '{d}'",
+        d = logged.display()
+    );
+    match in_namespace(&probe) {
+        Ok(o) if o.status.success() => {}
+        other => {
+            let why = match other {
+                Ok(o) => String::from_utf8_lossy(&o.stderr).to_string(),
+                Err(e) => e.to_string(),
+            };
+            assert!(
+                std::env::var_os("MDQN_REQUIRE_MOUNTNS").is_none(),
+                "MDQN_REQUIRE_MOUNTNS is set but no read-only mount can be made: {why}"
+            );
+            eprintln!("skipped: no read-only mount can be made here ({why})");
+            return;
+        }
+    }
+    let out = in_namespace(&script).unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(out.status.success(), "{text}");
+    for part in [
+        "1 episodes, 8 steps",
+        "sound (8 steps",
+        "judged states",
+        "Accuracy",
+        "holds commits not yet in the file: copy the dataset with its -wal file",
+    ] {
+        assert!(text.contains(part), "{part:?} missing from\n{text}");
+    }
+    assert!(elsewhere.join("report.md").exists());
+    assert!(elsewhere.join("curve.csv").exists());
+    assert!(!run.join("report").exists() && !run.join("curve.csv").exists());
 }

@@ -586,11 +586,19 @@ impl Dataset {
             path: path.to_path_buf(),
             source,
         };
-        let conn = Connection::open_with_flags(path, flags | OpenFlags::SQLITE_OPEN_NO_MUTEX)
-            .map_err(e)?;
-        let version: i64 = conn
-            .query_row("PRAGMA user_version", [], |r| r.get(0))
-            .map_err(e)?;
+        let read_only = flags.contains(OpenFlags::SQLITE_OPEN_READ_ONLY);
+        let opened = Connection::open_with_flags(path, flags | OpenFlags::SQLITE_OPEN_NO_MUTEX)
+            .and_then(|c| {
+                let v: i64 = c.query_row("PRAGMA user_version", [], |r| r.get(0))?;
+                Ok((c, v))
+            });
+        let (conn, version) = match opened {
+            Ok(cv) => cv,
+            // On read-only storage SQLite cannot make the WAL's shared-memory
+            // file; nothing can write there, so the file can be read as immutable.
+            Err(_) if read_only && !writable_dir(path) => Self::open_immutable(path)?,
+            Err(err) => return Err(e(err)),
+        };
         if !(1..=SCHEMA_VERSION).contains(&version) {
             return Err(DataError::Invalid {
                 path: path.to_path_buf(),
@@ -599,7 +607,7 @@ impl Dataset {
                 ),
             });
         }
-        let writable = !flags.contains(OpenFlags::SQLITE_OPEN_READ_ONLY);
+        let writable = !read_only;
         if writable {
             Self::configure(&conn).map_err(e)?;
             if version < SCHEMA_VERSION {
@@ -620,6 +628,45 @@ impl Dataset {
             has_states: writable || version >= 2,
             has_judgements: writable || version >= 3,
         })
+    }
+
+    /// Opens a dataset on read-only storage as an immutable file, unless its
+    /// write-ahead log holds commits that are not in the file yet.
+    fn open_immutable(path: &Path) -> Result<(Connection, i64), DataError> {
+        let mut wal = path.as_os_str().to_owned();
+        wal.push("-wal");
+        if std::fs::metadata(&wal).is_ok_and(|m| m.len() > 0) {
+            return Err(DataError::Invalid {
+                path: path.to_path_buf(),
+                message: format!(
+                    "is on read-only storage and its write-ahead log {} holds commits not yet in the file: copy the dataset with its -wal file to writable storage and open the copy",
+                    Path::new(&wal).display()
+                ),
+            });
+        }
+        let mut uri = String::from("file:");
+        for c in path.to_string_lossy().chars() {
+            match c {
+                '?' | '#' | '%' => uri += &format!("%{:02X}", c as u32),
+                c => uri.push(c),
+            }
+        }
+        uri += "?immutable=1";
+        let sql = |source| DataError::Sqlite {
+            path: path.to_path_buf(),
+            source,
+        };
+        let conn = Connection::open_with_flags(
+            &uri,
+            OpenFlags::SQLITE_OPEN_READ_ONLY
+                | OpenFlags::SQLITE_OPEN_URI
+                | OpenFlags::SQLITE_OPEN_NO_MUTEX,
+        )
+        .map_err(sql)?;
+        let v = conn
+            .query_row("PRAGMA user_version", [], |r| r.get(0))
+            .map_err(sql)?;
+        Ok((conn, v))
     }
 
     fn configure(conn: &Connection) -> rusqlite::Result<()> {
@@ -1419,4 +1466,24 @@ fn insert_states(
         ])?;
     }
     Ok(())
+}
+
+/// Whether a file can be created beside `path` (false on read-only storage).
+fn writable_dir(path: &Path) -> bool {
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    let probe = dir.join(format!(".mdqn-write-probe-{}", std::process::id()));
+    match std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&probe)
+    {
+        Ok(_) => {
+            let _ = std::fs::remove_file(&probe);
+            true
+        }
+        Err(_) => false,
+    }
 }
