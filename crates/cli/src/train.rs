@@ -88,6 +88,11 @@ pub struct ExperimentArgs {
     /// Any other setting, as section.key=value (repeatable).
     #[arg(long = "set")]
     sets: Vec<String>,
+    /// Weights to start a new run from: an mdqn checkpoint, or a plain
+    /// safetensors file of PyTorch names (`gray.conv1.weight`, …); their
+    /// online weights, with targets = online and a fresh optimiser.
+    #[arg(long, value_name = "CHECKPOINT")]
+    start: Option<PathBuf>,
     /// Also write TensorBoard event files into RUN/tensorboard.
     #[arg(long)]
     tensorboard: bool,
@@ -140,6 +145,14 @@ impl ExperimentArgs {
         }
         if let Some(v) = self.seed {
             sets.push(format!("experiment.seed={v}"));
+        }
+        if let Some(p) = &self.start {
+            let abs =
+                std::fs::canonicalize(p).with_context(|| format!("--start {}", p.display()))?;
+            sets.push(format!(
+                "experiment.start={}",
+                serde_json::to_string(&abs.to_string_lossy())?
+            ));
         }
         if let Some(v) = penalty {
             sets.push(format!("reward.penalty={v:?}"));

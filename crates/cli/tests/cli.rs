@@ -929,3 +929,69 @@ fn a_run_on_read_only_storage_can_be_read_and_reported_elsewhere() {
     assert!(elsewhere.join("curve.csv").exists());
     assert!(!run.join("report").exists() && !run.join("curve.csv").exists());
 }
+
+#[test]
+fn a_run_starts_from_plain_pytorch_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("m.safetensors");
+    run_ok(mdqn().args(["init", "--seed", "11", "--out"]).arg(&ckpt));
+    // As PyTorch would save them: the online weights under their names, nothing else.
+    let bytes = std::fs::read(&ckpt).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let online: Vec<(String, safetensors::tensor::TensorView)> = st
+        .tensors()
+        .into_iter()
+        .filter(|(k, _)| k.starts_with("gray.") || k.starts_with("depth."))
+        .collect();
+    assert_eq!(online.len(), 20);
+    let plain = dir.path().join("plain.safetensors");
+    safetensors::serialize_to_file(online.clone(), None, &plain).unwrap();
+    let run = dir.path().join("run");
+    let args = |start: &Path, run: &Path| {
+        let mut v = vec!["train".to_string()];
+        v.extend(support::tiny_experiment(1));
+        v.extend(["--eval-seeds", "0", "--start"].map(String::from));
+        v.push(start.display().to_string());
+        v.push("--run".into());
+        v.push(run.display().to_string());
+        v
+    };
+    run_ok(mdqn().args(args(&plain, &run)));
+    let first =
+        mdqn_model::checkpoint::load(&run.join("checkpoints/episode_0.safetensors")).unwrap();
+    let tensors = mdqn_model::checkpoint::tensors_of(&first.model);
+    for (name, view) in &online {
+        let want: Vec<f32> = view
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+            .collect();
+        assert_eq!(tensors[name].1, want, "{name}");
+        assert_eq!(tensors[&format!("target.{name}")].1, want, "target.{name}");
+    }
+    let latest = mdqn_model::checkpoint::load(&run.join("checkpoints/latest.safetensors")).unwrap();
+    let streams = &latest.metadata[mdqn_model::provenance::STREAMS_KEY];
+    assert!(
+        streams.contains(&format!(
+            "starting from {}",
+            std::fs::canonicalize(&plain).unwrap().display()
+        )),
+        "{streams}"
+    );
+    // The run's start is part of its settings: another is refused.
+    let out = mdqn().args(args(&ckpt, &run)).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("experiment.start"), "{err}");
+    // A file without a trained or imported stream is no start.
+    let out = mdqn()
+        .args(args(&ckpt, &dir.path().join("other")))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("holds no trained or imported stream"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}

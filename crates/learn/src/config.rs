@@ -25,7 +25,8 @@ section!(Experiment {
     seed: u64,
     streams: String,
     tensorboard: bool,
-    durability: DurabilitySetting
+    durability: DurabilitySetting,
+    start: String
 });
 section!(Policy {
     epsilon_start: f64,

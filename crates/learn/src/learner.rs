@@ -336,7 +336,7 @@ impl Run {
             let finished: Option<EpisodeFigures> = note(&l.metadata, "finished_episode");
             (l.model, progress, tally, finished)
         } else {
-            let model = Mdqn::new(cfg.experiment.seed, Self::rmsprop(&cfg));
+            let model = Self::first_model(&cfg)?;
             (
                 model,
                 Progress {
@@ -471,6 +471,47 @@ impl Run {
         Ok(())
     }
 
+    /// A new run's model: Torch7's initialisation from the seed, with the
+    /// online weights of `experiment.start`'s learned streams where given
+    /// (targets = online, a fresh optimiser).
+    fn first_model(cfg: &ExperimentConfig) -> Result<Mdqn, LearnError> {
+        let mut model = Mdqn::new(cfg.experiment.seed, Self::rmsprop(cfg));
+        let start = &cfg.experiment.start;
+        if start.is_empty() {
+            return Ok(model);
+        }
+        let path = Path::new(start);
+        let from = checkpoint::load(path)?;
+        let origins = Provenance::from_metadata(&from.metadata).map_err(|m| LearnError::Run {
+            path: path.to_path_buf(),
+            message: m,
+        })?;
+        let mut taken = Vec::new();
+        for kind in StreamKind::BOTH {
+            if origins.get(kind).is_learned() {
+                mdqn_model::dqn::copy_params(
+                    from.model.stream(kind).online.as_ref(),
+                    model.stream_mut(kind).online.as_mut(),
+                );
+                taken.push(kind.name());
+            }
+        }
+        if taken.is_empty() {
+            return Err(LearnError::Run {
+                path: path.to_path_buf(),
+                message: "holds no trained or imported stream to start from (experiment.start)"
+                    .into(),
+            });
+        }
+        model.sync_targets();
+        tracing::info!(
+            "starting from the {} weights of {} (targets = online, a fresh optimiser)",
+            taken.join(" and "),
+            path.display()
+        );
+        Ok(model)
+    }
+
     /// Where the streams come from: those the experiment trains are the
     /// run's, however many updates they have had; the others stay as
     /// initialised.
@@ -483,11 +524,15 @@ impl Run {
         for (kind, used) in [(StreamKind::Gray, use_g), (StreamKind::Depth, use_d)] {
             if used {
                 let updates = self.model.stream(kind).optimizer.updates;
+                let start = match self.cfg.experiment.start.as_str() {
+                    "" => String::new(),
+                    s => format!(", starting from {s}"),
+                };
                 p.set(
                     kind,
                     Origin::Trained {
                         from: format!(
-                            "mdqn train {}, seed {seed}, {updates} updates",
+                            "mdqn train {}, seed {seed}, {updates} updates{start}",
                             self.dir.display()
                         ),
                     },
