@@ -86,7 +86,7 @@ fn forward_row(
     yrow: &mut [f32],
 ) {
     #[cfg(target_arch = "x86_64")]
-    if isa == Isa::Avx512 && super::x86::forward_row(g, xrow, w, bias, relu, yrow) {
+    if isa.avx512() && super::x86::forward_row(g, xrow, w, bias, relu, yrow) {
         return;
     }
     let _ = isa;
@@ -120,7 +120,7 @@ pub(crate) fn weight_grad(isa: Isa, g: &Geom, x: &[f32], dy: &[f32], dw: &mut [f
 
 fn weight_grad_row(isa: Isa, g: &Geom, xs: &[f32], dys: &[f32], kh: usize, dw_kh: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if isa == Isa::Avx512 && super::x86::weight_grad_row(g, xs, dys, kh, dw_kh) {
+    if isa.avx512() && super::x86::weight_grad_row(g, xs, dys, kh, dw_kh) {
         return;
     }
     let _ = isa;

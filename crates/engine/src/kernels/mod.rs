@@ -141,6 +141,12 @@ impl Isa {
         }
     }
 
+    /// Whether the AVX-512 fp32 kernels run (with AMX, everything that is
+    /// not a bf16 tile product runs on them).
+    pub(crate) fn avx512(self) -> bool {
+        matches!(self, Isa::Avx512 | Isa::Amx)
+    }
+
     /// Whether `precision` runs bf16 kernels with these instructions.
     pub(crate) fn bf16(self, precision: Precision) -> bool {
         self == Isa::Amx && precision == Precision::Bf16
