@@ -10,7 +10,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use mdqn_frames::{DepthRange, Preprocessor};
 use mdqn_learn::eval::{self, Decisions, Evaluation, TestState};
 use mdqn_learn::oracle::{Discount, Oracle, OracleConfig, Relevant};
-use mdqn_learn::{CheckpointSettings, ExperimentConfig, Run};
+use mdqn_learn::{CheckpointSettings, ExperimentConfig, Run, RunDir};
 use mdqn_model::checkpoint;
 use mdqn_model::fusion::Normalisation;
 use mdqn_sim::Simulator;
@@ -175,7 +175,7 @@ pub(crate) fn load_acting(path: &Path) -> Result<(mdqn_model::Mdqn, CheckpointSe
 /// The preprocessing and fusion a run's networks were trained and acted
 /// with: its recorded experiment, else its last checkpoint's metadata.
 pub fn run_settings(run: &Path) -> Result<(Preprocessor, Normalisation)> {
-    let config = run.join(mdqn_learn::learner::CONFIG_FILE);
+    let config = RunDir::new(run).config();
     if config.exists() {
         let cfg = ExperimentConfig::from_recorded_file(&config)?;
         return Ok((cfg.preprocessor(), cfg.fusion()));
@@ -201,27 +201,17 @@ fn same_preprocessing(path: &Path, recorded: &Preprocessor, set: &Preprocessor) 
     Ok(())
 }
 
-/// The experiment file a checkpoint's run holds, if it is in one
-/// (RUN/checkpoints/<name>.safetensors).
-fn run_config_of(ckpt: &Path) -> Option<PathBuf> {
-    let dir = ckpt.parent()?;
-    if dir.file_name()? != "checkpoints" {
-        return None;
-    }
-    let p = dir.parent()?.join("config.toml");
-    p.exists().then_some(p)
-}
-
 impl EvalArgs {
     /// The experiment whose reward and γ the oracle uses, and where it came from.
     fn experiment(&self) -> Result<(ExperimentConfig, String)> {
-        let from = self
-            .config
-            .clone()
-            .or_else(|| self.checkpoint.as_deref().and_then(run_config_of));
-        let (mut cfg, mut what) = match from {
-            Some(p) => (ExperimentConfig::from_file(&p)?, p.display().to_string()),
-            None => (ExperimentConfig::default(), "the paper's protocol".into()),
+        let run = self.checkpoint.as_deref().and_then(RunDir::of_checkpoint);
+        let (mut cfg, mut what) = match (&self.config, run) {
+            (Some(p), _) => (ExperimentConfig::from_file(p)?, p.display().to_string()),
+            (None, Some(run)) => (
+                ExperimentConfig::from_recorded_file(&run.config())?,
+                run.config().display().to_string(),
+            ),
+            (None, None) => (ExperimentConfig::default(), "the paper's protocol".into()),
         };
         for s in &self.sets {
             cfg.set(s).map_err(anyhow::Error::msg)?;
@@ -328,23 +318,15 @@ pub fn eval(args: EvalArgs) -> Result<()> {
 }
 
 fn episode_checkpoints(run: &Path) -> Result<Vec<(u64, PathBuf)>> {
-    let dir = run.join("checkpoints");
-    let mut v: Vec<(u64, PathBuf)> = std::fs::read_dir(&dir)
-        .with_context(|| format!("reading {}", dir.display()))?
-        .filter_map(|e| e.ok())
-        .filter_map(|e| {
-            let name = e.file_name().to_string_lossy().into_owned();
-            let k = name
-                .strip_prefix("episode_")?
-                .strip_suffix(".safetensors")?
-                .parse()
-                .ok()?;
-            Some((k, e.path()))
-        })
-        .collect();
-    v.sort();
+    let dir = RunDir::new(run);
+    let v = dir
+        .episode_checkpoints()
+        .with_context(|| format!("reading {}", dir.checkpoints().display()))?;
     if v.is_empty() {
-        bail!("{} holds no episode checkpoints", dir.display());
+        bail!(
+            "{} holds no episode checkpoints",
+            dir.checkpoints().display()
+        );
     }
     Ok(v)
 }

@@ -47,10 +47,16 @@ pub fn report(args: ReportArgs) -> Result<()> {
     if args.run.join(crate::sweep::PLAN_FILE).exists() {
         return crate::sweep::sweep_report(&args.run, args.seeds, args.out.as_deref());
     }
-    let out = args.out.clone().unwrap_or_else(|| args.run.join("report"));
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| mdqn_learn::RunDir::new(&args.run).report());
     std::fs::create_dir_all(out.join("examples"))
         .with_context(|| format!("creating {}", out.display()))?;
-    let cfg = mdqn_learn::ExperimentConfig::from_file(&args.run.join("config.toml")).ok();
+    let cfg = mdqn_learn::ExperimentConfig::from_recorded_file(
+        &mdqn_learn::RunDir::new(&args.run).config(),
+    )
+    .ok();
     let oracle_cfg = match (&cfg, args.test == "sim") {
         (Some(c), true) => args.rollouts.oracle(c)?,
         _ => None,
@@ -178,11 +184,8 @@ pub fn report(args: ReportArgs) -> Result<()> {
     }
     md += &last_episodes_summary(&curve, 5);
     md += &episode_log(&args.run)?;
-    let (mut model, _) = crate::eval::load_acting(
-        &args
-            .run
-            .join(format!("checkpoints/episode_{last}.safetensors")),
-    )?;
+    let (mut model, _) =
+        crate::eval::load_acting(&mdqn_learn::RunDir::new(&args.run).episode_checkpoint(last))?;
     writeln!(md, "\n## Example decisions (Fig. 5)\n\nFirst and last grey and depth frame of a state, the fused Q-values normalised, the chosen action filled, the appropriate ones ticked.\n")?;
     writeln!(md, "| scenario | grey (first, last) | depth (first, last) | fused Q-values | decision |\n|---|---|---|---|---|")?;
     for (i, s) in examples(&set).into_iter().enumerate() {
@@ -228,7 +231,7 @@ pub fn report(args: ReportArgs) -> Result<()> {
 
 /// The run's `episodes.jsonl` as a table.
 fn episode_log(run: &Path) -> Result<String> {
-    let path = run.join("episodes.jsonl");
+    let path = mdqn_learn::RunDir::new(run).episode_log();
     let Ok(text) = std::fs::read_to_string(&path) else {
         return Ok(String::new());
     };

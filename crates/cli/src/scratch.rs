@@ -177,8 +177,7 @@ impl Scratch {
         if !ahead {
             return Ok(());
         }
-        let ckpts = self.run.join(learner::CHECKPOINTS_DIR);
-        let back = ckpts.join(format!("episode_{whole}.safetensors"));
+        let back = mdqn_learn::RunDir::new(&self.run).episode_checkpoint(whole);
         let bytes = std::fs::read(&back).with_context(|| {
             format!(
                 "the dataset's last copy holds episodes 1 to {whole}, the latest checkpoint is at \

@@ -282,7 +282,7 @@ pub fn environment(
 /// existing run's own, which the options may not change (they were once
 /// dropped silently), except that with --extend --episodes may add episodes.
 fn run_config(args: &TrainArgs, dir: &std::path::Path) -> Result<ExperimentConfig> {
-    let stored_path = dir.join("config.toml");
+    let stored_path = mdqn_learn::RunDir::new(dir).config();
     if !stored_path.exists() {
         return args.experiment.config(args.penalty);
     }
@@ -431,11 +431,12 @@ pub fn train(args: TrainArgs) -> Result<()> {
         let _ = std::io::stdout().flush();
         std::process::exit(if terminated { EXIT_TERMINATED } else { 130 });
     } else {
-        println!("done: checkpoints in {}", dir.join("checkpoints").display());
+        let run_dir = mdqn_learn::RunDir::new(&dir);
+        println!("done: checkpoints in {}", run_dir.checkpoints().display());
         if cfg.environment.kind == "simulator" && args.eval_seeds > 0 {
             // Table I of the final agent on held-out simulator states.
             let set = crate::eval::test_set("sim", args.eval_seeds, &cfg.preprocessor().depth)?;
-            let mut m = checkpoint::load(&dir.join("checkpoints/latest.safetensors"))?.model;
+            let mut m = checkpoint::load(&run_dir.latest())?.model;
             m.set_precision(cfg.precisions());
             let e = eval::evaluate(&mut m, &set, cfg.fusion())?;
             println!("Table I on {} held-out simulator states:", set.len());

@@ -42,6 +42,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::config::ExperimentConfig;
+use crate::run_dir::RunDir;
 
 /// What can stop a run.
 #[derive(Debug, thiserror::Error)]
@@ -188,18 +189,11 @@ pub struct Run {
 /// the episode just done (the next episode's start, or done).
 pub type EpisodeHook = Box<dyn FnMut(&Dataset, Progress) -> Result<(), LearnError>>;
 
-/// The experiment file of a run directory.
-pub const CONFIG_FILE: &str = "config.toml";
-/// The dataset of a run directory.
-pub const DATASET_FILE: &str = "dataset.sqlite";
-/// The checkpoints of a run directory.
-pub const CHECKPOINTS_DIR: &str = "checkpoints";
-/// The per-episode figures of a run directory.
-pub const EPISODE_LOG: &str = "episodes.jsonl";
+pub use crate::run_dir::{CHECKPOINTS_DIR, CONFIG_FILE, DATASET_FILE, EPISODE_LOG, LOCK_FILE};
 
 /// The latest checkpoint of the run in `dir` (where it stands).
 pub fn latest_checkpoint(dir: &Path) -> PathBuf {
-    dir.join(CHECKPOINTS_DIR).join("latest.safetensors")
+    RunDir::new(dir).latest()
 }
 
 /// Where the run in `dir` stands, from its latest checkpoint; `None` for a
@@ -259,10 +253,6 @@ impl Run {
         }
     }
 
-    fn ckpt_dir(dir: &Path) -> PathBuf {
-        dir.join(CHECKPOINTS_DIR)
-    }
-
     /// Opens the run in `dir`: a new one with `cfg`, or the one there, which
     /// continues where it stopped (its own configuration is kept).
     pub fn open(dir: &Path, cfg: ExperimentConfig) -> Result<Run, LearnError> {
@@ -283,7 +273,8 @@ impl Run {
             path: path.to_path_buf(),
             message,
         };
-        std::fs::create_dir_all(Self::ckpt_dir(dir)).map_err(|e| run_err(dir, e.to_string()))?;
+        std::fs::create_dir_all(RunDir::new(dir).checkpoints())
+            .map_err(|e| run_err(dir, e.to_string()))?;
         let lock = lock_run_dir(dir)?;
         stage().map_err(|m| run_err(dir, m))?;
         let cfg_path = dir.join(CONFIG_FILE);
@@ -361,7 +352,7 @@ impl Run {
             _ => progress,
         };
         let events = if cfg.experiment.tensorboard {
-            let tb = dir.join("tensorboard");
+            let tb = RunDir::new(dir).tensorboard();
             Some(EventWriter::create(&tb).map_err(|e| run_err(&tb, e.to_string()))?)
         } else {
             None
@@ -381,8 +372,8 @@ impl Run {
             after_episode: None,
         };
         if !latest.exists() {
-            run.save("episode_0")?;
-            run.save("latest")?;
+            run.save(&RunDir::episode_name(0))?;
+            run.save(RunDir::latest_name())?;
         }
         if let Some(f) = run.finished.clone() {
             if !run.logged_episodes()?.contains(&f.episode) {
@@ -465,7 +456,7 @@ impl Run {
         }
         checkpoint::save(
             &self.model,
-            &Self::ckpt_dir(&self.dir).join(format!("{name}.safetensors")),
+            &RunDir::new(&self.dir).checkpoint(name),
             &notes,
         )?;
         Ok(())
@@ -587,7 +578,7 @@ impl Run {
                     replay: 0,
                     minibatch: 0,
                 };
-                self.save("latest")?;
+                self.save(RunDir::latest_name())?;
             }
             if !self.training_phase(stop)? {
                 break;
@@ -611,8 +602,8 @@ impl Run {
                     phase: Phase::Generate,
                 }
             };
-            self.save(&format!("episode_{e}"))?;
-            self.save("latest")?;
+            self.save(&RunDir::episode_name(e))?;
+            self.save(RunDir::latest_name())?;
             self.log_episode(&figures)?;
             if let Some(hook) = &mut self.after_episode {
                 hook(&self.dataset, self.progress)?;
@@ -800,7 +791,7 @@ impl Run {
                 self.tally.generation_seconds += (t1 - t0).max(0.0);
             }
             self.tally.generation_steps = done.len() as u64;
-            self.save("latest")?;
+            self.save(RunDir::latest_name())?;
         }
         let clock = Instant::now();
         // The global step counter (ε) counts every recorded step.
@@ -1163,14 +1154,14 @@ impl Run {
                         };
                         self.tally.training_seconds =
                             trained_before + clock.elapsed().as_secs_f64();
-                        self.save("latest")?;
+                        self.save(RunDir::latest_name())?;
                         return Ok(true);
                     }
                 };
                 if stop() {
                     // A stop (SIGTERM before a preemption, say) keeps every
                     // minibatch done so far.
-                    self.save("latest")?;
+                    self.save(RunDir::latest_name())?;
                     bar.abandon();
                     return Ok(false);
                 }
@@ -1202,7 +1193,7 @@ impl Run {
                     minibatch: b + 1,
                 };
                 if (b + 1).is_multiple_of(tr.checkpoint_every_minibatches.max(1)) {
-                    self.save("latest")?;
+                    self.save(RunDir::latest_name())?;
                     log_scalars(
                         &mut self.events,
                         self.model.counters.updates,
@@ -1383,9 +1374,6 @@ fn check_progress(
     Ok(())
 }
 
-/// The name of a run directory's lock file.
-pub const LOCK_FILE: &str = "lock";
-
 /// Takes the run directory's exclusive lock (an advisory `flock` on
 /// `lock`, released when the returned file closes, also when the process
 /// dies) and writes this process's id into it. A second process refuses at
@@ -1393,7 +1381,7 @@ pub const LOCK_FILE: &str = "lock";
 /// memories and overwrite each other's checkpoints.
 fn lock_run_dir(dir: &Path) -> Result<std::fs::File, LearnError> {
     use std::io::{Read, Seek, Write};
-    let path = dir.join(LOCK_FILE);
+    let path = RunDir::new(dir).lock();
     let err = |message: String| LearnError::Run {
         path: path.clone(),
         message,

@@ -10,8 +10,10 @@ pub mod config;
 pub mod eval;
 pub mod learner;
 pub mod oracle;
+pub mod run_dir;
 pub mod tensorboard;
 
 pub use checkpointed::CheckpointSettings;
 pub use config::ExperimentConfig;
 pub use learner::{EpisodeFigures, LearnError, Phase, Progress, Run};
+pub use run_dir::RunDir;
