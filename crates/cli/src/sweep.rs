@@ -147,7 +147,7 @@ impl Plan {
 pub fn agent_bytes(cfg: &ExperimentConfig) -> u64 {
     let steps = (cfg.experiment.episodes * cfg.experiment.steps_per_episode)
         .min(cfg.memory.capacity as u64);
-    let streams = if cfg.experiment.streams == "both" {
+    let streams = if cfg.experiment.streams == mdqn_learn::config::Streams::Both {
         2
     } else {
         1

@@ -254,9 +254,10 @@ pub fn environment(
     Box<dyn mdqn_env::Environment>,
     Option<mdqn_naoqi::pepper::Stopper>,
 )> {
-    match cfg.environment.kind.as_str() {
-        "simulator" => Ok((Box::new(simulator(cfg)?), None)),
-        "pepper" => {
+    use mdqn_learn::config::EnvironmentKind;
+    match cfg.environment.kind {
+        EnvironmentKind::Simulator => Ok((Box::new(simulator(cfg)?), None)),
+        EnvironmentKind::Pepper => {
             let pc = pepper_config(cfg)?;
             let url = mdqn_naoqi::session::redact(&pc.url);
             let robot = mdqn_naoqi::pepper::Pepper::connect(pc).with_context(|| {
@@ -267,14 +268,13 @@ pub fn environment(
             let stopper = robot.stopper();
             Ok((Box::new(robot), Some(stopper)))
         }
-        "ros2" => {
+        EnvironmentKind::Ros2 => {
             let rc = ros2_config(cfg)?;
             let what = format!("{} and {}", rc.camera_topic, rc.depth_topic);
             let env = mdqn_ros2::Ros2Env::connect(rc)
                 .with_context(|| format!("joining the ROS 2 graph for {what}"))?;
             Ok((Box::new(env), None))
         }
-        other => bail!("environment {other:?}: expected simulator, pepper or ros2"),
     }
 }
 
@@ -378,7 +378,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         cfg.experiment.episodes,
         cfg.experiment.steps_per_episode,
         cfg.environment.kind,
-        if cfg.environment.kind == "simulator" {
+        if cfg.environment.kind == mdqn_learn::config::EnvironmentKind::Simulator {
             cfg.environment.scenario.clone()
         } else {
             cfg.pepper.url.clone()
@@ -433,7 +433,9 @@ pub fn train(args: TrainArgs) -> Result<()> {
     } else {
         let run_dir = mdqn_learn::RunDir::new(&dir);
         println!("done: checkpoints in {}", run_dir.checkpoints().display());
-        if cfg.environment.kind == "simulator" && args.eval_seeds > 0 {
+        if cfg.environment.kind == mdqn_learn::config::EnvironmentKind::Simulator
+            && args.eval_seeds > 0
+        {
             // Table I of the final agent on held-out simulator states.
             let set = crate::eval::test_set("sim", args.eval_seeds, &cfg.preprocessor().depth)?;
             let mut m = checkpoint::load(&run_dir.latest())?.model;

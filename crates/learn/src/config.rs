@@ -18,12 +18,104 @@ macro_rules! section {
     };
 }
 
+/// A setting of a few named values, written in the file as text.
+macro_rules! setting {
+    ($(#[$m:meta])* $name:ident { $($(#[$vm:meta])* $var:ident = $text:literal),+ $(,)? }) => {
+        $(#[$m])*
+        #[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize, Serialize)]
+        pub enum $name {
+            $($(#[$vm])* #[serde(rename = $text)] $var),+
+        }
+        impl $name {
+            /// The values as the file writes them.
+            pub const ALL: &'static [&'static str] = &[$($text),+];
+            /// This value as the file writes it.
+            pub fn as_str(self) -> &'static str {
+                match self { $(Self::$var => $text),+ }
+            }
+        }
+        impl std::fmt::Display for $name {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(self.as_str())
+            }
+        }
+    };
+}
+
+setting!(
+    /// `experiment.streams`: which streams act and train.
+    Streams {
+        /// Both, fused to act (the paper's MDQN).
+        Both = "both",
+        /// The grey stream alone.
+        Gray = "gray",
+        /// The depth stream alone.
+        Depth = "depth",
+    }
+);
+setting!(
+    /// `policy.random_actions`: how ε's random actions are drawn.
+    RandomActions {
+        /// Uniformly at random.
+        Uniform = "uniform",
+        /// The original's: a fresh permutation every four random steps.
+        Permutation = "permutation",
+    }
+);
+setting!(
+    /// `policy.fusion`: how the streams' Q-values are normalised to fuse.
+    Fusion {
+        /// Softmax of each stream's Q-values (mdqn's default).
+        Softmax = "softmax",
+        /// The original's q / sum(q), guarded.
+        SumRatio = "sum-ratio",
+    }
+);
+setting!(
+    /// `training.precision`, `policy.precision`: the networks' products.
+    PrecisionSetting {
+        /// fp32 operands.
+        Fp32 = "fp32",
+        /// bf16 operands, fp32 accumulation.
+        Bf16 = "bf16",
+    }
+);
+setting!(
+    /// `training.gradient`: how per-sample gradients combine.
+    Gradient {
+        /// Summed, as the original.
+        Sum = "sum",
+        /// Averaged.
+        Mean = "mean",
+    }
+);
+setting!(
+    /// `training.optimizer`.
+    Optimizer {
+        /// The DQN code's centred RMSProp (the original's).
+        CentredRmsprop = "centred-rmsprop",
+        /// Plain RMSProp.
+        Rmsprop = "rmsprop",
+    }
+);
+setting!(
+    /// `environment.kind`: where the robot acts.
+    EnvironmentKind {
+        /// The built-in social simulator.
+        Simulator = "simulator",
+        /// Pepper through NAOqi.
+        Pepper = "pepper",
+        /// Any robot through ROS 2.
+        Ros2 = "ros2",
+    }
+);
+
 section!(Experiment {
     episodes: u64,
     steps_per_episode: u64,
     interaction_period_s: f64,
     seed: u64,
-    streams: String,
+    streams: Streams,
     tensorboard: bool,
     durability: DurabilitySetting,
     start: String
@@ -32,9 +124,9 @@ section!(Policy {
     epsilon_start: f64,
     epsilon_end: f64,
     epsilon_steps: u64,
-    random_actions: String,
-    fusion: String,
-    precision: String
+    random_actions: RandomActions,
+    fusion: Fusion,
+    precision: PrecisionSetting
 });
 section!(Training {
     experience_replays: u64,
@@ -43,13 +135,13 @@ section!(Training {
     target_sync_episodes: u64,
     gamma: f32,
     td_clip: f32,
-    gradient: String,
-    optimizer: String,
+    gradient: Gradient,
+    optimizer: Optimizer,
     learning_rate: f32,
     decay: f32,
     rms_epsilon: f32,
     precompute_targets: bool,
-    precision: String,
+    precision: PrecisionSetting,
     checkpoint_every_minibatches: u64,
 });
 section!(Memory {
@@ -69,7 +161,7 @@ section!(Reward {
     cost_handshake: f64
 });
 section!(EnvironmentConfig {
-    kind: String,
+    kind: EnvironmentKind,
     scenario: String,
     behaviour: String
 });
@@ -198,10 +290,10 @@ impl ExperimentConfig {
                 .is_some_and(|t| t.contains_key("precision"))
         };
         if !names("training") {
-            cfg.training.precision = "fp32".into();
+            cfg.training.precision = PrecisionSetting::Fp32;
         }
         if !names("policy") {
-            cfg.policy.precision = "fp32".into();
+            cfg.policy.precision = PrecisionSetting::Fp32;
         }
         Ok(cfg)
     }
@@ -211,7 +303,7 @@ impl ExperimentConfig {
         let base = mdqn_sim::config::overlay(PAPER, text)?;
         let cfg: ExperimentConfig = toml::Value::Table(base)
             .try_into()
-            .map_err(|e: toml::de::Error| e.to_string())?;
+            .map_err(|e: toml::de::Error| one_line(&e))?;
         cfg.check()?;
         Ok(cfg)
     }
@@ -268,7 +360,7 @@ impl ExperimentConfig {
         b.insert(field.to_string(), val);
         *self = toml::Value::Table(base)
             .try_into()
-            .map_err(|e: toml::de::Error| format!("{assignment:?}: {e}"))?;
+            .map_err(|e: toml::de::Error| format!("{assignment:?}: {}", one_line(&e)))?;
         Ok(())
     }
 
@@ -287,42 +379,6 @@ impl ExperimentConfig {
                 Err(format!("{what} = {v:?}; use one of {allowed:?}"))
             }
         };
-        one_of(
-            "experiment.streams",
-            &self.experiment.streams,
-            &["both", "gray", "depth"],
-        )?;
-        one_of(
-            "policy.random_actions",
-            &self.policy.random_actions,
-            &["uniform", "permutation"],
-        )?;
-        one_of(
-            "policy.fusion",
-            &self.policy.fusion,
-            &["softmax", "sum-ratio"],
-        )?;
-        for (name, v) in [
-            ("training.precision", &self.training.precision),
-            ("policy.precision", &self.policy.precision),
-        ] {
-            one_of(name, v, &["fp32", "bf16"])?;
-        }
-        one_of(
-            "training.gradient",
-            &self.training.gradient,
-            &["sum", "mean"],
-        )?;
-        one_of(
-            "training.optimizer",
-            &self.training.optimizer,
-            &["centred-rmsprop", "rmsprop"],
-        )?;
-        one_of(
-            "environment.kind",
-            &self.environment.kind,
-            &["simulator", "pepper", "ros2"],
-        )?;
         one_of("ros2.preset", &self.ros2.preset, &["generic", "pepper"])?;
         one_of(
             "ros2.touch",
@@ -462,7 +518,7 @@ impl ExperimentConfig {
         match self.experiment.durability {
             DurabilitySetting::Full => mdqn_data::Durability::Full,
             DurabilitySetting::Normal => mdqn_data::Durability::Normal,
-            DurabilitySetting::Auto if self.environment.kind == "simulator" => {
+            DurabilitySetting::Auto if self.environment.kind == EnvironmentKind::Simulator => {
                 mdqn_data::Durability::Normal
             }
             DurabilitySetting::Auto => mdqn_data::Durability::Full,
@@ -479,19 +535,21 @@ impl ExperimentConfig {
 
     /// The fusion of the streams' Q-values this experiment acts with.
     pub fn fusion(&self) -> mdqn_model::Normalisation {
-        if self.policy.fusion == "sum-ratio" {
-            mdqn_model::Normalisation::SumRatio
-        } else {
-            mdqn_model::Normalisation::Softmax
+        match self.policy.fusion {
+            Fusion::SumRatio => mdqn_model::Normalisation::SumRatio,
+            Fusion::Softmax => mdqn_model::Normalisation::Softmax,
         }
     }
 
     /// The arithmetic of the networks' products in training and in acting.
     pub fn precisions(&self) -> mdqn_model::Precisions {
-        let parse = |v: &str| v.parse().expect("checked when the experiment was read");
+        let of = |p: PrecisionSetting| match p {
+            PrecisionSetting::Fp32 => mdqn_model::Precision::Fp32,
+            PrecisionSetting::Bf16 => mdqn_model::Precision::Bf16,
+        };
         mdqn_model::Precisions {
-            training: parse(&self.training.precision),
-            acting: parse(&self.policy.precision),
+            training: of(self.training.precision),
+            acting: of(self.policy.precision),
         }
     }
 
@@ -529,6 +587,14 @@ impl ExperimentConfig {
     }
 }
 
+/// A TOML error on one line ("unknown variant … in `policy.fusion`").
+fn one_line(e: &toml::de::Error) -> String {
+    e.to_string()
+        .split_whitespace()
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
 /// ", did you mean X?" for the candidate nearest `name` (by edit distance),
 /// if one is near enough; else nothing.
 fn nearest(name: &str, candidates: &[String]) -> String {
@@ -562,9 +628,11 @@ mod tests {
     fn text_settings_take_bare_text_and_unknown_keys_suggest_the_nearest() {
         let mut c = ExperimentConfig::default();
         c.set("policy.fusion=sum-ratio").unwrap();
-        assert_eq!(c.policy.fusion, "sum-ratio");
+        assert_eq!(c.policy.fusion, super::Fusion::SumRatio);
         c.set("policy.fusion = \"softmax\"").unwrap();
-        assert_eq!(c.policy.fusion, "softmax");
+        assert_eq!(c.policy.fusion, super::Fusion::Softmax);
+        let e = c.set("policy.fusion=softmx").unwrap_err();
+        assert!(e.contains("softmx") && e.contains("sum-ratio"), "{e}");
         let e = c.set("policy.fusoin=softmax").unwrap_err();
         assert!(e.contains("did you mean policy.fusion?"), "{e}");
         let e = c.set("polcy.fusion=softmax").unwrap_err();

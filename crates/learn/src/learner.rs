@@ -218,7 +218,7 @@ impl Run {
     fn rmsprop(cfg: &ExperimentConfig) -> RmsPropConfig {
         let t = &cfg.training;
         RmsPropConfig {
-            kind: if t.optimizer == "rmsprop" {
+            kind: if t.optimizer == crate::config::Optimizer::Rmsprop {
                 RmsPropKind::Plain
             } else {
                 RmsPropKind::Centred
@@ -534,10 +534,11 @@ impl Run {
     }
 
     fn streams(&self) -> (bool, bool) {
-        match self.cfg.experiment.streams.as_str() {
-            "gray" => (true, false),
-            "depth" => (false, true),
-            _ => (true, true),
+        use crate::config::Streams;
+        match self.cfg.experiment.streams {
+            Streams::Gray => (true, false),
+            Streams::Depth => (false, true),
+            Streams::Both => (true, true),
         }
     }
 
@@ -722,7 +723,7 @@ impl Run {
         let random = rng.random::<f64>() < eps;
         let action = if !random {
             decision.action()
-        } else if self.cfg.policy.random_actions == "permutation" {
+        } else if self.cfg.policy.random_actions == crate::config::RandomActions::Permutation {
             // The original: a fresh permutation of the four actions every four steps.
             let mut perm = [0usize, 1, 2, 3];
             perm.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(
@@ -1051,7 +1052,7 @@ impl Run {
         let cfg = DqnConfig {
             gamma: tr.gamma,
             td_clip: (tr.td_clip > 0.0).then_some(tr.td_clip),
-            reduction: if tr.gradient == "mean" {
+            reduction: if tr.gradient == crate::config::Gradient::Mean {
                 GradReduction::Mean
             } else {
                 GradReduction::Sum

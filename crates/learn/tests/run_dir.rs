@@ -225,7 +225,7 @@ fn precisions_are_checked_recorded_in_the_run_and_reach_the_model() {
     let mut c = ExperimentConfig::default();
     let err = c.set("training.precision=\"fp16\"").unwrap_err();
     assert!(
-        err.contains("training.precision = \"fp16\"; use one of [\"fp32\", \"bf16\"]"),
+        err.contains("unknown variant `fp16`, expected `fp32` or `bf16` in `training.precision`"),
         "{err}"
     );
     let err = c.set("policy.precision=\"half\"").unwrap_err();
