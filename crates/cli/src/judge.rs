@@ -252,7 +252,7 @@ impl SimulatorAgreement {
 }
 
 /// The judge name under which the simulator records its ground truth.
-pub const SIMULATOR: &str = "simulator";
+pub const SIMULATOR: &str = mdqn_data::SIMULATOR_JUDGE;
 
 /// Prints how far the simulator's judge agrees with the people's.
 pub fn agreement(dataset: &Path) -> Result<()> {

@@ -184,6 +184,7 @@ pub fn report(args: ReportArgs) -> Result<()> {
     }
     md += &last_episodes_summary(&curve, 5);
     md += &episode_log(&args.run)?;
+    md += &handshakes_taken(&args.run)?;
     let (mut model, _) =
         crate::eval::load_acting(&mdqn_learn::RunDir::new(&args.run).episode_checkpoint(last))?;
     writeln!(md, "\n## Example decisions (Fig. 5)\n\nFirst and last grey and depth frame of a state, the fused Q-values normalised, the chosen action filled, the appropriate ones ticked.\n")?;
@@ -227,6 +228,35 @@ pub fn report(args: ReportArgs) -> Result<()> {
     std::fs::write(&page, md)?;
     println!("wrote {}", page.display());
     Ok(())
+}
+
+/// How often the handshakes of the run's second half were taken, by what
+/// the simulator's judge said of their states: where the world rewards a
+/// handshake that the judge rejects, the reward teaches what Table I counts
+/// as wrong.
+fn handshakes_taken(run: &Path) -> Result<String> {
+    let path = mdqn_learn::RunDir::new(run).dataset();
+    let Ok(ds) = mdqn_data::Dataset::open_read_only(&path) else {
+        return Ok(String::new());
+    };
+    let days = ds.episodes()?.len() as i64;
+    let from = days / 2 + 1;
+    let rows = ds.handshakes_by_judgement(mdqn_data::SIMULATOR_JUDGE, from)?;
+    if rows.is_empty() {
+        return Ok(String::new());
+    }
+    let mut md = format!(
+        "\n## Handshakes offered, by what the judge saw (days {from}–{days})\n\nHow often the people took the hand, by the simulator's judgement of the state. At the penalty of a failed handshake p, a handshake taken more often than p/(1+p) of the time pays on average, whatever the judge says.\n\n| the judge's reason | judge accepts a handshake | offered | taken (%) |\n|---|---|---:|---:|\n"
+    );
+    for (reason, ok, n, taken) in rows {
+        writeln!(
+            md,
+            "| {reason} | {} | {n} | {:.1} |",
+            if ok { "yes" } else { "no" },
+            100.0 * taken as f64 / n as f64
+        )?;
+    }
+    Ok(md)
 }
 
 /// The run's `episodes.jsonl` as a table.

@@ -214,6 +214,9 @@ pub struct DecisionRecord {
     pub greedy: bool,
 }
 
+/// The name under which the simulator's ground truth is stored as a judge.
+pub const SIMULATOR_JUDGE: &str = "simulator";
+
 /// A judge's verdict on a step's state: which actions would have been
 /// appropriate in it.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -929,7 +932,8 @@ impl Dataset {
         tx.commit().map_err(e)
     }
 
-    /// Every judgement, by episode, step and judge.
+    /// Every judgement, by episode, step and judge ([`SIMULATOR_JUDGE`] is
+    /// the simulator's ground truth, recorded with each step).
     pub fn judgements(&self) -> Result<Vec<(i64, i64, Judgement)>, DataError> {
         if !self.has_judgements {
             return Ok(Vec::new());
@@ -950,6 +954,41 @@ impl Dataset {
                         appropriate: r.get::<_, i64>(3)? as u8,
                         note: r.get(4)?,
                     },
+                ))
+            })
+            .map_err(self.sql_err())?;
+        rows.collect::<Result<_, _>>().map_err(self.sql_err())
+    }
+
+    /// The handshakes offered from episode `from` on, grouped by what
+    /// `judge` said of their states: (its reason, whether it accepted a
+    /// handshake there, handshakes offered, handshakes taken), most offered
+    /// first. A handshake counts as taken where its learning reward is
+    /// positive.
+    pub fn handshakes_by_judgement(
+        &self,
+        judge: &str,
+        from: i64,
+    ) -> Result<Vec<(String, bool, u64, u64)>, DataError> {
+        if !self.has_judgements {
+            return Ok(Vec::new());
+        }
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT j.note, (j.appropriate & 8) != 0 AS ok, COUNT(*) AS n, SUM(s.reward > 0) \
+                 FROM steps s JOIN judgements j ON j.episode = s.episode AND j.step = s.step \
+                 WHERE j.judge = ?1 AND s.episode >= ?2 AND s.action = 3 \
+                 GROUP BY j.note, ok ORDER BY n DESC, j.note",
+            )
+            .map_err(self.sql_err())?;
+        let rows = st
+            .query_map(rusqlite::params![judge, from], |r| {
+                Ok((
+                    r.get(0)?,
+                    r.get::<_, bool>(1)?,
+                    r.get::<_, i64>(2)? as u64,
+                    r.get::<_, i64>(3)? as u64,
                 ))
             })
             .map_err(self.sql_err())?;

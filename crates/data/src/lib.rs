@@ -18,6 +18,6 @@ pub mod reward;
 
 pub use dataset::{
     CompressedState, DataError, Dataset, DecisionRecord, Durability, EncodedFrame, EncodedState,
-    EpisodeMeta, EpisodeSummary, Judgement, PreparedState, StepRecord,
+    EpisodeMeta, EpisodeSummary, Judgement, PreparedState, StepRecord, SIMULATOR_JUDGE,
 };
 pub use reward::RewardRule;

@@ -271,3 +271,51 @@ fn a_damaged_cached_state_fails_its_checksum_and_verify_names_it() {
     assert_eq!(problems.len(), 1, "{problems:?}");
     assert!(problems[0].contains("episode 1, step 1"), "{problems:?}");
 }
+
+#[test]
+fn handshakes_are_counted_by_what_the_judge_said() {
+    use mdqn_data::{Judgement, SIMULATOR_JUDGE};
+    let dir = tempfile::tempdir().unwrap();
+    let mut ds = Dataset::create(&dir.path().join("d.sqlite")).unwrap();
+    let mut judged = Vec::new();
+    for e in 1..=2 {
+        ds.add_episode(Some(e), &meta()).unwrap();
+        for s in 1..=16 {
+            ds.record_step(&common::step(e, s, 16, 12)).unwrap();
+            // Handshakes on steps 3, 7, 11, 15; taken on 3 and 11.
+            let near = s % 8 == 3;
+            let j = |judge: &str, appropriate: u8, note: &str| Judgement {
+                judge: judge.into(),
+                appropriate,
+                note: note.into(),
+            };
+            judged.push((
+                e,
+                s,
+                j(
+                    SIMULATOR_JUDGE,
+                    if near { 8 } else { 1 },
+                    if near { "near" } else { "far" },
+                ),
+            ));
+            judged.push((e, s, j("ann", 1, "someone")));
+        }
+    }
+    ds.add_judgements(&judged).unwrap();
+    let rows = ds.handshakes_by_judgement(SIMULATOR_JUDGE, 2).unwrap();
+    assert_eq!(
+        rows,
+        [
+            ("far".to_string(), false, 2, 0),
+            ("near".to_string(), true, 2, 2)
+        ]
+    );
+    assert_eq!(
+        ds.handshakes_by_judgement(SIMULATOR_JUDGE, 1).unwrap()[0].2,
+        4
+    );
+    assert_eq!(
+        ds.handshakes_by_judgement("ann", 1).unwrap(),
+        [("someone".to_string(), false, 8, 4)]
+    );
+}

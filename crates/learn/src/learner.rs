@@ -908,7 +908,7 @@ impl Run {
                     },
                     stored,
                     judgement: truth.as_ref().map(|t| Judgement {
-                        judge: "simulator".into(),
+                        judge: mdqn_data::SIMULATOR_JUDGE.into(),
                         appropriate: t.appropriate.0,
                         note: t.reason.clone(),
                     }),
