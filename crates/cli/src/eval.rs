@@ -231,6 +231,19 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         let out = args.out.as_deref().unwrap_or(run);
         std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
         let points = curve(run, out, &pre, &set, validation.as_deref(), fusion)?;
+        if args.json {
+            let json = serde_json::json!({
+                "run": run,
+                "episodes": points.iter().map(|p| serde_json::json!({
+                    "episode": p.episode,
+                    "test": p.test,
+                    "validation": p.validation,
+                })).collect::<Vec<_>>(),
+                "chosen_on_validation": chosen(&points).map(|p| p.episode),
+            });
+            println!("{}", serde_json::to_string_pretty(&json)?);
+            return Ok(());
+        }
         let last = points.last().expect("curve has a checkpoint");
         println!("Table I of the last episode ({}):", last.episode);
         print!("{}", eval::table(&last.test));
@@ -385,7 +398,8 @@ pub fn curve(
         let validation = validation
             .map(|v| eval::evaluate(&mut m, v, fusion))
             .transpose()?;
-        println!(
+        // Progress on standard error: `eval --curve --json` prints only JSON.
+        eprintln!(
             "episode {k:>3}: accuracy MDQN {:.1}%  grey {:.1}%  depth {:.1}%{}",
             100.0 * test.fused.accuracy,
             100.0 * test.gray.accuracy,
@@ -493,7 +507,7 @@ impl Figure {
                 .collect(),
         };
         let [svg, png] = mdqn_plot::write(&chart, dir, stem)?;
-        println!(
+        eprintln!(
             "wrote {}, {} and {}",
             csv_path.display(),
             svg.display(),

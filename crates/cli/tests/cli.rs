@@ -826,6 +826,28 @@ fn eval_makes_test_states_as_the_checkpoint_records() {
     let set = mdqn_learn::eval::simulator_test_set(1, &settings.preprocessor.depth).unwrap();
     let e = mdqn_learn::eval::evaluate(&mut m, &set, settings.fusion).unwrap();
     assert_eq!(json["evaluation"], serde_json::to_value(&e).unwrap());
+    // The curve as JSON: every episode's checkpoint, and the one validation chooses.
+    let curve: serde_json::Value = serde_json::from_str(&run_ok(
+        mdqn()
+            .args([
+                "eval",
+                "--seeds",
+                "1",
+                "--validation-seeds",
+                "1",
+                "--json",
+                "--curve",
+            ])
+            .arg(&run)
+            .arg("--out")
+            .arg(dir.path().join("curve")),
+    ))
+    .unwrap();
+    let episodes = curve["episodes"].as_array().unwrap();
+    assert_eq!(episodes.len(), 2, "{curve}");
+    assert_eq!(episodes[1]["test"]["fused"]["states"], 63);
+    assert_eq!(curve["chosen_on_validation"], 1);
+    assert!(dir.path().join("curve/curve.png").exists());
     // A run whose recorded experiment no longer matches its checkpoints is refused.
     let config = run.join("config.toml");
     let text = std::fs::read_to_string(&config).unwrap();
