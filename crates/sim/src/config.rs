@@ -65,7 +65,8 @@ section!(Handshake {
     casual_take_chance: f64,
     stay_chance: f64,
     touch_min: f64,
-    touch_max: f64
+    touch_max: f64,
+    offer_reach: f64
 });
 section!(ActionTimes {
     between: f64,

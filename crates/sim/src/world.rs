@@ -50,6 +50,9 @@ pub struct Robot {
     pub elapsed: f32,
     /// The person the head tracks, if any.
     pub tracking: Option<u32>,
+    /// Those near enough to take the hand when it was held out (the
+    /// current handshake's, `handshake.offer_reach`; `None`: anyone).
+    pub offered: Option<Vec<u32>>,
 }
 
 /// The world state.
@@ -83,6 +86,7 @@ impl World {
                 action: Action::Wait,
                 elapsed: 0.0,
                 tracking: None,
+                offered: None,
             },
             time: 0.0,
             hour,
@@ -544,6 +548,7 @@ impl World {
         self.robot.action = action;
         self.robot.elapsed = 0.0;
         self.robot.tracking = None;
+        self.robot.offered = None;
         match action {
             Action::Wait => {
                 // A random glance over the scene in front (the paper: a
@@ -566,6 +571,16 @@ impl World {
                 }
             }
             Action::Look | Action::Wave | Action::Handshake => {
+                if action == Action::Handshake {
+                    let r = b.handshake.offer_reach as f32;
+                    self.robot.offered = Some(
+                        self.people
+                            .iter()
+                            .filter(|p| !p.gone && p.distance() <= r)
+                            .map(|p| p.id)
+                            .collect(),
+                    );
+                }
                 // Awareness finds the nearest person within 5 m; else the head returns ahead.
                 match self.nearest().filter(|p| p.distance() < 5.0).map(|p| p.id) {
                     Some(id) => self.robot.tracking = Some(id),
@@ -600,7 +615,15 @@ impl World {
             .people
             .iter()
             .enumerate()
-            .filter(|(_, p)| !p.gone && p.distance() <= h.reach as f32)
+            .filter(|(_, p)| {
+                !p.gone
+                    && p.distance() <= h.reach as f32
+                    && self
+                        .robot
+                        .offered
+                        .as_ref()
+                        .is_none_or(|o| o.contains(&p.id))
+            })
             .min_by(|a, b| a.1.distance().total_cmp(&b.1.distance()))
             .map(|(i, _)| i);
         let Some(i) = candidate else {

@@ -463,3 +463,26 @@ fn a_wait_keeps_a_person_in_reach_in_view() {
         );
     }
 }
+
+#[test]
+fn a_hand_held_out_is_taken_only_by_those_near_when_offer_reach_says_so() {
+    // An engaged person 0.8 m beyond reach, facing the robot, and one in reach.
+    let taken = |pos: [f32; 2], offer_reach: f64| {
+        let mut ok = 0;
+        for seed in 0..100 {
+            let (mut w, mut b) = world_with(Intention::Engaged, Hands::Free, pos, true);
+            b.handshake.offer_reach = offer_reach;
+            w.start_action(Action::Handshake, &mut ChaCha8Rng::seed_from_u64(seed), &b);
+            // They walk into reach before the handshake resolves.
+            w.people[0].pos = [0.1, 0.85];
+            if w.resolve_handshake(&mut ChaCha8Rng::seed_from_u64(seed), &b) > 0.0 {
+                ok += 1;
+            }
+        }
+        ok
+    };
+    let default = Behaviour::default().handshake.offer_reach;
+    assert!(taken([0.1, 2.05], default) >= 80, "the default lets them");
+    assert_eq!(taken([0.1, 2.05], 1.25), 0, "not near enough when offered");
+    assert!(taken([0.1, 0.85], 1.25) >= 80, "near enough when offered");
+}
