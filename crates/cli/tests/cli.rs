@@ -1016,4 +1016,8 @@ fn a_run_starts_from_plain_pytorch_weights() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    // It left no run behind: the retry with a good start begins.
+    let other = dir.path().join("other");
+    assert!(!other.join("config.toml").exists());
+    run_ok(mdqn().args(args(&plain, &other)));
 }

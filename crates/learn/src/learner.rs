@@ -290,17 +290,27 @@ impl Run {
                 ),
             ));
         }
-        let cfg = if cfg_path.exists() {
+        let recorded = cfg_path.exists();
+        let cfg = if recorded {
             crate::config::ExperimentConfig::from_recorded_file(&cfg_path)
                 .map_err(|e| run_err(&cfg_path, e.message))?
         } else {
+            cfg
+        };
+        // A new run's model before its experiment is recorded: a start that
+        // cannot be read leaves no run behind to block the retry.
+        let first = if latest.exists() {
+            None
+        } else {
+            Some(Self::first_model(&cfg)?)
+        };
+        if !recorded {
             let text = format!(
                 "# The experiment of this run (written by mdqn train).\n{}",
                 cfg.to_toml()
             );
             std::fs::write(&cfg_path, text).map_err(|e| run_err(&cfg_path, e.to_string()))?;
-            cfg
-        };
+        }
         let mut dataset = Dataset::open_or_create(dataset_path)?;
         dataset.set_durability(cfg.durability())?;
         let (model, progress, tally, finished) = if latest.exists() {
@@ -327,7 +337,7 @@ impl Run {
             let finished: Option<EpisodeFigures> = note(&l.metadata, "finished_episode");
             (l.model, progress, tally, finished)
         } else {
-            let model = Self::first_model(&cfg)?;
+            let model = first.expect("made above for a run not begun");
             (
                 model,
                 Progress {
