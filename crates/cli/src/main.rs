@@ -16,6 +16,7 @@ use mdqn_model::{Action, Mdqn, Normalisation, Origin, Provenance, RmsPropConfig,
 
 mod bench;
 mod dataset;
+mod environment;
 mod eval;
 mod judge;
 mod report;

@@ -56,7 +56,7 @@ pub fn run(cmd: RobotCommand) -> Result<()> {
     if let Some(f) = tls_fingerprint {
         cfg.pepper.tls_fingerprint = f;
     }
-    let pc = crate::train::pepper_config(&cfg)?;
+    let pc = crate::environment::pepper_config(&cfg)?;
     let r = mdqn_naoqi::pepper::check(&pc)?;
     println!("{}: connected", pc.url);
     for s in &r.present {

@@ -168,116 +168,6 @@ impl ExperimentArgs {
     }
 }
 
-fn simulator(cfg: &ExperimentConfig) -> Result<mdqn_sim::Simulator> {
-    let e = &cfg.environment;
-    let behaviour = (!e.behaviour.is_empty()).then(|| PathBuf::from(&e.behaviour));
-    crate::sim::simulator(
-        &e.scenario,
-        cfg.experiment.seed,
-        behaviour.as_deref(),
-        cfg.experiment.steps_per_episode as usize,
-    )
-}
-
-/// A setting in seconds as a duration; `key` names it in the error.
-fn seconds(v: f64, key: &str) -> Result<std::time::Duration> {
-    std::time::Duration::try_from_secs_f64(v)
-        .with_context(|| format!("{key} = {v}: not a duration"))
-}
-
-/// The robot's settings from the experiment's `[pepper]` section.
-pub fn pepper_config(cfg: &ExperimentConfig) -> Result<mdqn_naoqi::pepper::PepperConfig> {
-    use mdqn_naoqi::pepper::{PepperConfig, TouchSensor};
-    let p = &cfg.pepper;
-    let secs = |v, what: &str| seconds(v, &format!("pepper.{what}"));
-    Ok(PepperConfig {
-        url: p.url.clone(),
-        credentials: (!p.user.is_empty()).then(|| mdqn_naoqi::Credentials {
-            user: p.user.clone(),
-            token: p.password.clone(),
-        }),
-        sensor: match p.sensor.as_str() {
-            "hand" => TouchSensor::Hand,
-            "serial" => TouchSensor::Serial {
-                path: p.serial_port.clone(),
-                baud: p.serial_baud,
-            },
-            other => bail!("pepper.sensor = {other:?}: expected \"hand\" or \"serial\""),
-        },
-        frame_interval: secs(p.frame_interval_s, "frame_interval_s")?,
-        handshake_wait: secs(p.handshake_wait_s, "handshake_wait_s")?,
-        depth_colour_space: p.depth_colour_space,
-        call_timeout: secs(p.call_timeout_s, "call_timeout_s")?,
-        reconnect_for: secs(p.reconnect_for_s, "reconnect_for_s")?,
-        tls: mdqn_naoqi::TlsTrust {
-            fingerprint: (!p.tls_fingerprint.is_empty()).then(|| p.tls_fingerprint.clone()),
-            insecure: p.tls_insecure,
-        },
-    })
-}
-
-/// The ROS 2 settings from the experiment's `[ros2]` section.
-pub fn ros2_config(cfg: &ExperimentConfig) -> Result<mdqn_ros2::Ros2Config> {
-    let r = &cfg.ros2;
-    let mut c = if r.preset == "pepper" {
-        mdqn_ros2::Ros2Config::pepper()
-    } else {
-        mdqn_ros2::Ros2Config::generic()
-    };
-    let set = |field: &mut String, v: &str| {
-        if !v.is_empty() {
-            *field = v.to_string();
-        }
-    };
-    set(&mut c.camera_topic, &r.camera_topic);
-    set(&mut c.depth_topic, &r.depth_topic);
-    set(&mut c.touch_topic, &r.touch_topic);
-    set(&mut c.action_topic, &r.action_topic);
-    if !r.touch.is_empty() {
-        c.touch = mdqn_ros2::TouchKind::parse(&r.touch)
-            .with_context(|| format!("ros2.touch = {:?}", r.touch))?;
-    }
-    c.domain = r.domain;
-    c.pepper_outputs = r.pepper_outputs || r.preset == "pepper";
-    let secs = |v, what: &str| seconds(v, &format!("ros2.{what}"));
-    c.frame_timeout = secs(r.frame_timeout_s, "frame_timeout_s")?;
-    c.pair_tolerance = secs(r.pair_tolerance_s, "pair_tolerance_s")?;
-    c.handshake_wait = secs(r.handshake_wait_s, "handshake_wait_s")?;
-    c.reliable_cameras = r.reliable_cameras;
-    Ok(c)
-}
-
-/// The environment the experiment names, and for a robot what stops it.
-pub fn environment(
-    cfg: &ExperimentConfig,
-) -> Result<(
-    Box<dyn mdqn_env::Environment>,
-    Option<mdqn_naoqi::pepper::Stopper>,
-)> {
-    use mdqn_learn::config::EnvironmentKind;
-    match cfg.environment.kind {
-        EnvironmentKind::Simulator => Ok((Box::new(simulator(cfg)?), None)),
-        EnvironmentKind::Pepper => {
-            let pc = pepper_config(cfg)?;
-            let url = mdqn_naoqi::session::redact(&pc.url);
-            let robot = mdqn_naoqi::pepper::Pepper::connect(pc).with_context(|| {
-                format!(
-                    "connecting to Pepper at {url} (check it with `mdqn robot check --url {url}`)"
-                )
-            })?;
-            let stopper = robot.stopper();
-            Ok((Box::new(robot), Some(stopper)))
-        }
-        EnvironmentKind::Ros2 => {
-            let rc = ros2_config(cfg)?;
-            let what = format!("{} and {}", rc.camera_topic, rc.depth_topic);
-            let env = mdqn_ros2::Ros2Env::connect(rc)
-                .with_context(|| format!("joining the ROS 2 graph for {what}"))?;
-            Ok((Box::new(env), None))
-        }
-    }
-}
-
 /// The experiment of `mdqn train`: a new run's from the options; an
 /// existing run's own, which the options may not change (they were once
 /// dropped silently), except that with --extend --episodes may add episodes.
@@ -338,7 +228,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let dir = args.experiment.run_dir();
     let cfg = run_config(&args, &dir)?;
     // The environment first: a run is created only once it can start.
-    let (mut env, stopper) = environment(&cfg)?;
+    let (mut env, stopper) = crate::environment::environment(&cfg)?;
     let scratch = crate::scratch::Scratch::for_run(&dir, args.scratch.as_deref())?;
     let opened = match &scratch {
         None => Run::open(&dir, cfg),
