@@ -398,6 +398,18 @@ fn one_update_equals_pytorchs() {
     assert!(moved > 1e-5, "the update moved no weight ({moved})");
 }
 
+/// `train` of a one-day tiny run into `run` with no closing Table I, and
+/// `extra` options.
+fn one_day_args(run: &Path, extra: &[&str]) -> Vec<String> {
+    let mut v = vec!["train".to_string()];
+    v.extend(support::tiny_experiment(1));
+    v.extend(["--eval-seeds", "0"].map(String::from));
+    v.extend(extra.iter().map(|s| s.to_string()));
+    v.push("--run".into());
+    v.push(run.display().to_string());
+    v
+}
+
 fn train_args(run: &Path) -> Vec<String> {
     let mut v = vec!["train".to_string()];
     v.extend(support::tiny_experiment(3));
@@ -791,15 +803,15 @@ fn sim_calibrate_sets_the_random_policy_beside_the_real_logs() {
 fn eval_makes_test_states_as_the_checkpoint_records() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    run_ok(
-        mdqn()
-            .arg("train")
-            .args(support::tiny_experiment(1))
-            .args(["--eval-seeds", "0"])
-            .args(["--set", "memory.depth_far_mm=2000"])
-            .args(["--set", "policy.fusion=sum-ratio", "--run"])
-            .arg(&run),
-    );
+    run_ok(mdqn().args(one_day_args(
+        &run,
+        &[
+            "--set",
+            "memory.depth_far_mm=2000",
+            "--set",
+            "policy.fusion=sum-ratio",
+        ],
+    )));
     let ckpt = run.join("checkpoints/latest.safetensors");
     let out = run_ok(
         mdqn()
@@ -875,13 +887,7 @@ fn eval_makes_test_states_as_the_checkpoint_records() {
 fn a_run_on_read_only_storage_can_be_read_and_reported_elsewhere() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    run_ok(
-        mdqn()
-            .arg("train")
-            .args(support::tiny_experiment(1))
-            .args(["--eval-seeds", "0", "--run"])
-            .arg(&run),
-    );
+    run_ok(mdqn().args(one_day_args(&run, &[])));
     // A copy whose write-ahead log still holds commits (junk stands for them).
     let logged = dir.path().join("logged");
     std::fs::create_dir(&logged).unwrap();
@@ -969,15 +975,8 @@ fn a_run_starts_from_plain_pytorch_weights() {
     let plain = dir.path().join("plain.safetensors");
     safetensors::serialize_to_file(online.clone(), None, &plain).unwrap();
     let run = dir.path().join("run");
-    let args = |start: &Path, run: &Path| {
-        let mut v = vec!["train".to_string()];
-        v.extend(support::tiny_experiment(1));
-        v.extend(["--eval-seeds", "0", "--start"].map(String::from));
-        v.push(start.display().to_string());
-        v.push("--run".into());
-        v.push(run.display().to_string());
-        v
-    };
+    let args =
+        |start: &Path, run: &Path| one_day_args(run, &["--start", &start.display().to_string()]);
     run_ok(mdqn().args(args(&plain, &run)));
     let first =
         mdqn_model::checkpoint::load(&run.join("checkpoints/episode_0.safetensors")).unwrap();

@@ -27,8 +27,6 @@ macro_rules! setting {
             $($(#[$vm])* #[serde(rename = $text)] $var),+
         }
         impl $name {
-            /// The values as the file writes them.
-            pub const ALL: &'static [&'static str] = &[$($text),+];
             /// This value as the file writes it.
             pub fn as_str(self) -> &'static str {
                 match self { $(Self::$var => $text),+ }
