@@ -177,7 +177,7 @@ fn check_conv_layout(c: &ConvCase, isa: Isa, nchw: bool) {
 
 #[test]
 fn conv_matches_reference_on_every_kernel_shape() {
-    for isa in [Isa::detect(), Isa::Portable] {
+    for isa in supported_isas() {
         // The network's five cases in miniature: C1 (stride 3, pad 1, 16 out),
         // C2 (32 out), C3 (64 out), odd sizes that leave kernel edges.
         check_conv_case(
@@ -313,7 +313,7 @@ fn randomise(layer: &mut dyn Layer, rng: &mut ChaCha8Rng) {
 
 #[test]
 fn conv_backward_matches_finite_differences() {
-    for isa in [Isa::detect(), Isa::Portable] {
+    for isa in supported_isas() {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         for (cin, cout, k, s, p, h) in [
             (8, 16, 9, 3, 1, 50),
@@ -584,7 +584,7 @@ impl std::fmt::Debug for ConvCase {
 
 /// Every instruction set this CPU runs, the best first.
 fn supported_isas() -> Vec<Isa> {
-    [Isa::Amx, Isa::Avx512, Isa::Portable]
+    [Isa::Amx, Isa::Avx512, Isa::Avx2, Isa::Portable]
         .into_iter()
         .filter(|i| i.supported())
         .collect()
@@ -772,6 +772,7 @@ fn bf16_packed_weights_follow_every_change_of_the_weights() {
 fn isa_names_and_kernel_paths() {
     assert_eq!(Isa::parse("AMX"), Some(Isa::Amx));
     assert_eq!(Isa::parse("avx512"), Some(Isa::Avx512));
+    assert_eq!(Isa::parse("AVX2"), Some(Isa::Avx2));
     assert_eq!(Isa::parse("portable"), Some(Isa::Portable));
     assert_eq!(Isa::parse("sse2"), None);
     assert!(Isa::Portable.supported());
@@ -780,6 +781,7 @@ fn isa_names_and_kernel_paths() {
     assert_eq!(Isa::Amx.path(Precision::Fp32), "AVX-512 fp32");
     assert_eq!(Isa::Avx512.path(Precision::Bf16), "AVX-512 fp32");
     assert_eq!(Isa::Portable.path(Precision::Bf16), "portable fp32");
+    assert!(Isa::Avx2.path(Precision::Bf16).starts_with("AVX2 fp32"));
     assert_eq!("bf16".parse::<Precision>(), Ok(Precision::Bf16));
     assert!("fp16".parse::<Precision>().is_err());
 }
@@ -811,7 +813,7 @@ fn mdqn_isa_is_obeyed() {
         )
     };
     let best = supported_isas()[0];
-    for isa in [Isa::Amx, Isa::Avx512, Isa::Portable] {
+    for isa in [Isa::Amx, Isa::Avx512, Isa::Avx2, Isa::Portable] {
         let (got, err) = detected(&isa.to_string());
         if isa.supported() {
             assert_eq!(got, isa.to_string());

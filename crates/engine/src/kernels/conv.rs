@@ -85,8 +85,13 @@ fn forward_row(
     relu: bool,
     yrow: &mut [f32],
 ) {
+    // With AMX, everything that is not a bf16 tile product runs on AVX-512.
     #[cfg(target_arch = "x86_64")]
-    if isa.avx512() && super::x86::forward_row(g, xrow, w, bias, relu, yrow) {
+    if match isa {
+        Isa::Amx | Isa::Avx512 => super::x86::forward_row_avx512(g, xrow, w, bias, relu, yrow),
+        Isa::Avx2 => super::x86::forward_row_avx2(g, xrow, w, bias, relu, yrow),
+        Isa::Portable => false,
+    } {
         return;
     }
     let _ = isa;
@@ -120,7 +125,11 @@ pub(crate) fn weight_grad(isa: Isa, g: &Geom, x: &[f32], dy: &[f32], dw: &mut [f
 
 fn weight_grad_row(isa: Isa, g: &Geom, xs: &[f32], dys: &[f32], kh: usize, dw_kh: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if isa.avx512() && super::x86::weight_grad_row(g, xs, dys, kh, dw_kh) {
+    if match isa {
+        Isa::Amx | Isa::Avx512 => super::x86::weight_grad_row_avx512(g, xs, dys, kh, dw_kh),
+        Isa::Avx2 => super::x86::weight_grad_row_avx2(g, xs, dys, kh, dw_kh),
+        Isa::Portable => false,
+    } {
         return;
     }
     let _ = isa;

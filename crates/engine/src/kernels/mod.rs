@@ -36,6 +36,9 @@ pub enum Isa {
     Amx,
     /// AVX-512F microkernels (x86-64, detected at run time).
     Avx512,
+    /// The same microkernels on AVX2 with FMA: half the width, half the
+    /// registers (most laptops; AMD Zen 2 and 3).
+    Avx2,
     /// Plain Rust loops that the compiler vectorises as it can; any CPU.
     Portable,
 }
@@ -74,7 +77,7 @@ impl std::fmt::Display for Precision {
 
 impl Isa {
     /// The best instruction set this CPU supports, detected once; the
-    /// environment variable `MDQN_ISA` (`amx`, `avx512` or `portable`) asks
+    /// environment variable `MDQN_ISA` (`amx`, `avx512`, `avx2` or `portable`) asks
     /// for another. One the CPU lacks, or an unknown name, is said once on
     /// standard error and the best supported one is used.
     pub fn detect() -> Isa {
@@ -92,7 +95,7 @@ impl Isa {
                 }
                 None => {
                     eprintln!(
-                        "MDQN_ISA={want}: unknown; use amx, avx512 or portable; using {best}"
+                        "MDQN_ISA={want}: unknown; use amx, avx512, avx2 or portable; using {best}"
                     );
                     best
                 }
@@ -100,11 +103,13 @@ impl Isa {
         })
     }
 
-    /// The instruction set named `amx`, `avx512` or `portable` (any case).
+    /// The instruction set named `amx`, `avx512`, `avx2` or `portable` (any
+    /// case).
     pub fn parse(name: &str) -> Option<Isa> {
         match name.to_ascii_lowercase().as_str() {
             "amx" => Some(Isa::Amx),
             "avx512" => Some(Isa::Avx512),
+            "avx2" => Some(Isa::Avx2),
             "portable" => Some(Isa::Portable),
             _ => None,
         }
@@ -118,6 +123,11 @@ impl Isa {
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
             #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+            #[cfg(target_arch = "x86_64")]
             Isa::Amx => std::arch::is_x86_feature_detected!("avx512f") && amx::available(),
             #[cfg(not(target_arch = "x86_64"))]
             _ => false,
@@ -125,26 +135,22 @@ impl Isa {
     }
 
     fn best() -> Isa {
-        [Isa::Amx, Isa::Avx512]
+        [Isa::Amx, Isa::Avx512, Isa::Avx2]
             .into_iter()
             .find(|i| i.supported())
             .unwrap_or(Isa::Portable)
     }
 
     /// What the convolutions and linear layers run in `precision` with
-    /// these kernels: `AMX bf16`, `AVX-512 fp32` or `portable fp32`.
+    /// these kernels: `AMX bf16`, `AVX-512 fp32`, `AVX2 fp32` or `portable
+    /// fp32`.
     pub fn path(self, precision: Precision) -> &'static str {
         match (self, precision) {
             (Isa::Amx, Precision::Bf16) => "AMX bf16 (TDPBF16PS, fp32 accumulation)",
             (Isa::Amx | Isa::Avx512, _) => "AVX-512 fp32",
+            (Isa::Avx2, _) => "AVX2 fp32 (FMA)",
             (Isa::Portable, _) => "portable fp32",
         }
-    }
-
-    /// Whether the AVX-512 fp32 kernels run (with AMX, everything that is
-    /// not a bf16 tile product runs on them).
-    pub(crate) fn avx512(self) -> bool {
-        matches!(self, Isa::Avx512 | Isa::Amx)
     }
 
     /// Whether `precision` runs bf16 kernels with these instructions.
@@ -158,6 +164,7 @@ impl std::fmt::Display for Isa {
         f.write_str(match self {
             Isa::Amx => "amx",
             Isa::Avx512 => "avx512",
+            Isa::Avx2 => "avx2",
             Isa::Portable => "portable",
         })
     }

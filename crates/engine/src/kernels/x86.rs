@@ -1,20 +1,139 @@
-//! AVX-512F microkernels. Each keeps a tile of outputs in registers: pixels ×
-//! output-channel vectors for the forward pass, taps × output-channel vectors
-//! for the weight gradient. Each returns `false` for a geometry it has no
-//! instance for, and the caller uses the portable kernel.
+//! x86-64 SIMD microkernels, one body for two vector widths: AVX-512F (16
+//! lanes, 32 registers) and AVX2 with FMA (8 lanes, 16 registers: most
+//! laptops, and AMD Zen 2 and 3). Each keeps a tile of outputs in registers:
+//! pixels × output-channel vectors for the forward pass, taps ×
+//! output-channel vectors for the weight gradient. Each returns `false` for
+//! a geometry it has no instance for, and the caller uses the portable
+//! kernel.
+//!
+//! The bodies are generic over [`Simd`] and always inlined into an entry
+//! point compiled with that width's target features, so every intrinsic
+//! becomes one instruction.
 
 use std::arch::x86_64::*;
 
 use super::conv::Geom;
 use super::portable;
 
+/// One vector width's registers and the five operations the tiles use.
+trait Simd {
+    type V: Copy;
+    /// fp32 lanes per register.
+    const LANES: usize;
+    /// Output pixels per forward tile for `nv` channel vectors (the
+    /// accumulators, `nv` weight vectors and a broadcast within the
+    /// registers).
+    fn pixels_for(nv: usize) -> usize;
+    /// Candidate taps per weight-gradient tile for `nv` channel vectors.
+    fn taps_for(nv: usize) -> &'static [usize];
+    /// The most output-channel vectors one tile holds.
+    const MAX_NV: usize;
+    unsafe fn zero() -> Self::V;
+    unsafe fn load(p: *const f32) -> Self::V;
+    unsafe fn store(p: *mut f32, v: Self::V);
+    unsafe fn splat(x: f32) -> Self::V;
+    unsafe fn fmadd(a: Self::V, b: Self::V, c: Self::V) -> Self::V;
+    unsafe fn max(a: Self::V, b: Self::V) -> Self::V;
+}
+
+struct Avx512;
+struct Avx2;
+
+impl Simd for Avx512 {
+    type V = __m512;
+    const LANES: usize = 16;
+    const MAX_NV: usize = 4;
+    fn pixels_for(nv: usize) -> usize {
+        // At most 28 accumulators of the 32 registers.
+        match nv {
+            1 => 16,
+            2 => 14,
+            _ => 5,
+        }
+    }
+    fn taps_for(nv: usize) -> &'static [usize] {
+        match nv {
+            1 => &[24, 16, 12, 8],
+            2 => &[12, 10, 8],
+            _ => &[6, 5, 4],
+        }
+    }
+    #[inline(always)]
+    unsafe fn zero() -> __m512 {
+        _mm512_setzero_ps()
+    }
+    #[inline(always)]
+    unsafe fn load(p: *const f32) -> __m512 {
+        _mm512_loadu_ps(p)
+    }
+    #[inline(always)]
+    unsafe fn store(p: *mut f32, v: __m512) {
+        _mm512_storeu_ps(p, v)
+    }
+    #[inline(always)]
+    unsafe fn splat(x: f32) -> __m512 {
+        _mm512_set1_ps(x)
+    }
+    #[inline(always)]
+    unsafe fn fmadd(a: __m512, b: __m512, c: __m512) -> __m512 {
+        _mm512_fmadd_ps(a, b, c)
+    }
+    #[inline(always)]
+    unsafe fn max(a: __m512, b: __m512) -> __m512 {
+        _mm512_max_ps(a, b)
+    }
+}
+
+impl Simd for Avx2 {
+    type V = __m256;
+    const LANES: usize = 8;
+    const MAX_NV: usize = 2;
+    fn pixels_for(nv: usize) -> usize {
+        // At most 12 accumulators of the 16 registers.
+        match nv {
+            1 => 12,
+            _ => 6,
+        }
+    }
+    fn taps_for(nv: usize) -> &'static [usize] {
+        match nv {
+            1 => &[12, 8, 6],
+            _ => &[6, 5, 4],
+        }
+    }
+    #[inline(always)]
+    unsafe fn zero() -> __m256 {
+        _mm256_setzero_ps()
+    }
+    #[inline(always)]
+    unsafe fn load(p: *const f32) -> __m256 {
+        _mm256_loadu_ps(p)
+    }
+    #[inline(always)]
+    unsafe fn store(p: *mut f32, v: __m256) {
+        _mm256_storeu_ps(p, v)
+    }
+    #[inline(always)]
+    unsafe fn splat(x: f32) -> __m256 {
+        _mm256_set1_ps(x)
+    }
+    #[inline(always)]
+    unsafe fn fmadd(a: __m256, b: __m256, c: __m256) -> __m256 {
+        _mm256_fmadd_ps(a, b, c)
+    }
+    #[inline(always)]
+    unsafe fn max(a: __m256, b: __m256) -> __m256 {
+        _mm256_max_ps(a, b)
+    }
+}
+
 /// Output-channel vectors per tile for a channel count.
-fn vectors_for(cout: usize) -> Option<usize> {
-    if !cout.is_multiple_of(16) {
+fn vectors_for<S: Simd>(cout: usize) -> Option<usize> {
+    if !cout.is_multiple_of(S::LANES) {
         return None;
     }
-    let v = cout / 16;
-    Some(if v.is_multiple_of(4) {
+    let v = cout / S::LANES;
+    Some(if S::MAX_NV >= 4 && v.is_multiple_of(4) {
         4
     } else if v.is_multiple_of(2) {
         2
@@ -23,17 +142,8 @@ fn vectors_for(cout: usize) -> Option<usize> {
     })
 }
 
-/// Pixels per forward tile for `nv` channel vectors (at most 28 accumulators
-/// of the 32 registers).
-fn pixels_for(nv: usize) -> usize {
-    match nv {
-        1 => 16,
-        2 => 14,
-        _ => 5,
-    }
-}
-
-pub(crate) fn forward_row(
+/// The forward pass of one output row with AVX-512F.
+pub(crate) fn forward_row_avx512(
     g: &Geom,
     xrow: &[f32],
     w: &[f32],
@@ -41,30 +151,81 @@ pub(crate) fn forward_row(
     relu: bool,
     yrow: &mut [f32],
 ) -> bool {
-    let Some(nv) = vectors_for(g.cout) else {
+    // SAFETY: the caller runs this only where `Isa::detect` found AVX-512F.
+    unsafe { forward_row_512(g, xrow, w, bias, relu, yrow) }
+}
+
+/// The forward pass of one output row with AVX2 and FMA.
+pub(crate) fn forward_row_avx2(
+    g: &Geom,
+    xrow: &[f32],
+    w: &[f32],
+    bias: &[f32],
+    relu: bool,
+    yrow: &mut [f32],
+) -> bool {
+    // SAFETY: the caller runs this only where `Isa::detect` found AVX2 and FMA.
+    unsafe { forward_row_256(g, xrow, w, bias, relu, yrow) }
+}
+
+#[target_feature(enable = "avx512f")]
+unsafe fn forward_row_512(
+    g: &Geom,
+    xrow: &[f32],
+    w: &[f32],
+    bias: &[f32],
+    relu: bool,
+    yrow: &mut [f32],
+) -> bool {
+    forward_row::<Avx512>(g, xrow, w, bias, relu, yrow)
+}
+
+#[target_feature(enable = "avx2,fma")]
+unsafe fn forward_row_256(
+    g: &Geom,
+    xrow: &[f32],
+    w: &[f32],
+    bias: &[f32],
+    relu: bool,
+    yrow: &mut [f32],
+) -> bool {
+    forward_row::<Avx2>(g, xrow, w, bias, relu, yrow)
+}
+
+#[inline(always)]
+fn forward_row<S: Simd>(
+    g: &Geom,
+    xrow: &[f32],
+    w: &[f32],
+    bias: &[f32],
+    relu: bool,
+    yrow: &mut [f32],
+) -> bool {
+    let Some(nv) = vectors_for::<S>(g.cout) else {
         return false;
     };
-    let p = pixels_for(nv);
+    let p = S::pixels_for(nv);
     if g.out_w < p {
         return false;
     }
     let ps = g.s * g.cin;
     let (rs, kc, cout) = (g.in_w * g.cin, g.kc(), g.cout);
     // The input row of the last tap the last tile reads must exist.
-    debug_assert!(xrow.len() >= (g.k - 1) * rs + (g.out_w - 1) * ps + kc);
+    assert!(xrow.len() >= (g.k - 1) * rs + (g.out_w - 1) * ps + kc);
+    assert!(yrow.len() >= g.out_w * cout && w.len() >= g.k * kc * cout);
     macro_rules! run {
         ($nv:literal, $p:literal, $ps:literal) => {{
-            for cb in (0..cout).step_by(16 * $nv) {
+            for cb in (0..cout).step_by(S::LANES * $nv) {
                 let mut ow = 0;
                 loop {
                     // The last tile overlaps the one before it rather than
                     // running past the row.
                     let o = ow.min(g.out_w - $p);
-                    // SAFETY: AVX-512F was detected by `Isa::detect`; every
-                    // address read or written lies inside `xrow`, `w`,
-                    // `bias` and `yrow`, as the geometry asserts above check.
+                    // SAFETY: the entry point enabled this width's features;
+                    // every address read or written lies inside `xrow`, `w`,
+                    // `bias` and `yrow`, as the asserts above check.
                     unsafe {
-                        fwd_tile::<$nv, $p, $ps>(
+                        fwd_tile::<S, $nv, $p, $ps>(
                             xrow.as_ptr().add(o * ps),
                             ps,
                             rs,
@@ -88,28 +249,34 @@ pub(crate) fn forward_row(
     // Instances with the pixel distance known at compile time (the network's
     // five convolutions, forward and input-gradient) make every broadcast
     // address an immediate displacement; others take it at run time.
-    match (nv, p, ps) {
-        (1, 16, 24) => run!(1, 16, 24),
-        (1, 16, 32) => run!(1, 16, 32),
-        (1, 16, 8) => run!(1, 16, 8),
-        (1, 16, _) => run!(1, 16, 0),
-        (2, 14, 16) => run!(2, 14, 16),
-        (2, 14, 64) => run!(2, 14, 64),
-        (2, 14, _) => run!(2, 14, 0),
-        (4, 5, 32) => run!(4, 5, 32),
-        (4, 5, _) => run!(4, 5, 0),
+    match (S::LANES, nv, p, ps) {
+        (16, 1, 16, 24) => run!(1, 16, 24),
+        (16, 1, 16, 32) => run!(1, 16, 32),
+        (16, 1, 16, 8) => run!(1, 16, 8),
+        (16, 1, 16, _) => run!(1, 16, 0),
+        (16, 2, 14, 16) => run!(2, 14, 16),
+        (16, 2, 14, 64) => run!(2, 14, 64),
+        (16, 2, 14, _) => run!(2, 14, 0),
+        (16, 4, 5, 32) => run!(4, 5, 32),
+        (16, 4, 5, _) => run!(4, 5, 0),
+        (8, 1, 12, 32) => run!(1, 12, 32),
+        (8, 1, 12, _) => run!(1, 12, 0),
+        (8, 2, 6, 24) => run!(2, 6, 24),
+        (8, 2, 6, 16) => run!(2, 6, 16),
+        (8, 2, 6, 32) => run!(2, 6, 32),
+        (8, 2, 6, 64) => run!(2, 6, 64),
+        (8, 2, 6, _) => run!(2, 6, 0),
         _ => return false,
     }
     true
 }
 
-/// One forward tile: `P` consecutive output pixels × `NV` vectors of 16
-/// output channels. `ps` is the input distance between neighbouring output
-/// pixels (stride × input channels), fixed at compile time as `PS` unless
-/// `PS` is 0.
-#[target_feature(enable = "avx512f")]
+/// One forward tile: `P` consecutive output pixels × `NV` vectors of output
+/// channels. `ps` is the input distance between neighbouring output pixels
+/// (stride × input channels), fixed at compile time as `PS` unless `PS` is 0.
+#[inline(always)]
 #[allow(clippy::too_many_arguments)]
-unsafe fn fwd_tile<const NV: usize, const P: usize, const PS: usize>(
+unsafe fn fwd_tile<S: Simd, const NV: usize, const P: usize, const PS: usize>(
     x: *const f32,
     ps: usize,
     rs: usize,
@@ -122,9 +289,9 @@ unsafe fn fwd_tile<const NV: usize, const P: usize, const PS: usize>(
     y: *mut f32,
 ) {
     let ps = if PS == 0 { ps } else { PS };
-    let mut acc = [[_mm512_setzero_ps(); NV]; P];
+    let mut acc = [[S::zero(); NV]; P];
     for v in 0..NV {
-        let b = _mm512_loadu_ps(bias.add(16 * v));
+        let b = S::load(bias.add(S::LANES * v));
         for a in acc.iter_mut() {
             a[v] = b;
         }
@@ -134,38 +301,33 @@ unsafe fn fwd_tile<const NV: usize, const P: usize, const PS: usize>(
         let mut wp = w.add(kh * kc * cout);
         let mut xt = xr;
         for _ in 0..kc {
-            let mut wv = [_mm512_setzero_ps(); NV];
+            let mut wv = [S::zero(); NV];
             for (v, wv) in wv.iter_mut().enumerate() {
-                *wv = _mm512_loadu_ps(wp.add(16 * v));
+                *wv = S::load(wp.add(S::LANES * v));
             }
             for (j, a) in acc.iter_mut().enumerate() {
-                let xb = _mm512_set1_ps(*xt.add(j * ps));
+                let xb = S::splat(*xt.add(j * ps));
                 for v in 0..NV {
-                    a[v] = _mm512_fmadd_ps(xb, wv[v], a[v]);
+                    a[v] = S::fmadd(xb, wv[v], a[v]);
                 }
             }
             wp = wp.add(cout);
             xt = xt.add(1);
         }
     }
-    let zero = _mm512_setzero_ps();
+    let zero = S::zero();
     for (j, a) in acc.iter().enumerate() {
         for (v, &a) in a.iter().enumerate() {
-            let a = if relu { _mm512_max_ps(a, zero) } else { a };
-            _mm512_storeu_ps(y.add(j * cout + 16 * v), a);
+            let a = if relu { S::max(a, zero) } else { a };
+            S::store(y.add(j * cout + S::LANES * v), a);
         }
     }
 }
 
-/// Taps per weight-gradient tile for `nv` channel vectors and `kc` taps per
-/// kernel row: a divisor of `kc` where one is large enough, so that no edge
-/// is left.
-fn taps_for(nv: usize, kc: usize) -> usize {
-    let choices: &[usize] = match nv {
-        1 => &[24, 16, 12, 8],
-        2 => &[12, 10, 8],
-        _ => &[6, 5, 4],
-    };
+/// Taps per weight-gradient tile: a divisor of `kc` where one is large
+/// enough, so that no edge is left.
+fn taps_for<S: Simd>(nv: usize, kc: usize) -> usize {
+    let choices = S::taps_for(nv);
     choices
         .iter()
         .copied()
@@ -173,30 +335,79 @@ fn taps_for(nv: usize, kc: usize) -> usize {
         .unwrap_or(choices[0])
 }
 
-pub(crate) fn weight_grad_row(
+/// Taps of one kernel row of one sample's weight gradient with AVX-512F.
+pub(crate) fn weight_grad_row_avx512(
     g: &Geom,
     xs: &[f32],
     dys: &[f32],
     kh: usize,
     dw_kh: &mut [f32],
 ) -> bool {
-    let Some(nv) = vectors_for(g.cout) else {
+    // SAFETY: the caller runs this only where `Isa::detect` found AVX-512F.
+    unsafe { weight_grad_row_512(g, xs, dys, kh, dw_kh) }
+}
+
+/// Taps of one kernel row of one sample's weight gradient with AVX2 and FMA.
+pub(crate) fn weight_grad_row_avx2(
+    g: &Geom,
+    xs: &[f32],
+    dys: &[f32],
+    kh: usize,
+    dw_kh: &mut [f32],
+) -> bool {
+    // SAFETY: the caller runs this only where `Isa::detect` found AVX2 and FMA.
+    unsafe { weight_grad_row_256(g, xs, dys, kh, dw_kh) }
+}
+
+#[target_feature(enable = "avx512f")]
+unsafe fn weight_grad_row_512(
+    g: &Geom,
+    xs: &[f32],
+    dys: &[f32],
+    kh: usize,
+    dw_kh: &mut [f32],
+) -> bool {
+    weight_grad_row::<Avx512>(g, xs, dys, kh, dw_kh)
+}
+
+#[target_feature(enable = "avx2,fma")]
+unsafe fn weight_grad_row_256(
+    g: &Geom,
+    xs: &[f32],
+    dys: &[f32],
+    kh: usize,
+    dw_kh: &mut [f32],
+) -> bool {
+    weight_grad_row::<Avx2>(g, xs, dys, kh, dw_kh)
+}
+
+#[inline(always)]
+fn weight_grad_row<S: Simd>(
+    g: &Geom,
+    xs: &[f32],
+    dys: &[f32],
+    kh: usize,
+    dw_kh: &mut [f32],
+) -> bool {
+    let Some(nv) = vectors_for::<S>(g.cout) else {
         return false;
     };
     let kc = g.kc();
-    let tt = taps_for(nv, kc);
+    let tt = taps_for::<S>(nv, kc);
     let (rs, cout) = (g.in_w * g.cin, g.cout);
-    debug_assert!(xs.len() >= ((g.out_h - 1) * g.s + kh) * rs + (g.out_w - 1) * g.s * g.cin + kc);
+    assert!(xs.len() >= ((g.out_h - 1) * g.s + kh) * rs + (g.out_w - 1) * g.s * g.cin + kc);
+    assert!(dys.len() >= g.out_h * g.out_w * cout && dw_kh.len() >= kc * cout);
     let full = kc / tt * tt;
     macro_rules! run {
         ($nv:literal, $tt:literal) => {{
-            for cb in (0..cout).step_by(16 * $nv) {
+            for cb in (0..cout).step_by(S::LANES * $nv) {
                 for t0 in (0..full).step_by($tt) {
-                    // SAFETY: AVX-512F was detected; reads stay inside the
-                    // sample's input and output gradient, writes inside
-                    // `dw_kh` (taps t0..t0+TT, channels cb..cb+16·NV).
+                    // SAFETY: the entry point enabled this width's features;
+                    // reads stay inside the sample's input and output
+                    // gradient, writes inside `dw_kh` (taps t0..t0+TT,
+                    // channels cb..cb+LANES·NV), as the asserts above check.
                     unsafe {
-                        wgrad_tile::<$nv, $tt>(
+                        wgrad_tile::<S, $nv, $tt>(
                             xs.as_ptr().add(kh * rs + t0),
                             g.s * rs,
                             g.s * g.cin,
@@ -211,17 +422,21 @@ pub(crate) fn weight_grad_row(
             }
         }};
     }
-    match (nv, tt) {
-        (1, 24) => run!(1, 24),
-        (1, 16) => run!(1, 16),
-        (1, 12) => run!(1, 12),
-        (1, 8) => run!(1, 8),
-        (2, 12) => run!(2, 12),
-        (2, 10) => run!(2, 10),
-        (2, 8) => run!(2, 8),
-        (4, 6) => run!(4, 6),
-        (4, 5) => run!(4, 5),
-        (4, 4) => run!(4, 4),
+    match (S::LANES, nv, tt) {
+        (16, 1, 24) => run!(1, 24),
+        (16, 1, 16) => run!(1, 16),
+        (_, 1, 12) => run!(1, 12),
+        (_, 1, 8) => run!(1, 8),
+        (16, 2, 12) => run!(2, 12),
+        (16, 2, 10) => run!(2, 10),
+        (16, 2, 8) => run!(2, 8),
+        (8, 1, 6) => run!(1, 6),
+        (8, 2, 6) => run!(2, 6),
+        (8, 2, 5) => run!(2, 5),
+        (8, 2, 4) => run!(2, 4),
+        (16, 4, 6) => run!(4, 6),
+        (16, 4, 5) => run!(4, 5),
+        (16, 4, 4) => run!(4, 4),
         _ => return false,
     }
     if full < kc {
@@ -230,11 +445,11 @@ pub(crate) fn weight_grad_row(
     true
 }
 
-/// One weight-gradient tile: `TT` consecutive taps × `NV` vectors of 16
-/// output channels, summed over every output pixel of one sample.
-#[target_feature(enable = "avx512f")]
+/// One weight-gradient tile: `TT` consecutive taps × `NV` vectors of output
+/// channels, summed over every output pixel of one sample.
+#[inline(always)]
 #[allow(clippy::too_many_arguments)]
-unsafe fn wgrad_tile<const NV: usize, const TT: usize>(
+unsafe fn wgrad_tile<S: Simd, const NV: usize, const TT: usize>(
     x: *const f32,
     row_step: usize,
     px_step: usize,
@@ -244,10 +459,10 @@ unsafe fn wgrad_tile<const NV: usize, const TT: usize>(
     cout: usize,
     dw: *mut f32,
 ) {
-    let mut acc = [[_mm512_setzero_ps(); NV]; TT];
+    let mut acc = [[S::zero(); NV]; TT];
     for (j, a) in acc.iter_mut().enumerate() {
         for (v, a) in a.iter_mut().enumerate() {
-            *a = _mm512_loadu_ps(dw.add(j * cout + 16 * v));
+            *a = S::load(dw.add(j * cout + S::LANES * v));
         }
     }
     let mut xr = x;
@@ -255,14 +470,14 @@ unsafe fn wgrad_tile<const NV: usize, const TT: usize>(
     for _ in 0..out_h {
         let mut xp = xr;
         for _ in 0..out_w {
-            let mut d = [_mm512_setzero_ps(); NV];
+            let mut d = [S::zero(); NV];
             for (v, d) in d.iter_mut().enumerate() {
-                *d = _mm512_loadu_ps(dp.add(16 * v));
+                *d = S::load(dp.add(S::LANES * v));
             }
             for (j, a) in acc.iter_mut().enumerate() {
-                let xb = _mm512_set1_ps(*xp.add(j));
+                let xb = S::splat(*xp.add(j));
                 for v in 0..NV {
-                    a[v] = _mm512_fmadd_ps(xb, d[v], a[v]);
+                    a[v] = S::fmadd(xb, d[v], a[v]);
                 }
             }
             xp = xp.add(px_step);
@@ -272,7 +487,7 @@ unsafe fn wgrad_tile<const NV: usize, const TT: usize>(
     }
     for (j, a) in acc.iter().enumerate() {
         for (v, &a) in a.iter().enumerate() {
-            _mm512_storeu_ps(dw.add(j * cout + 16 * v), a);
+            S::store(dw.add(j * cout + S::LANES * v), a);
         }
     }
 }
