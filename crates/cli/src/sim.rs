@@ -338,12 +338,23 @@ fn calibrate(
     let mut figures = HandshakeFigures::default();
     let mut seconds = 0.0;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    // The handshakes by what the judge saw in their states: (its reason,
+    // whether it accepts a handshake) → (offered, taken).
+    let mut judged: std::collections::BTreeMap<(String, bool), (u64, u64)> = Default::default();
     for day in 0..days {
         sim.reset(day)?;
         let (mut acts, mut raws) = (Vec::with_capacity(steps), Vec::with_capacity(steps));
         for _ in 0..steps {
             let a = Action::from_index(rng.random_range(0..4)).expect("0..4");
+            let truth = (a == Action::Handshake).then(|| sim.truth());
             let (raw, secs) = sim.step_unseen(a);
+            if let Some(t) = truth {
+                let e = judged
+                    .entry((t.reason, t.appropriate.contains(Action::Handshake)))
+                    .or_default();
+                e.0 += 1;
+                e.1 += u64::from(raw > threshold);
+            }
             acts.push(a.index());
             raws.push(raw);
             seconds += secs;
@@ -388,5 +399,37 @@ fn calibrate(
         );
     }
     row("seconds a step", step, REAL_STEP_SECONDS, " s");
+    print_judged(&judged);
     Ok(())
+}
+
+/// The random policy's handshakes by what the judge saw: where the world
+/// rewards a hand the judge would not offer, the reward teaches what
+/// Table I counts as wrong.
+fn print_judged(judged: &std::collections::BTreeMap<(String, bool), (u64, u64)>) {
+    let mut rows: Vec<_> = judged.iter().collect();
+    rows.sort_by_key(|(_, &(n, _))| std::cmp::Reverse(n));
+    println!("\nhandshakes of the random policy, by what the judge saw in their states");
+    println!(
+        "{:<60} {:>8} {:>8} {:>8}",
+        "the judge's reason", "accepts", "offered", "taken"
+    );
+    let mut sums = [(0u64, 0u64); 2];
+    for ((reason, ok), &(n, taken)) in rows {
+        println!(
+            "{reason:<60} {:>8} {n:>8} {:>6.1} %",
+            if *ok { "yes" } else { "no" },
+            100.0 * taken as f64 / n as f64
+        );
+        let s = &mut sums[usize::from(*ok)];
+        s.0 += n;
+        s.1 += taken;
+    }
+    for (ok, (n, taken)) in [(true, sums[1]), (false, sums[0])] {
+        println!(
+            "taken where the judge {} a handshake: {:.1} % of {n}",
+            if ok { "accepts" } else { "rejects" },
+            100.0 * taken as f64 / n.max(1) as f64
+        );
+    }
 }

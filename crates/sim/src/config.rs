@@ -69,12 +69,26 @@ section!(Handshake {
     offer_reach: f64
 });
 section!(ActionTimes {
+    frames_at: FramesAt,
     between: f64,
     wait: f64,
     look: f64,
     wave: f64,
     handshake: f64
 });
+
+/// Where in a step the state's eight frames fall.
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum FramesAt {
+    /// The action, then the pause, then the frames: the last 0.8 s before
+    /// the next decision, so the next action meets what they show.
+    Decision,
+    /// The action's last 0.8 s, then the pause (the original system, whose
+    /// frames were captured during the action and then sent over the
+    /// wireless link): the next action comes `between` seconds after them.
+    Action,
+}
 
 /// All behaviour parameters.
 #[derive(Clone, Debug, Deserialize, PartialEq)]

@@ -21,5 +21,5 @@ mod sim;
 pub mod truth;
 pub mod world;
 
-pub use config::Behaviour;
+pub use config::{Behaviour, FramesAt};
 pub use sim::{SimConfig, Simulator};

@@ -10,7 +10,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use crate::config::Behaviour;
+use crate::config::{Behaviour, FramesAt};
 use crate::person::Person;
 use crate::place::{Place, PlaceKind};
 use crate::render::{render, Scene};
@@ -100,8 +100,9 @@ impl Simulator {
         ground_truth(&self.world, &self.cfg.behaviour)
     }
 
-    /// Runs `seconds` with the robot doing `action`; renders the last eight
-    /// tenths. Returns the frames and the handshake's raw reward, if any.
+    /// Runs `seconds` with the robot doing `action` (the head held where it
+    /// is if `still`); renders the last eight tenths if asked. Returns the
+    /// frames and the handshake's raw reward, if any.
     fn run_with(
         &mut self,
         action: Action,
@@ -119,12 +120,24 @@ impl Simulator {
             self.world.robot.target = [self.world.robot.yaw, self.world.robot.pitch];
         }
         let ticks = ((seconds / DT as f64).round() as usize).max(FRAMES_PER_STEP);
-        let resolve_at = ticks * 6 / 10;
+        let resolve_at = (action == Action::Handshake).then_some(ticks * 6 / 10);
+        self.run_ticks(ticks, render_frames, resolve_at)
+    }
+
+    /// `ticks` tenths of the world, the handshake resolved at tick
+    /// `resolve_at`; the last eight drawn if asked.
+    fn run_ticks(
+        &mut self,
+        ticks: usize,
+        render_frames: bool,
+        resolve_at: Option<usize>,
+    ) -> (Vec<Frame>, Vec<Frame>, f64) {
+        let b = self.cfg.behaviour.clone();
         let mut raw = 0.0;
         let mut snapshots: Vec<(Vec<Person>, [f32; 2], f32)> = Vec::with_capacity(FRAMES_PER_STEP);
         for t in 0..ticks {
             self.world.tick(&mut self.rng, &b);
-            if action == Action::Handshake && t == resolve_at {
+            if resolve_at == Some(t) {
                 raw = self.world.resolve_handshake(&mut self.rng, &b);
             }
             if render_frames && t + FRAMES_PER_STEP >= ticks {
@@ -209,27 +222,52 @@ impl Simulator {
         }
     }
 
-    /// The time between two actions: the world goes on, the head holds.
-    fn pause(&mut self) {
-        let b = self.cfg.behaviour.clone();
-        let ticks = (b.actions.between / DT as f64).round() as usize;
-        self.world.robot.action = Action::Wait;
-        self.world.robot.tracking = None;
-        self.world.robot.target = [self.world.robot.yaw, self.world.robot.pitch];
-        for _ in 0..ticks {
-            self.world.tick(&mut self.rng, &b);
-        }
+    /// The time between two actions: the world goes on, the head holds;
+    /// its last eight tenths drawn if asked.
+    fn pause(&mut self, render_frames: bool) -> (Vec<Frame>, Vec<Frame>) {
+        let ticks = (self.cfg.behaviour.actions.between / DT as f64).round() as usize;
+        let reach = self.cfg.behaviour.handshake.reach as f32;
+        // Pepper's basic awareness keeps a person in its nearest engagement
+        // zone in view: the one a handshake could be for.
+        let near = self
+            .world
+            .nearest()
+            .filter(|p| p.distance() <= reach)
+            .map(|p| p.id);
+        let robot = &mut self.world.robot;
+        robot.action = Action::Wait;
+        robot.tracking = near;
+        robot.target = [robot.yaw, robot.pitch];
+        // The frames' eight tenths, when they fall here, drawn or not: the
+        // world runs the same time in a rollout as in the step it explores.
+        let ticks = if self.cfg.behaviour.actions.frames_at == FramesAt::Decision {
+            ticks.max(FRAMES_PER_STEP)
+        } else {
+            ticks
+        };
+        let (gray, depth, _) = self.run_ticks(ticks, render_frames, None);
+        (gray, depth)
     }
 
-    /// One step: the pause, then the action; frames drawn or not.
+    /// One step: the action and the pause, in the order `actions.frames_at`
+    /// says; frames drawn or not.
     fn act(&mut self, action: Action, render_frames: bool) -> (Vec<Frame>, Vec<Frame>, f64) {
         let b = self.cfg.behaviour.clone();
         if let Some(s) = self.scenario {
             s.before_step(self.step + 1, &mut self.world, &mut self.rng, &b);
         }
-        self.pause();
         let secs = self.own_seconds(action);
-        let out = self.run_with(action, secs, render_frames, false);
+        let out = match b.actions.frames_at {
+            FramesAt::Action => {
+                self.pause(false);
+                self.run_with(action, secs, render_frames, false)
+            }
+            FramesAt::Decision => {
+                let (_, _, raw) = self.run_with(action, secs, false, false);
+                let (gray, depth) = self.pause(render_frames);
+                (gray, depth, raw)
+            }
+        };
         self.step += 1;
         out
     }

@@ -465,7 +465,7 @@ fn a_wait_keeps_a_person_in_reach_in_view() {
 }
 
 #[test]
-fn a_hand_held_out_is_taken_only_by_those_near_when_offer_reach_says_so() {
+fn a_hand_held_out_is_taken_only_by_those_near_when_it_is_offered() {
     // An engaged person 0.8 m beyond reach, facing the robot, and one in reach.
     let taken = |pos: [f32; 2], offer_reach: f64| {
         let mut ok = 0;
@@ -482,7 +482,17 @@ fn a_hand_held_out_is_taken_only_by_those_near_when_offer_reach_says_so() {
         ok
     };
     let default = Behaviour::default().handshake.offer_reach;
-    assert!(taken([0.1, 2.05], default) >= 80, "the default lets them");
-    assert_eq!(taken([0.1, 2.05], 1.25), 0, "not near enough when offered");
-    assert!(taken([0.1, 0.85], 1.25) >= 80, "near enough when offered");
+    assert_eq!(
+        taken([0.1, 2.05], default),
+        0,
+        "not near enough when offered"
+    );
+    assert!(
+        taken([0.1, 0.85], default) >= 80,
+        "near enough when offered"
+    );
+    assert!(
+        taken([0.1, 2.05], 100.0) >= 80,
+        "anyone may, if offer_reach says so"
+    );
 }
