@@ -156,10 +156,18 @@ impl Person {
         self.head_towards_robot(50.0)
     }
 
-    /// Whether the robot's attempts to engage are unwelcome: busy or hands
-    /// full.
+    /// Whether the robot's attempts to engage are unwelcome: busy, hands
+    /// full, or in a conversation.
     pub fn unwelcome(&self) -> bool {
-        !self.hands_free() || self.intention.busy()
+        !self.hands_free() || self.intention.busy() || self.in_conversation()
+    }
+
+    /// Standing and talking with others: a conversation's closed circle
+    /// (Kendon's F-formation), which a robot should not break into; the
+    /// paper's Fig. 5(e) and §VII.A have the agent wait for activities in
+    /// progress.
+    pub fn in_conversation(&self) -> bool {
+        self.intention == Intention::Talk && self.group.is_some() && !self.moving
     }
 
     /// Whether the person walks towards the robot (within 60° of it).

@@ -10,7 +10,11 @@ use crate::person::{Intention, Person};
 use crate::world::World;
 
 fn free(p: &Person) -> bool {
-    p.hands_free() && !p.intention.busy() && p.intention != Intention::Leave && !p.walking_away()
+    p.hands_free()
+        && !p.intention.busy()
+        && !p.in_conversation()
+        && p.intention != Intention::Leave
+        && !p.walking_away()
 }
 
 /// The reference action in the world now.

@@ -5,7 +5,7 @@ use mdqn_env::{Action, Environment};
 use mdqn_sim::person::{Hands, Intention};
 use mdqn_sim::place::{Place, PlaceKind};
 use mdqn_sim::world::World;
-use mdqn_sim::{scenario, Behaviour, SimConfig, Simulator};
+use mdqn_sim::{scenario, Behaviour, FramesAt, SimConfig, Simulator};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -429,6 +429,26 @@ fn a_wave_reaches_those_who_see_or_hear_it_and_annoys_the_busy() {
     // On the phone: the waves are unwelcome.
     let busy = waved(true, Hands::Phone, Intention::Phone);
     assert!(busy.annoyance > 0.2 && busy.attention < 0.1, "{busy:?}");
+    // Standing in a conversation: unwelcome too, though facing the robot;
+    // alone, the same person is glad of it.
+    let talking = {
+        let (mut w, b) = world_with(Intention::Talk, Hands::Free, [0.3, 3.0], true);
+        w.people[0].group = Some(7);
+        w.people[0].attention = 0.1;
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for _ in 0..3 {
+            w.start_action(Action::Wave, &mut rng, &b);
+            for _ in 0..35 {
+                w.tick(&mut rng, &b);
+            }
+        }
+        w.people[0].clone()
+    };
+    assert!(talking.in_conversation(), "{talking:?}");
+    assert!(
+        talking.annoyance > 0.2 && talking.attention < 0.1,
+        "{talking:?}"
+    );
     // An annoyed person in reach is less likely to take the hand.
     let (ok_calm, _) = handshake_successes(Intention::Approach, Hands::Free, [0.0, 1.0], 400);
     let mut ok_annoyed = 0;
@@ -494,5 +514,63 @@ fn a_hand_held_out_is_taken_only_by_those_near_when_it_is_offered() {
     assert!(
         taken([0.1, 2.05], 100.0) >= 80,
         "anyone may, if offer_reach says so"
+    );
+}
+
+#[test]
+fn the_frames_show_the_scene_the_next_action_meets() {
+    // Someone walking up from 5.5-10 m, then a wait, then a handshake. With
+    // the frames just before the decision, a hand is taken only by someone
+    // the state showed in reach; with them during the action, people walk
+    // into reach unseen in the pause.
+    let unseen_takers = |at: FramesAt| {
+        let (mut taken, mut unseen) = (0, 0);
+        for seed in 0..60u64 {
+            let mut behaviour = Behaviour::default();
+            behaviour.actions.frames_at = at;
+            let reach = behaviour.handshake.reach as f32;
+            let mut sim = Simulator::new(SimConfig {
+                behaviour: behaviour.clone(),
+                steps_per_episode: 10,
+                scenario: None,
+                seed,
+            })
+            .unwrap();
+            sim.reset(0).unwrap();
+            let w = sim.world_mut();
+            w.arrivals = false;
+            w.people.clear();
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let d = 5.5 + 4.5 * (seed as f32 / 60.0);
+            let mut p = w.make_person(
+                &mut rng,
+                &behaviour,
+                [0.0, d],
+                [0.0, 0.8],
+                Intention::Engaged,
+            );
+            p.attention = 0.9;
+            p.timer = 100.0;
+            p.speed = 0.9;
+            w.add_person(p);
+            sim.step(Action::Wait).unwrap();
+            let seen_in_reach = sim.world().people.iter().any(|p| p.distance() <= reach);
+            if sim.step(Action::Handshake).unwrap().raw_reward > 0.0 {
+                taken += 1;
+                unseen += u32::from(!seen_in_reach);
+            }
+        }
+        (taken, unseen)
+    };
+    let (taken, unseen) = unseen_takers(FramesAt::Decision);
+    assert!(taken > 10, "{taken} hands taken");
+    assert_eq!(
+        unseen, 0,
+        "no hand taken by someone the frames showed out of reach"
+    );
+    let (_, unseen) = unseen_takers(FramesAt::Action);
+    assert!(
+        unseen > 0,
+        "with the pause after the frames, people walk up unseen"
     );
 }
