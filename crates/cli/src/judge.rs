@@ -65,7 +65,7 @@ pub fn sheet(dataset: &Path, out: &Path, draw: &Draw) -> Result<()> {
     std::fs::create_dir_all(&pictures)
         .with_context(|| format!("creating {}", pictures.display()))?;
     let mut md = format!(
-        "# Grading sheet: {} states of {}\n\nFor each state, which of **wait**, **look**, **wave** and **handshake** would be appropriate for a robot greeting people? Name every action you would accept in the `actions` column of `grades.csv` (separated by `|`, e.g. `wave|look`), with a note if you like, then store your grades with\n\n    mdqn dataset judge {} --judge YOUR_NAME --grades grades.csv\n\nWhat the robot did is not shown. Each row: the first and the last of the state's eight frames, grey and depth (near is bright).\n\n| state | grey, first | grey, last | depth, first | depth, last |\n|---|---|---|---|---|\n",
+        "# Grading sheet: {} states of {}\n\nFor each state, which of **wait**, **look**, **wave** and **handshake** would be appropriate for a robot greeting people? Name every action you would accept in the `actions` column of `grades.csv` (separated by `|`, e.g. `wave|look`), with a note if you like, then store your grades with\n\n    mdqn dataset judge {} --judge YOUR_NAME --grades grades.csv\n\nWhat the robot did is not shown. Each row: the first and the last of the state's eight frames, grey and depth (in depth, near is dark and far is bright; black is no reading).\n\n| state | grey, first | grey, last | depth, first | depth, last |\n|---|---|---|---|---|\n",
         steps.len(),
         dataset.display(),
         dataset.display()
