@@ -4,7 +4,8 @@
 
 use std::path::PathBuf;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
+use mdqn_learn::config::{PepperSensor, Ros2Preset, Ros2Touch};
 use mdqn_learn::ExperimentConfig;
 
 /// The built-in simulator, as the experiment sets it up.
@@ -36,13 +37,12 @@ pub fn pepper_config(cfg: &ExperimentConfig) -> Result<mdqn_naoqi::pepper::Peppe
             user: p.user.clone(),
             token: p.password.clone(),
         }),
-        sensor: match p.sensor.as_str() {
-            "hand" => TouchSensor::Hand,
-            "serial" => TouchSensor::Serial {
+        sensor: match p.sensor {
+            PepperSensor::Hand => TouchSensor::Hand,
+            PepperSensor::Serial => TouchSensor::Serial {
                 path: p.serial_port.clone(),
                 baud: p.serial_baud,
             },
-            other => bail!("pepper.sensor = {other:?}: expected \"hand\" or \"serial\""),
         },
         frame_interval: secs(p.frame_interval_s, "frame_interval_s")?,
         handshake_wait: secs(p.handshake_wait_s, "handshake_wait_s")?,
@@ -59,10 +59,9 @@ pub fn pepper_config(cfg: &ExperimentConfig) -> Result<mdqn_naoqi::pepper::Peppe
 /// The ROS 2 settings from the experiment's `[ros2]` section.
 pub fn ros2_config(cfg: &ExperimentConfig) -> Result<mdqn_ros2::Ros2Config> {
     let r = &cfg.ros2;
-    let mut c = if r.preset == "pepper" {
-        mdqn_ros2::Ros2Config::pepper()
-    } else {
-        mdqn_ros2::Ros2Config::generic()
+    let mut c = match r.preset {
+        Ros2Preset::Pepper => mdqn_ros2::Ros2Config::pepper(),
+        Ros2Preset::Generic => mdqn_ros2::Ros2Config::generic(),
     };
     let set = |field: &mut String, v: &str| {
         if !v.is_empty() {
@@ -73,12 +72,14 @@ pub fn ros2_config(cfg: &ExperimentConfig) -> Result<mdqn_ros2::Ros2Config> {
     set(&mut c.depth_topic, &r.depth_topic);
     set(&mut c.touch_topic, &r.touch_topic);
     set(&mut c.action_topic, &r.action_topic);
-    if !r.touch.is_empty() {
-        c.touch = mdqn_ros2::TouchKind::parse(&r.touch)
-            .with_context(|| format!("ros2.touch = {:?}", r.touch))?;
+    match r.touch {
+        Ros2Touch::Preset => {}
+        Ros2Touch::HandTouch => c.touch = mdqn_ros2::TouchKind::HandTouch,
+        Ros2Touch::Bool => c.touch = mdqn_ros2::TouchKind::Bool,
+        Ros2Touch::Float32 => c.touch = mdqn_ros2::TouchKind::Float32,
     }
     c.domain = r.domain;
-    c.pepper_outputs = r.pepper_outputs || r.preset == "pepper";
+    c.pepper_outputs = r.pepper_outputs || r.preset == Ros2Preset::Pepper;
     let secs = |v, what: &str| seconds(v, &format!("ros2.{what}"));
     c.frame_timeout = secs(r.frame_timeout_s, "frame_timeout_s")?;
     c.pair_tolerance = secs(r.pair_tolerance_s, "pair_tolerance_s")?;

@@ -97,6 +97,38 @@ setting!(
     }
 );
 setting!(
+    /// `ros2.preset`: the topic names and messages.
+    Ros2Preset {
+        /// `/camera/image_raw`, `/camera/depth/image_raw`, `/touch`
+        /// (std_msgs/Float32): what `mdqn sim serve --ros2` publishes.
+        Generic = "generic",
+        /// naoqi_driver2's topics, with speech and joint outputs.
+        Pepper = "pepper",
+    }
+);
+setting!(
+    /// `ros2.touch`: the touch topic's message.
+    Ros2Touch {
+        /// The preset's.
+        Preset = "",
+        /// `naoqi_bridge_msgs/HandTouch`.
+        HandTouch = "hand_touch",
+        /// `std_msgs/Bool`.
+        Bool = "bool",
+        /// `std_msgs/Float32`.
+        Float32 = "float32",
+    }
+);
+setting!(
+    /// `pepper.sensor`: where the handshake's reward comes from.
+    PepperSensor {
+        /// Pepper's right-hand touch sensors.
+        Hand = "hand",
+        /// The original's force sensor on a serial port.
+        Serial = "serial",
+    }
+);
+setting!(
     /// `environment.kind`: where the robot acts.
     EnvironmentKind {
         /// The built-in social simulator.
@@ -164,12 +196,12 @@ section!(EnvironmentConfig {
     behaviour: String
 });
 section!(Ros2 {
-    preset: String,
+    preset: Ros2Preset,
     domain: u16,
     camera_topic: String,
     depth_topic: String,
     touch_topic: String,
-    touch: String,
+    touch: Ros2Touch,
     action_topic: String,
     pepper_outputs: bool,
     frame_timeout_s: f64,
@@ -181,7 +213,7 @@ section!(Pepper {
     url: String,
     user: String,
     password: String,
-    sensor: String,
+    sensor: PepperSensor,
     serial_port: String,
     serial_baud: u32,
     frame_interval_s: f64,
@@ -370,20 +402,6 @@ impl ExperimentConfig {
                 "experiment.interaction_period_s = {p}; use seconds (0: steps only)"
             ));
         }
-        let one_of = |what: &str, v: &str, allowed: &[&str]| {
-            if allowed.contains(&v) {
-                Ok(())
-            } else {
-                Err(format!("{what} = {v:?}; use one of {allowed:?}"))
-            }
-        };
-        one_of("ros2.preset", &self.ros2.preset, &["generic", "pepper"])?;
-        one_of(
-            "ros2.touch",
-            &self.ros2.touch,
-            &["", "hand_touch", "bool", "float32"],
-        )?;
-        one_of("pepper.sensor", &self.pepper.sensor, &["hand", "serial"])?;
         if self.training.minibatch == 0
             || self.training.minibuffer == 0
             || self.memory.capacity == 0
