@@ -264,8 +264,11 @@ impl Batch {
         };
         let states = [image(), image()];
         let next = [image(), image()];
-        // Rewards past the clip (3.0) so that clipped and unclipped errors both occur.
-        let rewards = [1.0, -0.1, 0.0, 3.0, -3.0];
+        // Rewards past the clip (3.0) so that clipped and unclipped errors
+        // both occur, and none near it: with a reward of 1 the TD error
+        // lies within rounding of the clip, and two correct engines may
+        // clip it differently (this test failed so on an AVX2 CPU).
+        let rewards = [0.5, -0.1, 0.0, 3.0, -3.0];
         Batch {
             states,
             next,
