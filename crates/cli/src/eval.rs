@@ -28,9 +28,10 @@ pub struct EvalArgs {
     /// the run directory).
     #[arg(long, requires = "curve")]
     out: Option<PathBuf>,
-    /// Test set: `sim` (the scenario catalogue with held-out seeds), or a
-    /// dataset whose states were judged (`mdqn dataset judge`, or recorded
-    /// from the simulator with its ground truth).
+    /// Test set: `sim` (the scenario catalogue with held-out seeds),
+    /// `validation` (the same scenarios on the validation seeds, on which
+    /// settings are chosen), or a dataset whose states were judged (`mdqn
+    /// dataset judge`, or recorded from the simulator with its ground truth).
     #[arg(long, default_value = "sim")]
     test: String,
     /// Held-out seeds per scenario.
@@ -99,12 +100,12 @@ impl RolloutArgs {
 /// its states preprocessed with `depth` (the networks' own: a checkpoint's
 /// recorded preprocessing, or its run's).
 pub fn test_set(test: &str, seeds: u64, depth: &DepthRange) -> Result<Vec<TestState>> {
-    if test == "sim" {
-        return Ok(eval::simulator_test_set(seeds, depth)?);
+    if let Some(base) = simulator_seeds(test) {
+        return Ok(eval::simulator_set(base, seeds, depth)?);
     }
     let path = Path::new(test);
     if !path.exists() {
-        bail!("test set {test:?}: use `sim` or the path of a judged dataset");
+        bail!("test set {test:?}: use `sim`, `validation` or the path of a judged dataset");
     }
     let ds = mdqn_data::Dataset::open_read_only(path)?;
     let (set, skipped) = eval::dataset_test_set(&ds, depth)?;
@@ -120,16 +121,28 @@ pub fn test_set(test: &str, seeds: u64, depth: &DepthRange) -> Result<Vec<TestSt
     Ok(set)
 }
 
-/// The simulator test set with the simulator in each state (for the oracle).
+/// The first seed of the simulator set `test` names: `sim` (the held-out
+/// test seeds) or `validation` (the seeds settings are chosen on); `None`
+/// for a dataset.
+fn simulator_seeds(test: &str) -> Option<u64> {
+    match test {
+        "sim" => Some(eval::TEST_SEED_BASE),
+        "validation" => Some(eval::VALIDATION_SEED_BASE),
+        _ => None,
+    }
+}
+
+/// The simulator set `test` names with the simulator in each state (for
+/// the oracle).
 pub fn test_set_with_worlds(
+    test: &str,
     seeds: u64,
     depth: &DepthRange,
 ) -> Result<(Vec<TestState>, Vec<Simulator>)> {
-    Ok(eval::simulator_set_with_worlds(
-        eval::TEST_SEED_BASE,
-        seeds,
-        depth,
-    )?)
+    let Some(base) = simulator_seeds(test) else {
+        bail!("--oracle rolls out the simulator's worlds: use it with --test sim or validation");
+    };
+    Ok(eval::simulator_set_with_worlds(base, seeds, depth)?)
 }
 
 /// The validation set of `seeds` seeds per scenario (`None` for 0).
@@ -271,9 +284,6 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         },
     };
     let (set, oracle) = if args.oracle {
-        if set_name != "sim" {
-            bail!("--oracle rolls out the simulator's worlds: use it with --test sim");
-        }
         let (cfg, from) = args.experiment()?;
         let ocfg = args
             .rollouts
@@ -282,7 +292,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         if !args.json {
             println!("oracle's reward and γ from {from}");
         }
-        let (set, worlds) = test_set_with_worlds(args.seeds, &pre.depth)?;
+        let (set, worlds) = test_set_with_worlds(set_name, args.seeds, &pre.depth)?;
         let o = measure_oracle(&set, &worlds, &ocfg);
         (set, Some(o))
     } else {

@@ -12,7 +12,7 @@ use mdqn_learn::checkpointed::PREPROCESSING_KEY;
 use mdqn_learn::CheckpointSettings;
 use mdqn_model::checkpoint;
 use mdqn_model::provenance::STREAMS_KEY;
-use mdqn_model::{Action, Mdqn, Normalisation, Origin, Provenance, RmsPropConfig, StreamKind};
+use mdqn_model::{Action, Mdqn, Normalisation, Origin, Provenance, RmsPropConfig};
 
 mod bench;
 mod dataset;
@@ -128,7 +128,7 @@ enum ImportCommand {
         file: PathBuf,
         /// Which stream it is.
         #[arg(long)]
-        stream: StreamKind,
+        stream: Camera,
         /// Checkpoint to update (created, with the other stream initialised
         /// from --seed, if absent).
         #[arg(long)]
@@ -244,7 +244,7 @@ fn run(cli: Cli) -> Result<()> {
     Ok(())
 }
 
-fn import_torch7(file: &Path, stream: StreamKind, into: &Path, seed: u64) -> Result<()> {
+fn import_torch7(file: &Path, stream: Camera, into: &Path, seed: u64) -> Result<()> {
     let bytes = std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
     let doc = mdqn_torch7::Document::from_bytes(&bytes)
         .with_context(|| format!("{} is not a readable Torch7 file", file.display()))?;

@@ -64,7 +64,7 @@ pub fn report(args: ReportArgs) -> Result<()> {
     // The states as the run's networks saw them, fused as it acted.
     let (pre, fusion) = crate::eval::run_settings(&args.run)?;
     let (set, worlds) = if oracle_cfg.is_some() {
-        crate::eval::test_set_with_worlds(args.seeds, &pre.depth)?
+        crate::eval::test_set_with_worlds("sim", args.seeds, &pre.depth)?
     } else {
         (
             crate::eval::test_set(&args.test, args.seeds, &pre.depth)?,

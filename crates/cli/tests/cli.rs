@@ -757,6 +757,32 @@ fn eval_oracle_gives_the_ceiling_without_a_checkpoint() {
     let ceiling = o["all"]["ceiling"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&ceiling), "{ceiling}");
     assert!(v["evaluation"].is_null() && v["decision_relevant"].is_null());
+    // Settings are chosen on the validation seeds: other states, the same
+    // scenarios.
+    let out = run_ok(mdqn().args([
+        "eval",
+        "--oracle",
+        "--test",
+        "validation",
+        "--seeds",
+        "1",
+        "--rollouts",
+        "3",
+        "--horizon",
+        "4",
+        "--discount",
+        "per-second",
+        "--set",
+        "reward.cost_look=0.01",
+        "--json",
+    ]));
+    let val: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let val_states = val["oracle"]["states"].as_array().unwrap();
+    assert!(!val_states.is_empty());
+    assert_ne!(
+        val_states, states,
+        "the validation seeds are not the test seeds"
+    );
     // Without a run, a dataset cannot be rolled out.
     let bad = mdqn()
         .args(["eval", "--oracle", "--test", "no-such.sqlite"])

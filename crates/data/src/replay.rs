@@ -24,10 +24,7 @@ use rand::Rng;
 use crate::dataset::{encode_state, state_planes, DataError, Dataset, PreparedState};
 use crate::reward::RewardRule;
 
-/// Side of a preprocessed frame.
-pub const SIDE: usize = 198;
-/// Frames per state.
-pub const FRAMES: usize = 8;
+pub use mdqn_frames::{FRAMES, SIDE};
 /// Bytes of one camera's preprocessed state.
 pub const STATE_BYTES: usize = FRAMES * SIDE * SIDE;
 
@@ -137,14 +134,7 @@ impl StoredStep {
 /// cache stores them, where the caller has them.
 pub type CompressedStates = [Option<Vec<u8>>; 2];
 
-/// Which camera's states a batch holds.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Camera {
-    /// Grey.
-    Gray,
-    /// Depth.
-    Depth,
-}
+pub use mdqn_frames::Camera;
 
 /// A minibatch of one camera, as the network wants it: states in [0, 1],
 /// `[n, 8, 198, 198]` row-major.

@@ -12,7 +12,7 @@
 use mdqn_frames::Frame;
 
 /// Frames per camera in one state.
-pub const FRAMES_PER_STEP: usize = 8;
+pub const FRAMES_PER_STEP: usize = mdqn_frames::FRAMES;
 
 /// The robot's four actions (the original's 1…4 are 0…3 here).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]

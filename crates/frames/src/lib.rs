@@ -326,21 +326,44 @@ pub fn scale_bilinear_torch(src: &[f32], w: usize, h: usize, dw: usize, dh: usiz
     out
 }
 
-/// Which camera a frame file belongs to.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// A camera, and the stream of the network that sees it: the one type
+/// that frames, states, replay batches and checkpoints all name.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Camera {
-    /// `image_<step>_<i>.png`.
+    /// The grey ("y-channel") camera: `image_<step>_<i>.png`.
     Gray,
-    /// `depth_<step>_<i>.png`.
+    /// The depth camera: `depth_<step>_<i>.png`.
     Depth,
 }
 
 impl Camera {
+    /// Both, in checkpoint order.
+    pub const BOTH: [Camera; 2] = [Camera::Gray, Camera::Depth];
+
+    /// Name used in checkpoints and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Camera::Gray => "gray",
+            Camera::Depth => "depth",
+        }
+    }
+
     /// File name prefix in the authors' layout.
     pub fn prefix(self) -> &'static str {
         match self {
             Camera::Gray => "image",
             Camera::Depth => "depth",
+        }
+    }
+}
+
+impl std::str::FromStr for Camera {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "gray" | "grey" => Ok(Self::Gray),
+            "depth" => Ok(Self::Depth),
+            _ => Err(format!("unknown stream {s:?}: use gray or depth")),
         }
     }
 }
@@ -397,6 +420,11 @@ pub fn load_state(
     Ok(pre.to_input(&pre.state_u8(&read)))
 }
 
+/// Frames stacked in one state (the paper's eight).
+pub const FRAMES: usize = 8;
+/// Side of a preprocessed frame (the paper's 198).
+pub const SIDE: usize = 198;
+
 /// How camera frames become the network's input, the one owner of that
 /// fact: each frame scaled to `side`×`side` as Torch7's `image.scale`
 /// (bilinear), 16-bit depth mapped through `depth`, quantised to 8 bits,
@@ -424,8 +452,8 @@ impl Preprocessor {
     pub fn new(depth: DepthRange) -> Preprocessor {
         Preprocessor {
             depth,
-            frames: 8,
-            side: 198,
+            frames: FRAMES,
+            side: SIDE,
         }
     }
 

@@ -18,7 +18,7 @@ use mdqn_data::replay::{Camera, ReplayConfig, ReplayMemory, Storage, STATE_BYTES
 use mdqn_data::Dataset;
 use mdqn_engine::Tensor;
 use mdqn_learn::learner::pipelined;
-use mdqn_model::{DqnConfig, Mdqn, Minibatch, NextValues, StreamKind, FRAMES, SIDE};
+use mdqn_model::{DqnConfig, Mdqn, Minibatch, NextValues, FRAMES, SIDE};
 use rand::SeedableRng;
 
 const MINIBATCH: usize = 25;
@@ -58,10 +58,7 @@ fn phase(memory: &ReplayMemory, model: &mut Mdqn, positions: &[usize]) -> Result
     next.sort_unstable();
     next.dedup();
     let mut max_q = vec![0.0f32; memory.len_steps()];
-    for (kind, cam) in [
-        (StreamKind::Gray, Camera::Gray),
-        (StreamKind::Depth, Camera::Depth),
-    ] {
+    for (kind, cam) in [(Camera::Gray, Camera::Gray), (Camera::Depth, Camera::Depth)] {
         let chunks: Vec<&[usize]> = next.chunks(32).collect();
         pipelined(
             chunks,

@@ -34,7 +34,7 @@ use mdqn_model::fusion::{fuse, Normalisation};
 use mdqn_model::policy::LinearEpsilon;
 use mdqn_model::{
     DqnConfig, GradReduction, Mdqn, Minibatch, NextValues, Origin, Provenance, RmsPropConfig,
-    RmsPropKind, StreamKind, FRAMES, SIDE,
+    RmsPropKind, FRAMES, SIDE,
 };
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -488,7 +488,7 @@ impl Run {
             message: m,
         })?;
         let mut taken = Vec::new();
-        for kind in StreamKind::BOTH {
+        for kind in Camera::BOTH {
             if origins.get(kind).is_learned() {
                 mdqn_model::dqn::copy_params(
                     from.model.stream(kind).online.as_ref(),
@@ -522,7 +522,7 @@ impl Run {
         let mut p = Provenance::initialised(&format!(
             "torch7-default seed={seed} (depth: seed+1), not trained by this run"
         ));
-        for (kind, used) in [(StreamKind::Gray, use_g), (StreamKind::Depth, use_d)] {
+        for (kind, used) in [(Camera::Gray, use_g), (Camera::Depth, use_d)] {
             if used {
                 let updates = self.model.stream(kind).optimizer.updates;
                 let start = match self.cfg.experiment.start.as_str() {
@@ -996,14 +996,10 @@ impl Run {
     fn precompute_targets(
         &mut self,
         memory: &ReplayMemory,
-        kind: StreamKind,
+        kind: Camera,
         positions: &[usize],
     ) -> Result<Vec<Option<f32>>, LearnError> {
-        let cam = if kind == StreamKind::Gray {
-            Camera::Gray
-        } else {
-            Camera::Depth
-        };
+        let cam = kind;
         let mut out = vec![None; memory.len_steps()];
         let present: Vec<usize> = positions
             .iter()
@@ -1096,12 +1092,12 @@ impl Run {
             next.dedup();
             (
                 if use_g {
-                    Some(self.precompute_targets(memory, StreamKind::Gray, &next)?)
+                    Some(self.precompute_targets(memory, Camera::Gray, &next)?)
                 } else {
                     None
                 },
                 if use_d {
-                    Some(self.precompute_targets(memory, StreamKind::Depth, &next)?)
+                    Some(self.precompute_targets(memory, Camera::Depth, &next)?)
                 } else {
                     None
                 },

@@ -5,10 +5,7 @@ use mdqn_engine::{Network, Sequential};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-/// Frames stacked in one state.
-pub const FRAMES: usize = 8;
-/// Side of a preprocessed frame.
-pub const SIDE: usize = 198;
+pub use mdqn_frames::{FRAMES, SIDE};
 /// The four legal actions.
 pub const ACTIONS: usize = 4;
 /// Shape of one stream's input for one state, `[frames, height, width]`.

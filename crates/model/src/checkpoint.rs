@@ -22,7 +22,7 @@ use std::path::{Path, PathBuf};
 
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
-use crate::mdqn::{Counters, Mdqn, StreamKind};
+use crate::mdqn::{Camera, Counters, Mdqn};
 use crate::optim::{RmsPropConfig, RmsPropKind};
 
 /// The format version this code writes and reads.
@@ -70,7 +70,7 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
 /// Every tensor of a checkpoint, by name, as shape and values.
 pub fn tensors_of(model: &Mdqn) -> BTreeMap<String, (Vec<usize>, Vec<f32>)> {
     let mut out = BTreeMap::new();
-    for kind in StreamKind::BOTH {
+    for kind in Camera::BOTH {
         let s = model.stream(kind);
         let k = kind.name();
         for (name, p) in s.online.params() {
@@ -331,7 +331,7 @@ pub fn load(path: &Path) -> Result<Loaded, CheckpointError> {
             .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
             .collect()
     };
-    for kind in StreamKind::BOTH {
+    for kind in Camera::BOTH {
         let k = kind.name();
         let s = model.stream_mut(kind);
         for (name, p) in s.online.params_mut() {
@@ -412,7 +412,7 @@ fn load_weights_only(
     let mut model = Mdqn::new(0, RmsPropConfig::default());
     let mut problems = Vec::new();
     let mut present = Vec::new();
-    for kind in StreamKind::BOTH {
+    for kind in Camera::BOTH {
         let k = kind.name();
         let expected: Vec<(String, Vec<usize>)> = model
             .stream(kind)
@@ -434,7 +434,7 @@ fn load_weights_only(
         present.push(kind);
     }
     for name in st.names() {
-        let ours = StreamKind::BOTH
+        let ours = Camera::BOTH
             .iter()
             .any(|k| name.starts_with(&format!("{}.", k.name())));
         if !ours {

@@ -21,7 +21,7 @@ pub mod provenance;
 pub use arch::{Action, ACTIONS, FRAMES, SIDE, STATE_DIMS, STATE_LEN};
 pub use dqn::{DqnConfig, GradReduction, Minibatch, NextValues, Precisions, StreamDqn};
 pub use fusion::Normalisation;
-pub use mdqn::{Counters, Decision, Mdqn, StreamKind};
+pub use mdqn::{Camera, Counters, Decision, Mdqn};
 pub use mdqn_engine::Precision;
 pub use optim::{RmsPropConfig, RmsPropKind};
 pub use provenance::{Origin, Provenance, StreamChoice};

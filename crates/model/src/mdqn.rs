@@ -7,38 +7,7 @@ use crate::dqn::{DqnConfig, Minibatch, Precisions, StreamDqn, UpdateStats};
 use crate::fusion::{fuse, Fused, Normalisation};
 use crate::optim::RmsPropConfig;
 
-/// Which stream.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum StreamKind {
-    /// The grey ("y-channel") camera.
-    Gray,
-    /// The depth camera.
-    Depth,
-}
-
-impl StreamKind {
-    /// Both, in checkpoint order.
-    pub const BOTH: [StreamKind; 2] = [StreamKind::Gray, StreamKind::Depth];
-
-    /// Name used in checkpoints and on the command line.
-    pub fn name(self) -> &'static str {
-        match self {
-            StreamKind::Gray => "gray",
-            StreamKind::Depth => "depth",
-        }
-    }
-}
-
-impl std::str::FromStr for StreamKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "gray" | "grey" => Ok(Self::Gray),
-            "depth" => Ok(Self::Depth),
-            _ => Err(format!("unknown stream {s:?}: use gray or depth")),
-        }
-    }
-}
+pub use mdqn_frames::Camera;
 
 /// Counters that a checkpoint carries so that a run can resume.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -91,18 +60,18 @@ impl Mdqn {
     }
 
     /// One stream.
-    pub fn stream(&self, kind: StreamKind) -> &StreamDqn {
+    pub fn stream(&self, kind: Camera) -> &StreamDqn {
         match kind {
-            StreamKind::Gray => &self.gray,
-            StreamKind::Depth => &self.depth,
+            Camera::Gray => &self.gray,
+            Camera::Depth => &self.depth,
         }
     }
 
     /// One stream, mutable.
-    pub fn stream_mut(&mut self, kind: StreamKind) -> &mut StreamDqn {
+    pub fn stream_mut(&mut self, kind: Camera) -> &mut StreamDqn {
         match kind {
-            StreamKind::Gray => &mut self.gray,
-            StreamKind::Depth => &mut self.depth,
+            Camera::Gray => &mut self.gray,
+            Camera::Depth => &mut self.depth,
         }
     }
 

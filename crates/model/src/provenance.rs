@@ -9,7 +9,7 @@
 
 use std::collections::BTreeMap;
 
-use crate::mdqn::StreamKind;
+use crate::mdqn::Camera;
 
 /// The metadata entry holding [`Provenance::to_note`].
 pub const STREAMS_KEY: &str = "streams";
@@ -91,18 +91,18 @@ impl Provenance {
     }
 
     /// One stream's origin.
-    pub fn get(&self, kind: StreamKind) -> &Origin {
+    pub fn get(&self, kind: Camera) -> &Origin {
         match kind {
-            StreamKind::Gray => &self.gray,
-            StreamKind::Depth => &self.depth,
+            Camera::Gray => &self.gray,
+            Camera::Depth => &self.depth,
         }
     }
 
     /// Sets one stream's origin.
-    pub fn set(&mut self, kind: StreamKind, origin: Origin) {
+    pub fn set(&mut self, kind: Camera, origin: Origin) {
         match kind {
-            StreamKind::Gray => self.gray = origin,
-            StreamKind::Depth => self.depth = origin,
+            Camera::Gray => self.gray = origin,
+            Camera::Depth => self.depth = origin,
         }
     }
 
@@ -143,7 +143,7 @@ impl Provenance {
             gray: base.clone(),
             depth: base,
         };
-        for kind in StreamKind::BOTH {
+        for kind in Camera::BOTH {
             if let Some(file) = m.get(&format!("imported.{}", kind.name())) {
                 p.set(kind, Origin::Imported { from: file.clone() });
             }
@@ -157,11 +157,11 @@ impl Provenance {
     pub fn select(&self, have: [bool; 2], use_untrained: bool) -> Result<StreamChoice, String> {
         let mut use_ = [false; 2];
         let mut notes = Vec::new();
-        let learned_at_hand = StreamKind::BOTH
+        let learned_at_hand = Camera::BOTH
             .iter()
             .zip(have)
             .any(|(&k, h)| h && self.get(k).is_learned());
-        for (i, kind) in StreamKind::BOTH.into_iter().enumerate() {
+        for (i, kind) in Camera::BOTH.into_iter().enumerate() {
             let o = self.get(kind);
             if !have[i] {
                 continue;

@@ -9,8 +9,8 @@ use mdqn_model::checkpoint::{self, CheckpointError};
 use mdqn_model::fusion::{fuse, normalise};
 use mdqn_model::policy::LinearEpsilon;
 use mdqn_model::{
-    DqnConfig, GradReduction, Mdqn, Minibatch, NextValues, Normalisation, RmsPropConfig,
-    StreamKind, STATE_LEN,
+    Camera, DqnConfig, GradReduction, Mdqn, Minibatch, NextValues, Normalisation, RmsPropConfig,
+    STATE_LEN,
 };
 use mdqn_torch7::{Document, Writer};
 use rand::{Rng, SeedableRng};
@@ -440,7 +440,7 @@ fn torch7_stream_imports_into_pytorch_names() {
     let (bytes, conv1) = torch7_stream(1.0);
     let doc = Document::from_bytes(&bytes).unwrap();
     let mut m = Mdqn::new(1, RmsPropConfig::default());
-    let report = mdqn_model::import::import_stream(&doc, m.stream_mut(StreamKind::Depth)).unwrap();
+    let report = mdqn_model::import::import_stream(&doc, m.stream_mut(Camera::Depth)).unwrap();
     assert_eq!(report.modules[0], "nn.SpatialConvolution");
     let t = checkpoint::tensors_of(&m);
     assert_eq!(t["depth.conv1.weight"].1, conv1);
@@ -455,7 +455,7 @@ fn torch7_stream_with_another_architecture_is_refused() {
     let (bytes, _) = torch7_stream(0.0);
     let doc = Document::from_bytes(&bytes).unwrap();
     let mut m = Mdqn::new(1, RmsPropConfig::default());
-    let e = mdqn_model::import::import_stream(&doc, m.stream_mut(StreamKind::Gray))
+    let e = mdqn_model::import::import_stream(&doc, m.stream_mut(Camera::Gray))
         .unwrap_err()
         .to_string();
     assert!(e.contains("conv1") && e.contains("padW"), "{e}");
@@ -476,7 +476,7 @@ fn the_authors_model_imports() {
     }
     let doc = Document::from_bytes(&std::fs::read(&p).unwrap()).unwrap();
     let mut m = Mdqn::new(1, RmsPropConfig::default());
-    mdqn_model::import::import_stream(&doc, m.stream_mut(StreamKind::Depth)).unwrap();
+    mdqn_model::import::import_stream(&doc, m.stream_mut(Camera::Depth)).unwrap();
     // Same values as the file's first convolution.
     let root = doc.root.clone().unwrap();
     let f = doc.fields(&root).unwrap();
