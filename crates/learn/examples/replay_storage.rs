@@ -14,10 +14,10 @@
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use mdqn_data::replay::{Camera, ReplayConfig, ReplayMemory, Storage, STATE_BYTES};
+use mdqn_data::replay::{Camera, ReplayConfig, ReplayMemory, Storage};
 use mdqn_data::Dataset;
 use mdqn_engine::Tensor;
-use mdqn_learn::learner::pipelined;
+use mdqn_learn::learner::{pipelined, target_max_q};
 use mdqn_model::{DqnConfig, Mdqn, Minibatch, NextValues, FRAMES, SIDE};
 use rand::SeedableRng;
 
@@ -58,26 +58,15 @@ fn phase(memory: &ReplayMemory, model: &mut Mdqn, positions: &[usize]) -> Result
     next.sort_unstable();
     next.dedup();
     let mut max_q = vec![0.0f32; memory.len_steps()];
-    for (kind, cam) in [(Camera::Gray, Camera::Gray), (Camera::Depth, Camera::Depth)] {
-        let chunks: Vec<&[usize]> = next.chunks(32).collect();
-        pipelined(
-            chunks,
-            |chunk| {
-                let mut data = vec![0.0; chunk.len() * STATE_BYTES];
-                for (&p, out) in chunk.iter().zip(data.chunks_mut(STATE_BYTES)) {
-                    let present = memory.state_floats(p, cam, out, |v| v as f32 / 255.0);
-                    debug_assert!(present, "both cameras recorded");
-                }
-                data
-            },
-            |chunk, data| -> Result<bool> {
-                let t = Tensor::from_vec(&[chunk.len(), FRAMES, SIDE, SIDE], data)?;
-                for (&p, q) in chunk.iter().zip(model.stream_mut(kind).target_max_q(t)?) {
-                    max_q[p] = q;
-                }
-                Ok(true)
-            },
-        )?;
+    for cam in Camera::BOTH {
+        for (p, q) in target_max_q(model, memory, cam, &next)?
+            .into_iter()
+            .enumerate()
+        {
+            if let Some(q) = q {
+                max_q[p] = q;
+            }
+        }
     }
     let targets = t0.elapsed().as_secs_f64();
     let t1 = Instant::now();

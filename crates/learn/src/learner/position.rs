@@ -1,0 +1,536 @@
+//! Where a run stands, and opening one: its lock, its checkpoint checked
+//! against its experiment and dataset, its first networks.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use crate::tensorboard::EventWriter;
+use mdqn_data::replay::{Camera, ReplayConfig, ReplayMemory};
+use mdqn_data::{Dataset, RewardRule};
+use mdqn_model::checkpoint;
+use mdqn_model::{Mdqn, Origin, Provenance, RmsPropConfig, RmsPropKind};
+use serde::{Deserialize, Serialize};
+
+use super::*;
+use crate::config::ExperimentConfig;
+use crate::run_dir::RunDir;
+
+/// Where a run stands (saved in the latest checkpoint's metadata).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Phase {
+    /// The data-generation phase of the episode (its steps are in the dataset).
+    Generate,
+    /// The training phase, at experience replay `replay`, minibatch `minibatch`.
+    Train {
+        /// Experience replay, from 0.
+        replay: u64,
+        /// Minibatch within it, from 0.
+        minibatch: u64,
+    },
+    /// Every episode is done.
+    Done,
+}
+
+/// The run's position.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Progress {
+    /// The current episode, from 1.
+    pub episode: u64,
+    /// Its phase.
+    pub phase: Phase,
+}
+
+/// The latest checkpoint of the run in `dir` (where it stands).
+pub fn latest_checkpoint(dir: &Path) -> PathBuf {
+    RunDir::new(dir).latest()
+}
+
+/// Where the run in `dir` stands, from its latest checkpoint; `None` for a
+/// run not begun (or not a run).
+pub fn progress_of(dir: &Path) -> Option<Progress> {
+    let l = checkpoint::load(&latest_checkpoint(dir)).ok()?;
+    serde_json::from_str(l.metadata.get("progress")?).ok()
+}
+
+impl Run {
+    pub(super) fn rmsprop(cfg: &ExperimentConfig) -> RmsPropConfig {
+        let t = &cfg.training;
+        RmsPropConfig {
+            kind: if t.optimizer == crate::config::Optimizer::Rmsprop {
+                RmsPropKind::Plain
+            } else {
+                RmsPropKind::Centred
+            },
+            lr: t.learning_rate,
+            decay: t.decay,
+            eps: t.rms_epsilon,
+        }
+    }
+
+    /// The reward rule of the experiment.
+    pub fn reward_rule(cfg: &ExperimentConfig) -> RewardRule {
+        RewardRule {
+            threshold: cfg.reward.threshold,
+            success: cfg.reward.success,
+            penalty: cfg.reward.penalty,
+            costs: [
+                0.0,
+                cfg.reward.cost_look,
+                cfg.reward.cost_wave,
+                cfg.reward.cost_handshake,
+            ],
+        }
+    }
+
+    pub(super) fn replay_config(cfg: &ExperimentConfig) -> ReplayConfig {
+        ReplayConfig {
+            capacity: cfg.memory.capacity,
+            day_end_terminal: cfg.memory.day_end_terminal,
+            depth_range: cfg.preprocessor().depth,
+            storage: cfg.memory.storage,
+        }
+    }
+
+    /// Opens the run in `dir`: a new one with `cfg`, or the one there, which
+    /// continues where it stopped (its own configuration is kept).
+    pub fn open(dir: &Path, cfg: ExperimentConfig) -> Result<Run, LearnError> {
+        Self::open_with_dataset(dir, cfg, &dir.join(DATASET_FILE), &mut || Ok(()))
+    }
+
+    /// [`Run::open`] with the dataset at `dataset_path` instead of in the
+    /// run directory (node-local scratch, where the run's directory is on a
+    /// network filesystem); `stage` runs once the run directory is locked
+    /// and before anything of it is read (to bring the dataset there).
+    pub fn open_with_dataset(
+        dir: &Path,
+        cfg: ExperimentConfig,
+        dataset_path: &Path,
+        stage: &mut dyn FnMut() -> Result<(), String>,
+    ) -> Result<Run, LearnError> {
+        let run_err = |path: &Path, message: String| LearnError::Run {
+            path: path.to_path_buf(),
+            message,
+        };
+        std::fs::create_dir_all(RunDir::new(dir).checkpoints())
+            .map_err(|e| run_err(dir, e.to_string()))?;
+        let lock = lock_run_dir(dir)?;
+        stage().map_err(|m| run_err(dir, m))?;
+        let cfg_path = dir.join(CONFIG_FILE);
+        let latest = latest_checkpoint(dir);
+        if latest.exists() && !dataset_path.exists() {
+            return Err(run_err(
+                dataset_path,
+                format!(
+                    "is missing, but {} says the run has begun: its recorded steps are the \
+                     replay memory and cannot be made anew. Put the dataset back, or start \
+                     a new run in another directory",
+                    latest.display()
+                ),
+            ));
+        }
+        let recorded = cfg_path.exists();
+        let cfg = if recorded {
+            crate::config::ExperimentConfig::from_recorded_file(&cfg_path)
+                .map_err(|e| run_err(&cfg_path, e.message))?
+        } else {
+            cfg
+        };
+        // A new run's model before its experiment is recorded: a start that
+        // cannot be read leaves no run behind to block the retry.
+        let first = if latest.exists() {
+            None
+        } else {
+            Some(Self::first_model(&cfg)?)
+        };
+        if !recorded {
+            let text = format!(
+                "# The experiment of this run (written by mdqn train).\n{}",
+                cfg.to_toml()
+            );
+            std::fs::write(&cfg_path, text).map_err(|e| run_err(&cfg_path, e.to_string()))?;
+        }
+        let mut dataset = Dataset::open_or_create(dataset_path)?;
+        dataset.set_durability(cfg.durability())?;
+        let (model, progress, tally, finished) = if latest.exists() {
+            let l = checkpoint::load(&latest)?;
+            let progress: Progress = l
+                .metadata
+                .get("progress")
+                .and_then(|p| serde_json::from_str(p).ok())
+                .ok_or_else(|| {
+                    run_err(
+                        &latest,
+                        "has no progress entry; it is not a run's checkpoint".into(),
+                    )
+                })?;
+            // (Checkpoints before the tally have none: the figures then count
+            // from the resumption.)
+            fn note<T: serde::de::DeserializeOwned>(
+                m: &BTreeMap<String, String>,
+                k: &str,
+            ) -> Option<T> {
+                m.get(k).and_then(|t| serde_json::from_str(t).ok())
+            }
+            let tally: Tally = note(&l.metadata, "tally").unwrap_or_default();
+            let finished: Option<EpisodeFigures> = note(&l.metadata, "finished_episode");
+            (l.model, progress, tally, finished)
+        } else {
+            let model = first.expect("made above for a run not begun");
+            (
+                model,
+                Progress {
+                    episode: 1,
+                    phase: Phase::Generate,
+                },
+                Tally::default(),
+                None,
+            )
+        };
+        if latest.exists() {
+            check_progress(&latest, &progress, &cfg, &dataset)?;
+        }
+        let mut model = model;
+        model.set_precision(cfg.precisions());
+        // A finished run whose experiment was extended goes on to its next day.
+        let progress = match progress.phase {
+            Phase::Done if progress.episode < cfg.experiment.episodes => Progress {
+                episode: progress.episode + 1,
+                phase: Phase::Generate,
+            },
+            _ => progress,
+        };
+        let events = if cfg.experiment.tensorboard {
+            let tb = RunDir::new(dir).tensorboard();
+            Some(EventWriter::create(&tb).map_err(|e| run_err(&tb, e.to_string()))?)
+        } else {
+            None
+        };
+        let mut run = Run {
+            _lock: lock,
+            dir: dir.to_path_buf(),
+            events,
+            memory: ReplayMemory::new(Self::replay_config(&cfg)),
+            cfg,
+            model,
+            dataset,
+            progress,
+            show_progress: true,
+            tally,
+            finished,
+            after_episode: None,
+        };
+        if !latest.exists() {
+            run.save(&RunDir::episode_name(0))?;
+            run.save(RunDir::latest_name())?;
+        }
+        if let Some(f) = run.finished.clone() {
+            if !run.logged_episodes()?.contains(&f.episode) {
+                run.log_episode(&f)?;
+            }
+        }
+        // The replay memory is what the dataset holds (the last N transitions).
+        let loaded = run.memory.load(
+            &run.dataset,
+            &[],
+            Some(&Self::reward_rule(&run.cfg)),
+            |_| {},
+        )?;
+        if loaded > 0 {
+            tracing::info!(
+                "resumed {}: episode {} ({:?}), {} steps replayed into memory",
+                dir.display(),
+                run.progress.episode,
+                run.progress.phase,
+                loaded
+            );
+        }
+        Ok(run)
+    }
+
+    /// Calls `hook` after each episode's checkpoints and log line.
+    pub fn after_episode(mut self, hook: EpisodeHook) -> Self {
+        self.after_episode = Some(hook);
+        self
+    }
+
+    /// Switches the progress bars off (tests, logs).
+    pub fn quiet(mut self) -> Self {
+        self.show_progress = false;
+        self
+    }
+
+    /// The model.
+    pub fn model(&self) -> &Mdqn {
+        &self.model
+    }
+
+    /// The dataset.
+    pub fn dataset(&self) -> &Dataset {
+        &self.dataset
+    }
+
+    /// Where it stands.
+    pub fn progress(&self) -> Progress {
+        self.progress
+    }
+
+    pub(super) fn save(&self, name: &str) -> Result<(), LearnError> {
+        let mut notes = BTreeMap::new();
+        notes.insert(
+            "progress".to_string(),
+            serde_json::to_string(&self.progress).expect("serialisable"),
+        );
+        notes.insert(
+            crate::checkpointed::EXPERIMENT_KEY.to_string(),
+            self.cfg.to_toml(),
+        );
+        notes.insert(
+            crate::checkpointed::PREPROCESSING_KEY.to_string(),
+            self.cfg.preprocessor().to_note(),
+        );
+        notes.insert(
+            mdqn_model::provenance::STREAMS_KEY.to_string(),
+            self.provenance().to_note(),
+        );
+        notes.insert(
+            "tally".to_string(),
+            serde_json::to_string(&self.tally).expect("serialisable"),
+        );
+        if let Some(f) = &self.finished {
+            notes.insert(
+                "finished_episode".to_string(),
+                serde_json::to_string(f).expect("serialisable"),
+            );
+        }
+        checkpoint::save(
+            &self.model,
+            &RunDir::new(&self.dir).checkpoint(name),
+            &notes,
+        )?;
+        Ok(())
+    }
+
+    /// A new run's model: Torch7's initialisation from the seed, with the
+    /// online weights of `experiment.start`'s learned streams where given
+    /// (targets = online, a fresh optimiser).
+    pub(super) fn first_model(cfg: &ExperimentConfig) -> Result<Mdqn, LearnError> {
+        let mut model = Mdqn::new(cfg.experiment.seed, Self::rmsprop(cfg));
+        let start = &cfg.experiment.start;
+        if start.is_empty() {
+            return Ok(model);
+        }
+        let path = Path::new(start);
+        let from = checkpoint::load(path)?;
+        let origins = Provenance::from_metadata(&from.metadata).map_err(|m| LearnError::Run {
+            path: path.to_path_buf(),
+            message: m,
+        })?;
+        let mut taken = Vec::new();
+        for kind in Camera::BOTH {
+            if origins.get(kind).is_learned() {
+                mdqn_model::dqn::copy_params(
+                    from.model.stream(kind).online.as_ref(),
+                    model.stream_mut(kind).online.as_mut(),
+                );
+                taken.push(kind.name());
+            }
+        }
+        if taken.is_empty() {
+            return Err(LearnError::Run {
+                path: path.to_path_buf(),
+                message: "holds no trained or imported stream to start from (experiment.start)"
+                    .into(),
+            });
+        }
+        model.sync_targets();
+        tracing::info!(
+            "starting from the {} weights of {} (targets = online, a fresh optimiser)",
+            taken.join(" and "),
+            path.display()
+        );
+        Ok(model)
+    }
+
+    /// Where the streams come from: those the experiment trains are the
+    /// run's, however many updates they have had; the others stay as
+    /// initialised.
+    pub(super) fn provenance(&self) -> Provenance {
+        let seed = self.cfg.experiment.seed;
+        let (use_g, use_d) = self.streams();
+        let mut p = Provenance::initialised(&format!(
+            "torch7-default seed={seed} (depth: seed+1), not trained by this run"
+        ));
+        for (kind, used) in [(Camera::Gray, use_g), (Camera::Depth, use_d)] {
+            if used {
+                let updates = self.model.stream(kind).optimizer.updates;
+                let start = match self.cfg.experiment.start.as_str() {
+                    "" => String::new(),
+                    s => format!(", starting from {s}"),
+                };
+                p.set(
+                    kind,
+                    Origin::Trained {
+                        from: format!(
+                            "mdqn train {}, seed {seed}, {updates} updates{start}",
+                            self.dir.display()
+                        ),
+                    },
+                );
+            }
+        }
+        p
+    }
+}
+
+/// Refuses a checkpoint whose position does not fit the experiment or the
+/// dataset beside it (a checkpoint or dataset of another run, or an old
+/// copy of one), which would otherwise end or train the run wrongly.
+pub(super) fn check_progress(
+    latest: &Path,
+    progress: &Progress,
+    cfg: &ExperimentConfig,
+    dataset: &Dataset,
+) -> Result<(), LearnError> {
+    let e = progress.episode;
+    let refuse = |what: String| LearnError::Run {
+        path: latest.to_path_buf(),
+        message: format!(
+            "says the run is at episode {e} ({:?}), but {what}; restore the checkpoint \
+             and dataset of one moment (or start a new run in another directory)",
+            progress.phase
+        ),
+    };
+    if e == 0 || e > cfg.experiment.episodes {
+        return Err(refuse(format!(
+            "the experiment has episodes 1 to {}",
+            cfg.experiment.episodes
+        )));
+    }
+    if let Phase::Train { replay, .. } = progress.phase {
+        if replay > cfg.training.experience_replays {
+            return Err(refuse(format!(
+                "an episode has {} experience replays",
+                cfg.training.experience_replays
+            )));
+        }
+    }
+    let ids: Vec<u64> = dataset
+        .episodes()?
+        .iter()
+        .filter(|x| x.steps > 0)
+        .map(|x| x.id as u64)
+        .collect();
+    let done: Vec<u64> = (1..e).collect();
+    let fits = match progress.phase {
+        // The day in progress may have recorded steps, or none yet.
+        Phase::Generate => ids == done || ids == (1..=e).collect::<Vec<_>>(),
+        _ => ids == (1..=e).collect::<Vec<_>>(),
+    };
+    if !fits {
+        return Err(refuse(format!(
+            "the dataset holds steps of episodes {ids:?}"
+        )));
+    }
+    Ok(())
+}
+
+/// Takes the run directory's exclusive lock (an advisory `flock` on
+/// `lock`, released when the returned file closes, also when the process
+/// dies) and writes this process's id into it. A second process refuses at
+/// once, naming the holder: two processes on one run would train on stale
+/// memories and overwrite each other's checkpoints.
+pub(super) fn lock_run_dir(dir: &Path) -> Result<std::fs::File, LearnError> {
+    use std::io::{Read, Seek, Write};
+    let path = RunDir::new(dir).lock();
+    let err = |message: String| LearnError::Run {
+        path: path.clone(),
+        message,
+    };
+    let mut f = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .map_err(|e| err(e.to_string()))?;
+    match f.try_lock() {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => {
+            let mut holder = String::new();
+            let _ = f.read_to_string(&mut holder);
+            let holder = holder.trim();
+            let who = if holder.is_empty() {
+                "another process".to_string()
+            } else {
+                format!("process {holder}")
+            };
+            return Err(err(format!(
+                "the run {} is in use by {who}; wait for it to end or stop it \
+                 (Ctrl-C, or kill {}), then run this again",
+                dir.display(),
+                if holder.is_empty() { "it" } else { holder }
+            )));
+        }
+        Err(std::fs::TryLockError::Error(e)) => {
+            return Err(err(format!("cannot lock the run directory: {e}")))
+        }
+    }
+    f.set_len(0)
+        .and_then(|_| f.rewind())
+        .and_then(|_| writeln!(f, "{}", std::process::id()))
+        .and_then(|_| f.flush())
+        .map_err(|e| err(e.to_string()))?;
+    Ok(f)
+}
+
+impl Run {
+    /// The day's steps already recorded (a resumed run), with the
+    /// environment caught up with them and their time in the tally; a new
+    /// day is entered in the dataset.
+    pub(super) fn catch_up(
+        &mut self,
+        env: &mut dyn Environment,
+        rule: &RewardRule,
+    ) -> Result<(Vec<i64>, Observation, Option<mdqn_env::GroundTruth>), LearnError> {
+        let e = self.progress.episode;
+        let done: Vec<i64> = self.dataset.steps_of(e as i64)?;
+        let actions: Vec<Action> = done
+            .iter()
+            .map(|&s| {
+                self.dataset
+                    .load_step_logs(e as i64, s)
+                    .map(|r| Action::from_index(r.action as usize).expect("0..4"))
+            })
+            .collect::<Result<_, _>>()?;
+        let (obs, truth) = env.resume(e, &actions)?;
+        if done.is_empty() {
+            let info = env.info();
+            let meta = EpisodeMeta {
+                started_at: info.started_at,
+                place: info.place,
+                environment: info.environment,
+                scenario: info.scenario,
+                seed: info.seed,
+                reward_rule: rule.describe(),
+                notes: String::new(),
+            };
+            if !self.dataset.episodes()?.iter().any(|x| x.id == e as i64) {
+                self.dataset.add_episode(Some(e as i64), &meta)?;
+            }
+        }
+        // Steps recorded by a process that stopped: their time is what their
+        // recorded clock says, from the first one's start to the last one's end.
+        if done.len() as u64 > self.tally.generation_steps {
+            let first = done[self.tally.generation_steps as usize];
+            let last = *done.last().expect("non-empty");
+            let t0 = self.dataset.load_step_logs(e as i64, first)?.started_at;
+            let t1 = self.dataset.load_step_logs(e as i64, last)?.ended_at;
+            if let (Some(t0), Some(t1)) = (t0, t1) {
+                self.tally.generation_seconds += (t1 - t0).max(0.0);
+            }
+            self.tally.generation_steps = done.len() as u64;
+            self.save(RunDir::latest_name())?;
+        }
+        Ok((done, obs, truth))
+    }
+}
