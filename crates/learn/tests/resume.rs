@@ -220,7 +220,7 @@ fn settings_are_checked_and_overridable() {
         .contains("no setting"));
     let c = ExperimentConfig::from_toml("[memory]\nday_end_terminal = false\n").unwrap();
     assert!(!c.memory.day_end_terminal);
-    assert_eq!(c.training.gamma, 0.99);
+    assert_eq!(c.training.gamma, 0.93);
 }
 
 /// (step, terminal, started_at, ended_at) of each step of a day.
@@ -373,4 +373,25 @@ fn precomputed_targets_survive_states_without_a_camera() {
         worst <= 1e-4,
         "with grey states missing, precomputing max Q(s') changed training by {worst:e}"
     );
+}
+
+/// `config/paper-exact.toml` is the paper's reward and discount, one switch
+/// away from the defaults, and differs from them in nothing else.
+#[test]
+fn the_paper_exact_file_is_the_defaults_with_the_papers_reward() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/paper-exact.toml");
+    let exact = ExperimentConfig::from_file(&path).unwrap();
+    assert_eq!(exact.training.gamma, 0.99);
+    assert_eq!(
+        (
+            exact.reward.cost_look,
+            exact.reward.cost_wave,
+            exact.reward.cost_handshake
+        ),
+        (0.0, 0.0, 0.0)
+    );
+    let mut defaults = ExperimentConfig::default();
+    defaults.training.gamma = exact.training.gamma;
+    defaults.reward = exact.reward.clone();
+    assert_eq!(defaults, exact);
 }
