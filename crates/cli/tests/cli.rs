@@ -732,22 +732,27 @@ fn tensorboard_reads_the_runs_event_files() {
 
 #[test]
 fn eval_oracle_gives_the_ceiling_without_a_checkpoint() {
-    let out = run_ok(mdqn().args([
-        "eval",
-        "--oracle",
-        "--seeds",
-        "1",
-        "--rollouts",
-        "3",
-        "--horizon",
-        "4",
-        "--discount",
-        "per-second",
-        "--set",
-        "reward.cost_look=0.01",
-        "--json",
-    ]));
-    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let oracle = |test: &str| -> serde_json::Value {
+        let out = run_ok(mdqn().args([
+            "eval",
+            "--oracle",
+            "--test",
+            test,
+            "--seeds",
+            "1",
+            "--rollouts",
+            "3",
+            "--horizon",
+            "4",
+            "--discount",
+            "per-second",
+            "--set",
+            "reward.cost_look=0.01",
+            "--json",
+        ]));
+        serde_json::from_str(&out).unwrap()
+    };
+    let v = oracle("sim");
     let o = &v["oracle"];
     assert_eq!(o["config"]["rollouts"], 3);
     assert_eq!(o["config"]["discount"], "per-second");
@@ -759,24 +764,7 @@ fn eval_oracle_gives_the_ceiling_without_a_checkpoint() {
     assert!(v["evaluation"].is_null() && v["decision_relevant"].is_null());
     // Settings are chosen on the validation seeds: other states, the same
     // scenarios.
-    let out = run_ok(mdqn().args([
-        "eval",
-        "--oracle",
-        "--test",
-        "validation",
-        "--seeds",
-        "1",
-        "--rollouts",
-        "3",
-        "--horizon",
-        "4",
-        "--discount",
-        "per-second",
-        "--set",
-        "reward.cost_look=0.01",
-        "--json",
-    ]));
-    let val: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let val = oracle("validation");
     let val_states = val["oracle"]["states"].as_array().unwrap();
     assert!(!val_states.is_empty());
     assert_ne!(

@@ -276,85 +276,82 @@ impl Run {
         )?;
         let (use_g, use_d) = self.streams();
         let (mut succ, mut fail) = (0u64, 0u64);
-        let (finished, last) = {
-            let mut last = None;
-            let mut steps = done.len() as u64 + 1..=t_max;
-            let finished = loop {
-                let Some(step) = steps.next() else {
-                    break true;
-                };
-                if stop() {
-                    break false;
-                }
-                let (action, decision, mut stored) = self.choose(&obs)?;
-                let started = unix_now();
-                let day_start = *day_start.get_or_insert(started);
-                let values: &[f32] = if decision.greedy {
-                    &decision.q_fused
-                } else {
-                    &[]
-                };
-                env.decided(action, values);
-                let out = env.step(action)?;
-                // The step's end, as recorded, is what the day's clock reads.
-                let ended = unix_now();
-                let reward = rule.reward(out.raw_reward, action.index());
-                let out_of_time = period > 0.0 && ended - day_start >= period;
-                let terminal = out.episode_end || step == t_max || out_of_time;
-                stored.episode = e as i64;
-                stored.action = action.index() as u8;
-                stored.reward = reward as f32;
-                stored.ends_episode = terminal;
-                if !use_g {
-                    obs.gray.clear();
-                }
-                if !use_d {
-                    obs.depth.clear();
-                }
-                let job = Commit {
-                    record: StepRecord {
-                        episode: e as i64,
-                        step: step as i64,
-                        gray: std::mem::take(&mut obs.gray),
-                        depth: std::mem::take(&mut obs.depth),
-                        action: action.index() as u8,
-                        raw_reward: out.raw_reward,
-                        reward,
-                        terminal,
-                        started_at: Some(started),
-                        ended_at: Some(ended),
-                        decision: Some(decision.clone()),
-                    },
-                    stored,
-                    judgement: truth.as_ref().map(Commit::judgement),
-                };
-                recorder.record(job, &mut self.memory)?;
-                self.model.counters.steps += 1;
-                let handshake = action == Action::Handshake;
-                succ += (handshake && out.raw_reward > rule.threshold) as u64;
-                fail += (handshake && out.raw_reward < 0.0) as u64;
-                bar.set_position(if period > 0.0 {
-                    (unix_now() - day_start) as u64
-                } else {
-                    step
-                });
-                bar.set_message(format!(
-                    "ε {:.3}  handshakes {succ} ok / {fail} failed",
-                    decision.epsilon
-                ));
-                if step.is_multiple_of(50) || terminal {
-                    self.log_generation_scalars(decision.epsilon, succ, fail);
-                }
-                obs = out.observation;
-                truth = out.truth;
-                if terminal {
-                    last = Some(step);
-                    break true;
-                }
+        let mut last = None;
+        let mut steps = done.len() as u64 + 1..=t_max;
+        let finished = loop {
+            let Some(step) = steps.next() else {
+                break true;
             };
-            recorder.finish(&mut self.memory)?;
-            (finished, last)
+            if stop() {
+                break false;
+            }
+            let (action, decision, mut stored) = self.choose(&obs)?;
+            let started = unix_now();
+            let day_start = *day_start.get_or_insert(started);
+            let values: &[f32] = if decision.greedy {
+                &decision.q_fused
+            } else {
+                &[]
+            };
+            env.decided(action, values);
+            let out = env.step(action)?;
+            // The step's end, as recorded, is what the day's clock reads.
+            let ended = unix_now();
+            let reward = rule.reward(out.raw_reward, action.index());
+            let out_of_time = period > 0.0 && ended - day_start >= period;
+            let terminal = out.episode_end || step == t_max || out_of_time;
+            stored.episode = e as i64;
+            stored.action = action.index() as u8;
+            stored.reward = reward as f32;
+            stored.ends_episode = terminal;
+            if !use_g {
+                obs.gray.clear();
+            }
+            if !use_d {
+                obs.depth.clear();
+            }
+            let job = Commit {
+                record: StepRecord {
+                    episode: e as i64,
+                    step: step as i64,
+                    gray: std::mem::take(&mut obs.gray),
+                    depth: std::mem::take(&mut obs.depth),
+                    action: action.index() as u8,
+                    raw_reward: out.raw_reward,
+                    reward,
+                    terminal,
+                    started_at: Some(started),
+                    ended_at: Some(ended),
+                    decision: Some(decision.clone()),
+                },
+                stored,
+                judgement: truth.as_ref().map(Commit::judgement),
+            };
+            recorder.record(job, &mut self.memory)?;
+            self.model.counters.steps += 1;
+            let handshake = action == Action::Handshake;
+            succ += (handshake && out.raw_reward > rule.threshold) as u64;
+            fail += (handshake && out.raw_reward < 0.0) as u64;
+            bar.set_position(if period > 0.0 {
+                (unix_now() - day_start) as u64
+            } else {
+                step
+            });
+            bar.set_message(format!(
+                "ε {:.3}  handshakes {succ} ok / {fail} failed",
+                decision.epsilon
+            ));
+            if step.is_multiple_of(50) || terminal {
+                self.log_generation_scalars(decision.epsilon, succ, fail);
+            }
+            obs = out.observation;
+            truth = out.truth;
+            if terminal {
+                last = Some(step);
+                break true;
+            }
         };
+        recorder.finish(&mut self.memory)?;
         if !finished {
             bar.abandon();
             return Ok(false);
@@ -429,12 +426,12 @@ impl Run {
             next.dedup();
             (
                 if use_g {
-                    Some(self.precompute_targets(memory, Camera::Gray, &next)?)
+                    Some(target_max_q(&mut self.model, memory, Camera::Gray, &next)?)
                 } else {
                     None
                 },
                 if use_d {
-                    Some(self.precompute_targets(memory, Camera::Depth, &next)?)
+                    Some(target_max_q(&mut self.model, memory, Camera::Depth, &next)?)
                 } else {
                     None
                 },

@@ -42,17 +42,6 @@ impl Run {
             .expect("template"),
         )
     }
-
-    /// max Q̂(s′) of the states at `positions` (the next states of the
-    /// phase's minibuffers): [`target_max_q`] with this run's networks.
-    pub(super) fn precompute_targets(
-        &mut self,
-        memory: &ReplayMemory,
-        cam: Camera,
-        positions: &[usize],
-    ) -> Result<Vec<Option<f32>>, LearnError> {
-        target_max_q(&mut self.model, memory, cam, positions)
-    }
 }
 
 /// A step of the data-generation phase on its way to the dataset.
@@ -246,24 +235,18 @@ impl Recorder {
 
     /// Waits for the last step's commit; the thread ends.
     pub(super) fn finish(mut self, memory: &mut ReplayMemory) -> Result<(), LearnError> {
-        self.settle(memory)?;
-        self.close();
-        Ok(())
-    }
-
-    fn close(&mut self) {
-        self.jobs = None;
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
+        self.settle(memory)
     }
 }
 
 impl Drop for Recorder {
-    /// A phase stopped early, or by an error: the step in flight is still
-    /// committed (it is whole) before the connection closes.
+    /// The thread ends once its last step is committed, also when the
+    /// phase stopped early or by an error (that step is whole).
     fn drop(&mut self) {
-        self.close();
+        self.jobs = None;
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
     }
 }
 
