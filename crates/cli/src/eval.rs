@@ -458,15 +458,7 @@ fn print_details(e: &Evaluation) {
     for (reason, d) in eval::situations(&e.fused) {
         println!("  {:>4} {d:?}  {reason}", d.iter().sum::<usize>());
     }
-    println!("accuracy per scenario (MDQN / grey / depth):");
-    for (k, v) in &e.fused.per_scenario {
-        println!(
-            "  {k:<20} {:>5.1}% {:>5.1}% {:>5.1}%",
-            100.0 * v,
-            100.0 * e.gray.per_scenario[k],
-            100.0 * e.depth.per_scenario[k]
-        );
-    }
+    print!("{}", eval::per_scenario_text(e));
 }
 
 /// A figure of series over x, written as `<stem>.csv`, `<stem>.svg` and

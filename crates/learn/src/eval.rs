@@ -369,6 +369,20 @@ pub fn table(e: &Evaluation) -> String {
     s
 }
 
+/// Accuracy per scenario of the three networks, one line each.
+pub fn per_scenario_text(e: &Evaluation) -> String {
+    let mut s = String::from("accuracy per scenario (MDQN / grey / depth):\n");
+    for (k, v) in &e.fused.per_scenario {
+        s += &format!(
+            "  {k:<20} {:>5.1}% {:>5.1}% {:>5.1}%\n",
+            100.0 * v,
+            100.0 * e.gray.per_scenario[k],
+            100.0 * e.depth.per_scenario[k]
+        );
+    }
+    s
+}
+
 /// Table I as a Markdown table.
 pub fn table_markdown(e: &Evaluation) -> String {
     let mut s = String::from(
