@@ -21,7 +21,7 @@ def paper_reward(raw, action):
     r = tomllib.loads((ROOT / "crates/learn/config/paper.toml").read_text())["reward"]
     signal = r["success"] if raw > r["threshold"] else r["penalty"] if raw < 0 else 0.0
     cost = [0.0, r["cost_look"], r["cost_wave"], r["cost_handshake"]][action]
-    return signal - cost
+    return (signal - cost) * r.get("scale", 1.0)
 
 
 def read_png(path):

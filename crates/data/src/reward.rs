@@ -3,7 +3,8 @@
 /// The reward function of the paper: a successful handshake (the touch
 /// signal above a threshold) earns `success`, a failed one (a negative raw
 /// signal) `penalty`, everything else 0; and, beyond the paper, a small
-/// cost for each action that reaches out to people (see `costs`).
+/// cost for each action that reaches out to people (see `costs`), and the
+/// whole in a unit of mdqn's choosing (see `scale`).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RewardRule {
     /// Raw readings above this are a successful handshake (original: 3).
@@ -17,6 +18,11 @@ pub struct RewardRule {
     /// actions that move towards people breaks the ties of an empty room,
     /// where the paper's reward cannot prefer waiting.
     pub costs: [f64; 4],
+    /// What the learning reward is multiplied by (paper: 1): the unit of
+    /// the values the networks learn. It changes no preference between
+    /// actions, only how far the updates' steps are from the values'
+    /// differences (README, "Reproducing the paper").
+    pub scale: f64,
 }
 
 impl Default for RewardRule {
@@ -26,6 +32,7 @@ impl Default for RewardRule {
             success: 1.0,
             penalty: -0.1,
             costs: [0.0; 4],
+            scale: 1.0,
         }
     }
 }
@@ -48,7 +55,7 @@ impl RewardRule {
         } else {
             0.0
         };
-        signal - self.costs.get(action).copied().unwrap_or(0.0)
+        (signal - self.costs.get(action).copied().unwrap_or(0.0)) * self.scale
     }
 
     /// A description for dataset metadata.
@@ -60,6 +67,9 @@ impl RewardRule {
         if self.costs.iter().any(|&c| c != 0.0) {
             let [w, l, h, k] = self.costs;
             s.push_str(&format!("; costs W{w} L{l} H{h} S{k}"));
+        }
+        if self.scale != 1.0 {
+            s.push_str(&format!("; all times {}", self.scale));
         }
         s
     }
@@ -85,5 +95,13 @@ mod tests {
         assert_eq!(costly.reward(0.0, 2), -0.02);
         assert_eq!(costly.reward(50.0, 3), 1.0);
         assert!(costly.describe().ends_with("costs W0 L0.01 H0.02 S0"));
+        let scaled = RewardRule {
+            scale: 10.0,
+            ..costly
+        };
+        assert!((scaled.reward(0.0, 2) + 0.2).abs() < 1e-12);
+        assert_eq!(scaled.reward(50.0, 3), 10.0);
+        assert_eq!(scaled.reward(-1.0, 3), -1.0);
+        assert!(scaled.describe().ends_with("S0; all times 10"));
     }
 }

@@ -188,7 +188,8 @@ section!(Reward {
     penalty: f64,
     cost_look: f64,
     cost_wave: f64,
-    cost_handshake: f64
+    cost_handshake: f64,
+    scale: f64
 });
 section!(EnvironmentConfig {
     kind: EnvironmentKind,
@@ -297,8 +298,8 @@ impl ExperimentConfig {
 
     /// Reads the experiment a run recorded (its `config.toml`, or a
     /// checkpoint's `experiment` entry). Unlike a new experiment file, a
-    /// precision it does not name was fp32: it was recorded before bf16
-    /// existed.
+    /// precision it does not name was fp32 (it was recorded before bf16
+    /// existed), and a reward without a scale was in the paper's unit.
     pub fn from_recorded_file(path: &Path) -> Result<Self, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
             path: path.display().to_string(),
@@ -314,16 +315,20 @@ impl ExperimentConfig {
     pub fn from_recorded_toml(text: &str) -> Result<Self, String> {
         let mut cfg = Self::from_toml(text)?;
         let user: toml::Table = toml::from_str(text).map_err(|e| e.to_string())?;
-        let names = |section: &str| {
+        let names = |section: &str, key: &str| {
             user.get(section)
                 .and_then(|s| s.as_table())
-                .is_some_and(|t| t.contains_key("precision"))
+                .is_some_and(|t| t.contains_key(key))
         };
-        if !names("training") {
+        if !names("training", "precision") {
             cfg.training.precision = PrecisionSetting::Fp32;
         }
-        if !names("policy") {
+        if !names("policy", "precision") {
             cfg.policy.precision = PrecisionSetting::Fp32;
+        }
+        // Rewards were in the paper's unit before they had a scale.
+        if !names("reward", "scale") {
+            cfg.reward.scale = 1.0;
         }
         Ok(cfg)
     }
@@ -515,6 +520,12 @@ impl ExperimentConfig {
         ] {
             within(name, v, non_negative, "a finite cost ≥ 0")?;
         }
+        within(
+            "reward.scale",
+            r.scale,
+            |v| v > 0.0,
+            "a finite factor > 0 (1: the paper's unit)",
+        )?;
         for (name, v) in [
             ("pepper.frame_interval_s", self.pepper.frame_interval_s),
             ("pepper.handshake_wait_s", self.pepper.handshake_wait_s),

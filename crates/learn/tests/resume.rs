@@ -220,7 +220,13 @@ fn settings_are_checked_and_overridable() {
         .contains("no setting"));
     let c = ExperimentConfig::from_toml("[memory]\nday_end_terminal = false\n").unwrap();
     assert!(!c.memory.day_end_terminal);
-    assert_eq!(c.training.gamma, 0.93);
+    assert_eq!(c.training.gamma, 0.5);
+    assert_eq!(c.reward.scale, 10.0);
+    let old = ExperimentConfig::from_recorded_toml("[reward]\npenalty = -0.1\n").unwrap();
+    assert_eq!(
+        old.reward.scale, 1.0,
+        "a run recorded before the scale kept the paper's unit"
+    );
 }
 
 /// (step, terminal, started_at, ended_at) of each step of a day.
@@ -390,6 +396,7 @@ fn the_paper_exact_file_is_the_defaults_with_the_papers_reward() {
         ),
         (0.0, 0.0, 0.0)
     );
+    assert_eq!(exact.reward.scale, 1.0);
     let mut defaults = ExperimentConfig::default();
     defaults.training.gamma = exact.training.gamma;
     defaults.reward = exact.reward.clone();

@@ -79,6 +79,7 @@ impl Run {
                 cfg.reward.cost_wave,
                 cfg.reward.cost_handshake,
             ],
+            scale: cfg.reward.scale,
         }
     }
 
