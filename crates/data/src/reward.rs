@@ -20,8 +20,8 @@ pub struct RewardRule {
     pub costs: [f64; 4],
     /// What the learning reward is multiplied by (paper: 1): the unit of
     /// the values the networks learn. It changes no preference between
-    /// actions, only how far the updates' steps are from the values'
-    /// differences (README, "Reproducing the paper").
+    /// actions; the learner learns them better at 10 than at 1, for reasons
+    /// not yet measured (README, "Reproducing the paper").
     pub scale: f64,
 }
 

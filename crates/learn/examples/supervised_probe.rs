@@ -28,7 +28,7 @@ use anyhow::{Context, Result};
 use mdqn_data::replay::StoredStep;
 use mdqn_data::{Dataset, Judgement};
 use mdqn_engine::Tensor;
-use mdqn_frames::{Camera, DepthRange};
+use mdqn_frames::{Camera, DepthRange, Preprocessor};
 use mdqn_learn::eval::{
     evaluate, per_scenario_text, simulator_test_set, simulator_validation_set, TestState,
 };
@@ -38,11 +38,9 @@ use rand::{Rng, SeedableRng};
 
 const MINIBATCH: usize = 25;
 
-fn tensor(states: &[&[u8]]) -> Result<Tensor> {
-    let mut v = Vec::with_capacity(states.len() * FRAMES * SIDE * SIDE);
-    for s in states {
-        v.extend(s.iter().map(|&b| b as f32 / 255.0));
-    }
+/// The network's input for a minibatch of states, as the learner makes it.
+fn tensor(pre: &Preprocessor, states: &[&[u8]]) -> Result<Tensor> {
+    let v: Vec<f32> = states.iter().flat_map(|s| pre.to_input(s)).collect();
     Ok(Tensor::from_vec(&[states.len(), FRAMES, SIDE, SIDE], v)?)
 }
 
@@ -125,6 +123,7 @@ fn main() -> Result<()> {
         trials.push("supervised".parse()?);
     }
     let range = DepthRange::default();
+    let pre = Preprocessor::new(range);
     let t0 = Instant::now();
     let (train, taken) = training_set(path, &episodes, &range)?;
     let test = simulator_test_set(10, &range)?;
@@ -193,7 +192,7 @@ fn main() -> Result<()> {
                     })
                     .collect();
                 let stream = model.stream_mut(cam);
-                let q = stream.online.forward(tensor(&states)?)?.clone();
+                let q = stream.online.forward(tensor(&pre, &states)?)?.clone();
                 let mut grad = Tensor::zeros(q.dims());
                 for (k, &i) in picks.iter().enumerate() {
                     let targets: Vec<(usize, f32)> = if trial.bandit {
