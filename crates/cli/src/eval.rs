@@ -10,7 +10,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use mdqn_frames::{DepthRange, Preprocessor};
 use mdqn_learn::eval::{self, Decisions, Evaluation, TestState};
 use mdqn_learn::oracle::{Discount, Oracle, OracleConfig, Relevant};
-use mdqn_learn::{CheckpointSettings, ExperimentConfig, Run, RunDir};
+use mdqn_learn::{CheckpointSettings, ExperimentConfig, RunDir};
 use mdqn_model::checkpoint;
 use mdqn_model::fusion::Normalisation;
 use mdqn_sim::Simulator;
@@ -91,7 +91,7 @@ impl RolloutArgs {
             rollouts: self.rollouts,
             horizon: self.horizon,
             discount: self.discount,
-            ..OracleConfig::new(Run::reward_rule(cfg), gamma)
+            ..OracleConfig::new(cfg.reward_rule(), gamma)
         }))
     }
 }

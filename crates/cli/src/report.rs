@@ -8,7 +8,6 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::Args;
-use mdqn_engine::Tensor;
 use mdqn_env::Action;
 use mdqn_frames::Frame;
 use mdqn_learn::eval::{self, TestState};
@@ -190,12 +189,7 @@ pub fn report(args: ReportArgs) -> Result<()> {
     writeln!(md, "\n## Example decisions (Fig. 5)\n\nFirst and last grey and depth frame of a state, the fused Q-values normalised, the chosen action filled, the appropriate ones ticked.\n")?;
     writeln!(md, "| scenario | grey (first, last) | depth (first, last) | fused Q-values | decision |\n|---|---|---|---|---|")?;
     for (i, s) in examples(&set).into_iter().enumerate() {
-        let tensor = |b: &[u8]| {
-            Tensor::from_vec(
-                &[1, FRAMES, SIDE, SIDE],
-                b.iter().map(|&v| v as f32 / 255.0).collect(),
-            )
-        };
+        let tensor = |b: &[u8]| mdqn_model::input_tensor(&[b]);
         let d = model.decide(Some(tensor(&s.gray)?), Some(tensor(&s.depth)?), fusion)?;
         let stem = format!("{i:02}_{}", s.scenario);
         let mut cells = Vec::new();

@@ -271,8 +271,6 @@ impl Default for Store {
     }
 }
 
-const INV_255: f32 = 1.0 / 255.0;
-
 thread_local! {
     /// A decoding thread's zstd context and plane, reused for every state.
     static DECODER: std::cell::RefCell<Option<(zstd::bulk::Decompressor<'static>, Vec<u8>)>> =
@@ -369,9 +367,9 @@ impl Store {
         }
     }
 
-    /// The state in [0, 1] (v · (1/255), as a minibatch holds it).
+    /// The state as the network's input ([`mdqn_frames::input_value`]).
     fn to_unit(&self, slot: usize, out: &mut [f32]) {
-        self.to_floats(slot, out, |v| v as f32 * INV_255);
+        self.to_floats(slot, out, mdqn_frames::input_value);
     }
 
     fn bytes(&self) -> usize {

@@ -5,7 +5,7 @@ mod common;
 
 use std::path::PathBuf;
 
-use mdqn_data::replay::{Camera, ReplayConfig, ReplayMemory, StoredStep, STATE_BYTES};
+use mdqn_data::replay::{Camera, ReplayConfig, ReplayMemory, Storage, StoredStep, STATE_BYTES};
 use mdqn_data::{deephri, Dataset, EpisodeMeta, RewardRule};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -486,4 +486,35 @@ fn a_compressed_memory_holds_and_batches_exactly_what_a_raw_one_does() {
         packed.batch(&[0, 1, 2], Camera::Gray),
         raw.batch(&[0, 1, 2], Camera::Gray)
     );
+}
+
+#[test]
+fn every_state_byte_reaches_the_network_as_acting_sees_it() {
+    // Learning's minibatches (raw and compressed memory) and acting's input
+    // map each byte through one function; a second copy of v / 255 (say
+    // v · (1/255), which differs in the last bit for 126 of the 256 bytes)
+    // would have the networks learn from other floats than they act on.
+    let bytes: Vec<u8> = (0..STATE_BYTES).map(|i| (i * 7 % 256) as u8).collect();
+    let acting = mdqn_frames::Preprocessor::new(Default::default()).to_input(&bytes);
+    for v in 0..=255u8 {
+        assert_eq!(mdqn_frames::input_value(v), v as f32 / 255.0, "byte {v}");
+    }
+    for storage in [Storage::Raw, Storage::Compressed] {
+        let mut m = ReplayMemory::new(ReplayConfig {
+            capacity: 4,
+            storage,
+            ..ReplayConfig::default()
+        });
+        for ends in [false, true] {
+            let mut s = stored(1, 0, ends, 0);
+            s.gray = Some(bytes.clone().into_boxed_slice());
+            s.depth = Some(bytes.clone().into_boxed_slice());
+            m.push(s);
+        }
+        for cam in [Camera::Gray, Camera::Depth] {
+            let b = m.batch(&[0], cam).unwrap();
+            assert!(b.states == acting, "{storage:?} {cam:?}: states");
+            assert!(b.next_states == acting, "{storage:?} {cam:?}: next states");
+        }
+    }
 }

@@ -422,6 +422,25 @@ pub fn load_state(
 
 /// Frames stacked in one state (the paper's eight).
 pub const FRAMES: usize = 8;
+
+/// Each state byte's value in the network's input, v / 255 rounded once:
+/// the one map from a state's bytes to the input, so that acting, learning,
+/// evaluating and judging see the very same floats.
+const INPUT_VALUES: [f32; 256] = {
+    let mut t = [0.0; 256];
+    let mut i = 0;
+    while i < 256 {
+        t[i] = i as f32 / 255.0;
+        i += 1;
+    }
+    t
+};
+
+/// A state byte's value in the network's input ([`INPUT_VALUES`]).
+#[inline]
+pub fn input_value(v: u8) -> f32 {
+    INPUT_VALUES[v as usize]
+}
 /// Side of a preprocessed frame (the paper's 198).
 pub const SIDE: usize = 198;
 
@@ -470,7 +489,7 @@ impl Preprocessor {
 
     /// The network's input from a state's bytes.
     pub fn to_input(&self, state: &[u8]) -> Vec<f32> {
-        state.iter().map(|&v| v as f32 / 255.0).collect()
+        state.iter().map(|&v| input_value(v)).collect()
     }
 
     /// The checkpoint metadata entry (JSON) that records this preprocessing.

@@ -13,8 +13,10 @@
 //! taken in it, towards the reward it earned (times SCALE), at learning
 //! rate LR: the DQN's update with γ = 0 on the same states, so that the
 //! trials side by side separate what the reinforcement signal costs from
-//! what bootstrapping costs. Trials run one after another on the loaded
-//! states, each from the same initial weights.
+//! what bootstrapping costs. Switches after either (`bandit:scale=10:clip=0`,
+//! see [`Trial`]) change the loss and the optimiser one at a time. Trials
+//! run one after another on the loaded states, each from the same initial
+//! weights.
 //!
 //! ```sh
 //! mdqn train --run runs/gen --episodes 2 --steps 2000 --set training.experience_replays=0
@@ -28,21 +30,15 @@ use anyhow::{Context, Result};
 use mdqn_data::replay::StoredStep;
 use mdqn_data::{Dataset, Judgement};
 use mdqn_engine::Tensor;
-use mdqn_frames::{Camera, DepthRange, Preprocessor};
+use mdqn_frames::{Camera, DepthRange};
 use mdqn_learn::eval::{
     evaluate, per_scenario_text, simulator_test_set, simulator_validation_set, TestState,
 };
 use mdqn_model::fusion::Normalisation;
-use mdqn_model::{Mdqn, RmsPropConfig, FRAMES, SIDE};
+use mdqn_model::{Mdqn, RmsPropConfig, RmsPropKind};
 use rand::{Rng, SeedableRng};
 
 const MINIBATCH: usize = 25;
-
-/// The network's input for a minibatch of states, as the learner makes it.
-fn tensor(pre: &Preprocessor, states: &[&[u8]]) -> Result<Tensor> {
-    let v: Vec<f32> = states.iter().flat_map(|s| pre.to_input(s)).collect();
-    Ok(Tensor::from_vec(&[states.len(), FRAMES, SIDE, SIDE], v)?)
-}
 
 /// The action taken in a training state and its learning reward.
 type Taken = (usize, f32);
@@ -78,27 +74,72 @@ fn training_set(
     Ok((out, taken))
 }
 
-/// One way of training the probe.
+/// One way of training the probe: `supervised` or `bandit`, then
+/// `:key=value` switches (positional `:SCALE[:LR]` also read):
+/// `scale`, `lr`, `clip` (0: squared error), `eps` (RMSProp's ε),
+/// `decay`, `opt` (`centred` or `plain`), `reduce` (`sum` or `mean`) and
+/// `batch` (the minibatch).
 struct Trial {
     bandit: bool,
     scale: f32,
-    lr: f32,
+    clip: f32,
+    mean: bool,
+    batch: usize,
+    rmsprop: RmsPropConfig,
 }
 
 impl std::str::FromStr for Trial {
     type Err = anyhow::Error;
     fn from_str(s: &str) -> Result<Trial> {
+        let usage =
+            "supervised|bandit[:key=value...], keys scale lr clip eps decay opt reduce batch";
         let mut parts = s.split(':');
         let bandit = match parts.next() {
             Some("supervised") => false,
             Some("bandit") => true,
-            _ => anyhow::bail!("trial {s:?}: supervised[:SCALE[:LR]] or bandit[:SCALE[:LR]]"),
+            _ => anyhow::bail!("trial {s:?}: {usage}"),
         };
-        let scale = parts.next().map_or(Ok(1.0), str::parse)?;
-        let lr = parts
-            .next()
-            .map_or(Ok(RmsPropConfig::default().lr), str::parse)?;
-        Ok(Trial { bandit, scale, lr })
+        let mut t = Trial {
+            bandit,
+            scale: 1.0,
+            clip: 1.0,
+            mean: false,
+            batch: MINIBATCH,
+            rmsprop: RmsPropConfig::default(),
+        };
+        for (i, part) in parts.enumerate() {
+            let (key, value) = match part.split_once('=') {
+                Some(kv) => kv,
+                None if i == 0 => ("scale", part),
+                None if i == 1 => ("lr", part),
+                None => anyhow::bail!("trial {s:?}: {usage}"),
+            };
+            let bad = || anyhow::anyhow!("trial {s:?}: bad {key} {value:?}");
+            match key {
+                "scale" => t.scale = value.parse().map_err(|_| bad())?,
+                "lr" => t.rmsprop.lr = value.parse().map_err(|_| bad())?,
+                "clip" => t.clip = value.parse().map_err(|_| bad())?,
+                "eps" => t.rmsprop.eps = value.parse().map_err(|_| bad())?,
+                "decay" => t.rmsprop.decay = value.parse().map_err(|_| bad())?,
+                "batch" => t.batch = value.parse().map_err(|_| bad())?,
+                "opt" => {
+                    t.rmsprop.kind = match value {
+                        "centred" => RmsPropKind::Centred,
+                        "plain" => RmsPropKind::Plain,
+                        _ => return Err(bad()),
+                    }
+                }
+                "reduce" => {
+                    t.mean = match value {
+                        "sum" => false,
+                        "mean" => true,
+                        _ => return Err(bad()),
+                    }
+                }
+                _ => anyhow::bail!("trial {s:?}: unknown key {key:?}; {usage}"),
+            }
+        }
+        Ok(t)
     }
 }
 
@@ -123,7 +164,6 @@ fn main() -> Result<()> {
         trials.push("supervised".parse()?);
     }
     let range = DepthRange::default();
-    let pre = Preprocessor::new(range);
     let t0 = Instant::now();
     let (train, taken) = training_set(path, &episodes, &range)?;
     let test = simulator_test_set(10, &range)?;
@@ -162,17 +202,20 @@ fn main() -> Result<()> {
         Ok(())
     };
     for trial in &trials {
-        let rmsprop = RmsPropConfig {
-            lr: trial.lr,
-            ..RmsPropConfig::default()
-        };
-        let mut model = Mdqn::new(7, rmsprop);
+        let mut model = Mdqn::new(7, trial.rmsprop);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let r = &trial.rmsprop;
         println!(
-            "\n{} targets, scale {}, learning rate {}",
+            "\n{} targets, scale {}, lr {}, clip {}, {:?} RMSProp (ε {}, decay {}), {} of {}",
             if trial.bandit { "bandit" } else { "supervised" },
             trial.scale,
-            trial.lr
+            r.lr,
+            trial.clip,
+            r.kind,
+            r.eps,
+            r.decay,
+            if trial.mean { "mean" } else { "sum" },
+            trial.batch
         );
         println!(
             "updates | test fused / grey / depth (FPR fused) | validation fused / grey / depth | s"
@@ -180,7 +223,7 @@ fn main() -> Result<()> {
         let t = Instant::now();
         report(&mut model, 0, &t)?;
         for done in 1..=updates {
-            let picks: Vec<usize> = (0..MINIBATCH)
+            let picks: Vec<usize> = (0..trial.batch)
                 .map(|_| rng.random_range(0..train.len()))
                 .collect();
             for cam in [Camera::Gray, Camera::Depth] {
@@ -192,7 +235,10 @@ fn main() -> Result<()> {
                     })
                     .collect();
                 let stream = model.stream_mut(cam);
-                let q = stream.online.forward(tensor(&pre, &states)?)?.clone();
+                let q = stream
+                    .online
+                    .forward(mdqn_model::input_tensor(&states)?)?
+                    .clone();
                 let mut grad = Tensor::zeros(q.dims());
                 for (k, &i) in picks.iter().enumerate() {
                     let targets: Vec<(usize, f32)> = if trial.bandit {
@@ -203,7 +249,13 @@ fn main() -> Result<()> {
                             .collect()
                     };
                     for (a, y) in targets {
-                        let err = (q.data()[k * 4 + a] - trial.scale * y).clamp(-1.0, 1.0);
+                        let mut err = q.data()[k * 4 + a] - trial.scale * y;
+                        if trial.clip > 0.0 {
+                            err = err.clamp(-trial.clip, trial.clip);
+                        }
+                        if trial.mean {
+                            err /= trial.batch as f32;
+                        }
                         grad.data_mut()[k * 4 + a] = err;
                     }
                 }

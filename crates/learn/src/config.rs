@@ -559,6 +559,75 @@ impl ExperimentConfig {
             far_mm: self.memory.depth_far_mm,
         })
     }
+    /// Which streams act and learn: (grey, depth).
+    pub fn streams_used(&self) -> (bool, bool) {
+        match self.experiment.streams {
+            Streams::Gray => (true, false),
+            Streams::Depth => (false, true),
+            Streams::Both => (true, true),
+        }
+    }
+
+    /// ε over the run's steps.
+    pub fn epsilon(&self) -> mdqn_model::policy::LinearEpsilon {
+        mdqn_model::policy::LinearEpsilon {
+            start: self.policy.epsilon_start,
+            end: self.policy.epsilon_end,
+            steps: self.policy.epsilon_steps,
+        }
+    }
+
+    /// The optimiser of both streams.
+    pub fn rmsprop(&self) -> mdqn_model::RmsPropConfig {
+        let t = &self.training;
+        mdqn_model::RmsPropConfig {
+            kind: if t.optimizer == Optimizer::Rmsprop {
+                mdqn_model::RmsPropKind::Plain
+            } else {
+                mdqn_model::RmsPropKind::Centred
+            },
+            lr: t.learning_rate,
+            decay: t.decay,
+            eps: t.rms_epsilon,
+        }
+    }
+
+    /// What one minibatch update does.
+    pub fn dqn(&self) -> mdqn_model::DqnConfig {
+        let t = &self.training;
+        mdqn_model::DqnConfig {
+            gamma: t.gamma,
+            td_clip: (t.td_clip > 0.0).then_some(t.td_clip),
+            reduction: if t.gradient == Gradient::Mean {
+                mdqn_model::GradReduction::Mean
+            } else {
+                mdqn_model::GradReduction::Sum
+            },
+            rmsprop: self.rmsprop(),
+        }
+    }
+
+    /// The reward rule of the experiment.
+    pub fn reward_rule(&self) -> mdqn_data::RewardRule {
+        let r = &self.reward;
+        mdqn_data::RewardRule {
+            threshold: r.threshold,
+            success: r.success,
+            penalty: r.penalty,
+            costs: [0.0, r.cost_look, r.cost_wave, r.cost_handshake],
+            scale: r.scale,
+        }
+    }
+
+    /// The replay memory's settings.
+    pub fn replay_config(&self) -> mdqn_data::replay::ReplayConfig {
+        mdqn_data::replay::ReplayConfig {
+            capacity: self.memory.capacity,
+            day_end_terminal: self.memory.day_end_terminal,
+            depth_range: self.preprocessor().depth,
+            storage: self.memory.storage,
+        }
+    }
 
     /// The fusion of the streams' Q-values this experiment acts with.
     pub fn fusion(&self) -> mdqn_model::Normalisation {

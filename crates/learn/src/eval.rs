@@ -9,11 +9,10 @@ use std::collections::BTreeMap;
 
 use mdqn_data::replay::StoredStep;
 use mdqn_data::{DataError, Dataset, Judgement};
-use mdqn_engine::Tensor;
 use mdqn_env::{Action, ActionSet, EnvError, Environment, GroundTruth, Observation};
 use mdqn_frames::DepthRange;
 use mdqn_model::fusion::Normalisation;
-use mdqn_model::{Mdqn, FRAMES, SIDE};
+use mdqn_model::Mdqn;
 use mdqn_sim::{scenario, SimConfig, Simulator};
 use serde::Serialize;
 
@@ -281,12 +280,7 @@ pub fn decide(
     set: &[TestState],
     rule: Normalisation,
 ) -> Result<Vec<Decisions>, mdqn_engine::EngineError> {
-    let tensor = |b: &[u8]| {
-        Tensor::from_vec(
-            &[1, FRAMES, SIDE, SIDE],
-            b.iter().map(|&v| v as f32 / 255.0).collect(),
-        )
-    };
+    let tensor = |b: &[u8]| mdqn_model::input_tensor(&[b]);
     set.iter()
         .map(|s| {
             let dec = model.decide(Some(tensor(&s.gray)?), Some(tensor(&s.depth)?), rule)?;

@@ -13,6 +13,16 @@ pub const STATE_DIMS: [usize; 3] = [FRAMES, SIDE, SIDE];
 /// Values in one stream's state.
 pub const STATE_LEN: usize = FRAMES * SIDE * SIDE;
 
+/// The network's input for a minibatch of one stream's states, as the
+/// replay memory and the dataset hold them (bytes, [`mdqn_frames::input_value`]).
+pub fn input_tensor(states: &[&[u8]]) -> Result<mdqn_engine::Tensor, mdqn_engine::EngineError> {
+    let v: Vec<f32> = states
+        .iter()
+        .flat_map(|s| s.iter().map(|&b| mdqn_frames::input_value(b)))
+        .collect();
+    mdqn_engine::Tensor::from_vec(&[states.len(), FRAMES, SIDE, SIDE], v)
+}
+
 /// The robot's actions, in the order of the network's outputs (shared with
 /// the environments).
 pub use mdqn_env::Action;

@@ -18,7 +18,7 @@ pub mod optim;
 pub mod policy;
 pub mod provenance;
 
-pub use arch::{Action, ACTIONS, FRAMES, SIDE, STATE_DIMS, STATE_LEN};
+pub use arch::{input_tensor, Action, ACTIONS, FRAMES, SIDE, STATE_DIMS, STATE_LEN};
 pub use dqn::{DqnConfig, GradReduction, Minibatch, NextValues, Precisions, StreamDqn};
 pub use fusion::Normalisation;
 pub use mdqn::{Camera, Counters, Decision, Mdqn};

@@ -2,7 +2,9 @@
 //! minibatches assembled one ahead, progress bars, batched targets.
 
 use indicatif::{ProgressBar, ProgressStyle};
-use mdqn_data::replay::{Batch, Camera, CompressedStates, ReplayMemory, StoredStep, STATE_BYTES};
+use mdqn_data::replay::{
+    Batch, Camera, CompressedStates, Minibuffer, ReplayMemory, StoredStep, STATE_BYTES,
+};
 use mdqn_data::{Dataset, Judgement, StepRecord};
 use mdqn_engine::Tensor;
 use mdqn_model::{Minibatch, NextValues, FRAMES, SIDE};
@@ -10,25 +12,39 @@ use mdqn_model::{Minibatch, NextValues, FRAMES, SIDE};
 use super::*;
 
 impl Run {
-    /// The data-generation phase's bar: seconds of the interaction period
-    /// where there is one, else steps; resumed where the day stands.
-    pub(super) fn day_bar(&self, period: f64, day_start: Option<f64>, done: u64) -> ProgressBar {
+    /// The day in progress, resumed where it stands: the global step
+    /// counter (ε) counts every recorded step, and the clock of an
+    /// interaction period runs from the day's first recorded step.
+    pub(super) fn open_day(&mut self, done: &[i64]) -> Result<Day, LearnError> {
         let e = self.progress.episode;
-        if period > 0.0 {
+        let recorded = self.dataset.episodes()?;
+        self.model.counters.steps = recorded.iter().map(|x| x.steps as u64).sum();
+        let start = match done.first() {
+            Some(&s) => self.dataset.load_step_logs(e as i64, s)?.started_at,
+            None => None,
+        };
+        let period = self.cfg.experiment.interaction_period_s;
+        let bar = if period > 0.0 {
             let b = self.bar(
                 period.ceil() as u64,
                 &format!("day {e} data generation (s)"),
             );
-            b.set_position(day_start.map_or(0.0, |t| unix_now() - t).max(0.0) as u64);
+            b.set_position(start.map_or(0.0, |t| unix_now() - t).max(0.0) as u64);
             b
         } else {
             let b = self.bar(
                 self.cfg.experiment.steps_per_episode,
                 &format!("day {e} data generation"),
             );
-            b.set_position(done);
+            b.set_position(done.len() as u64);
             b
-        }
+        };
+        Ok(Day {
+            bar,
+            period,
+            start,
+            handshakes: (0, 0),
+        })
     }
 
     pub(super) fn bar(&self, len: u64, what: &str) -> ProgressBar {
@@ -41,6 +57,52 @@ impl Run {
             ))
             .expect("template"),
         )
+    }
+}
+
+/// A data-generation phase's clock and bar. With an interaction period the
+/// day ends by the clock, counted from its first step (a day whose period
+/// ran out while mdqn was stopped ends with the next step, so that its last
+/// recorded step is terminal); the bar shows its seconds, else its steps.
+pub(super) struct Day {
+    pub(super) bar: ProgressBar,
+    period: f64,
+    start: Option<f64>,
+    /// This process's handshakes of the day: (succeeded, failed).
+    pub(super) handshakes: (u64, u64),
+}
+
+impl Day {
+    /// A step starts now; its start.
+    pub(super) fn start_step(&mut self) -> f64 {
+        let now = unix_now();
+        self.start.get_or_insert(now);
+        now
+    }
+
+    /// Whether the interaction period has run out by `now`.
+    pub(super) fn out_of_time(&self, now: f64) -> bool {
+        self.period > 0.0 && self.start.is_some_and(|s| now - s >= self.period)
+    }
+
+    /// Counts a step's handshake, if it was one.
+    pub(super) fn count(&mut self, action: Action, succeeded: bool, failed: bool) {
+        if action == Action::Handshake {
+            self.handshakes.0 += succeeded as u64;
+            self.handshakes.1 += failed as u64;
+        }
+    }
+
+    /// The bar after `step`.
+    pub(super) fn show(&self, step: u64, epsilon: f64) {
+        self.bar.set_position(match self.start {
+            Some(s) if self.period > 0.0 => (unix_now() - s) as u64,
+            _ => step,
+        });
+        let (ok, failed) = self.handshakes;
+        self.bar.set_message(format!(
+            "ε {epsilon:.3}  handshakes {ok} ok / {failed} failed"
+        ));
     }
 }
 
@@ -90,12 +152,101 @@ pub(super) enum Job<'a> {
     EndOfReplay(u64),
 }
 
+impl<'a> Job<'a> {
+    /// A phase's work from replay `r0`'s minibatch `b0` on: each replay's
+    /// minibatches of its minibuffer, then its end.
+    pub(super) fn schedule(
+        minibuffers: &'a [Minibuffer],
+        (r0, b0): (u64, u64),
+        minibatch: usize,
+    ) -> Vec<Job<'a>> {
+        let mut jobs = Vec::new();
+        for (r, mb) in (0u64..).zip(minibuffers).skip(r0 as usize) {
+            let start = if r == r0 { b0 } else { 0 };
+            for (b, positions) in mb.minibatches(minibatch).enumerate().skip(start as usize) {
+                jobs.push(Job::Minibatch(r, b as u64, positions));
+            }
+            jobs.push(Job::EndOfReplay(r));
+        }
+        jobs
+    }
+}
+
+/// A minibatch job's batches of the (grey, depth) streams in use; with
+/// max Q̂(s′) precomputed (`targets`) the next states are not assembled.
+pub(super) fn assemble(
+    memory: &ReplayMemory,
+    job: &Job,
+    used: (bool, bool),
+    targets: [&PhaseTargets; 2],
+) -> [Option<Batch>; 2] {
+    let Job::Minibatch(_, _, positions) = job else {
+        return [None, None];
+    };
+    let one = |used: bool, cam: Camera, pre: &PhaseTargets| {
+        if !used {
+            None
+        } else if pre.is_some() {
+            memory.batch_without_next(positions, cam)
+        } else {
+            memory.batch(positions, cam)
+        }
+    };
+    [
+        one(used.0, Camera::Gray, targets[0]),
+        one(used.1, Camera::Depth, targets[1]),
+    ]
+}
+
+/// A stream's max Q̂(s′) by position, where precomputed for a phase.
+pub(super) type PhaseTargets = Option<Vec<Option<f32>>>;
+
+/// max Q̂(s′) of every next state the phase's minibuffers hold, for the
+/// (grey, depth) streams in use: the target networks are frozen for the
+/// phase, so each is computed once.
+pub(super) fn phase_targets(
+    model: &mut Mdqn,
+    memory: &ReplayMemory,
+    minibuffers: &[Minibuffer],
+    used: (bool, bool),
+) -> Result<(PhaseTargets, PhaseTargets), LearnError> {
+    let mut next: Vec<usize> = minibuffers
+        .iter()
+        .flat_map(|mb| mb.positions.iter())
+        .filter(|&&p| !memory.terminal(p))
+        .map(|&p| p + 1)
+        .collect();
+    next.sort_unstable();
+    next.dedup();
+    let mut of = |used: bool, cam: Camera| {
+        used.then(|| target_max_q(model, memory, cam, &next))
+            .transpose()
+    };
+    Ok((of(used.0, Camera::Gray)?, of(used.1, Camera::Depth)?))
+}
+
+impl Run {
+    /// An exploratory action: uniform from `rng`, or the original's fresh
+    /// permutation of the four actions every four steps.
+    pub(super) fn random_action(&self, step: u64, rng: &mut ChaCha8Rng) -> usize {
+        if self.cfg.policy.random_actions != crate::config::RandomActions::Permutation {
+            return rng.random_range(0..4);
+        }
+        let mut perm = [0usize, 1, 2, 3];
+        perm.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(
+            self.cfg.experiment.seed,
+            mix(0x9E7, step / 4),
+        )));
+        perm[(step % 4) as usize]
+    }
+}
+
 /// A stream's minibatch from its assembled batch and, where precomputed,
 /// the max Q̂(s′) of every state; `None` where the camera is missing.
 pub(super) fn minibatch(
     batch: Option<Batch>,
     positions: &[usize],
-    pre: &Option<Vec<Option<f32>>>,
+    pre: &PhaseTargets,
 ) -> Result<Option<Minibatch>, LearnError> {
     let Some(batch) = batch else {
         return Ok(None);
@@ -274,7 +425,7 @@ pub fn target_max_q(
         |chunk| {
             let mut data = vec![0.0; chunk.len() * STATE_BYTES];
             for (&p, out) in chunk.iter().zip(data.chunks_mut(STATE_BYTES)) {
-                let present = memory.state_floats(p, cam, out, |v| v as f32 / 255.0);
+                let present = memory.state_floats(p, cam, out, mdqn_frames::input_value);
                 debug_assert!(present, "filtered above");
             }
             data

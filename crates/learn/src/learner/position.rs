@@ -5,10 +5,10 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use crate::tensorboard::EventWriter;
-use mdqn_data::replay::{Camera, ReplayConfig, ReplayMemory};
+use mdqn_data::replay::{Camera, ReplayMemory};
 use mdqn_data::{Dataset, RewardRule};
 use mdqn_model::checkpoint;
-use mdqn_model::{Mdqn, Origin, Provenance, RmsPropConfig, RmsPropKind};
+use mdqn_model::{Mdqn, Origin, Provenance};
 use serde::{Deserialize, Serialize};
 
 use super::*;
@@ -53,45 +53,6 @@ pub fn progress_of(dir: &Path) -> Option<Progress> {
 }
 
 impl Run {
-    pub(super) fn rmsprop(cfg: &ExperimentConfig) -> RmsPropConfig {
-        let t = &cfg.training;
-        RmsPropConfig {
-            kind: if t.optimizer == crate::config::Optimizer::Rmsprop {
-                RmsPropKind::Plain
-            } else {
-                RmsPropKind::Centred
-            },
-            lr: t.learning_rate,
-            decay: t.decay,
-            eps: t.rms_epsilon,
-        }
-    }
-
-    /// The reward rule of the experiment.
-    pub fn reward_rule(cfg: &ExperimentConfig) -> RewardRule {
-        RewardRule {
-            threshold: cfg.reward.threshold,
-            success: cfg.reward.success,
-            penalty: cfg.reward.penalty,
-            costs: [
-                0.0,
-                cfg.reward.cost_look,
-                cfg.reward.cost_wave,
-                cfg.reward.cost_handshake,
-            ],
-            scale: cfg.reward.scale,
-        }
-    }
-
-    pub(super) fn replay_config(cfg: &ExperimentConfig) -> ReplayConfig {
-        ReplayConfig {
-            capacity: cfg.memory.capacity,
-            day_end_terminal: cfg.memory.day_end_terminal,
-            depth_range: cfg.preprocessor().depth,
-            storage: cfg.memory.storage,
-        }
-    }
-
     /// Opens the run in `dir`: a new one with `cfg`, or the one there, which
     /// continues where it stopped (its own configuration is kept).
     pub fn open(dir: &Path, cfg: ExperimentConfig) -> Result<Run, LearnError> {
@@ -210,7 +171,7 @@ impl Run {
             _lock: lock,
             dir: dir.to_path_buf(),
             events,
-            memory: ReplayMemory::new(Self::replay_config(&cfg)),
+            memory: ReplayMemory::new(cfg.replay_config()),
             cfg,
             model,
             dataset,
@@ -230,12 +191,9 @@ impl Run {
             }
         }
         // The replay memory is what the dataset holds (the last N transitions).
-        let loaded = run.memory.load(
-            &run.dataset,
-            &[],
-            Some(&Self::reward_rule(&run.cfg)),
-            |_| {},
-        )?;
+        let loaded = run
+            .memory
+            .load(&run.dataset, &[], Some(&run.cfg.reward_rule()), |_| {})?;
         if loaded > 0 {
             tracing::info!(
                 "resumed {}: episode {} ({:?}), {} steps replayed into memory",
@@ -315,7 +273,7 @@ impl Run {
     /// online weights of `experiment.start`'s learned streams where given
     /// (targets = online, a fresh optimiser).
     pub(super) fn first_model(cfg: &ExperimentConfig) -> Result<Mdqn, LearnError> {
-        let mut model = Mdqn::new(cfg.experiment.seed, Self::rmsprop(cfg));
+        let mut model = Mdqn::new(cfg.experiment.seed, cfg.rmsprop());
         let start = &cfg.experiment.start;
         if start.is_empty() {
             return Ok(model);
@@ -357,7 +315,7 @@ impl Run {
     /// initialised.
     pub(super) fn provenance(&self) -> Provenance {
         let seed = self.cfg.experiment.seed;
-        let (use_g, use_d) = self.streams();
+        let (use_g, use_d) = self.cfg.streams_used();
         let mut p = Provenance::initialised(&format!(
             "torch7-default seed={seed} (depth: seed+1), not trained by this run"
         ));

@@ -59,6 +59,36 @@ pub(super) struct Tally {
 }
 
 impl Tally {
+    /// Counts one minibatch update's statistics (per stream, where trained).
+    pub(super) fn add_update(&mut self, stats: &[Option<mdqn_model::dqn::UpdateStats>]) {
+        for (i, s) in stats.iter().enumerate() {
+            if let Some(s) = s {
+                self.td_sum[i] += s.mean_abs_td as f64;
+                self.q_sum[i] += s.mean_max_q as f64;
+            }
+        }
+        self.updates += 1;
+    }
+
+    /// The mean |TD error| and mean max Q of the updates so far, per stream.
+    fn means(&self) -> ([f64; 2], [f64; 2]) {
+        let f = self.figures(0);
+        (f.td_error, f.max_q)
+    }
+
+    /// The training bar's message during replay `r` of `n`.
+    pub(super) fn training_message(&self, r: u64, n: u64) -> String {
+        let (td, q) = self.means();
+        format!(
+            "replay {}/{n}  |TD| {:.4}/{:.4}  max Q {:.3}/{:.3}",
+            r + 1,
+            td[0],
+            td[1],
+            q[0],
+            q[1]
+        )
+    }
+
     pub(super) fn figures(&self, episode: u64) -> EpisodeFigures {
         let n = self.updates.max(1) as f64;
         EpisodeFigures {
@@ -86,6 +116,34 @@ pub(super) fn log_scalars(events: &mut Option<EventWriter>, step: u64, scalars: 
 }
 
 impl Run {
+    /// Episode `e`'s end, its training done: its figures kept, the position
+    /// moved on, its checkpoints, its log line, the hook.
+    pub(super) fn end_episode(&mut self, e: u64) -> Result<EpisodeFigures, LearnError> {
+        let mut figures = self.tally.figures(e);
+        self.fill_episode_counts(&mut figures)?;
+        self.tally = Tally::default();
+        self.finished = Some(figures.clone());
+        self.progress = if e >= self.cfg.experiment.episodes {
+            Progress {
+                episode: e,
+                phase: Phase::Done,
+            }
+        } else {
+            Progress {
+                episode: e + 1,
+                phase: Phase::Generate,
+            }
+        };
+        self.save(&RunDir::episode_name(e))?;
+        self.save(RunDir::latest_name())?;
+        self.log_episode(&figures)?;
+        if let Some(hook) = &mut self.after_episode {
+            hook(&self.dataset, self.progress)?;
+        }
+        self.log_episode_scalars(&figures);
+        Ok(figures)
+    }
+
     pub(super) fn episode_log(&self) -> PathBuf {
         self.dir.join(EPISODE_LOG)
     }
@@ -138,7 +196,7 @@ impl Run {
             f.reward = ep.reward_sum;
             f.actions = ep.actions.map(|a| a as u64);
         }
-        f.epsilon = self.epsilon().at(self.model.counters.steps);
+        f.epsilon = self.cfg.epsilon().at(self.model.counters.steps);
         Ok(())
     }
 
@@ -167,7 +225,7 @@ impl Run {
     }
 
     /// The data-generation phase so far as TensorBoard scalars.
-    pub(super) fn log_generation_scalars(&mut self, epsilon: f64, succ: u64, fail: u64) {
+    pub(super) fn log_generation_scalars(&mut self, epsilon: f64, (succ, fail): (u64, u64)) {
         log_scalars(
             &mut self.events,
             self.model.counters.steps,
@@ -181,7 +239,8 @@ impl Run {
 
     /// The training phase's mean |TD| and max Q so far as TensorBoard
     /// scalars.
-    pub(super) fn log_training_scalars(&mut self, td: [f64; 2], q: [f64; 2]) {
+    pub(super) fn log_training_scalars(&mut self) {
+        let (td, q) = self.tally.means();
         log_scalars(
             &mut self.events,
             self.model.counters.updates,
