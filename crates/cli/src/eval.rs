@@ -459,6 +459,7 @@ fn print_details(e: &Evaluation) {
         println!("  {:>4} {d:?}  {reason}", d.iter().sum::<usize>());
     }
     print!("{}", eval::per_scenario_text(e));
+    println!("{}", e.disagreement.text(e.fused.states));
 }
 
 /// A figure of series over x, written as `<stem>.csv`, `<stem>.svg` and

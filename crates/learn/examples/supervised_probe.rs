@@ -188,8 +188,15 @@ fn main() -> Result<()> {
     let report = |model: &mut Mdqn, done: usize, t: &Instant| -> Result<()> {
         let e = evaluate(model, &test, Normalisation::Softmax)?;
         let v = evaluate(model, &validation, Normalisation::Softmax)?;
+        // Some of the states it trains on, judged alike: memorising them
+        // while the held-out states fall is overfitting.
+        let seen = evaluate(
+            model,
+            &train[..train.len().min(630)],
+            Normalisation::Softmax,
+        )?;
         println!(
-            "{done:>7} | {:5.1} / {:5.1} / {:5.1} ({:5.1}) | {:5.1} / {:5.1} / {:5.1} | {:.0}",
+            "{done:>7} | {:5.1} / {:5.1} / {:5.1} ({:5.1}) | {:5.1} / {:5.1} / {:5.1} | {:5.1} | {:.0}",
             100.0 * e.fused.accuracy,
             100.0 * e.gray.accuracy,
             100.0 * e.depth.accuracy,
@@ -197,6 +204,7 @@ fn main() -> Result<()> {
             100.0 * v.fused.accuracy,
             100.0 * v.gray.accuracy,
             100.0 * v.depth.accuracy,
+            100.0 * seen.fused.accuracy,
             t.elapsed().as_secs_f64()
         );
         Ok(())
@@ -218,7 +226,7 @@ fn main() -> Result<()> {
             trial.batch
         );
         println!(
-            "updates | test fused / grey / depth (FPR fused) | validation fused / grey / depth | s"
+            "updates | test fused / grey / depth (FPR fused) | validation fused / grey / depth | trained-on | s"
         );
         let t = Instant::now();
         report(&mut model, 0, &t)?;

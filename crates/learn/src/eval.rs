@@ -225,6 +225,44 @@ pub struct Evaluation {
     pub gray: Measures,
     /// The depth stream alone.
     pub depth: Measures,
+    /// Where the streams chose differently: the only states in which the
+    /// fusion can do better or worse than a stream (where both choose
+    /// alike, the fusion of their values chooses the same).
+    pub disagreement: Disagreement,
+}
+
+/// The states in which the grey and the depth stream chose different
+/// actions, and whose choice was appropriate there.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct Disagreement {
+    /// States where the streams' choices differ.
+    pub states: usize,
+    /// Of which grey's choice, depth's and the fusion's were appropriate.
+    pub gray_right: usize,
+    /// Depth's choice was appropriate.
+    pub depth_right: usize,
+    /// The fusion's choice was appropriate.
+    pub fused_right: usize,
+    /// The fusion chose grey's action, or depth's (else a third one).
+    pub took_gray: usize,
+    /// The fusion chose depth's action.
+    pub took_depth: usize,
+}
+
+impl Disagreement {
+    /// One line saying where the fusion won or lost against the streams.
+    pub fn text(&self, of: usize) -> String {
+        format!(
+            "the streams disagree in {} of {of} states; there grey is right in {}, depth in {}, \
+             the fusion in {} (it took grey's choice {} times, depth's {})",
+            self.states,
+            self.gray_right,
+            self.depth_right,
+            self.fused_right,
+            self.took_gray,
+            self.took_depth
+        )
+    }
 }
 
 fn measures(decisions: &[(usize, &TestState)]) -> Measures {
@@ -299,10 +337,26 @@ pub fn judge(decisions: &[Decisions], set: &[TestState]) -> Evaluation {
     let of = |n: usize| -> Vec<(usize, &TestState)> {
         decisions.iter().zip(set).map(|(d, s)| (d[n], s)).collect()
     };
+    let mut disagreement = Disagreement::default();
+    for (d, s) in decisions.iter().zip(set) {
+        let [fused, gray, depth] = *d;
+        if gray == depth {
+            continue;
+        }
+        let right = |a: usize| s.truth.contains(Action::from_index(a).expect("0..4")) as usize;
+        let x = &mut disagreement;
+        x.states += 1;
+        x.gray_right += right(gray);
+        x.depth_right += right(depth);
+        x.fused_right += right(fused);
+        x.took_gray += (fused == gray) as usize;
+        x.took_depth += (fused == depth) as usize;
+    }
     Evaluation {
         fused: measures(&of(0)),
         gray: measures(&of(1)),
         depth: measures(&of(2)),
+        disagreement,
     }
 }
 
@@ -414,4 +468,41 @@ pub fn situations_markdown(m: &Measures) -> String {
         );
     }
     md
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn state(truth: &[Action]) -> TestState {
+        TestState {
+            scenario: "s".into(),
+            gray: Box::new([]),
+            depth: Box::new([]),
+            truth: ActionSet(truth.iter().fold(0, |m, a| m | 1 << a.index())),
+            reason: String::new(),
+        }
+    }
+
+    #[test]
+    fn the_fusion_is_judged_where_the_streams_disagree() {
+        use Action::*;
+        let set = [
+            state(&[Wait]),
+            state(&[Handshake]),
+            state(&[Wait, Look]),
+            state(&[Wave]),
+        ];
+        // (fused, grey, depth): agreement; fusion takes depth, right;
+        // fusion takes grey, right; a third action, wrong.
+        let decisions = [[0, 0, 0], [3, 0, 3], [1, 1, 3], [0, 1, 3]];
+        let e = judge(&decisions, &set);
+        let d = e.disagreement;
+        assert_eq!(
+            (d.states, d.gray_right, d.depth_right, d.fused_right),
+            (3, 1, 1, 2)
+        );
+        assert_eq!((d.took_gray, d.took_depth), (1, 1));
+        assert_eq!(e.fused.accuracy, 0.75);
+    }
 }
