@@ -9,7 +9,7 @@ use std::sync::Mutex;
 use mdqn_data::{Dataset, RewardRule};
 use mdqn_env::{Action, Environment, GroundTruth, Observation, FRAMES_PER_STEP};
 use mdqn_frames::{DepthRange, Frame, Preprocessor, MAX_FRAME_PIXELS};
-use mdqn_learn::{CheckpointSettings, ExperimentConfig, Run};
+use mdqn_learn::{CheckpointSettings, ExperimentConfig};
 use mdqn_sim::{Behaviour, SimConfig, Simulator};
 use pyo3::exceptions::{PyFileNotFoundError, PyIndexError, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
@@ -120,7 +120,7 @@ impl Sim {
         .map_err(value_err)?;
         Ok(Sim {
             sim,
-            rule: Run::reward_rule(&cfg),
+            rule: cfg.reward_rule(),
             day_end_terminal: cfg.memory.day_end_terminal,
             last: None,
         })
