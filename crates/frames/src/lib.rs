@@ -423,6 +423,9 @@ pub fn load_state(
 /// Frames stacked in one state (the paper's eight).
 pub const FRAMES: usize = 8;
 
+/// Side of a preprocessed frame (the paper's 198).
+pub const SIDE: usize = 198;
+
 /// Each state byte's value in the network's input, v / 255 rounded once:
 /// the one map from a state's bytes to the input, so that acting, learning,
 /// evaluating and judging see the very same floats.
@@ -436,13 +439,11 @@ const INPUT_VALUES: [f32; 256] = {
     t
 };
 
-/// A state byte's value in the network's input ([`INPUT_VALUES`]).
+/// A state byte's value in the network's input: v / 255, from the table above.
 #[inline]
 pub fn input_value(v: u8) -> f32 {
     INPUT_VALUES[v as usize]
 }
-/// Side of a preprocessed frame (the paper's 198).
-pub const SIDE: usize = 198;
 
 /// How camera frames become the network's input, the one owner of that
 /// fact: each frame scaled to `side`×`side` as Torch7's `image.scale`

@@ -237,13 +237,14 @@ pub struct Evaluation {
 pub struct Disagreement {
     /// States where the streams' choices differ.
     pub states: usize,
-    /// Of which grey's choice, depth's and the fusion's were appropriate.
+    /// Of those, the states where grey's choice was appropriate.
     pub gray_right: usize,
     /// Depth's choice was appropriate.
     pub depth_right: usize,
     /// The fusion's choice was appropriate.
     pub fused_right: usize,
-    /// The fusion chose grey's action, or depth's (else a third one).
+    /// The fusion chose grey's action (where it chose neither stream's,
+    /// a third action, it counts in neither `took_*`).
     pub took_gray: usize,
     /// The fusion chose depth's action.
     pub took_depth: usize,
