@@ -67,6 +67,8 @@ setting!(
         Softmax = "softmax",
         /// The original's q / sum(q), guarded.
         SumRatio = "sum-ratio",
+        /// The Q-values themselves, averaged.
+        Mean = "mean",
     }
 );
 setting!(
@@ -634,6 +636,7 @@ impl ExperimentConfig {
         match self.policy.fusion {
             Fusion::SumRatio => mdqn_model::Normalisation::SumRatio,
             Fusion::Softmax => mdqn_model::Normalisation::Softmax,
+            Fusion::Mean => mdqn_model::Normalisation::Mean,
         }
     }
 

@@ -14,7 +14,10 @@
 //! Q-values' own unit (expected return), so that a stream that separates the
 //! actions more clearly has more say. The original ratio is available; where
 //! it is undefined or order-reversing for a stream it falls back to the
-//! softmax for that stream, and says so.
+//! softmax for that stream, and says so. `mean` averages the Q-values as
+//! they are: both streams estimate the same expected return in the same
+//! unit, so their mean is an ensemble's estimate, where a softmax lets the
+//! stream with the wider gap between its actions decide alone.
 
 /// How each stream's Q-values are normalised before they are averaged.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -24,6 +27,8 @@ pub enum Normalisation {
     Softmax,
     /// The original `q / sum(q)`, used only where every value is positive.
     SumRatio,
+    /// No normalisation: the Q-values themselves, averaged.
+    Mean,
 }
 
 impl std::str::FromStr for Normalisation {
@@ -32,8 +37,9 @@ impl std::str::FromStr for Normalisation {
         match s {
             "softmax" => Ok(Self::Softmax),
             "sum-ratio" | "original" => Ok(Self::SumRatio),
+            "mean" => Ok(Self::Mean),
             _ => Err(format!(
-                "unknown fusion normalisation {s:?}: use softmax or sum-ratio"
+                "unknown fusion normalisation {s:?}: use softmax, sum-ratio or mean"
             )),
         }
     }
@@ -44,6 +50,7 @@ impl std::fmt::Display for Normalisation {
         f.write_str(match self {
             Self::Softmax => "softmax",
             Self::SumRatio => "sum-ratio",
+            Self::Mean => "mean",
         })
     }
 }
@@ -87,6 +94,7 @@ fn softmax(q: &[f32]) -> Vec<f32> {
 pub fn normalise(q: &[f32], rule: Normalisation) -> (Vec<f32>, bool) {
     match rule {
         Normalisation::Softmax => (softmax(q), false),
+        Normalisation::Mean => (q.to_vec(), false),
         Normalisation::SumRatio => {
             let s: f32 = q.iter().sum();
             if q.iter().all(|&v| v > 0.0) && s.is_finite() && s > 1e-12 {

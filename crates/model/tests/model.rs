@@ -338,6 +338,16 @@ fn fusion_rules() {
         assert!((fused.values[i] - 0.5 * (na[i] + nb[i])).abs() < 1e-6);
     }
     assert_eq!(fuse(&[&b], Normalisation::SumRatio).values, nb);
+    // The mean keeps the Q-values' unit: depth's low value of action 1
+    // counts in full, where a softmax caps each stream's say at 1 and lets
+    // grey's wide gap carry action 1.
+    let (g, d) = ([0.0f32, 3.0, 0.0, 0.0], [2.0f32, -3.0, 0.0, 0.0]);
+    let mean = fuse(&[&g, &d], Normalisation::Mean);
+    assert_eq!(mean.values, vec![1.0, 0.0, 0.0, 0.0]);
+    assert_eq!(mean.argmax(), 0);
+    assert_eq!(fuse(&[&g, &d], Normalisation::Softmax).argmax(), 1);
+    assert_eq!("mean".parse::<Normalisation>(), Ok(Normalisation::Mean));
+    assert_eq!(Normalisation::Mean.to_string(), "mean");
 }
 
 #[test]

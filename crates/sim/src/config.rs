@@ -28,7 +28,8 @@ section!(Intentions {
     carry: f64,
     phone: f64,
     photo: f64,
-    talk: f64
+    talk: f64,
+    approach_hands_full: f64
 });
 section!(Motion {
     walk_speed: f64,
@@ -37,6 +38,7 @@ section!(Motion {
     stop_distance_max: f64,
     approach_distance_min: f64,
     approach_distance_max: f64,
+    phone_distance_min: f64,
     turn_rate: f64
 });
 section!(Attention {
@@ -133,9 +135,41 @@ impl Behaviour {
         };
         let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
         let base = overlay(DEFAULT_BEHAVIOUR, &text).map_err(err)?;
-        toml::Value::Table(base)
+        let b: Behaviour = toml::Value::Table(base)
             .try_into()
-            .map_err(|e: toml::de::Error| err(e.to_string()))
+            .map_err(|e: toml::de::Error| err(e.to_string()))?;
+        b.check().map_err(err)?;
+        Ok(b)
+    }
+
+    /// Refuses values the model cannot run with: chances outside 0…1, and
+    /// a phone distance past where callers stand (5.5 m).
+    pub fn check(&self) -> Result<(), String> {
+        let chances = [
+            ("arrivals.group_chance", self.arrivals.group_chance),
+            (
+                "intentions.approach_hands_full",
+                self.intentions.approach_hands_full,
+            ),
+            ("handshake.take_chance", self.handshake.take_chance),
+            (
+                "handshake.casual_take_chance",
+                self.handshake.casual_take_chance,
+            ),
+            ("handshake.stay_chance", self.handshake.stay_chance),
+        ];
+        for (name, v) in chances {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(format!("{name} = {v} is a chance: it must lie in 0…1"));
+            }
+        }
+        let d = self.motion.phone_distance_min;
+        if !(0.0..5.5).contains(&d) {
+            return Err(format!(
+                "motion.phone_distance_min = {d} must lie in 0…5.5 (metres)"
+            ));
+        }
+        Ok(())
     }
 }
 

@@ -219,6 +219,10 @@ impl World {
             let pos = [entry.at[0] + off[0], entry.at[1] + off[1]];
             let tgt = [target[0] + off[0], target[1] + off[1]];
             let mut p = self.make_person(rng, b, pos, tgt, intention);
+            if intention == Intention::Approach && rng.random_bool(b.intentions.approach_hands_full)
+            {
+                p.hands = Hands::Box;
+            }
             if group_size > 1 {
                 p.group = Some(gid);
             }
@@ -266,9 +270,11 @@ impl World {
                 let s = self.place.work_spots[rng.random_range(0..self.place.work_spots.len())];
                 [s[0], s[1]]
             }
-            Intention::Phone | Intention::Talk => {
-                [rng.random_range(-2.0..2.0), rng.random_range(2.5..5.5)]
-            }
+            Intention::Phone => [
+                rng.random_range(-2.0..2.0),
+                rng.random_range(b.motion.phone_distance_min as f32..5.5),
+            ],
+            Intention::Talk => [rng.random_range(-2.0..2.0), rng.random_range(2.5..5.5)],
         }
     }
 

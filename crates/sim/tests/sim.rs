@@ -59,7 +59,7 @@ fn handshake_successes(
 #[test]
 fn an_engaged_person_in_reach_takes_the_hand() {
     let (ok, readings) = handshake_successes(Intention::Engaged, Hands::Free, [0.1, 0.85], 200);
-    assert!(ok >= 160, "{ok}/200 handshakes taken (take_chance 0.9)");
+    assert!(ok >= 160, "{ok}/200 handshakes taken");
     let b = Behaviour::default();
     assert!(readings
         .iter()
@@ -334,6 +334,58 @@ fn behaviour_files_override_and_errors_name_the_file() {
     std::fs::write(&p, "[handshake]\ntake_chanse = 0.5\n").unwrap();
     let e = Behaviour::from_file(&p).unwrap_err().to_string();
     assert!(e.contains("b.toml") && e.contains("take_chanse"), "{e}");
+    std::fs::write(&p, "[intentions]\napproach_hands_full = 1.5\n").unwrap();
+    let e = Behaviour::from_file(&p).unwrap_err().to_string();
+    assert!(
+        e.contains("b.toml") && e.contains("intentions.approach_hands_full = 1.5"),
+        "{e}"
+    );
+    assert_eq!(Behaviour::default().check(), Ok(()));
+}
+
+/// Of `arrivals` arrivals, the curious ones with a box, and where people on
+/// the phone stop (their distance from the robot).
+fn arrivals(b: &Behaviour, n: usize) -> (usize, usize, Vec<f32>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let (mut curious, mut boxed, mut phone) = (0, 0, Vec::new());
+    for _ in 0..n {
+        let mut w = World::new(Place::new(PlaceKind::Cafeteria), 12.0);
+        w.spawn(&mut rng, b);
+        for p in &w.people {
+            match p.intention {
+                Intention::Approach => {
+                    curious += 1;
+                    boxed += usize::from(p.hands == Hands::Box);
+                }
+                Intention::Phone => phone.push((p.target[0].powi(2) + p.target[1].powi(2)).sqrt()),
+                _ => {}
+            }
+        }
+    }
+    (curious, boxed, phone)
+}
+
+#[test]
+fn ordinary_days_bring_full_hands_up_to_the_robot() {
+    // The test scenarios put a box and a phone in front of the robot
+    // (Fig. 5(d), §VII.A); the days it learns in must too.
+    let b = Behaviour::default();
+    let (curious, boxed, phone) = arrivals(&b, 2000);
+    let share = boxed as f64 / curious as f64;
+    assert!(
+        (share - b.intentions.approach_hands_full).abs() < 0.05,
+        "{boxed}/{curious}"
+    );
+    assert!(phone.iter().all(|&d| d >= 1.0), "{phone:?}");
+    // A quarter of them within 2.5 m, where none stopped before.
+    let near = phone.iter().filter(|&&d| d < 2.5).count();
+    assert!(near * 100 >= 15 * phone.len(), "{near} of {}", phone.len());
+    let mut none = b.clone();
+    none.intentions.approach_hands_full = 0.0;
+    none.motion.phone_distance_min = 2.5;
+    let (_, boxed, phone) = arrivals(&none, 500);
+    assert_eq!(boxed, 0);
+    assert!(phone.iter().all(|&d| d >= 2.5), "{phone:?}");
 }
 
 #[test]
