@@ -371,7 +371,10 @@ fn a_sweep_runs_as_a_job_array_and_a_task_stopped_by_sigterm_requeues_and_resume
     let t0 = Instant::now();
     loop {
         let q = cluster.queued(&job);
-        if q.is_empty() {
+        // A task requeued after a second stop may be out of the queue for
+        // a moment: the sweep has ended only once task 0 finished (exit 0).
+        let finished = attempts(&run0).last().is_some_and(|a| a["exit"] == 0);
+        if q.is_empty() && finished {
             break;
         }
         if q.iter().any(|(id, st)| id == &task0 && st == "PENDING") {
