@@ -143,7 +143,8 @@ impl Behaviour {
     }
 
     /// Refuses values the model cannot run with: chances outside 0…1, and
-    /// a phone distance past where callers stand (5.5 m).
+    /// a phone distance past the farthest callers stand
+    /// ([`crate::world::PHONE_DISTANCE_MAX`]).
     pub fn check(&self) -> Result<(), String> {
         let chances = [
             ("arrivals.group_chance", self.arrivals.group_chance),
@@ -163,10 +164,13 @@ impl Behaviour {
                 return Err(format!("{name} = {v} is a chance: it must lie in 0…1"));
             }
         }
-        let d = self.motion.phone_distance_min;
-        if !(0.0..5.5).contains(&d) {
+        let (d, max) = (
+            self.motion.phone_distance_min,
+            crate::world::PHONE_DISTANCE_MAX as f64,
+        );
+        if !(0.0..max).contains(&d) {
             return Err(format!(
-                "motion.phone_distance_min = {d} must lie in 0…5.5 (metres)"
+                "motion.phone_distance_min = {d} must lie in 0…{max} (metres)"
             ));
         }
         Ok(())

@@ -32,6 +32,8 @@ pub const DT: f32 = 0.1;
 pub const HEAD_YAW_MAX: f32 = 2.0857; // 119.5°
 /// How far a wait turns the head either way (34°).
 pub const WAIT_YAW: f32 = 0.6;
+/// The farthest from the robot (m) that people on the phone stop.
+pub const PHONE_DISTANCE_MAX: f32 = 5.5;
 /// Pepper's head pitch range (down positive in NAOqi; here up positive).
 pub const HEAD_PITCH: [f32; 2] = [-0.637, 0.706];
 
@@ -272,7 +274,7 @@ impl World {
             }
             Intention::Phone => [
                 rng.random_range(-2.0..2.0),
-                rng.random_range(b.motion.phone_distance_min as f32..5.5),
+                rng.random_range(b.motion.phone_distance_min as f32..PHONE_DISTANCE_MAX),
             ],
             Intention::Talk => [rng.random_range(-2.0..2.0), rng.random_range(2.5..5.5)],
         }
