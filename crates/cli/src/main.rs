@@ -68,8 +68,9 @@ enum Command {
         /// Which step, when the directory holds several.
         #[arg(long)]
         step: Option<u64>,
-        /// Fusion normalisation: softmax or sum-ratio (the original's);
-        /// default: the one the checkpoint's run acted with (else softmax).
+        /// Fusion normalisation: mean, softmax or sum-ratio (the
+        /// original's); default: the one the checkpoint's run acted with
+        /// (softmax where it records none).
         #[arg(long)]
         fusion: Option<Normalisation>,
         /// Also use a stream the checkpoint records as never trained (a

@@ -63,11 +63,11 @@ setting!(
 setting!(
     /// `policy.fusion`: how the streams' Q-values are normalised to fuse.
     Fusion {
-        /// Softmax of each stream's Q-values (mdqn's default).
+        /// Softmax of each stream's Q-values.
         Softmax = "softmax",
         /// The original's q / sum(q), guarded.
         SumRatio = "sum-ratio",
-        /// The Q-values themselves, averaged.
+        /// The Q-values themselves, averaged (mdqn's default).
         Mean = "mean",
     }
 );

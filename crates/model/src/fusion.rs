@@ -9,20 +9,21 @@
 //! with spreads (0.12 to 0.49 in 5(a)) that a softmax would only give for
 //! Q-value gaps above 1.3, larger than rewards in [−0.1, 1] usually produce.
 //!
-//! mdqn's default is the softmax of each stream's Q-values: defined for any
-//! values, order-preserving within a stream, summing to one, and keeping the
-//! Q-values' own unit (expected return), so that a stream that separates the
-//! actions more clearly has more say. The original ratio is available; where
-//! it is undefined or order-reversing for a stream it falls back to the
-//! softmax for that stream, and says so. `mean` averages the Q-values as
-//! they are: both streams estimate the same expected return in the same
-//! unit, so their mean is an ensemble's estimate, where a softmax lets the
-//! stream with the wider gap between its actions decide alone.
+//! The softmax of each stream's Q-values is defined for any values,
+//! order-preserving within a stream and sums to one, so that a stream that
+//! separates the actions more clearly has more say; checkpoints that record
+//! no rule acted with it. The original ratio is available; where it is
+//! undefined or order-reversing for a stream it falls back to the softmax
+//! for that stream, and says so. `mean` (the experiments' default,
+//! `policy.fusion`) averages the Q-values as they are: both streams
+//! estimate the same expected return in the same unit, so their mean is an
+//! ensemble's estimate, where a softmax lets the stream with the wider gap
+//! between its actions decide alone, however wrong it is.
 
 /// How each stream's Q-values are normalised before they are averaged.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum Normalisation {
-    /// `softmax(q)`: the default.
+    /// `softmax(q)`: the rule of checkpoints that record none.
     #[default]
     Softmax,
     /// The original `q / sum(q)`, used only where every value is positive.
