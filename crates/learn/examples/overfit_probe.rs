@@ -5,7 +5,7 @@
 //! seed). A gap that opens over the episodes is overfitting to the days.
 //!
 //! ```sh
-//! mdqn train --run runs/heldout --episodes 1 --seed 99 --set training.experience_replays=0
+//! mdqn train --run runs/heldout --episodes 1 --steps 800 --seed 99 --set training.experience_replays=0
 //! cargo run --release -p mdqn-learn --example overfit_probe -- \
 //!     runs/R runs/heldout/dataset.sqlite [states per set] [trained days, e.g. 1,2]
 //! ```
@@ -17,20 +17,25 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use mdqn_data::replay::StoredStep;
-use mdqn_data::{Dataset, Judgement};
+use mdqn_data::{Dataset, Judgement, SIMULATOR_JUDGE};
 use mdqn_frames::DepthRange;
 use mdqn_learn::eval::{evaluate, TestState};
-use mdqn_learn::ExperimentConfig;
+use mdqn_learn::{CheckpointSettings, ExperimentConfig};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 
-/// `n` judged steps of `episodes` (all when empty), drawn at random.
+/// `n` steps of `episodes` (all when empty) that the simulator judged,
+/// drawn at random.
 fn sample(path: &Path, episodes: &[i64], n: usize, range: &DepthRange) -> Result<Vec<TestState>> {
     let ds = Dataset::open_read_only(path).with_context(|| path.display().to_string())?;
     let mut judged: Vec<_> = ds
         .judgements()?
         .into_iter()
-        .filter(|(e, _, _)| episodes.is_empty() || episodes.contains(e))
+        .filter(|(e, _, j)| {
+            j.judge == SIMULATOR_JUDGE
+                && Judgement::majority([j]) != 0
+                && (episodes.is_empty() || episodes.contains(e))
+        })
         .collect();
     judged.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(7));
     judged.truncate(n);
@@ -77,7 +82,15 @@ fn main() -> Result<()> {
         if !p.exists() {
             break;
         }
-        let mut m = mdqn_model::checkpoint::load(&p)?.model;
+        let loaded = mdqn_model::checkpoint::load(&p)?;
+        let settings = CheckpointSettings::of(&loaded.metadata).map_err(anyhow::Error::msg)?;
+        anyhow::ensure!(
+            settings.preprocessor == cfg.preprocessor(),
+            "{}: preprocessed otherwise than its run",
+            p.display()
+        );
+        let mut m = loaded.model;
+        m.set_precision(settings.precision);
         let a = evaluate(&mut m, &trained, cfg.fusion())?;
         let b = evaluate(&mut m, &unseen, cfg.fusion())?;
         let pc = |x: f64| 100.0 * x;

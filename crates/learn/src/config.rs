@@ -301,7 +301,8 @@ impl ExperimentConfig {
     /// Reads the experiment a run recorded (its `config.toml`, or a
     /// checkpoint's `experiment` entry). Unlike a new experiment file, a
     /// precision it does not name was fp32 (it was recorded before bf16
-    /// existed), and a reward without a scale was in the paper's unit.
+    /// existed), a reward without a scale was in the paper's unit, and a
+    /// run that names no fusion acted by softmax (the default before mean).
     pub fn from_recorded_file(path: &Path) -> Result<Self, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
             path: path.display().to_string(),
@@ -331,6 +332,9 @@ impl ExperimentConfig {
         // Rewards were in the paper's unit before they had a scale.
         if !names("reward", "scale") {
             cfg.reward.scale = 1.0;
+        }
+        if !names("policy", "fusion") {
+            cfg.policy.fusion = Fusion::Softmax;
         }
         Ok(cfg)
     }

@@ -222,10 +222,16 @@ fn settings_are_checked_and_overridable() {
     assert!(!c.memory.day_end_terminal);
     assert_eq!(c.training.gamma, 0.5);
     assert_eq!(c.reward.scale, 10.0);
+    assert_eq!(c.fusion(), mdqn_model::Normalisation::Mean);
     let old = ExperimentConfig::from_recorded_toml("[reward]\npenalty = -0.1\n").unwrap();
     assert_eq!(
         old.reward.scale, 1.0,
         "a run recorded before the scale kept the paper's unit"
+    );
+    assert_eq!(
+        old.fusion(),
+        mdqn_model::Normalisation::Softmax,
+        "a run recorded before the mean acted by softmax"
     );
 }
 
