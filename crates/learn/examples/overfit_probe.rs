@@ -16,10 +16,9 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use mdqn_data::replay::StoredStep;
 use mdqn_data::{Dataset, Judgement, SIMULATOR_JUDGE};
 use mdqn_frames::DepthRange;
-use mdqn_learn::eval::{evaluate, TestState};
+use mdqn_learn::eval::{dataset_state, evaluate, TestState};
 use mdqn_learn::{CheckpointSettings, ExperimentConfig};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -42,13 +41,11 @@ fn sample(path: &Path, episodes: &[i64], n: usize, range: &DepthRange) -> Result
     judged
         .into_iter()
         .map(|(e, s, j)| {
-            let rec = ds.load_step(e, s)?;
-            let st =
-                StoredStep::from_frames(e, &rec.gray, &rec.depth, rec.action, 0.0, false, range);
+            let (gray, depth) = dataset_state(&ds, e, s, range)?;
             Ok(TestState {
                 scenario: format!("day {e}"),
-                gray: st.gray.context("grey")?,
-                depth: st.depth.context("depth")?,
+                gray,
+                depth,
                 truth: mdqn_env::ActionSet(Judgement::majority([&j])),
                 reason: j.note,
             })

@@ -165,16 +165,7 @@ pub fn dataset_test_set(
             skipped += 1;
             continue;
         }
-        let rec = ds.load_step(e, s)?;
-        let st = StoredStep::from_frames(e, &rec.gray, &rec.depth, rec.action, 0.0, false, range);
-        let (Some(gray), Some(depth)) = (st.gray, st.depth) else {
-            return Err(DataError::Invalid {
-                path: ds.path().to_path_buf(),
-                message: format!(
-                    "step {e}/{s} lacks grey or depth frames; judging the three networks needs both cameras"
-                ),
-            });
-        };
+        let (gray, depth) = dataset_state(ds, e, s, range)?;
         let reason = if js.iter().all(|j| j.note == js[0].note) && !js[0].note.is_empty() {
             js[0].note.clone()
         } else if js.len() == 1 {
@@ -191,6 +182,29 @@ pub fn dataset_test_set(
         });
     }
     Ok((out, skipped))
+}
+
+/// A dataset step's grey and depth states as the replay memory would hold
+/// them; an error naming the step where a camera is missing.
+pub fn dataset_state(
+    ds: &Dataset,
+    episode: i64,
+    step: i64,
+    range: &DepthRange,
+) -> Result<(Box<[u8]>, Box<[u8]>), DataError> {
+    let rec = ds.load_step(episode, step)?;
+    let st = StoredStep::from_frames(
+        episode, &rec.gray, &rec.depth, rec.action, 0.0, false, range,
+    );
+    match (st.gray, st.depth) {
+        (Some(gray), Some(depth)) => Ok((gray, depth)),
+        _ => Err(DataError::Invalid {
+            path: ds.path().to_path_buf(),
+            message: format!(
+                "step {episode}/{step} lacks grey or depth frames; judging the three networks needs both cameras"
+            ),
+        }),
+    }
 }
 
 /// Table I's measures for one network.
