@@ -184,6 +184,9 @@ pub fn dataset_test_set(
     Ok((out, skipped))
 }
 
+/// A state's grey and depth inputs (8-bit, 8×198×198 each).
+pub type StatePair = (Box<[u8]>, Box<[u8]>);
+
 /// A dataset step's grey and depth states as the replay memory would hold
 /// them; an error naming the step where a camera is missing.
 pub fn dataset_state(
@@ -191,7 +194,7 @@ pub fn dataset_state(
     episode: i64,
     step: i64,
     range: &DepthRange,
-) -> Result<(Box<[u8]>, Box<[u8]>), DataError> {
+) -> Result<StatePair, DataError> {
     let rec = ds.load_step(episode, step)?;
     let st = StoredStep::from_frames(
         episode, &rec.gray, &rec.depth, rec.action, 0.0, false, range,
