@@ -275,7 +275,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                 "episodes": points.iter().map(|p| serde_json::json!({
                     "episode": p.episode,
                     "test": p.test,
-                    "validation": p.validation,
+                    "validation": p.validation(),
                     "fitted": p.fitted,
                 })).collect::<Vec<_>>(),
                 "chosen_on_validation": chosen(&points).map(|p| p.episode),
@@ -291,7 +291,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
             println!(
                 "Table I of the checkpoint chosen on validation seeds (episode {}; validation MDQN accuracy {:.1} % on {}):",
                 c.episode,
-                100.0 * c.validation.as_ref().expect("validated").fused.accuracy,
+                100.0 * c.validation().expect("validated").fused.accuracy,
                 validation_words(args.validation_seeds, v.len())
             );
             print!("{}", eval::table(&c.test));
@@ -408,17 +408,22 @@ pub struct CurvePoint {
     pub test: Evaluation,
     /// Its decisions on the test set (fused, grey, depth).
     pub decisions: Vec<Decisions>,
-    /// The measures on the validation set, if one was given.
-    pub validation: Option<Evaluation>,
     /// The fusion with the grey share fitted on the validation set, if one
     /// was given.
     pub fitted: Option<Fitted>,
 }
 
+impl CurvePoint {
+    /// The mean's measures on the validation set, if one was given.
+    pub fn validation(&self) -> Option<&Evaluation> {
+        self.fitted.as_ref().map(|f| &f.mean_validation)
+    }
+}
+
 /// The checkpoint Table I reads when chosen on validation seeds: the
 /// trained episode of best validation fusion accuracy, the later on a tie.
 pub fn chosen(points: &[CurvePoint]) -> Option<&CurvePoint> {
-    best_on_validation(points, |p| Some(p.validation.as_ref()?.fused.accuracy))
+    best_on_validation(points, |p| Some(p.validation()?.fused.accuracy))
 }
 
 /// As [`chosen`], each checkpoint fused with its fitted grey share.
@@ -470,14 +475,10 @@ pub fn curve(
         let values = eval::stream_values(&mut m, set)?;
         let decisions = eval::decisions_with(&values, eval::MEAN_SHARE, fusion);
         let test = eval::judge(&decisions, set);
-        let mut fitted = None;
-        let validation = match validation {
+        let fitted = match validation {
             Some(v) => {
                 let held = eval::stream_values(&mut m, v)?;
-                let f = Fitted::new((&held, v), (&values, set), fusion);
-                let mean = f.mean_validation.clone();
-                fitted = Some(f);
-                Some(mean)
+                Some(Fitted::new((&held, v), (&values, set), fusion))
             }
             None => None,
         };
@@ -487,9 +488,9 @@ pub fn curve(
             100.0 * test.fused.accuracy,
             100.0 * test.gray.accuracy,
             100.0 * test.depth.accuracy,
-            validation.as_ref().map_or(String::new(), |v| format!(
+            fitted.as_ref().map_or(String::new(), |f| format!(
                 "  (validation MDQN {:.1}%)",
-                100.0 * v.fused.accuracy
+                100.0 * f.mean_validation.fused.accuracy
             )),
         );
         if let Some(f) = &fitted {
@@ -504,7 +505,6 @@ pub fn curve(
             episode: k,
             test,
             decisions,
-            validation,
             fitted,
         });
     }
@@ -518,7 +518,7 @@ pub fn curve(
         .map(|p| {
             let e = &p.test;
             let mut y = vec![e.fused.accuracy, e.gray.accuracy, e.depth.accuracy];
-            y.extend(p.validation.as_ref().map(|v| v.fused.accuracy));
+            y.extend(p.validation().map(|v| v.fused.accuracy));
             y.extend(p.fitted.as_ref().map(|f| f.test.fused.accuracy));
             (p.episode as f64, y)
         })
@@ -609,16 +609,30 @@ mod tests {
     use super::{chosen, chosen_fitted, CurvePoint, Fitted};
     use mdqn_learn::eval::Evaluation;
 
-    fn point(episode: u64, validation: f64) -> CurvePoint {
-        let mut v = Evaluation::default();
-        v.fused.accuracy = validation;
+    fn with_accuracy(accuracy: f64) -> Evaluation {
+        let mut e = Evaluation::default();
+        e.fused.accuracy = accuracy;
+        e
+    }
+
+    /// A checkpoint whose mean scores `mean` on validation and whose
+    /// fitted share scores `fit` there.
+    fn fitted(episode: u64, mean: f64, fit: f64) -> CurvePoint {
         CurvePoint {
             episode,
             test: Evaluation::default(),
             decisions: Vec::new(),
-            validation: Some(v),
-            fitted: None,
+            fitted: Some(Fitted {
+                gray_share: 0.2,
+                validation: with_accuracy(fit),
+                test: Evaluation::default(),
+                mean_validation: with_accuracy(mean),
+            }),
         }
+    }
+
+    fn point(episode: u64, validation: f64) -> CurvePoint {
+        fitted(episode, validation, validation)
     }
 
     #[test]
@@ -633,7 +647,7 @@ mod tests {
         assert_eq!(chosen(&pts).map(|p| p.episode), Some(3));
         assert_eq!(chosen(&pts[..1]).map(|p| p.episode), Some(0));
         let unvalidated = CurvePoint {
-            validation: None,
+            fitted: None,
             ..point(5, 0.0)
         };
         assert!(chosen(&[unvalidated]).is_none());
@@ -641,19 +655,6 @@ mod tests {
 
     #[test]
     fn the_fitted_choice_reads_each_checkpoints_fitted_validation_accuracy() {
-        let fitted = |episode: u64, mean: f64, fit: f64| {
-            let mut v = Evaluation::default();
-            v.fused.accuracy = fit;
-            CurvePoint {
-                fitted: Some(Fitted {
-                    gray_share: 0.2,
-                    validation: v,
-                    test: Evaluation::default(),
-                    mean_validation: Evaluation::default(),
-                }),
-                ..point(episode, mean)
-            }
-        };
         let pts = [
             fitted(1, 0.8, 0.81),
             fitted(2, 0.7, 0.9),
@@ -662,6 +663,10 @@ mod tests {
         assert_eq!(chosen(&pts).map(|p| p.episode), Some(3));
         assert_eq!(chosen_fitted(&pts).map(|p| p.episode), Some(3));
         assert_eq!(chosen_fitted(&pts[..2]).map(|p| p.episode), Some(2));
-        assert!(chosen_fitted(&[point(1, 0.5)]).is_none());
+        let unvalidated = CurvePoint {
+            fitted: None,
+            ..point(1, 0.5)
+        };
+        assert!(chosen_fitted(&[unvalidated]).is_none());
     }
 }

@@ -104,7 +104,7 @@ pub fn report(args: ReportArgs) -> Result<()> {
     )?;
     md += &eval::table_markdown(e);
     if let (Some(c), Some(v)) = (chosen, &validation) {
-        let acc = c.validation.as_ref().expect("validated").fused.accuracy;
+        let acc = c.validation().expect("validated").fused.accuracy;
         writeln!(
             md,
             "\n## Table I, chosen on validation seeds (episode {}): {} {judged_by}\n\nThe paper does not say which checkpoint its Table I reads. This one is the trained episode whose fusion was most accurate ({:.1} %) on the validation set, {}; on a tie, the later episode.\n",
@@ -189,7 +189,7 @@ pub fn report(args: ReportArgs) -> Result<()> {
             100.0 * e.gray.accuracy,
             100.0 * e.depth.accuracy
         )?;
-        if let Some(v) = &p.validation {
+        if let Some(v) = p.validation() {
             write!(md, " {:.1} |", 100.0 * v.fused.accuracy)?;
         }
         md.push('\n');

@@ -358,6 +358,7 @@ fn a_sweep_runs_as_a_job_array_and_a_task_stopped_by_sigterm_requeues_and_resume
         )
     };
     let t0 = Instant::now();
+    let too_long = || t0.elapsed() > Duration::from_secs(120);
     'signal: loop {
         let mut scancel = cluster
             .cmd("scancel")
@@ -378,7 +379,7 @@ fn a_sweep_runs_as_a_job_array_and_a_task_stopped_by_sigterm_requeues_and_resume
                 }
                 break;
             }
-            if t0.elapsed() > Duration::from_secs(120) {
+            if too_long() {
                 let _ = scancel.kill();
                 panic!("{}", refused());
             }
@@ -392,7 +393,7 @@ fn a_sweep_runs_as_a_job_array_and_a_task_stopped_by_sigterm_requeues_and_resume
         if stopped() {
             break;
         }
-        assert!(t0.elapsed() < Duration::from_secs(120), "{}", refused());
+        assert!(!too_long(), "{}", refused());
     }
     // It saves, exits 143 and requeues itself; Slurm holds the requeued
     // task back for cred_expire + 1 s (31), then starts it again.

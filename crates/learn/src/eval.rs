@@ -408,15 +408,12 @@ pub struct Fitted {
 impl Fitted {
     /// Fits the share on `validation` and judges it on `test`.
     pub fn new(validation: Valued, test: Valued, rule: Normalisation) -> Fitted {
-        let (gray_share, fit) = fit_gray_share(validation.0, validation.1, rule);
+        let ((gray_share, fit), mean_validation) = fit(validation.0, validation.1, rule);
         Fitted {
             gray_share,
             validation: fit,
             test: judge(&decisions_with(test.0, gray_share, rule), test.1),
-            mean_validation: judge(
-                &decisions_with(validation.0, MEAN_SHARE, rule),
-                validation.1,
-            ),
+            mean_validation,
         }
     }
 }
@@ -435,21 +432,34 @@ pub fn fit_gray_share(
     set: &[TestState],
     rule: Normalisation,
 ) -> (f32, Evaluation) {
-    let mut best: Option<(f32, Evaluation)> = None;
+    fit(values, set, rule).0
+}
+
+/// [`fit_gray_share`]'s share and evaluation, and the mean's evaluation.
+fn fit(
+    values: &[StreamValues],
+    set: &[TestState],
+    rule: Normalisation,
+) -> ((f32, Evaluation), Evaluation) {
+    let judged = |w: f32| (w, judge(&decisions_with(values, w, rule), set));
+    let mean = judged(MEAN_SHARE);
     // In tenths, so that equal distances from the mean are equal: nearest
     // the mean first, so that a later share must be better to win.
     let mut tenths: Vec<u8> = (0..GRAY_SHARES.len() as u8).collect();
     tenths.sort_by_key(|&k| (k.abs_diff(5), k));
-    for w in tenths.into_iter().map(|k| GRAY_SHARES[k as usize]) {
-        let e = judge(&decisions_with(values, w, rule), set);
-        if best
-            .as_ref()
-            .is_none_or(|(_, b)| e.fused.accuracy > b.fused.accuracy)
-        {
-            best = Some((w, e));
-        }
-    }
-    best.expect("shares to choose from")
+    let best = tenths
+        .into_iter()
+        .map(|k| GRAY_SHARES[k as usize])
+        .filter(|&w| w != MEAN_SHARE)
+        .map(judged)
+        .fold(mean.clone(), |best, (w, e)| {
+            if e.fused.accuracy > best.1.fused.accuracy {
+                (w, e)
+            } else {
+                best
+            }
+        });
+    (best, mean.1)
 }
 
 /// Judges decisions (one per state of `set`, as [`decide`] makes them).
