@@ -70,6 +70,14 @@ section!(Handshake {
     touch_max: f64,
     offer_reach: f64
 });
+section!(Activities {
+    approach_min: f64,
+    approach_max: f64,
+    photo_min: f64,
+    photo_max: f64,
+    phone_talk_min: f64,
+    phone_talk_max: f64
+});
 section!(ActionTimes {
     frames_at: FramesAt,
     between: f64,
@@ -106,6 +114,8 @@ pub struct Behaviour {
     pub attention: Attention,
     /// When a handshake succeeds.
     pub handshake: Handshake,
+    /// How long people stay at what they came for.
+    pub activities: Activities,
     /// How long actions take.
     pub actions: ActionTimes,
 }
@@ -162,6 +172,20 @@ impl Behaviour {
         for (name, v) in chances {
             if !(0.0..=1.0).contains(&v) {
                 return Err(format!("{name} = {v} is a chance: it must lie in 0…1"));
+            }
+        }
+        let a = &self.activities;
+        let spans = [
+            ("approach", a.approach_min, a.approach_max),
+            ("photo", a.photo_min, a.photo_max),
+            ("phone_talk", a.phone_talk_min, a.phone_talk_max),
+        ];
+        for (name, min, max) in spans {
+            if !(0.0 < min && min < max) {
+                return Err(format!(
+                    "activities.{name}_min = {min} and activities.{name}_max = {max}: \
+                     seconds, with 0 < min < max"
+                ));
             }
         }
         let (d, max) = (

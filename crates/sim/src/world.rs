@@ -470,10 +470,16 @@ impl World {
             | Intention::Talk
             | Intention::WorkLaptop => {
                 if p.timer <= 0.0 && !p.sitting && intention != Intention::Engaged {
+                    let a = &b.activities;
+                    let span = |min: f64, max: f64| (min as f32)..(max as f32);
                     p.timer = match intention {
-                        Intention::Approach => rng.random_range(3.0..12.0),
-                        Intention::Photo => rng.random_range(3.0..8.0),
-                        Intention::Phone | Intention::Talk => rng.random_range(10.0..60.0),
+                        Intention::Approach => {
+                            rng.random_range(span(a.approach_min, a.approach_max))
+                        }
+                        Intention::Photo => rng.random_range(span(a.photo_min, a.photo_max)),
+                        Intention::Phone | Intention::Talk => {
+                            rng.random_range(span(a.phone_talk_min, a.phone_talk_max))
+                        }
                         _ => p.timer,
                     };
                 }

@@ -340,7 +340,52 @@ fn behaviour_files_override_and_errors_name_the_file() {
         e.contains("b.toml") && e.contains("intentions.approach_hands_full = 1.5"),
         "{e}"
     );
+    std::fs::write(&p, "[activities]\nphoto_min = 9.0\n").unwrap();
+    let e = Behaviour::from_file(&p).unwrap_err().to_string();
+    assert!(
+        e.contains("b.toml") && e.contains("activities.photo_min = 9"),
+        "{e}"
+    );
     assert_eq!(Behaviour::default().check(), Ok(()));
+}
+
+#[test]
+fn people_take_pictures_for_as_long_as_the_behaviour_says() {
+    let mut b = Behaviour::default();
+    let i = &mut b.intentions;
+    (
+        i.pass_by,
+        i.approach,
+        i.work_laptop,
+        i.carry,
+        i.phone,
+        i.talk,
+    ) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    i.photo = 1.0;
+    b.arrivals.group_chance = 0.0;
+    b.activities.photo_min = 20.0;
+    b.activities.photo_max = 25.0;
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    for _ in 0..20 {
+        let mut w = World::new(Place::new(PlaceKind::CommonRoom), 12.0);
+        w.arrivals = false;
+        w.spawn(&mut rng, &b);
+        let mut camera_up = 0.0;
+        for _ in 0..3000 {
+            w.tick(&mut rng, &b);
+            let p = &w.people[0];
+            if p.gone || p.intention == Intention::Leave {
+                break;
+            }
+            if p.hands == Hands::Camera {
+                camera_up += mdqn_sim::world::DT;
+            }
+        }
+        assert!(
+            (19.9..25.2).contains(&camera_up),
+            "camera up for {camera_up} s"
+        );
+    }
 }
 
 /// Of `arrivals` arrivals, the curious ones with a box, and where people on
