@@ -24,7 +24,7 @@ pub struct EvalArgs {
     /// Evaluate every episode's checkpoint of a run (the paper's Fig. 4).
     #[arg(long, conflicts_with = "oracle")]
     curve: Option<PathBuf>,
-    /// Where `--curve` writes curve.csv, curve.svg and curve.png (default:
+    /// Where `--curve` writes curve.csv, curve.svg, curve.png and curve.json (default:
     /// the run directory).
     #[arg(long, requires = "curve")]
     out: Option<PathBuf>,
@@ -270,18 +270,10 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
         let points = curve(run, out, &pre, &set, validation.as_deref(), fusion)?;
         if args.json {
-            let json = serde_json::json!({
-                "run": run,
-                "episodes": points.iter().map(|p| serde_json::json!({
-                    "episode": p.episode,
-                    "test": p.test,
-                    "validation": p.validation(),
-                    "fitted": p.fitted,
-                })).collect::<Vec<_>>(),
-                "chosen_on_validation": chosen(&points).map(|p| p.episode),
-                "chosen_with_share_on_validation": chosen_fitted(&points).map(|p| p.episode),
-            });
-            println!("{}", serde_json::to_string_pretty(&json)?);
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&curve_json(run, &points))?
+            );
             return Ok(());
         }
         let last = points.last().expect("curve has a checkpoint");
@@ -457,9 +449,28 @@ fn best_on_validation(
         .map(|(p, _)| p)
 }
 
+/// A run's curve as JSON (`curve.json`, `eval --curve --json`): each
+/// episode's measures, and the episodes chosen on validation seeds.
+pub fn curve_json(run: &Path, points: &[CurvePoint]) -> serde_json::Value {
+    serde_json::json!({
+        "run": run,
+        "episodes": points.iter().map(|p| serde_json::json!({
+            "episode": p.episode,
+            "test": p.test,
+            "validation": p.validation(),
+            "fitted": p.fitted,
+        })).collect::<Vec<_>>(),
+        "chosen_on_validation": chosen(points).map(|p| p.episode),
+        "chosen_with_share_on_validation": chosen_fitted(points).map(|p| p.episode),
+    })
+}
+
+/// The name of the file [`curve`] writes [`curve_json`] to.
+pub const CURVE_JSON: &str = "curve.json";
+
 /// Evaluates every episode's checkpoint of a run on the test set (the
 /// paper's Fig. 4) and on the validation set, and writes `curve.csv`,
-/// `curve.svg` and `curve.png` into `out`.
+/// `curve.svg`, `curve.png` and [`CURVE_JSON`] into `out`.
 pub fn curve(
     run: &Path,
     out: &Path,
@@ -530,6 +541,10 @@ pub fn curve(
         series,
     };
     figure.write(out, "curve", &pts)?;
+    let json = out.join(CURVE_JSON);
+    std::fs::write(&json, serde_json::to_vec_pretty(&curve_json(run, &points))?)
+        .with_context(|| format!("writing {}", json.display()))?;
+    eprintln!("wrote {}", json.display());
     Ok(points)
 }
 

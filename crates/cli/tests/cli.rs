@@ -919,6 +919,11 @@ fn eval_makes_test_states_as_the_checkpoint_records() {
     assert_eq!(fitted["mean_validation"], episodes[1]["validation"]);
     assert_eq!(curve["chosen_with_share_on_validation"], 1);
     assert!(dir.path().join("curve/curve.png").exists());
+    // The same JSON is written beside the figure.
+    let written: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("curve/curve.json")).unwrap())
+            .unwrap();
+    assert_eq!(written, curve);
     // A run whose recorded experiment no longer matches its checkpoints is refused.
     let config = run.join("config.toml");
     let text = std::fs::read_to_string(&config).unwrap();

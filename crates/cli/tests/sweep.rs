@@ -151,6 +151,35 @@ fn a_local_sweep_trains_each_penalty_and_seed_and_collects_fig_8_with_intervals(
     );
     assert!(page.contains("**Penalty 0** (2 finished seeds"), "{page}");
     assert!(base.join("penalty_0/seed_3/report/report.md").exists());
+    // Each finished run with its choices on validation seeds, read from
+    // the curve.json its report wrote.
+    let curve: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(base.join("penalty_0/seed_3/report/curve.json")).unwrap(),
+    )
+    .unwrap();
+    let k = curve["chosen_on_validation"].as_u64().unwrap();
+    let chosen = curve["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|e| e["episode"].as_u64() == Some(k))
+        .unwrap();
+    let f = &chosen["test"]["fused"];
+    let mean = format!(
+        "{:.1} / {:.1} (episode {k})",
+        100.0 * f["accuracy"].as_f64().unwrap(),
+        100.0 * f["false_positive_rate"].as_f64().unwrap()
+    );
+    let row = page
+        .lines()
+        .find(|l| l.starts_with("| 0 | 3 | finished"))
+        .unwrap_or_else(|| panic!("{page}"));
+    assert!(row.contains(&mean), "{row} lacks {mean}");
+    assert!(row.contains(", share "), "{row}");
+    assert!(
+        page.contains("| chosen on validation | with the grey share |"),
+        "{page}"
+    );
     assert!(base.join("report/sweep.png").exists());
 }
 

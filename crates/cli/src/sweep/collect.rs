@@ -4,7 +4,8 @@
 //! confidence interval (Student's t over the seeds); Table I per penalty;
 //! which runs are missing, unfinished or failed, and why. Writes
 //! `sweep.csv` (per penalty), `sweep_runs.csv` (per run), `sweep.svg` and
-//! `sweep.png`; `mdqn report DIR` adds a page linking each run's report.
+//! `sweep.png`; `mdqn report DIR` adds a page linking each run's report,
+//! with the test figures of the checkpoints chosen on its validation seeds.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -387,11 +388,12 @@ pub fn sweep_report(base: &Path, eval_seeds: u64, out: Option<&Path>) -> Result<
     let mut md = format!("# mdqn sweep {}\n\n", base.display());
     md.push_str("![Fig. 8](sweep.svg)\n\n");
     md.push_str(&c.markdown);
-    md.push_str("\n## The runs\n\n| penalty | seed | state | TPR (%) | accuracy (%) | FPR (%) | report |\n|---:|---:|---|---:|---:|---:|---|\n");
+    md.push_str("\n## The runs\n\nTPR, accuracy and FPR of the last episode; then accuracy and FPR (%) of the episode chosen on the validation seeds, and of the episode and grey share of the fusion chosen there together (from each run's report, whose `curve.json` has the rest): choose a penalty by those, not by the test seeds.\n\n| penalty | seed | state | TPR (%) | accuracy (%) | FPR (%) | chosen on validation | with the grey share | report |\n|---:|---:|---|---:|---:|---:|---|---|---|\n");
     for r in &c.runs {
         let dir = base.join(&r.agent.dir);
         let page = dir.join("report/report.md");
-        if r.eval.is_some() && !page.exists() {
+        let curve = dir.join("report").join(crate::eval::CURVE_JSON);
+        if r.eval.is_some() && !(page.exists() && curve.exists()) {
             let status = std::process::Command::new(&exe)
                 .arg("report")
                 .arg(&dir)
@@ -417,6 +419,7 @@ pub fn sweep_report(base: &Path, eval_seeds: u64, out: Option<&Path>) -> Result<
                 100.0 * e.fused.false_positive_rate
             )
         });
+        let choices = validation_choices(&curve);
         let link = if page.exists() {
             format!("[report](../{}/report/report.md)", r.agent.dir)
         } else {
@@ -424,14 +427,57 @@ pub fn sweep_report(base: &Path, eval_seeds: u64, out: Option<&Path>) -> Result<
         };
         let _ = writeln!(
             md,
-            "| {} | {} | {state} {figs} | {link} |",
-            r.agent.penalty, r.agent.seed
+            "| {} | {} | {state} {figs} | {} | {} | {link} |",
+            r.agent.penalty, r.agent.seed, choices[0], choices[1]
         );
     }
     let path = out.join("report.md");
     std::fs::write(&path, md).with_context(|| format!("writing {}", path.display()))?;
     println!("wrote {}", path.display());
     Ok(())
+}
+
+/// From a run's `curve.json`: the test accuracy and FPR of the episode
+/// chosen on validation seeds by the mean, and of the episode and grey
+/// share chosen there together ("–" where the file or the choice is
+/// missing).
+fn validation_choices(curve: &Path) -> [String; 2] {
+    let none = || "–".to_string();
+    let Some(json) = std::fs::read(curve)
+        .ok()
+        .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+    else {
+        return [none(), none()];
+    };
+    let episode = |key: &str| {
+        let k = json[key].as_u64()?;
+        json["episodes"]
+            .as_array()?
+            .iter()
+            .find(|e| e["episode"].as_u64() == Some(k))
+    };
+    let figures = |test: &serde_json::Value, what: String| {
+        let f = &test["fused"];
+        Some(format!(
+            "{:.1} / {:.1} ({what})",
+            100.0 * f["accuracy"].as_f64()?,
+            100.0 * f["false_positive_rate"].as_f64()?
+        ))
+    };
+    let mean = episode("chosen_on_validation")
+        .and_then(|e| figures(&e["test"], format!("episode {}", e["episode"])));
+    let fitted = episode("chosen_with_share_on_validation").and_then(|e| {
+        let f = &e["fitted"];
+        figures(
+            &f["test"],
+            format!(
+                "episode {}, share {:.1}",
+                e["episode"],
+                f["gray_share"].as_f64()?
+            ),
+        )
+    });
+    [mean.unwrap_or_else(none), fitted.unwrap_or_else(none)]
 }
 
 #[cfg(test)]
