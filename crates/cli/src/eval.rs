@@ -378,7 +378,8 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     Ok(())
 }
 
-fn episode_checkpoints(run: &Path) -> Result<Vec<(u64, PathBuf)>> {
+/// A run's episode checkpoints, in order (an error if it has none).
+pub fn episode_checkpoints(run: &Path) -> Result<Vec<(u64, PathBuf)>> {
     let dir = RunDir::new(run);
     let v = dir
         .episode_checkpoints()
@@ -467,6 +468,77 @@ pub fn curve_json(run: &Path, points: &[CurvePoint]) -> serde_json::Value {
 
 /// The name of the file [`curve`] writes [`curve_json`] to.
 pub const CURVE_JSON: &str = "curve.json";
+
+/// Test accuracy and FPR of a chosen checkpoint.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ChosenFigures {
+    /// Its episode.
+    pub episode: u64,
+    /// The grey share of its fusion (the mean's for the mean's choice).
+    pub gray_share: f64,
+    /// Fused accuracy on the test set.
+    pub accuracy: f64,
+    /// Fused false positive rate on the test set.
+    pub false_positive_rate: f64,
+}
+
+/// What [`curve_json`] says of the choices on validation seeds: the last
+/// episode it covers, the test figures of the mean's choice and of the
+/// episode and share chosen together (`None` without validation seeds);
+/// an error names what a file made otherwise lacks.
+pub fn curve_choices(
+    json: &serde_json::Value,
+) -> Result<(u64, Option<ChosenFigures>, Option<ChosenFigures>), String> {
+    let episodes = json["episodes"].as_array().ok_or("no \"episodes\"")?;
+    let episode_of =
+        |e: &serde_json::Value| e["episode"].as_u64().ok_or("an episode without its number");
+    let last = episodes
+        .last()
+        .map(episode_of)
+        .transpose()?
+        .ok_or("no episode")?;
+    let find = |key: &str| -> Result<Option<&serde_json::Value>, String> {
+        let Some(k) = json[key].as_u64() else {
+            return Ok(None);
+        };
+        for e in episodes {
+            if episode_of(e)? == k {
+                return Ok(Some(e));
+            }
+        }
+        Err(format!("{key} names episode {k}, which it lacks"))
+    };
+    let figures = |episode: u64, gray_share: f64, test: &serde_json::Value| {
+        let f = &test["fused"];
+        Ok::<_, String>(ChosenFigures {
+            episode,
+            gray_share,
+            accuracy: f["accuracy"]
+                .as_f64()
+                .ok_or("a test set without accuracy")?,
+            false_positive_rate: f["false_positive_rate"]
+                .as_f64()
+                .ok_or("a test set without false_positive_rate")?,
+        })
+    };
+    let mean = match find("chosen_on_validation")? {
+        Some(e) => Some(figures(
+            episode_of(e)?,
+            eval::MEAN_SHARE as f64,
+            &e["test"],
+        )?),
+        None => None,
+    };
+    let fitted = match find("chosen_with_share_on_validation")? {
+        Some(e) => {
+            let f = &e["fitted"];
+            let share = f["gray_share"].as_f64().ok_or("a fit without gray_share")?;
+            Some(figures(episode_of(e)?, share, &f["test"])?)
+        }
+        None => None,
+    };
+    Ok((last, mean, fitted))
+}
 
 /// Evaluates every episode's checkpoint of a run on the test set (the
 /// paper's Fig. 4) and on the validation set, and writes `curve.csv`,
@@ -621,7 +693,7 @@ impl Figure {
 
 #[cfg(test)]
 mod tests {
-    use super::{chosen, chosen_fitted, CurvePoint, Fitted};
+    use super::{chosen, chosen_fitted, curve_choices, curve_json, CurvePoint, Fitted};
     use mdqn_learn::eval::Evaluation;
 
     fn with_accuracy(accuracy: f64) -> Evaluation {
@@ -666,6 +738,44 @@ mod tests {
             ..point(5, 0.0)
         };
         assert!(chosen(&[unvalidated]).is_none());
+    }
+
+    #[test]
+    fn the_curve_json_gives_back_the_choices_it_was_made_from() {
+        let mut pts = vec![
+            fitted(1, 0.8, 0.81),
+            fitted(2, 0.7, 0.9),
+            fitted(3, 0.85, 0.88),
+        ];
+        for (k, p) in pts.iter_mut().enumerate() {
+            p.test.fused.accuracy = 0.5 + k as f64 / 10.0;
+            p.test.fused.false_positive_rate = 0.2 - k as f64 / 20.0;
+            let f = p.fitted.as_mut().unwrap();
+            f.test.fused.accuracy = 0.6 + k as f64 / 10.0;
+            f.test.fused.false_positive_rate = 0.1 - k as f64 / 50.0;
+            f.gray_share = 0.1 * k as f32;
+        }
+        let json = curve_json(std::path::Path::new("run"), &pts);
+        let (last, mean, fit) = curve_choices(&json).unwrap();
+        assert_eq!(last, 3);
+        let near = |a: f64, b: f64| (a - b).abs() < 1e-6;
+        let mean = mean.unwrap();
+        assert_eq!(mean.episode, 3);
+        assert!(
+            near(mean.accuracy, 0.7) && near(mean.false_positive_rate, 0.1),
+            "{mean:?}"
+        );
+        assert!(near(mean.gray_share, 0.5));
+        let fit = fit.unwrap();
+        assert_eq!(fit.episode, 2);
+        assert!(
+            near(fit.accuracy, 0.7) && near(fit.false_positive_rate, 0.08),
+            "{fit:?}"
+        );
+        assert!(near(fit.gray_share, 0.1), "{fit:?}");
+        let mut broken = json.clone();
+        broken["chosen_on_validation"] = 9.into();
+        assert!(curve_choices(&broken).unwrap_err().contains("episode 9"));
     }
 
     #[test]

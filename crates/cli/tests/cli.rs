@@ -916,7 +916,6 @@ fn eval_makes_test_states_as_the_checkpoint_records() {
         accuracy(&fitted["validation"]) >= accuracy(&episodes[1]["validation"]),
         "{curve}"
     );
-    assert_eq!(fitted["mean_validation"], episodes[1]["validation"]);
     assert_eq!(curve["chosen_with_share_on_validation"], 1);
     assert!(dir.path().join("curve/curve.png").exists());
     // The same JSON is written beside the figure.

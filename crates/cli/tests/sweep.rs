@@ -175,7 +175,47 @@ fn a_local_sweep_trains_each_penalty_and_seed_and_collects_fig_8_with_intervals(
         .find(|l| l.starts_with("| 0 | 3 | finished"))
         .unwrap_or_else(|| panic!("{page}"));
     assert!(row.contains(&mean), "{row} lacks {mean}");
-    assert!(row.contains(", share "), "{row}");
+    let k = curve["chosen_with_share_on_validation"].as_u64().unwrap();
+    let fitted = &curve["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|e| e["episode"].as_u64() == Some(k))
+        .unwrap()["fitted"];
+    let f = &fitted["test"]["fused"];
+    let with_share = format!(
+        "{:.1} / {:.1} (episode {k}, share {:.1})",
+        100.0 * f["accuracy"].as_f64().unwrap(),
+        100.0 * f["false_positive_rate"].as_f64().unwrap(),
+        fitted["gray_share"].as_f64().unwrap()
+    );
+    assert!(row.contains(&with_share), "{row} lacks {with_share}");
+    assert_eq!(row.matches(" | ").count(), 8, "nine cells: {row}");
+
+    // A run's page that lacks only its curve.json keeps the page and gets
+    // the file; one whose curve stops before the run's last episode is
+    // made again.
+    let run_page = base.join("penalty_0/seed_3/report/report.md");
+    let run_curve = base.join("penalty_0/seed_3/report/curve.json");
+    let mut kept = std::fs::read_to_string(&run_page).unwrap();
+    kept.push_str("\nA note by hand.\n");
+    std::fs::write(&run_page, &kept).unwrap();
+    std::fs::remove_file(&run_curve).unwrap();
+    run_ok(mdqn().args(["report", "--seeds", "1"]).arg(&base));
+    assert_eq!(std::fs::read_to_string(&run_page).unwrap(), kept);
+    let mut short: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&run_curve).unwrap()).unwrap();
+    assert_eq!(short, curve);
+    let episodes = short["episodes"].as_array_mut().unwrap();
+    episodes.pop();
+    let last = episodes.last().unwrap()["episode"].clone();
+    short["chosen_on_validation"] = last.clone();
+    short["chosen_with_share_on_validation"] = last;
+    std::fs::write(&run_curve, serde_json::to_vec(&short).unwrap()).unwrap();
+    run_ok(mdqn().args(["report", "--seeds", "1"]).arg(&base));
+    assert!(!std::fs::read_to_string(&run_page)
+        .unwrap()
+        .contains("A note by hand."));
     assert!(
         page.contains("| chosen on validation | with the grey share |"),
         "{page}"

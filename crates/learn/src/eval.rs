@@ -445,8 +445,12 @@ fn fit(
     let mean = judged(MEAN_SHARE);
     // In tenths, so that equal distances from the mean are equal: nearest
     // the mean first, so that a later share must be better to win.
+    let mean_at = GRAY_SHARES
+        .iter()
+        .position(|&w| w == MEAN_SHARE)
+        .expect("the mean is one of the shares") as u8;
     let mut tenths: Vec<u8> = (0..GRAY_SHARES.len() as u8).collect();
-    tenths.sort_by_key(|&k| (k.abs_diff(5), k));
+    tenths.sort_by_key(|&k| (k.abs_diff(mean_at), k));
     let best = tenths
         .into_iter()
         .map(|k| GRAY_SHARES[k as usize])
@@ -658,6 +662,15 @@ mod tests {
             e,
             judge(&decisions_with(&values, w, Normalisation::Mean), &set)
         );
+        // Fitted on these states and judged on the same: the fit's measures
+        // on both sides, and the mean's beside them.
+        let f = Fitted::new((&values, &set), (&values, &set), Normalisation::Mean);
+        assert_eq!((f.gray_share, &f.validation, &f.test), (w, &e, &e));
+        assert_eq!(
+            f.mean_validation,
+            judge(&decisions_with(&values, 0.5, Normalisation::Mean), &set)
+        );
+        assert_ne!(f.mean_validation, e);
         // Where every share does alike, the mean.
         let same: Vec<StreamValues> = vec![values[2].clone(); 3];
         assert_eq!(fit_gray_share(&same, &set, Normalisation::Mean).0, 0.5);

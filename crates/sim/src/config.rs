@@ -181,10 +181,12 @@ impl Behaviour {
             ("phone_talk", a.phone_talk_min, a.phone_talk_max),
         ];
         for (name, min, max) in spans {
-            if !(0.0 < min && min < max) {
+            // Drawn in f32: the check is of what will be drawn.
+            let (lo, hi) = (min as f32, max as f32);
+            if !(0.0 < lo && lo < hi && hi.is_finite()) {
                 return Err(format!(
                     "activities.{name}_min = {min} and activities.{name}_max = {max}: \
-                     seconds, with 0 < min < max"
+                     seconds, with 0 < min < max, both finite"
                 ));
             }
         }

@@ -346,6 +346,9 @@ fn behaviour_files_override_and_errors_name_the_file() {
         e.contains("b.toml") && e.contains("activities.photo_min = 9"),
         "{e}"
     );
+    std::fs::write(&p, "[activities]\nphoto_max = inf\n").unwrap();
+    let e = Behaviour::from_file(&p).unwrap_err().to_string();
+    assert!(e.contains("activities.photo_max = inf"), "{e}");
     assert_eq!(Behaviour::default().check(), Ok(()));
 }
 

@@ -393,17 +393,46 @@ pub fn sweep_report(base: &Path, eval_seeds: u64, out: Option<&Path>) -> Result<
         let dir = base.join(&r.agent.dir);
         let page = dir.join("report/report.md");
         let curve = dir.join("report").join(crate::eval::CURVE_JSON);
-        if r.eval.is_some() && !(page.exists() && curve.exists()) {
-            let status = std::process::Command::new(&exe)
+        if r.eval.is_some() {
+            let latest = crate::eval::episode_checkpoints(&dir)
+                .ok()
+                .and_then(|v| v.last().map(|(k, _)| *k));
+            let seeds = eval_seeds.to_string();
+            let seeds = ["--seeds", &seeds, "--validation-seeds", &seeds];
+            // A page made before the run went on is rewritten; one that
+            // only lacks its curve.json (made before there was one, maybe
+            // with the oracle's ceiling) keeps its page and gets the file.
+            let mut report = std::process::Command::new(&exe);
+            report
                 .arg("report")
                 .arg(&dir)
-                .args(["--seeds", &eval_seeds.to_string(), "--rollouts", "0"])
-                .args(["--validation-seeds", &eval_seeds.to_string()])
-                .stdout(std::process::Stdio::null())
-                .status()
-                .with_context(|| format!("running mdqn report {}", dir.display()))?;
-            if !status.success() {
-                tracing::warn!("mdqn report {} failed ({status})", dir.display());
+                .args(["--rollouts", "0"])
+                .args(seeds);
+            let mut curve_only = std::process::Command::new(&exe);
+            curve_only
+                .arg("eval")
+                .args(seeds)
+                .arg("--json")
+                .arg("--curve")
+                .arg(&dir);
+            curve_only.arg("--out").arg(dir.join("report"));
+            let made = if !page.exists() {
+                Some(("report", report))
+            } else {
+                match read_choices(&curve) {
+                    Some((last, ..)) if Some(last) == latest => None,
+                    Some(_) => Some(("report", report)),
+                    None => Some(("eval --curve", curve_only)),
+                }
+            };
+            if let Some((command, mut cmd)) = made {
+                let status = cmd
+                    .stdout(std::process::Stdio::null())
+                    .status()
+                    .with_context(|| format!("running mdqn {command} {}", dir.display()))?;
+                if !status.success() {
+                    tracing::warn!("mdqn {command} {} failed ({status})", dir.display());
+                }
             }
         }
         let state = match &r.state {
@@ -437,47 +466,50 @@ pub fn sweep_report(base: &Path, eval_seeds: u64, out: Option<&Path>) -> Result<
     Ok(())
 }
 
-/// From a run's `curve.json`: the test accuracy and FPR of the episode
-/// chosen on validation seeds by the mean, and of the episode and grey
-/// share chosen there together ("–" where the file or the choice is
-/// missing).
+/// A run's `curve.json` read ([`crate::eval::curve_choices`]); `None`,
+/// with a warning naming the file where it is there but unreadable.
+fn read_choices(
+    curve: &Path,
+) -> Option<(
+    u64,
+    Option<crate::eval::ChosenFigures>,
+    Option<crate::eval::ChosenFigures>,
+)> {
+    let bytes = std::fs::read(curve).ok()?;
+    let read = serde_json::from_slice::<serde_json::Value>(&bytes)
+        .map_err(|e| e.to_string())
+        .and_then(|j| crate::eval::curve_choices(&j));
+    match read {
+        Ok(c) => Some(c),
+        Err(e) => {
+            tracing::warn!("{}: {e}", curve.display());
+            None
+        }
+    }
+}
+
+/// The table cells of a run's choices on validation seeds: the mean's,
+/// then with the grey share ("–" where there is none).
 fn validation_choices(curve: &Path) -> [String; 2] {
-    let none = || "–".to_string();
-    let Some(json) = std::fs::read(curve)
-        .ok()
-        .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
-    else {
-        return [none(), none()];
-    };
-    let episode = |key: &str| {
-        let k = json[key].as_u64()?;
-        json["episodes"]
-            .as_array()?
-            .iter()
-            .find(|e| e["episode"].as_u64() == Some(k))
-    };
-    let figures = |test: &serde_json::Value, what: String| {
-        let f = &test["fused"];
-        Some(format!(
-            "{:.1} / {:.1} ({what})",
-            100.0 * f["accuracy"].as_f64()?,
-            100.0 * f["false_positive_rate"].as_f64()?
-        ))
-    };
-    let mean = episode("chosen_on_validation")
-        .and_then(|e| figures(&e["test"], format!("episode {}", e["episode"])));
-    let fitted = episode("chosen_with_share_on_validation").and_then(|e| {
-        let f = &e["fitted"];
-        figures(
-            &f["test"],
+    let cell = |c: Option<crate::eval::ChosenFigures>, share: bool| {
+        c.map_or("–".to_string(), |c| {
             format!(
-                "episode {}, share {:.1}",
-                e["episode"],
-                f["gray_share"].as_f64()?
-            ),
-        )
-    });
-    [mean.unwrap_or_else(none), fitted.unwrap_or_else(none)]
+                "{:.1} / {:.1} (episode {}{})",
+                100.0 * c.accuracy,
+                100.0 * c.false_positive_rate,
+                c.episode,
+                if share {
+                    format!(", share {:.1}", c.gray_share)
+                } else {
+                    String::new()
+                }
+            )
+        })
+    };
+    match read_choices(curve) {
+        Some((_, mean, fitted)) => [cell(mean, false), cell(fitted, true)],
+        None => [cell(None, false), cell(None, true)],
+    }
 }
 
 #[cfg(test)]
