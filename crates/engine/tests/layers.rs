@@ -504,14 +504,43 @@ const BF16_TOL: f64 = 1e-2;
 /// near zero changes sign), all four products within bf16's tolerance of
 /// the fp32 reference. Returns whether the bf16 output differs from the
 /// fp32 layer's (it does where a bf16 kernel ran).
-fn check_conv_bf16(c: &ConvCase, isa: Isa, relu: bool) -> bool {
+fn check_conv_bf16(c: &ConvCase, isa: Isa, relu: bool, nchw: bool) -> bool {
     let mut rng = ChaCha8Rng::seed_from_u64(70 + c.cout as u64);
     let x = random(&mut rng, &[c.n, c.cin, c.h, c.w], 1.0);
     let make = |p| {
-        Conv2d::new(c.cin, c.cout, c.k, c.s, c.p, relu)
-            .with_nchw_input()
+        let conv = Conv2d::new(c.cin, c.cout, c.k, c.s, c.p, relu)
             .with_isa(isa)
-            .with_precision(p)
+            .with_precision(p);
+        if nchw {
+            conv.with_nchw_input()
+        } else {
+            conv
+        }
+    };
+    // The layer's input and input gradient in its layout, the reference's NCHW.
+    let xl = if nchw {
+        x.clone()
+    } else {
+        Tensor::from_vec(
+            &[c.n, c.h, c.w, c.cin],
+            nchw_to_nhwc(x.data(), c.n, c.cin, c.h, c.w),
+        )
+        .unwrap()
+    };
+    let dx_nchw = |dx: Tensor| {
+        if nchw {
+            return dx.into_vec();
+        }
+        let mut out = vec![0.0; dx.len()];
+        for s in 0..c.n {
+            for i in 0..c.h * c.w {
+                for ch in 0..c.cin {
+                    out[(s * c.cin + ch) * c.h * c.w + i] =
+                        dx.data()[(s * c.h * c.w + i) * c.cin + ch];
+                }
+            }
+        }
+        out
     };
     let (mut conv, mut fp32) = (make(Precision::Bf16), make(Precision::Fp32));
     let wd = conv.params()[0].value.dims().to_vec();
@@ -521,11 +550,11 @@ fn check_conv_bf16(c: &ConvCase, isa: Isa, relu: bool) -> bool {
         ps[0].value = w.clone();
         ps[1].value = b.clone();
     }
-    let y = conv.forward(&x);
+    let y = conv.forward(&xl);
     let (oh, ow) = (y.dims()[1], y.dims()[2]);
     let gy = random(&mut rng, &[c.n, c.cout, oh, ow], 1.0);
     let gyl = Tensor::from_vec(y.dims(), nchw_to_nhwc(gy.data(), c.n, c.cout, oh, ow)).unwrap();
-    let dx = conv.backward(&x, &y, &gyl, true).unwrap();
+    let dx = dx_nchw(conv.backward(&xl, &y, &gyl, true).unwrap());
     let to_nhwc64 = |v: &[f64]| {
         let f: Vec<f32> = v.iter().map(|&a| a as f32).collect();
         nchw_to_nhwc(&f, c.n, c.cout, oh, ow)
@@ -533,17 +562,17 @@ fn check_conv_bf16(c: &ConvCase, isa: Isa, relu: bool) -> bool {
             .map(f64::from)
             .collect::<Vec<_>>()
     };
-    let name = |what: &str| format!("bf16 {isa} {c:?} relu {relu} {what}");
+    let name = |what: &str| format!("bf16 {isa} {c:?} relu {relu} nchw {nchw} {what}");
     if !relu {
         let (ry, rdx, rdw, rdb) =
             reference_conv_act(c, x.data(), w.data(), b.data(), gy.data(), false);
         assert_close(&name("y"), y.data(), &to_nhwc64(&ry), BF16_TOL);
-        assert_close(&name("dx"), dx.data(), &rdx, BF16_TOL);
+        assert_close(&name("dx"), &dx, &rdx, BF16_TOL);
         let ps = conv.params();
         assert_close(&name("dw"), ps[0].grad.data(), &rdw, BF16_TOL);
         assert_close(&name("db"), ps[1].grad.data(), &rdb, BF16_TOL);
     }
-    let y32 = fp32.forward(&x);
+    let y32 = fp32.forward(&xl);
     if y32 == y {
         return false;
     }
@@ -566,7 +595,7 @@ fn check_conv_bf16(c: &ConvCase, isa: Isa, relu: bool) -> bool {
     // (Strided input gradients scatter in fp32; the network's only strided
     // convolution is its first, which needs none.)
     if c.s == 1 {
-        assert_close(&name("dx, rounded operands"), dx.data(), &rdx, 1e-5);
+        assert_close(&name("dx, rounded operands"), &dx, &rdx, 1e-5);
     }
     true
 }
@@ -650,9 +679,11 @@ fn conv_in_bf16_is_within_bf16_tolerance_of_the_fp32_reference() {
     for isa in supported_isas() {
         for c in &cases {
             for relu in [false, true] {
-                let ran_bf16 = check_conv_bf16(c, isa, relu);
-                // bf16 kernels exist on AMX for channels in multiples of 16.
-                assert_eq!(ran_bf16, isa == Isa::Amx && c.cout % 16 == 0, "{isa} {c:?}");
+                for nchw in [true, false] {
+                    let ran_bf16 = check_conv_bf16(c, isa, relu, nchw);
+                    // bf16 kernels exist on AMX for channels in multiples of 16.
+                    assert_eq!(ran_bf16, isa == Isa::Amx && c.cout % 16 == 0, "{isa} {c:?}");
+                }
             }
         }
     }

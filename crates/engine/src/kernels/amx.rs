@@ -302,40 +302,37 @@ pub(crate) fn forward(g: &Geom, x: &[u16], wb: &[u16], bias: &[f32], relu: bool,
         });
 }
 
-/// Whether the AMX weight-gradient kernel has an instance for this geometry.
-pub(crate) fn weight_grad_fits(g: &Geom) -> bool {
-    g.cout.is_multiple_of(16) && g.out_w > 0 && g.out_h > 0
-}
-
 /// Adds to `dw` (packed `[kh][kw][ci][co]`) the weight gradient
 /// `Σ_{n,oh,ow} x[n, oh·s+kh, ow·s+kw, ci] · dy[n, oh, ow, co]` with bf16
-/// operands and fp32 accumulation.
+/// operands and fp32 accumulation, where [`fits`]; `x` is the padded input
+/// in bf16 as the forward kernel read it.
 ///
-/// Tiles: `C[(kh, ci)][co] += A[(kh, ci)][ow] · B[ow][co]` for each `kw`,
-/// the products running over the output pixels of each output row, 32 at
-/// a time. `A` reads the input transposed to `[row][ci][column phase][j]`
-/// (column `j·s + phase`), where the rows `(kh, ci)` are equally spaced and
-/// each runs over consecutive output pixels; `B` is the output gradient in
-/// pixel pairs. One task per sample, each into its own slab, the slabs
-/// summed in sample order: reproducible whatever the threads.
-pub(crate) fn weight_grad(g: &Geom, x: &[f32], dy: &[f32], dw: &mut [f32]) {
-    assert!(
-        available() && weight_grad_fits(g),
-        "AMX kernel called without AMX"
-    );
-    assert_eq!(x.len(), g.n * g.in_sample());
+/// Tiles: `C[co][tap] += A[co][k] · B[k][tap]` for each kernel row `kh`,
+/// `tap = kw·cin + ci`, the products running over output pixels 16 at a
+/// time, taken from two output rows at once (`k = 2·q + h`: pixel `q` of
+/// rows `2j` and `2j + 1`). `A` is the output gradient transposed,
+/// `[row pair][pixel chunk][cb][co][q][h]`; `B` reads the input with each
+/// element paired with the one `s` rows below it (`P[r][e] = (x[r][e],
+/// x[r + s][e])`), so that its rows are pixels `s·cin` pairs apart and its
+/// columns consecutive taps: one pass over the input, no im2col. Up to five
+/// tap blocks accumulate at once, sharing each `A`. One task per sample,
+/// each into its own slab, the slabs summed in sample order: reproducible
+/// whatever the threads.
+pub(crate) fn weight_grad(g: &Geom, x: &[u16], dy: &[f32], dw: &mut [f32]) {
+    assert!(available() && fits(g), "AMX kernel called without AMX");
+    assert_eq!(x.len(), g.n * g.in_sample() + super::BF16_SLACK);
     assert_eq!(dy.len(), g.n * g.out_sample());
     assert_eq!(dw.len(), g.k * g.kc() * g.cout);
-    let (s, cin, cout, k) = (g.s, g.cin, g.cout, g.k);
-    let nchunk = g.out_w.div_ceil(K);
-    // Columns of one phase of a transposed row, with room for the last
-    // chunk's reads past the output row (their gradients are zero).
-    let wj = g.in_w.div_ceil(s).max((k - 1) / s + nchunk * K);
-    let row_t = cin * s * wj;
-    let rows = k * cin; // (kh, ci)
-    let nqb = rows.div_ceil(16);
-    let m_last = rows - 16 * (nqb - 1);
+    let (s, cin, cout, k, kc) = (g.s, g.cin, g.cout, g.k, g.kc());
+    let nq = g.out_w.div_ceil(16);
+    let npair = g.out_h.div_ceil(2);
+    let ntb = kc.div_ceil(16);
     let ncb = cout / 16;
+    let ps = s * cin;
+    let row = g.in_w * cin;
+    // Pairs in one row of P: every tap block of every pixel chunk, zero
+    // past the image (those pixels' gradients are zero, their taps unused).
+    let plen = row.max((nq * 16 - 1) * ps + ntb * 16);
     let mut partial = vec![0.0f32; g.n * dw.len()];
     partial
         .par_chunks_mut(dw.len())
@@ -343,82 +340,88 @@ pub(crate) fn weight_grad(g: &Geom, x: &[f32], dy: &[f32], dw: &mut [f32]) {
         .for_each(|(n, slab)| {
             let xs = &x[n * g.in_sample()..(n + 1) * g.in_sample()];
             let dys = &dy[n * g.out_sample()..(n + 1) * g.out_sample()];
-            // Input transposed: [row][ci][phase][j], zero past the image.
-            let mut xt = vec![0u16; g.in_h * row_t];
-            for r in 0..g.in_h {
-                for col in 0..g.in_w {
-                    let (j, ph) = (col / s, col % s);
-                    let src = &xs[(r * g.in_w + col) * cin..][..cin];
-                    for (ci, &v) in src.iter().enumerate() {
-                        xt[r * row_t + (ci * s + ph) * wj + j] = super::to_bf16(v);
+            let mut p = vec![0u32; g.in_h * plen];
+            for (r, pr) in p.chunks_exact_mut(plen).enumerate() {
+                let a = &xs[r * row..(r + 1) * row];
+                if r + s < g.in_h {
+                    let b = &xs[(r + s) * row..(r + s + 1) * row];
+                    for ((d, &lo), &hi) in pr.iter_mut().zip(a).zip(b) {
+                        *d = lo as u32 | (hi as u32) << 16;
                     }
+                } else {
+                    pr.iter_mut().zip(a).for_each(|(d, &lo)| *d = lo as u32);
                 }
             }
-            // Output gradient in pixel pairs: [oh][chunk][cb][pair][co][2].
-            let mut dyv = vec![0u16; g.out_h * nchunk * ncb * 512];
+            let mut at = vec![0u16; npair * nq * ncb * 512];
             for oh in 0..g.out_h {
+                let (j, h) = (oh / 2, oh % 2);
                 for ow in 0..g.out_w {
-                    let (c, p) = (ow / K, ow % K);
+                    let (qc, q) = (ow / 16, ow % 16);
                     let src = &dys[(oh * g.out_w + ow) * cout..][..cout];
                     for cb in 0..ncb {
-                        let tile = ((oh * nchunk + c) * ncb + cb) * 512;
-                        for nn in 0..16 {
-                            dyv[tile + ((p / 2) * 16 + nn) * 2 + p % 2] =
-                                super::to_bf16(src[cb * 16 + nn]);
+                        let tile = &mut at[((j * nq + qc) * ncb + cb) * 512..][..512];
+                        for co in 0..16 {
+                            tile[co * 32 + 2 * q + h] = super::to_bf16(src[cb * 16 + co]);
                         }
                     }
                 }
             }
-            let mut cfg = TileConfig::new(16);
-            cfg.rows[1] = m_last as u8;
-            cfg.rows[5] = m_last as u8;
+            let cfg = TileConfig::new(16);
             let mut tile = [0.0f32; 256];
-            // SAFETY: AMX is available (asserted). A reads rows
-            // (oh·s·cin + q)·(s·wj) + phase·wj + kw/s + 32·chunk .. +32,
-            // inside `xt` by the choice of wj; B reads whole tiles of
-            // `dyv`; C is stored into `tile`.
+            let bs = ps * 4;
+            // SAFETY: AMX is available (asserted). A reads whole tiles of
+            // `at`; B reads rows r = 2j·s + kh < in_h of `p`, pairs
+            // (qc·16 + i)·ps + tb·16 .. +16 for i < 16, at most plen by its
+            // definition; C is stored into `tile`.
             unsafe {
                 asm!("ldtilecfg [{}]", in(reg) &cfg as *const TileConfig, options(nostack, readonly));
-                let sa = 2 * s * wj;
-                for kw in 0..k {
-                    let col0 = (kw % s) * wj + kw / s;
-                    for qb in 0..nqb {
-                        let full = qb + 1 < nqb || m_last == 16;
-                        for cb in 0..ncb {
-                            if full {
-                                asm!("tilezero tmm0", options(nostack, nomem));
-                            } else {
-                                asm!("tilezero tmm1", options(nostack, nomem));
-                            }
-                            for oh in 0..g.out_h {
-                                let arow = (oh * s * cin + qb * 16) * s * wj + col0;
-                                for c in 0..nchunk {
-                                    let a = xt.as_ptr().add(arow + c * K) as *const u8;
-                                    let b = dyv.as_ptr().add(((oh * nchunk + c) * ncb + cb) * 512)
-                                        as *const u8;
-                                    tload!(6, b, 64usize);
-                                    if full {
-                                        tload!(4, a, sa);
-                                        tdp!(0, 4, 6);
-                                    } else {
-                                        tload!(5, a, sa);
-                                        tdp!(1, 5, 6);
+                for cb in 0..ncb {
+                    for kh in 0..k {
+                        for tb0 in (0..ntb).step_by(5) {
+                            let nt = (ntb - tb0).min(5);
+                            asm!("tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3", "tilezero tmm4", options(nostack, nomem));
+                            for j in 0..npair {
+                                let prow = p.as_ptr().add((2 * j * s + kh) * plen + tb0 * 16);
+                                for qc in 0..nq {
+                                    let a = at.as_ptr().add(((j * nq + qc) * ncb + cb) * 512);
+                                    tload!(5, a, 64usize);
+                                    let b = prow.add(qc * 16 * ps);
+                                    tload!(6, b, bs);
+                                    tdp!(0, 5, 6);
+                                    if nt > 1 {
+                                        tload!(7, b.add(16), bs);
+                                        tdp!(1, 5, 7);
+                                    }
+                                    if nt > 2 {
+                                        tload!(6, b.add(32), bs);
+                                        tdp!(2, 5, 6);
+                                    }
+                                    if nt > 3 {
+                                        tload!(7, b.add(48), bs);
+                                        tdp!(3, 5, 7);
+                                    }
+                                    if nt > 4 {
+                                        tload!(6, b.add(64), bs);
+                                        tdp!(4, 5, 6);
                                     }
                                 }
                             }
-                            let tp = tile.as_mut_ptr();
-                            let m = if full {
-                                tstore!(0, tp, 64usize);
-                                16
-                            } else {
-                                tstore!(1, tp, 64usize);
-                                m_last
-                            };
-                            for r in 0..m {
-                                let q = qb * 16 + r;
-                                let (kh, ci) = (q / cin, q % cin);
-                                let d = &mut slab[((kh * k + kw) * cin + ci) * cout + cb * 16..][..16];
-                                d.iter_mut().zip(&tile[r * 16..][..16]).for_each(|(d, v)| *d += v);
+                            for t in 0..nt {
+                                let tp = tile.as_mut_ptr();
+                                match t {
+                                    0 => tstore!(0, tp, 64usize),
+                                    1 => tstore!(1, tp, 64usize),
+                                    2 => tstore!(2, tp, 64usize),
+                                    3 => tstore!(3, tp, 64usize),
+                                    _ => tstore!(4, tp, 64usize),
+                                }
+                                let t0 = (tb0 + t) * 16;
+                                for tt in 0..16.min(kc - t0) {
+                                    let d = &mut slab[(kh * kc + t0 + tt) * cout + cb * 16..][..16];
+                                    d.iter_mut()
+                                        .enumerate()
+                                        .for_each(|(co, d)| *d += tile[co * 16 + tt]);
+                                }
                             }
                         }
                     }

@@ -176,20 +176,14 @@ pub(crate) fn forward_bf16(
     }
 }
 
-/// [`weight_grad`] with bf16 operands and fp32 accumulation where the
-/// kernels have it for `precision` and this geometry; else fp32.
-pub(crate) fn weight_grad_in(
-    isa: Isa,
-    precision: super::Precision,
-    g: &Geom,
-    x: &[f32],
-    dy: &[f32],
-    dw: &mut [f32],
-) {
+/// [`weight_grad`] with bf16 operands (the padded input as the bf16
+/// forward kernel read it) and fp32 accumulation, where [`bf16_fits`].
+pub(crate) fn weight_grad_bf16(g: &Geom, x: &[u16], dy: &[f32], dw: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if isa.bf16(precision) && super::amx::weight_grad_fits(g) {
-        return super::amx::weight_grad(g, x, dy, dw);
+    super::amx::weight_grad(g, x, dy, dw);
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (g, x, dy, dw);
+        unreachable!("no bf16 kernel on this architecture")
     }
-    let _ = precision;
-    weight_grad(isa, g, x, dy, dw);
 }

@@ -171,12 +171,13 @@ impl std::fmt::Display for Isa {
 }
 
 /// `x` rounded to the nearest bf16 (ties to even), as its 16 bits.
+#[inline]
 pub fn to_bf16(x: f32) -> u16 {
     let b = x.to_bits();
-    if x.is_nan() {
-        return ((b >> 16) | 0x40) as u16;
-    }
-    (b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16) as u16
+    let rounded = b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16;
+    // A select, not a branch, so that loops of it vectorise.
+    let quiet_nan = (b >> 16) | 0x40;
+    (if x.is_nan() { quiet_nan } else { rounded }) as u16
 }
 
 /// The value of a bf16.

@@ -5,7 +5,7 @@ use std::fmt;
 use rayon::prelude::*;
 
 use crate::kernels::conv::{self as kconv, Geom};
-use crate::kernels::{to_bf16_buf, Isa, Precision};
+use crate::kernels::{to_bf16, to_bf16_buf, Isa, Precision, BF16_SLACK};
 use crate::{Layer, Param, Tensor};
 
 /// Weights in the kernels' layouts, made when first needed after the
@@ -155,44 +155,61 @@ impl Conv2d {
     }
 }
 
-/// Copies `[n, c, h, w]` into the middle of `[n, h+2p, w+2p, c]` zeros.
+/// Copies `[n, c, h, w]` into the middle of `[n, h+2p, w+2p, c]` zeros,
+/// each value converted by `conv` (the identity, or rounding to bf16); `out`
+/// is resized to the padded length plus `slack` zeros.
 ///
 /// Each output row is written once, borders included, so the buffer needs
 /// no clearing when it is reused.
-fn pad_from_nchw(x: &[f32], n: usize, c: usize, h: usize, w: usize, p: usize, out: &mut Vec<f32>) {
+#[allow(clippy::too_many_arguments)]
+fn pad_from_nchw<T: Copy + Default + Send + Sync>(
+    x: &[f32],
+    n: usize,
+    c: usize,
+    h: usize,
+    w: usize,
+    p: usize,
+    slack: usize,
+    conv: impl Fn(f32) -> T + Sync,
+    out: &mut Vec<T>,
+) {
     let (ph, pw) = (h + 2 * p, w + 2 * p);
-    out.resize(n * ph * pw * c, 0.0);
-    out.par_chunks_mut(pw * c).enumerate().for_each(|(row, o)| {
-        let (s, r) = (row / ph, row % ph);
-        if r < p || r >= h + p {
-            o.fill(0.0);
-            return;
-        }
-        o[..p * c].fill(0.0);
-        o[(w + p) * c..].fill(0.0);
-        let xs = &x[s * c * h * w..(s + 1) * c * h * w];
-        let r = r - p;
-        let mid = &mut o[p * c..(w + p) * c];
-        if c == 8 {
-            // The network's input: eight frames. Gathering a pixel's eight
-            // values and storing them together is several times faster
-            // than eight strided passes.
-            let rows: [&[f32]; 8] =
-                std::array::from_fn(|ch| &xs[(ch * h + r) * w..(ch * h + r + 1) * w]);
-            for (j, px) in mid.chunks_exact_mut(8).enumerate() {
-                for ch in 0..8 {
-                    px[ch] = rows[ch][j];
+    let len = n * ph * pw * c;
+    out.resize(len + slack, T::default());
+    out[len..].fill(T::default());
+    out[..len]
+        .par_chunks_mut(pw * c)
+        .enumerate()
+        .for_each(|(row, o)| {
+            let (s, r) = (row / ph, row % ph);
+            if r < p || r >= h + p {
+                o.fill(T::default());
+                return;
+            }
+            o[..p * c].fill(T::default());
+            o[(w + p) * c..].fill(T::default());
+            let xs = &x[s * c * h * w..(s + 1) * c * h * w];
+            let r = r - p;
+            let mid = &mut o[p * c..(w + p) * c];
+            if c == 8 {
+                // The network's input: eight frames. Gathering a pixel's eight
+                // values and storing them together is several times faster
+                // than eight strided passes.
+                let rows: [&[f32]; 8] =
+                    std::array::from_fn(|ch| &xs[(ch * h + r) * w..(ch * h + r + 1) * w]);
+                for (j, px) in mid.chunks_exact_mut(8).enumerate() {
+                    let v: [T; 8] = std::array::from_fn(|ch| conv(rows[ch][j]));
+                    px.copy_from_slice(&v);
+                }
+            } else {
+                for ch in 0..c {
+                    let src = &xs[(ch * h + r) * w..(ch * h + r + 1) * w];
+                    for (j, &v) in src.iter().enumerate() {
+                        mid[j * c + ch] = conv(v);
+                    }
                 }
             }
-        } else {
-            for ch in 0..c {
-                let src = &xs[(ch * h + r) * w..(ch * h + r + 1) * w];
-                for (j, &v) in src.iter().enumerate() {
-                    mid[j * c + ch] = v;
-                }
-            }
-        }
-    });
+        });
 }
 
 /// Copies `[n, h, w, c]` into the middle of `[n, h+2p, w+2p, c]` zeros.
@@ -252,20 +269,36 @@ impl Layer for Conv2d {
             self.packed.fwd_bf16 = Some(w);
         }
         let mut y = Tensor::zeros(&[g.n, g.out_h, g.out_w, g.cout]);
-        let x = if self.copies_input() {
-            let mut padded = std::mem::take(&mut self.padded);
-            if self.input_nchw {
-                pad_from_nchw(input.data(), d[0], d[1], d[2], d[3], self.pad, &mut padded);
-            } else {
-                pad_nhwc(input.data(), d[0], d[1], d[2], d[3], self.pad, &mut padded);
-            }
-            self.padded = padded;
-            &self.padded[..]
-        } else {
-            input.data()
-        };
         if bf16 {
-            to_bf16_buf(x, &mut self.input_bf16);
+            // The bf16 kernels read (and the weight gradient reads again)
+            // only the bf16 copy: from the network's NCHW input it is made
+            // in one pass, with no fp32 copy.
+            if self.input_nchw {
+                pad_from_nchw(
+                    input.data(),
+                    d[0],
+                    d[1],
+                    d[2],
+                    d[3],
+                    self.pad,
+                    BF16_SLACK,
+                    to_bf16,
+                    &mut self.input_bf16,
+                );
+            } else if self.pad > 0 {
+                pad_nhwc(
+                    input.data(),
+                    d[0],
+                    d[1],
+                    d[2],
+                    d[3],
+                    self.pad,
+                    &mut self.padded,
+                );
+                to_bf16_buf(&self.padded, &mut self.input_bf16);
+            } else {
+                to_bf16_buf(input.data(), &mut self.input_bf16);
+            }
             kconv::forward_bf16(
                 &g,
                 &self.input_bf16,
@@ -274,17 +307,39 @@ impl Layer for Conv2d {
                 self.relu,
                 y.data_mut(),
             );
-        } else {
-            kconv::forward(
-                self.isa,
-                &g,
-                x,
-                self.packed.fwd.as_ref().expect("packed above"),
-                self.bias.value.data(),
-                self.relu,
-                y.data_mut(),
-            );
+            return y;
         }
+        let x = if self.copies_input() {
+            let mut padded = std::mem::take(&mut self.padded);
+            if self.input_nchw {
+                pad_from_nchw(
+                    input.data(),
+                    d[0],
+                    d[1],
+                    d[2],
+                    d[3],
+                    self.pad,
+                    0,
+                    |v| v,
+                    &mut padded,
+                );
+            } else {
+                pad_nhwc(input.data(), d[0], d[1], d[2], d[3], self.pad, &mut padded);
+            }
+            self.padded = padded;
+            &self.padded[..]
+        } else {
+            input.data()
+        };
+        kconv::forward(
+            self.isa,
+            &g,
+            x,
+            self.packed.fwd.as_ref().expect("packed above"),
+            self.bias.value.data(),
+            self.relu,
+            y.data_mut(),
+        );
         y
     }
 
@@ -313,13 +368,23 @@ impl Layer for Conv2d {
             db.iter_mut().zip(px).for_each(|(b, v)| *b += v);
         }
         // Weight gradient, packed [kh][kw][ci][co], unpacked into PyTorch's layout.
-        let x = if self.copies_input() {
-            &self.padded[..]
-        } else {
-            input.data()
-        };
         let mut dwp = vec![0.0; self.weight.value.len()];
-        kconv::weight_grad_in(self.isa, self.precision, &g, x, &dy, &mut dwp);
+        if kconv::bf16_fits(self.isa, self.precision, &g) {
+            // The bf16 copy of the (padded) input that forward made.
+            assert_eq!(
+                self.input_bf16.len(),
+                g.n * g.in_sample() + BF16_SLACK,
+                "{self}: backward without its forward"
+            );
+            kconv::weight_grad_bf16(&g, &self.input_bf16, &dy, &mut dwp);
+        } else {
+            let x = if self.copies_input() {
+                &self.padded[..]
+            } else {
+                input.data()
+            };
+            kconv::weight_grad(self.isa, &g, x, &dy, &mut dwp);
+        }
         let (ci_n, co_n, k) = (self.cin, self.cout, self.k);
         let dw = self.weight.grad.data_mut();
         for co in 0..co_n {
