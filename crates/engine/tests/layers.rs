@@ -555,6 +555,23 @@ fn check_conv_bf16(c: &ConvCase, isa: Isa, relu: bool, nchw: bool) -> bool {
     let gy = random(&mut rng, &[c.n, c.cout, oh, ow], 1.0);
     let gyl = Tensor::from_vec(y.dims(), nchw_to_nhwc(gy.data(), c.n, c.cout, oh, ow)).unwrap();
     let dx = dx_nchw(conv.backward(&xl, &y, &gyl, true).unwrap());
+    // Without an input gradient (the network's first layer) the bf16 kernel
+    // masks the output gradient itself: the same parameter gradients.
+    let mut first = make(Precision::Bf16);
+    {
+        let mut ps = first.params_mut();
+        ps[0].value = w.clone();
+        ps[1].value = b.clone();
+    }
+    assert_eq!(first.forward(&xl), y);
+    assert!(first.backward(&xl, &y, &gyl, false).is_none());
+    for (a, b) in first.params().iter().zip(conv.params()) {
+        assert_eq!(
+            a.grad, b.grad,
+            "{isa} {c:?} relu {relu} nchw {nchw}: {}",
+            a.name
+        );
+    }
     let to_nhwc64 = |v: &[f64]| {
         let f: Vec<f32> = v.iter().map(|&a| a as f32).collect();
         nchw_to_nhwc(&f, c.n, c.cout, oh, ow)

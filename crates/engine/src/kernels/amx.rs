@@ -305,7 +305,8 @@ pub(crate) fn forward(g: &Geom, x: &[u16], wb: &[u16], bias: &[f32], relu: bool,
 /// Adds to `dw` (packed `[kh][kw][ci][co]`) the weight gradient
 /// `Σ_{n,oh,ow} x[n, oh·s+kh, ow·s+kw, ci] · dy[n, oh, ow, co]` with bf16
 /// operands and fp32 accumulation, where [`fits`]; `x` is the padded input
-/// in bf16 as the forward kernel read it.
+/// in bf16 as the forward kernel read it; `dy` counts as zero where `mask`
+/// (the layer's output, for its ReLU) is given and not positive.
 ///
 /// Tiles: `C[co][tap] += A[co][k] · B[k][tap]` for each kernel row `kh`,
 /// `tap = kw·cin + ci`, the products running over output pixels 16 at a
@@ -318,10 +319,11 @@ pub(crate) fn forward(g: &Geom, x: &[u16], wb: &[u16], bias: &[f32], relu: bool,
 /// tap blocks accumulate at once, sharing each `A`. One task per sample,
 /// each into its own slab, the slabs summed in sample order: reproducible
 /// whatever the threads.
-pub(crate) fn weight_grad(g: &Geom, x: &[u16], dy: &[f32], dw: &mut [f32]) {
+pub(crate) fn weight_grad(g: &Geom, x: &[u16], dy: &[f32], mask: Option<&[f32]>, dw: &mut [f32]) {
     assert!(available() && fits(g), "AMX kernel called without AMX");
     assert_eq!(x.len(), g.n * g.in_sample() + super::BF16_SLACK);
     assert_eq!(dy.len(), g.n * g.out_sample());
+    assert!(mask.is_none_or(|m| m.len() == dy.len()));
     assert_eq!(dw.len(), g.k * g.kc() * g.cout);
     let (s, cin, cout, k, kc) = (g.s, g.cin, g.cout, g.k, g.kc());
     let nq = g.out_w.div_ceil(16);
@@ -340,6 +342,7 @@ pub(crate) fn weight_grad(g: &Geom, x: &[u16], dy: &[f32], dw: &mut [f32]) {
         .for_each(|(n, slab)| {
             let xs = &x[n * g.in_sample()..(n + 1) * g.in_sample()];
             let dys = &dy[n * g.out_sample()..(n + 1) * g.out_sample()];
+            let ms = mask.map(|m| &m[n * g.out_sample()..(n + 1) * g.out_sample()]);
             let mut p = vec![0u32; g.in_h * plen];
             for (r, pr) in p.chunks_exact_mut(plen).enumerate() {
                 let a = &xs[r * row..(r + 1) * row];
@@ -357,11 +360,16 @@ pub(crate) fn weight_grad(g: &Geom, x: &[u16], dy: &[f32], dw: &mut [f32]) {
                 let (j, h) = (oh / 2, oh % 2);
                 for ow in 0..g.out_w {
                     let (qc, q) = (ow / 16, ow % 16);
-                    let src = &dys[(oh * g.out_w + ow) * cout..][..cout];
+                    let px = (oh * g.out_w + ow) * cout;
+                    let src = &dys[px..][..cout];
+                    let keep = |c: usize| ms.is_none_or(|m| m[px + c] > 0.0);
                     for cb in 0..ncb {
                         let tile = &mut at[((j * nq + qc) * ncb + cb) * 512..][..512];
                         for co in 0..16 {
-                            tile[co * 32 + 2 * q + h] = super::to_bf16(src[cb * 16 + co]);
+                            let c = cb * 16 + co;
+                            if keep(c) {
+                                tile[co * 32 + 2 * q + h] = super::to_bf16(src[c]);
+                            }
                         }
                     }
                 }

@@ -177,13 +177,20 @@ pub(crate) fn forward_bf16(
 }
 
 /// [`weight_grad`] with bf16 operands (the padded input as the bf16
-/// forward kernel read it) and fp32 accumulation, where [`bf16_fits`].
-pub(crate) fn weight_grad_bf16(g: &Geom, x: &[u16], dy: &[f32], dw: &mut [f32]) {
+/// forward kernel read it) and fp32 accumulation, where [`bf16_fits`]; `dy`
+/// counts as zero where `mask` is given and not positive.
+pub(crate) fn weight_grad_bf16(
+    g: &Geom,
+    x: &[u16],
+    dy: &[f32],
+    mask: Option<&[f32]>,
+    dw: &mut [f32],
+) {
     #[cfg(target_arch = "x86_64")]
-    super::amx::weight_grad(g, x, dy, dw);
+    super::amx::weight_grad(g, x, dy, mask, dw);
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = (g, x, dy, dw);
+        let _ = (g, x, dy, mask, dw);
         unreachable!("no bf16 kernel on this architecture")
     }
 }

@@ -491,3 +491,54 @@ unsafe fn wgrad_tile<S: Simd, const NV: usize, const TT: usize>(
         }
     }
 }
+
+/// Whether [`frames8_to_bf16_avx512`] runs on this CPU (AVX-512 BF16).
+pub(crate) fn has_avx512_bf16() -> bool {
+    is_x86_feature_detected!("avx512f")
+        && is_x86_feature_detected!("avx512bw")
+        && is_x86_feature_detected!("avx512bf16")
+}
+
+/// Eight rows of one channel each (`rows[ch][j]`) to channels-last bf16
+/// (`out[j·8 + ch]`), rounded to nearest even, 16 pixels at a time; returns
+/// how many pixels it wrote (a multiple of 16; the caller does the rest).
+/// Unlike [`super::to_bf16`], `VCVTNE2PS2BF16` reads denormals as zero.
+///
+/// # Safety
+/// The CPU must have what [`has_avx512_bf16`] checks.
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+pub(crate) unsafe fn frames8_to_bf16_avx512(rows: &[&[f32]; 8], out: &mut [u16]) -> usize {
+    let w = rows
+        .iter()
+        .map(|r| r.len())
+        .min()
+        .unwrap_or(0)
+        .min(out.len() / 8);
+    // Output register k (pixels 4k..4k+4 of the block, eight channels
+    // each) takes channel c % 4 of pixel 4k + p from the pair (z01, z23)
+    // or (z45, z67): the low or high half of the first or second register.
+    let idx: [__m512i; 4] = std::array::from_fn(|k| {
+        let v: [i16; 32] = std::array::from_fn(|e| {
+            let (p, c) = (e / 8, e % 8);
+            (16 * (c % 4) + 4 * k + p) as i16
+        });
+        _mm512_loadu_si512(v.as_ptr() as *const __m512i)
+    });
+    let mut j = 0;
+    while j + 16 <= w {
+        let pair = |a: usize| -> __m512i {
+            let lo = _mm512_loadu_ps(rows[a].as_ptr().add(j));
+            let hi = _mm512_loadu_ps(rows[a + 1].as_ptr().add(j));
+            std::mem::transmute::<__m512bh, __m512i>(_mm512_cvtne2ps_pbh(hi, lo))
+        };
+        let (z01, z23, z45, z67) = (pair(0), pair(2), pair(4), pair(6));
+        for (k, ix) in idx.iter().enumerate() {
+            let low = _mm512_permutex2var_epi16(z01, *ix, z23);
+            let high = _mm512_permutex2var_epi16(z45, *ix, z67);
+            let v = _mm512_mask_blend_epi16(0xF0F0_F0F0, low, high);
+            _mm512_storeu_si512(out.as_mut_ptr().add((j + 4 * k) * 8) as *mut __m512i, v);
+        }
+        j += 16;
+    }
+    j
+}

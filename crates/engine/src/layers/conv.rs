@@ -157,7 +157,9 @@ impl Conv2d {
 
 /// Copies `[n, c, h, w]` into the middle of `[n, h+2p, w+2p, c]` zeros,
 /// each value converted by `conv` (the identity, or rounding to bf16); `out`
-/// is resized to the padded length plus `slack` zeros.
+/// is resized to the padded length plus `slack` zeros. For eight channels
+/// (the network's input), `frames8` converts the first pixels of a row
+/// faster where it can and says how many it did.
 ///
 /// Each output row is written once, borders included, so the buffer needs
 /// no clearing when it is reused.
@@ -171,6 +173,7 @@ fn pad_from_nchw<T: Copy + Default + Send + Sync>(
     p: usize,
     slack: usize,
     conv: impl Fn(f32) -> T + Sync,
+    frames8: impl Fn(&[&[f32]; 8], &mut [T]) -> usize + Sync,
     out: &mut Vec<T>,
 ) {
     let (ph, pw) = (h + 2 * p, w + 2 * p);
@@ -197,7 +200,8 @@ fn pad_from_nchw<T: Copy + Default + Send + Sync>(
                 // than eight strided passes.
                 let rows: [&[f32]; 8] =
                     std::array::from_fn(|ch| &xs[(ch * h + r) * w..(ch * h + r + 1) * w]);
-                for (j, px) in mid.chunks_exact_mut(8).enumerate() {
+                let done = frames8(&rows, mid);
+                for (j, px) in mid.chunks_exact_mut(8).enumerate().skip(done) {
                     let v: [T; 8] = std::array::from_fn(|ch| conv(rows[ch][j]));
                     px.copy_from_slice(&v);
                 }
@@ -210,6 +214,21 @@ fn pad_from_nchw<T: Copy + Default + Send + Sync>(
                 }
             }
         });
+}
+
+/// The first pixels of eight channel rows to channels-last bf16, with
+/// AVX-512 BF16 where the CPU has it; how many it did.
+fn frames8_to_bf16(rows: &[&[f32]; 8], out: &mut [u16]) -> usize {
+    #[cfg(target_arch = "x86_64")]
+    {
+        static FAST: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        if *FAST.get_or_init(crate::kernels::x86::has_avx512_bf16) {
+            // SAFETY: the CPU has the instructions (checked above).
+            return unsafe { crate::kernels::x86::frames8_to_bf16_avx512(rows, out) };
+        }
+    }
+    let _ = (rows, out);
+    0
 }
 
 /// Copies `[n, h, w, c]` into the middle of `[n, h+2p, w+2p, c]` zeros.
@@ -283,6 +302,7 @@ impl Layer for Conv2d {
                     self.pad,
                     BF16_SLACK,
                     to_bf16,
+                    frames8_to_bf16,
                     &mut self.input_bf16,
                 );
             } else if self.pad > 0 {
@@ -321,6 +341,7 @@ impl Layer for Conv2d {
                     self.pad,
                     0,
                     |v| v,
+                    |_, _| 0,
                     &mut padded,
                 );
             } else {
@@ -352,31 +373,37 @@ impl Layer for Conv2d {
     ) -> Option<Tensor> {
         let d = input.dims();
         let g = self.geom(d);
-        let mut dy = grad_output.data().to_vec();
-        if self.relu {
-            dy.par_iter_mut()
-                .zip(output.data().par_iter())
-                .for_each(|(g, &y)| {
-                    if y <= 0.0 {
-                        *g = 0.0;
-                    }
-                });
-        }
-        // Bias gradient: sum over every pixel of every sample.
-        let db = self.bias.grad.data_mut();
-        for px in dy.chunks_exact(g.cout) {
-            db.iter_mut().zip(px).for_each(|(b, v)| *b += v);
-        }
+        let bf16 = kconv::bf16_fits(self.isa, self.precision, &g);
+        // The ReLU's mask: where the output is not positive, no gradient.
+        let mask = self.relu.then(|| output.data());
+        // Bias gradient: the masked output gradient summed over every pixel.
+        bias_grad(
+            grad_output.data(),
+            mask,
+            g.out_sample(),
+            self.bias.grad.data_mut(),
+        );
         // Weight gradient, packed [kh][kw][ci][co], unpacked into PyTorch's layout.
         let mut dwp = vec![0.0; self.weight.value.len()];
-        if kconv::bf16_fits(self.isa, self.precision, &g) {
-            // The bf16 copy of the (padded) input that forward made.
-            assert_eq!(
-                self.input_bf16.len(),
-                g.n * g.in_sample() + BF16_SLACK,
-                "{self}: backward without its forward"
-            );
-            kconv::weight_grad_bf16(&g, &self.input_bf16, &dy, &mut dwp);
+        if bf16 && !need_input_grad {
+            // The bf16 kernel applies the mask as it reads the gradient: no
+            // masked copy (the first layer's is the network's largest).
+            self.check_bf16_input(&g);
+            kconv::weight_grad_bf16(&g, &self.input_bf16, grad_output.data(), mask, &mut dwp);
+            self.unpack_weight_grad(&dwp);
+            return None;
+        }
+        let mut dy = grad_output.data().to_vec();
+        if let Some(m) = mask {
+            dy.par_iter_mut().zip(m.par_iter()).for_each(|(g, &y)| {
+                if y <= 0.0 {
+                    *g = 0.0;
+                }
+            });
+        }
+        if bf16 {
+            self.check_bf16_input(&g);
+            kconv::weight_grad_bf16(&g, &self.input_bf16, &dy, None, &mut dwp);
         } else {
             let x = if self.copies_input() {
                 &self.padded[..]
@@ -385,18 +412,7 @@ impl Layer for Conv2d {
             };
             kconv::weight_grad(self.isa, &g, x, &dy, &mut dwp);
         }
-        let (ci_n, co_n, k) = (self.cin, self.cout, self.k);
-        let dw = self.weight.grad.data_mut();
-        for co in 0..co_n {
-            for ci in 0..ci_n {
-                for kh in 0..k {
-                    for kw in 0..k {
-                        dw[((co * ci_n + ci) * k + kh) * k + kw] +=
-                            dwp[((kh * k + kw) * ci_n + ci) * co_n + co];
-                    }
-                }
-            }
-        }
+        self.unpack_weight_grad(&dwp);
         if !need_input_grad {
             return None;
         }
@@ -438,7 +454,61 @@ impl Layer for Conv2d {
     }
 }
 
+/// Adds to `db` the sum over every pixel of every sample of `dy` (zero where
+/// `mask` is not positive); per sample in parallel, the samples summed in
+/// order, so that the result does not depend on the threads.
+fn bias_grad(dy: &[f32], mask: Option<&[f32]>, sample: usize, db: &mut [f32]) {
+    let c = db.len();
+    let per_sample: Vec<Vec<f32>> = dy
+        .par_chunks(sample)
+        .enumerate()
+        .map(|(n, ds)| {
+            let mut acc = vec![0.0f32; c];
+            let ms = mask.map(|m| &m[n * sample..(n + 1) * sample]);
+            for (i, px) in ds.chunks_exact(c).enumerate() {
+                match ms {
+                    Some(m) => acc
+                        .iter_mut()
+                        .zip(px.iter().zip(&m[i * c..(i + 1) * c]))
+                        .for_each(|(a, (&v, &y))| *a += if y > 0.0 { v } else { 0.0 }),
+                    None => acc.iter_mut().zip(px).for_each(|(a, v)| *a += v),
+                }
+            }
+            acc
+        })
+        .collect();
+    for acc in per_sample {
+        db.iter_mut().zip(&acc).for_each(|(d, v)| *d += v);
+    }
+}
+
 impl Conv2d {
+    /// Panics unless the bf16 copy of the input that forward made is there.
+    fn check_bf16_input(&self, g: &Geom) {
+        assert_eq!(
+            self.input_bf16.len(),
+            g.n * g.in_sample() + BF16_SLACK,
+            "{self}: backward without its forward"
+        );
+    }
+
+    /// Adds the packed `[kh][kw][ci][co]` weight gradient to the parameter's,
+    /// in PyTorch's layout.
+    fn unpack_weight_grad(&mut self, dwp: &[f32]) {
+        let (ci_n, co_n, k) = (self.cin, self.cout, self.k);
+        let dw = self.weight.grad.data_mut();
+        for co in 0..co_n {
+            for ci in 0..ci_n {
+                for kh in 0..k {
+                    for kw in 0..k {
+                        dw[((co * ci_n + ci) * k + kh) * k + kw] +=
+                            dwp[((kh * k + kw) * ci_n + ci) * co_n + co];
+                    }
+                }
+            }
+        }
+    }
+
     /// Input gradient. For stride 1 it is the forward kernel run on the output
     /// gradient padded by `k-1`, with flipped, transposed weights, cropped by
     /// the layer's padding; other strides scatter with the portable loop.
