@@ -13,7 +13,7 @@ use mdqn_frames::Frame;
 pub enum Codec {
     /// Grey PNG (8 or 16 bits).
     Png,
-    /// Delta prefilter, then zstd level 3.
+    /// Delta prefilter, then zstd (level [`ZSTD_LEVEL`]).
     Zstd,
     /// Delta prefilter, then LZ4.
     Lz4,
@@ -106,17 +106,23 @@ fn unfilter(bytes: &[u8], w: usize, h: usize, bits: u8) -> Result<Vec<u16>, Code
     Ok(px)
 }
 
+/// zstd's level for frames and states. Level 1 (zstd's fast strategy)
+/// compressed a simulated day's frames and states slightly smaller than
+/// level 3 (151.1 against 151.9 MB, 54.8 against 57.3 MB for 300 steps)
+/// and its data-generation phase ran 10 % faster.
+pub const ZSTD_LEVEL: i32 = 1;
+
 /// Encodes a frame.
 pub fn encode(f: &Frame, codec: Codec) -> Vec<u8> {
     match codec {
         Codec::Png => mdqn_frames::encode_png(f).expect("PNG into memory"),
-        Codec::Zstd => zstd::bulk::compress(&prefilter(f), 3).expect("zstd into memory"),
+        Codec::Zstd => zstd::bulk::compress(&prefilter(f), ZSTD_LEVEL).expect("zstd into memory"),
         Codec::Lz4 => lz4_flex::compress_prepend_size(&prefilter(f)),
     }
 }
 
 /// Compresses an 8-bit plane of rows `width` wide (the replay memory's
-/// preprocessed states): the left-neighbour prefilter, then zstd level 3.
+/// preprocessed states): the left-neighbour prefilter, then zstd.
 pub fn encode_plane(plane: &[u8], width: usize) -> Vec<u8> {
     let mut delta = vec![0u8; plane.len()];
     for (d, row) in delta
@@ -129,7 +135,7 @@ pub fn encode_plane(plane: &[u8], width: usize) -> Vec<u8> {
             prev = p;
         }
     }
-    zstd::bulk::compress(&delta, 3).expect("zstd into memory")
+    zstd::bulk::compress(&delta, ZSTD_LEVEL).expect("zstd into memory")
 }
 
 /// Undoes [`encode_plane`]: exactly `len` bytes, rows `width` wide.
