@@ -343,6 +343,13 @@ fn pool_backward_matches_finite_differences_and_routes_to_the_max() {
     finite_difference_check(
         "pool",
         &mut pool,
+        Tensor::from_vec(&[2, 9, 8, 16], vals.clone()).unwrap(),
+        9,
+    );
+    // Overlapping windows (3×3, stride 2) add up where they share an input.
+    finite_difference_check(
+        "pool 3x3/2",
+        &mut MaxPool2d::new(3, 2),
         Tensor::from_vec(&[2, 9, 8, 16], vals).unwrap(),
         9,
     );

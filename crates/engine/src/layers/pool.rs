@@ -136,6 +136,23 @@ impl Layer for MaxPool2d {
                 for ph in 0..oh {
                     for pw in 0..ow {
                         let o = base + (ph * ow + pw) * c;
+                        let (g, a) = (&gy[o..o + c], &am[o..o + c]);
+                        if k == s {
+                            // Windows that do not overlap: each input
+                            // element gets its window's gradient or zero,
+                            // written once, a channel vector at a time.
+                            for kh in 0..k {
+                                for kw in 0..k {
+                                    let idx = (kh * k + kw) as u8;
+                                    let at = ((ph * s + kh) * w + pw * s + kw) * c;
+                                    for ((d, &gv), &av) in dxs[at..at + c].iter_mut().zip(g).zip(a)
+                                    {
+                                        *d = if av == idx { gv } else { 0.0 };
+                                    }
+                                }
+                            }
+                            continue;
+                        }
                         for ch in 0..c {
                             let a = am[o + ch] as usize;
                             let (kh, kw) = (a / k, a % k);
