@@ -385,38 +385,27 @@ impl Layer for Conv2d {
         );
         // Weight gradient, packed [kh][kw][ci][co], unpacked into PyTorch's layout.
         let mut dwp = vec![0.0; self.weight.value.len()];
-        if bf16 && !need_input_grad {
-            // The bf16 kernel applies the mask as it reads the gradient: no
-            // masked copy (the first layer's is the network's largest).
-            self.check_bf16_input(&g);
-            kconv::weight_grad_bf16(&g, &self.input_bf16, grad_output.data(), mask, &mut dwp);
-            self.unpack_weight_grad(&dwp);
-            return None;
-        }
-        let mut dy = grad_output.data().to_vec();
-        if let Some(m) = mask {
-            dy.par_iter_mut().zip(m.par_iter()).for_each(|(g, &y)| {
-                if y <= 0.0 {
-                    *g = 0.0;
-                }
-            });
-        }
+        // The bf16 kernels apply the mask as they read the gradient; the
+        // fp32 ones read a masked copy.
+        let mut masked = None;
         if bf16 {
             self.check_bf16_input(&g);
-            kconv::weight_grad_bf16(&g, &self.input_bf16, &dy, None, &mut dwp);
+            kconv::weight_grad_bf16(&g, &self.input_bf16, grad_output.data(), mask, &mut dwp);
         } else {
+            let dy = masked_copy(grad_output.data(), mask);
             let x = if self.copies_input() {
                 &self.padded[..]
             } else {
                 input.data()
             };
             kconv::weight_grad(self.isa, &g, x, &dy, &mut dwp);
+            masked = Some(dy);
         }
         self.unpack_weight_grad(&dwp);
         if !need_input_grad {
             return None;
         }
-        let dx = self.input_grad(&self.nhwc_dims(d), &g, &dy);
+        let dx = self.input_grad(&self.nhwc_dims(d), &g, grad_output.data(), mask, masked);
         if !self.input_nchw {
             return Some(dx);
         }
@@ -452,6 +441,56 @@ impl Layer for Conv2d {
     fn set_precision(&mut self, precision: Precision) {
         self.precision = precision;
     }
+}
+
+/// `dy`, zero where `mask` is given and not positive.
+fn masked_copy(dy: &[f32], mask: Option<&[f32]>) -> Vec<f32> {
+    let mut out = dy.to_vec();
+    if let Some(m) = mask {
+        out.par_iter_mut().zip(m.par_iter()).for_each(|(g, &y)| {
+            if y <= 0.0 {
+                *g = 0.0;
+            }
+        });
+    }
+    out
+}
+
+/// Copies `[n, h, w, c]` (zero where `mask` is given and not positive) into
+/// the middle of `[n, h+2p, w+2p, c]` zeros in bf16, with [`BF16_SLACK`]
+/// zeros after it.
+#[allow(clippy::too_many_arguments)]
+fn pad_masked_bf16(
+    x: &[f32],
+    mask: Option<&[f32]>,
+    n: usize,
+    h: usize,
+    w: usize,
+    c: usize,
+    p: usize,
+    out: &mut Vec<u16>,
+) {
+    let (ph, pw) = (h + 2 * p, w + 2 * p);
+    out.clear();
+    out.resize(n * ph * pw * c + BF16_SLACK, 0);
+    out[..n * ph * pw * c]
+        .par_chunks_mut(ph * pw * c)
+        .enumerate()
+        .for_each(|(s, o)| {
+            for r in 0..h {
+                let src = (s * h + r) * w * c;
+                let dst = ((r + p) * pw + p) * c;
+                let d = &mut o[dst..dst + w * c];
+                let xs = &x[src..src + w * c];
+                match mask {
+                    Some(m) => d
+                        .iter_mut()
+                        .zip(xs.iter().zip(&m[src..src + w * c]))
+                        .for_each(|(d, (&v, &y))| *d = if y > 0.0 { to_bf16(v) } else { 0 }),
+                    None => d.iter_mut().zip(xs).for_each(|(d, &v)| *d = to_bf16(v)),
+                }
+            }
+        });
 }
 
 /// Adds to `db` the sum over every pixel of every sample of `dy` (zero where
@@ -512,13 +551,21 @@ impl Conv2d {
     /// Input gradient. For stride 1 it is the forward kernel run on the output
     /// gradient padded by `k-1`, with flipped, transposed weights, cropped by
     /// the layer's padding; other strides scatter with the portable loop.
-    fn input_grad(&mut self, d: &[usize], g: &Geom, dy: &[f32]) -> Tensor {
+    ///
+    /// `dy` is the output gradient, zero where `mask` is given and not
+    /// positive; `masked` the same with the mask applied, if made already.
+    fn input_grad(
+        &mut self,
+        d: &[usize],
+        g: &Geom,
+        dy: &[f32],
+        mask: Option<&[f32]>,
+        masked: Option<Vec<f32>>,
+    ) -> Tensor {
         let (n, h, w) = (d[0], d[1], d[2]);
         let mut dx = Tensor::zeros(d);
         if self.stride == 1 {
             let e = self.k - 1;
-            let mut dyp = Vec::new();
-            pad_nhwc(dy, n, g.out_h, g.out_w, g.cout, e, &mut dyp);
             let gb = Geom::new(
                 n,
                 g.out_h + 2 * e,
@@ -534,19 +581,31 @@ impl Conv2d {
             let wf = self.packed.flip.as_ref().expect("packed above");
             let zero = vec![0.0; g.cin];
             let (hp, wp) = (gb.out_h, gb.out_w); // = padded input size
-            let mut full = vec![0.0; n * hp * wp * g.cin];
+            let p = self.pad;
+            // Without padding the full gradient is the input gradient.
+            let mut full = if p == 0 {
+                Vec::new()
+            } else {
+                vec![0.0; n * hp * wp * g.cin]
+            };
+            let out = if p == 0 { dx.data_mut() } else { &mut full[..] };
             if kconv::bf16_fits(self.isa, self.precision, &gb) {
                 if self.packed.flip_bf16.is_none() {
                     self.packed.flip_bf16 = Some(kconv::pack_bf16(&gb, wf));
                 }
                 let wb = self.packed.flip_bf16.as_ref().expect("packed above");
                 let mut dyb = Vec::new();
-                to_bf16_buf(&dyp, &mut dyb);
-                kconv::forward_bf16(&gb, &dyb, wb, &zero, false, &mut full);
+                pad_masked_bf16(dy, mask, n, g.out_h, g.out_w, g.cout, e, &mut dyb);
+                kconv::forward_bf16(&gb, &dyb, wb, &zero, false, out);
             } else {
-                kconv::forward(self.isa, &gb, &dyp, wf, &zero, false, &mut full);
+                let dy = masked.unwrap_or_else(|| masked_copy(dy, mask));
+                let mut dyp = Vec::new();
+                pad_nhwc(&dy, n, g.out_h, g.out_w, g.cout, e, &mut dyp);
+                kconv::forward(self.isa, &gb, &dyp, wf, &zero, false, out);
             }
-            let p = self.pad;
+            if p == 0 {
+                return dx;
+            }
             let c = g.cin;
             dx.data_mut()
                 .par_chunks_mut(h * w * c)
@@ -559,6 +618,7 @@ impl Conv2d {
                     }
                 });
         } else {
+            let dy = &masked.unwrap_or_else(|| masked_copy(dy, mask))[..];
             let wts = self.weight.value.data();
             let (k, s, p, ci_n, co_n) = (self.k, self.stride, self.pad, self.cin, self.cout);
             dx.data_mut()
