@@ -98,6 +98,11 @@ pub(crate) fn fits(g: &Geom) -> bool {
 /// `[kh][chunk of 32 taps][16 channels][16 tap pairs][16 channels][2]` in
 /// bf16, taps past `kc` zero.
 pub(crate) fn pack(g: &Geom, w: &[f32]) -> Vec<u16> {
+    pack_with(g, |tap, co| w[tap * g.cout + co])
+}
+
+/// [`pack`] of the weights `w(tap, co)`, `tap` running over `[kh][kc]`.
+pub(crate) fn pack_with(g: &Geom, w: impl Fn(usize, usize) -> f32) -> Vec<u16> {
     let (kc, cout) = (g.kc(), g.cout);
     let (nch, ncb) = (kc.div_ceil(K), cout / 16);
     let mut out = vec![0u16; g.k * nch * ncb * 512];
@@ -112,7 +117,7 @@ pub(crate) fn pack(g: &Geom, w: &[f32]) -> Vec<u16> {
                             continue;
                         }
                         for n in 0..16 {
-                            let v = w[(kh * kc + t) * cout + cb * 16 + n];
+                            let v = w(kh * kc + t, cb * 16 + n);
                             tile[(r * 16 + n) * 2 + j] = super::to_bf16(v);
                         }
                     }

@@ -156,6 +156,18 @@ pub(crate) fn pack_bf16(g: &Geom, w: &[f32]) -> Vec<u16> {
     unreachable!("no bf16 kernel on this architecture")
 }
 
+/// [`pack_bf16`] of the weights `w(tap, co)` (`tap` over `[kh][kw][ci]`),
+/// read where they are, in whatever layout.
+pub(crate) fn pack_bf16_with(g: &Geom, w: impl Fn(usize, usize) -> f32) -> Vec<u16> {
+    #[cfg(target_arch = "x86_64")]
+    return super::amx::pack_with(g, w);
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (g, w);
+        unreachable!("no bf16 kernel on this architecture")
+    }
+}
+
 /// [`forward`] with bf16 operands (the input as [`super::to_bf16_buf`]
 /// writes it, the weights from [`pack_bf16`]) and fp32 accumulation, where
 /// [`bf16_fits`].

@@ -60,7 +60,7 @@ impl Linear {
 }
 
 /// `y [n, m] = bias + x [n, k] · w`, `w` given `[k][m]` in the bf16 kernel's
-/// layout (`pack` makes it when absent).
+/// layout (packed from `value(k, m)` when absent).
 #[allow(clippy::too_many_arguments)]
 fn gemm_bf16(
     n: usize,
@@ -68,12 +68,12 @@ fn gemm_bf16(
     m: usize,
     x: &[f32],
     w: &mut Option<Vec<u16>>,
-    pack: impl FnOnce() -> Vec<f32>,
+    value: impl Fn(usize, usize) -> f32,
     bias: &[f32],
     y: &mut [f32],
 ) {
     let g = Linear::as_conv(n, k, m);
-    let w = w.get_or_insert_with(|| kconv::pack_bf16(&g, &pack()));
+    let w = w.get_or_insert_with(|| kconv::pack_bf16_with(&g, value));
     let mut xb = Vec::new();
     to_bf16_buf(x, &mut xb);
     kconv::forward_bf16(&g, &xb, w, bias, false, y);
@@ -129,18 +129,11 @@ impl Layer for Linear {
         let (i, o) = (self.inputs, self.outputs);
         let mut y = Tensor::zeros(&[n, o]);
         if kconv::bf16_fits(self.isa, self.precision, &Self::as_conv(n, i, o)) {
+            // Wᵀ [i][o], read from W [o][i] where it is.
             let w = self.weight.value.data();
-            let transpose = || {
-                let mut t = vec![0.0; i * o];
-                for (r, row) in w.chunks_exact(i).enumerate() {
-                    for (c, &v) in row.iter().enumerate() {
-                        t[c * o + r] = v;
-                    }
-                }
-                t
-            };
+            let wt = |r: usize, c: usize| w[c * i + r];
             let (x, b) = (input.data(), self.bias.value.data());
-            gemm_bf16(n, i, o, x, &mut self.fwd_bf16, transpose, b, y.data_mut());
+            gemm_bf16(n, i, o, x, &mut self.fwd_bf16, wt, b, y.data_mut());
             return y;
         }
         for row in y.data_mut().chunks_exact_mut(o) {
@@ -194,8 +187,8 @@ impl Layer for Linear {
         if kconv::bf16_fits(self.isa, self.precision, &Self::as_conv(n, o, i)) {
             let w = self.weight.value.data();
             let zero = vec![0.0; i];
-            let copy = || w.to_vec();
-            gemm_bf16(n, o, i, gy, &mut self.back_bf16, copy, &zero, dx.data_mut());
+            let at = |r: usize, c: usize| w[r * i + c];
+            gemm_bf16(n, o, i, gy, &mut self.back_bf16, at, &zero, dx.data_mut());
             return Some(dx);
         }
         sgemm(
