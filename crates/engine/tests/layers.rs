@@ -477,14 +477,21 @@ fn gradients_are_identical_on_any_number_of_threads() {
             .build()
             .unwrap()
             .install(|| {
-                let mut rng = ChaCha8Rng::seed_from_u64(4);
-                let mut conv = Conv2d::new(8, 16, 9, 3, 1, true).with_nchw_input();
-                randomise(&mut conv, &mut rng);
-                let x = random(&mut rng, &[5, 8, 60, 60], 1.0);
-                let y = conv.forward(&x);
-                let gy = random(&mut rng, y.dims(), 1.0);
-                conv.backward(&x, &y, &gy, false);
-                conv.params()[0].grad.clone()
+                // In each precision (bf16 runs the AMX kernels where the
+                // CPU has them).
+                [Precision::Fp32, Precision::Bf16].map(|p| {
+                    let mut rng = ChaCha8Rng::seed_from_u64(4);
+                    let mut conv = Conv2d::new(8, 16, 9, 3, 1, true)
+                        .with_nchw_input()
+                        .with_precision(p);
+                    randomise(&mut conv, &mut rng);
+                    let x = random(&mut rng, &[5, 8, 60, 60], 1.0);
+                    let y = conv.forward(&x);
+                    let gy = random(&mut rng, y.dims(), 1.0);
+                    conv.backward(&x, &y, &gy, false);
+                    let ps = conv.params();
+                    (ps[0].grad.clone(), ps[1].grad.clone())
+                })
             })
     };
     assert_eq!(grads(1), grads(2));
@@ -562,8 +569,8 @@ fn check_conv_bf16(c: &ConvCase, isa: Isa, relu: bool, nchw: bool) -> bool {
     let gy = random(&mut rng, &[c.n, c.cout, oh, ow], 1.0);
     let gyl = Tensor::from_vec(y.dims(), nchw_to_nhwc(gy.data(), c.n, c.cout, oh, ow)).unwrap();
     let dx = dx_nchw(conv.backward(&xl, &y, &gyl, true).unwrap());
-    // Without an input gradient (the network's first layer) the bf16 kernel
-    // masks the output gradient itself: the same parameter gradients.
+    // Without an input gradient (the network's first layer): no input
+    // gradient, and the same parameter gradients.
     let mut first = make(Precision::Bf16);
     {
         let mut ps = first.params_mut();
@@ -617,8 +624,9 @@ fn check_conv_bf16(c: &ConvCase, isa: Isa, relu: bool, nchw: bool) -> bool {
         1e-5,
     );
     // (Strided input gradients scatter in fp32; the network's only strided
-    // convolution is its first, which needs none.)
-    if c.s == 1 {
+    // convolution is its first, which needs none. The input gradient is a
+    // convolution into `cin` channels: bf16 where those fill tiles.)
+    if c.s == 1 && c.cin % 16 == 0 {
         assert_close(&name("dx, rounded operands"), &dx, &rdx, 1e-5);
     }
     true
@@ -698,6 +706,38 @@ fn conv_in_bf16_is_within_bf16_tolerance_of_the_fp32_reference() {
             k: 3,
             s: 2,
             p: 1,
+        },
+        // Kernel rows of 12, 24 and 64 taps (one, two and four tap blocks
+        // of the weight gradient); an odd number of output rows at stride 2.
+        ConvCase {
+            n: 2,
+            cin: 4,
+            cout: 16,
+            h: 13,
+            w: 10,
+            k: 3,
+            s: 2,
+            p: 1,
+        },
+        ConvCase {
+            n: 1,
+            cin: 8,
+            cout: 16,
+            h: 8,
+            w: 21,
+            k: 3,
+            s: 1,
+            p: 0,
+        },
+        ConvCase {
+            n: 2,
+            cin: 16,
+            cout: 32,
+            h: 9,
+            w: 9,
+            k: 4,
+            s: 1,
+            p: 0,
         },
     ];
     for isa in supported_isas() {

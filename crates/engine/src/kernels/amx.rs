@@ -2,11 +2,12 @@
 //!
 //! The tile instructions have no stable intrinsics, so each is one `asm!`
 //! line with its tile registers written out. A task loads the tile
-//! configuration, runs its output rows and releases the tiles. Tiles:
-//! `tmm0..3` accumulators (pixel block p, channel block c at `2p + c`),
-//! `tmm4..5` input blocks (16 pixels × 32 taps, read from the padded image
-//! with the pixel distance as row stride), `tmm6..7` weight blocks
-//! (32 taps × 16 channels in the pairs layout `TDPBF16PS` wants).
+//! configuration, runs its output rows and releases the tiles. Forward
+//! tiles: `tmm0..3` accumulators (pixel block p, channel block c at
+//! `2p + c`), `tmm4..5` input blocks (16 pixels × 32 taps, read from the
+//! padded image with the pixel distance as row stride), `tmm6..7` weight
+//! blocks (32 taps × 16 channels in the pairs layout `TDPBF16PS` wants).
+//! The weight gradient's are in [`weight_grad`].
 
 use std::arch::asm;
 use std::sync::OnceLock;

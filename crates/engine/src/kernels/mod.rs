@@ -15,9 +15,11 @@
 //! bf16 operands and accumulate in fp32 on AMX tiles (`TDPBF16PS`), where
 //! the CPU has them: 16 output pixels × 16 output channels per tile, 32 taps
 //! per instruction, the input tile read straight from the padded bf16 image
-//! with the pixel distance as the tile's row stride (no im2col). Elsewhere
-//! bf16 runs the fp32 kernels. Weight gradients, their reduction and the
-//! optimiser stay fp32.
+//! with the pixel distance as the tile's row stride (no im2col); so do the
+//! convolutions' weight gradients, from a copy of the bf16 input with each
+//! element paired with one a few rows below (see `amx::weight_grad`). Elsewhere bf16
+//! runs the fp32 kernels. The linear layers' weight gradients, every sum
+//! over the batch and the optimiser stay fp32.
 
 use std::sync::OnceLock;
 

@@ -52,10 +52,15 @@ pub struct Conv2d {
     precision: Precision,
     weight: Param,
     bias: Param,
-    /// The zero-padded input of the last forward (only when `pad > 0`).
+    /// The zero-padded channels-last input of the last forward in fp32
+    /// (fp32 kernels, when the input is copied, see `copies_input`).
     padded: Vec<f32>,
-    /// The last forward's input in bf16 (bf16 kernels only).
+    /// The last forward's input in bf16, padded and channels-last, as the
+    /// bf16 kernels read it in forward and again for the weight gradient.
     input_bf16: Vec<u16>,
+    /// The last forward's input dimensions and whether it ran in bf16: the
+    /// buffers above belong to it, and backward checks that it follows it.
+    last_forward: Option<(Vec<usize>, bool)>,
     packed: Packed,
 }
 
@@ -77,6 +82,7 @@ impl Conv2d {
             bias: Param::new("bias", Tensor::zeros(&[cout])),
             padded: Vec::new(),
             input_bf16: Vec::new(),
+            last_forward: None,
             packed: Packed::default(),
         }
     }
@@ -288,6 +294,7 @@ impl Layer for Conv2d {
             self.packed.fwd_bf16 = Some(w);
         }
         let mut y = Tensor::zeros(&[g.n, g.out_h, g.out_w, g.cout]);
+        self.last_forward = Some((d.to_vec(), bf16));
         if bf16 {
             // The bf16 kernels read (and the weight gradient reads again)
             // only the bf16 copy: from the network's NCHW input it is made
@@ -306,16 +313,17 @@ impl Layer for Conv2d {
                     &mut self.input_bf16,
                 );
             } else if self.pad > 0 {
-                pad_nhwc(
+                let [n, h, w, c] = [d[0], d[1], d[2], d[3]];
+                pad_to_bf16(
                     input.data(),
-                    d[0],
-                    d[1],
-                    d[2],
-                    d[3],
+                    None,
+                    n,
+                    h,
+                    w,
+                    c,
                     self.pad,
-                    &mut self.padded,
+                    &mut self.input_bf16,
                 );
-                to_bf16_buf(&self.padded, &mut self.input_bf16);
             } else {
                 to_bf16_buf(input.data(), &mut self.input_bf16);
             }
@@ -375,6 +383,7 @@ impl Layer for Conv2d {
         let g = self.geom(d);
         let bf16 = kconv::bf16_fits(self.isa, self.precision, &g);
         // The ReLU's mask: where the output is not positive, no gradient.
+        self.check_last_forward(d, bf16);
         let mask = self.relu.then(|| output.data());
         // Bias gradient: the masked output gradient summed over every pixel.
         bias_grad(
@@ -389,7 +398,6 @@ impl Layer for Conv2d {
         // fp32 ones read a masked copy.
         let mut masked = None;
         if bf16 {
-            self.check_bf16_input(&g);
             kconv::weight_grad_bf16(&g, &self.input_bf16, grad_output.data(), mask, &mut dwp);
         } else {
             let dy = masked_copy(grad_output.data(), mask);
@@ -460,7 +468,7 @@ fn masked_copy(dy: &[f32], mask: Option<&[f32]>) -> Vec<f32> {
 /// the middle of `[n, h+2p, w+2p, c]` zeros in bf16, with [`BF16_SLACK`]
 /// zeros after it.
 #[allow(clippy::too_many_arguments)]
-fn pad_masked_bf16(
+fn pad_to_bf16(
     x: &[f32],
     mask: Option<&[f32]>,
     n: usize,
@@ -522,12 +530,15 @@ fn bias_grad(dy: &[f32], mask: Option<&[f32]>, sample: usize, db: &mut [f32]) {
 }
 
 impl Conv2d {
-    /// Panics unless the bf16 copy of the input that forward made is there.
-    fn check_bf16_input(&self, g: &Geom) {
+    /// Panics unless the last forward had input of these dimensions and
+    /// ran in this precision: backward reads the copies of its input that
+    /// forward kept (the `Layer` contract: backward gets forward's input).
+    fn check_last_forward(&self, d: &[usize], bf16: bool) {
+        let ran = self.last_forward.as_ref().map(|(dims, b)| (&dims[..], *b));
         assert_eq!(
-            self.input_bf16.len(),
-            g.n * g.in_sample() + BF16_SLACK,
-            "{self}: backward without its forward"
+            ran,
+            Some((d, bf16)),
+            "{self}: backward must follow the forward of the same input, in the same precision"
         );
     }
 
@@ -595,7 +606,7 @@ impl Conv2d {
                 }
                 let wb = self.packed.flip_bf16.as_ref().expect("packed above");
                 let mut dyb = Vec::new();
-                pad_masked_bf16(dy, mask, n, g.out_h, g.out_w, g.cout, e, &mut dyb);
+                pad_to_bf16(dy, mask, n, g.out_h, g.out_w, g.cout, e, &mut dyb);
                 kconv::forward_bf16(&gb, &dyb, wb, &zero, false, out);
             } else {
                 let dy = masked.unwrap_or_else(|| masked_copy(dy, mask));
