@@ -626,7 +626,7 @@ fn check_conv_bf16(c: &ConvCase, isa: Isa, relu: bool, nchw: bool) -> bool {
     // (Strided input gradients scatter in fp32; the network's only strided
     // convolution is its first, which needs none. The input gradient is a
     // convolution into `cin` channels: bf16 where those fill tiles.)
-    if c.s == 1 && c.cin % 16 == 0 {
+    if c.s == 1 && c.cin.is_multiple_of(16) {
         assert_close(&name("dx, rounded operands"), &dx, &rdx, 1e-5);
     }
     true
