@@ -30,6 +30,15 @@ fn nchw_to_nhwc(x: &[f32], n: usize, c: usize, h: usize, w: usize) -> Vec<f32> {
     y
 }
 
+/// The case's NCHW input `x` as a layer takes it: as it is, or channels-last.
+fn input_in_layout(c: &ConvCase, x: &Tensor, nchw: bool) -> Tensor {
+    if nchw {
+        return x.clone();
+    }
+    let data = nchw_to_nhwc(x.data(), c.n, c.cin, c.h, c.w);
+    Tensor::from_vec(&[c.n, c.h, c.w, c.cin], data).unwrap()
+}
+
 #[derive(Clone, Copy)]
 struct ConvCase {
     n: usize,
@@ -142,15 +151,7 @@ fn check_conv_layout(c: &ConvCase, isa: Isa, nchw: bool) {
         let ps = conv.params();
         (ps[0].value.data().to_vec(), ps[1].value.data().to_vec())
     };
-    let xl = if nchw {
-        x.clone()
-    } else {
-        Tensor::from_vec(
-            &[c.n, c.h, c.w, c.cin],
-            nchw_to_nhwc(x.data(), c.n, c.cin, c.h, c.w),
-        )
-        .unwrap()
-    };
+    let xl = input_in_layout(c, &x, nchw);
     let y = conv.forward(&xl);
     let (oh, ow) = (y.dims()[1], y.dims()[2]);
     let gy = random(&mut rng, &[c.n, c.cout, oh, ow], 1.0);
@@ -532,15 +533,7 @@ fn check_conv_bf16(c: &ConvCase, isa: Isa, relu: bool, nchw: bool) -> bool {
         }
     };
     // The layer's input and input gradient in its layout, the reference's NCHW.
-    let xl = if nchw {
-        x.clone()
-    } else {
-        Tensor::from_vec(
-            &[c.n, c.h, c.w, c.cin],
-            nchw_to_nhwc(x.data(), c.n, c.cin, c.h, c.w),
-        )
-        .unwrap()
-    };
+    let xl = input_in_layout(c, &x, nchw);
     let dx_nchw = |dx: Tensor| {
         if nchw {
             return dx.into_vec();

@@ -95,14 +95,9 @@ pub(crate) fn fits(g: &Geom) -> bool {
     g.cout.is_multiple_of(16) && g.out_w > 0
 }
 
-/// Weights packed `[kh][kc][cout]` (fp32) as the kernel reads them:
-/// `[kh][chunk of 32 taps][16 channels][16 tap pairs][16 channels][2]` in
-/// bf16, taps past `kc` zero.
-pub(crate) fn pack(g: &Geom, w: &[f32]) -> Vec<u16> {
-    pack_with(g, |tap, co| w[tap * g.cout + co])
-}
-
-/// [`pack`] of the weights `w(tap, co)`, `tap` running over `[kh][kc]`.
+/// The weights `w(tap, co)` (`tap` running over `[kh][kc]`) as the kernel
+/// reads them: `[kh][chunk of 32 taps][16 channels][16 tap pairs][16
+/// channels][2]` in bf16, taps past `kc` zero.
 pub(crate) fn pack_with(g: &Geom, w: impl Fn(usize, usize) -> f32) -> Vec<u16> {
     let (kc, cout) = (g.kc(), g.cout);
     let (nch, ncb) = (kc.div_ceil(K), cout / 16);
@@ -368,7 +363,7 @@ pub(crate) fn weight_grad(g: &Geom, x: &[u16], dy: &[f32], mask: Option<&[f32]>,
                     let (qc, q) = (ow / 16, ow % 16);
                     let px = (oh * g.out_w + ow) * cout;
                     let src = &dys[px..][..cout];
-                    let keep = |c: usize| ms.is_none_or(|m| m[px + c] > 0.0);
+                    let keep = |c: usize| ms.is_none_or(|m| super::relu_passes(m[px + c]));
                     for cb in 0..ncb {
                         let tile = &mut at[((j * nq + qc) * ncb + cb) * 512..][..512];
                         for co in 0..16 {

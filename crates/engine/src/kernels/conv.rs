@@ -150,10 +150,7 @@ pub(crate) fn bf16_fits(isa: Isa, precision: super::Precision, g: &Geom) -> bool
 /// Weights packed `[kh][kw][ci][co]` (fp32), as the bf16 kernel reads them.
 pub(crate) fn pack_bf16(g: &Geom, w: &[f32]) -> Vec<u16> {
     assert_eq!(w.len(), g.k * g.kc() * g.cout);
-    #[cfg(target_arch = "x86_64")]
-    return super::amx::pack(g, w);
-    #[cfg(not(target_arch = "x86_64"))]
-    unreachable!("no bf16 kernel on this architecture")
+    pack_bf16_with(g, |tap, co| w[tap * g.cout + co])
 }
 
 /// [`pack_bf16`] of the weights `w(tap, co)` (`tap` over `[kh][kw][ci]`),

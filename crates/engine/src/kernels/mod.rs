@@ -173,13 +173,19 @@ impl std::fmt::Display for Isa {
 }
 
 /// `x` rounded to the nearest bf16 (ties to even), as its 16 bits.
-#[inline]
 pub fn to_bf16(x: f32) -> u16 {
     let b = x.to_bits();
-    let rounded = b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16;
-    // A select, not a branch, so that loops of it vectorise.
-    let quiet_nan = (b >> 16) | 0x40;
-    (if x.is_nan() { quiet_nan } else { rounded }) as u16
+    if x.is_nan() {
+        return ((b >> 16) | 0x40) as u16;
+    }
+    (b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16) as u16
+}
+
+/// Whether a ReLU whose output is `y` passes its gradient back (it does not
+/// where `y <= 0`). Every layer that masks a gradient by it asks here.
+#[inline]
+pub(crate) fn relu_passes(y: f32) -> bool {
+    y > 0.0 || y.is_nan()
 }
 
 /// The value of a bf16.

@@ -5,7 +5,7 @@ use std::fmt;
 use rayon::prelude::*;
 
 use crate::kernels::conv::{self as kconv, Geom};
-use crate::kernels::{to_bf16, to_bf16_buf, Isa, Precision, BF16_SLACK};
+use crate::kernels::{relu_passes, to_bf16, to_bf16_buf, Isa, Precision, BF16_SLACK};
 use crate::{Layer, Param, Tensor};
 
 /// Weights in the kernels' layouts, made when first needed after the
@@ -237,26 +237,50 @@ fn frames8_to_bf16(rows: &[&[f32]; 8], out: &mut [u16]) -> usize {
     0
 }
 
-/// Copies `[n, h, w, c]` into the middle of `[n, h+2p, w+2p, c]` zeros.
-pub(crate) fn pad_nhwc(
+/// Copies `[n, h, w, c]` into the middle of `[n, h+2p, w+2p, c]` zeros,
+/// each value converted by `conv` (the identity, or rounding to bf16) and
+/// zero where `mask` is given and the ReLU passes no gradient
+/// ([`relu_passes`]); `out` is resized to the padded length plus `slack`
+/// zeros.
+#[allow(clippy::too_many_arguments)]
+fn pad_nhwc<T: Copy + Default + Send + Sync>(
     x: &[f32],
+    mask: Option<&[f32]>,
     n: usize,
     h: usize,
     w: usize,
     c: usize,
     p: usize,
-    out: &mut Vec<f32>,
+    slack: usize,
+    conv: impl Fn(f32) -> T + Sync,
+    out: &mut Vec<T>,
 ) {
     let (ph, pw) = (h + 2 * p, w + 2 * p);
+    let len = n * ph * pw * c;
     out.clear();
-    out.resize(n * ph * pw * c, 0.0);
-    out.par_chunks_mut(ph * pw * c)
+    out.resize(len + slack, T::default());
+    out[..len]
+        .par_chunks_mut(ph * pw * c)
         .enumerate()
         .for_each(|(s, o)| {
-            let xs = &x[s * h * w * c..(s + 1) * h * w * c];
             for r in 0..h {
+                let src = (s * h + r) * w * c;
                 let dst = ((r + p) * pw + p) * c;
-                o[dst..dst + w * c].copy_from_slice(&xs[r * w * c..(r + 1) * w * c]);
+                let d = &mut o[dst..dst + w * c];
+                let xs = &x[src..src + w * c];
+                match mask {
+                    Some(m) => d
+                        .iter_mut()
+                        .zip(xs.iter().zip(&m[src..src + w * c]))
+                        .for_each(|(d, (&v, &y))| {
+                            *d = if relu_passes(y) {
+                                conv(v)
+                            } else {
+                                T::default()
+                            }
+                        }),
+                    None => d.iter_mut().zip(xs).for_each(|(d, &v)| *d = conv(v)),
+                }
             }
         });
 }
@@ -314,14 +338,17 @@ impl Layer for Conv2d {
                 );
             } else if self.pad > 0 {
                 let [n, h, w, c] = [d[0], d[1], d[2], d[3]];
-                pad_to_bf16(
-                    input.data(),
+                let (x, p) = (input.data(), self.pad);
+                pad_nhwc(
+                    x,
                     None,
                     n,
                     h,
                     w,
                     c,
-                    self.pad,
+                    p,
+                    BF16_SLACK,
+                    to_bf16,
                     &mut self.input_bf16,
                 );
             } else {
@@ -353,7 +380,19 @@ impl Layer for Conv2d {
                     &mut padded,
                 );
             } else {
-                pad_nhwc(input.data(), d[0], d[1], d[2], d[3], self.pad, &mut padded);
+                let [n, h, w, c] = [d[0], d[1], d[2], d[3]];
+                pad_nhwc(
+                    input.data(),
+                    None,
+                    n,
+                    h,
+                    w,
+                    c,
+                    self.pad,
+                    0,
+                    |v| v,
+                    &mut padded,
+                );
             }
             self.padded = padded;
             &self.padded[..]
@@ -382,8 +421,8 @@ impl Layer for Conv2d {
         let d = input.dims();
         let g = self.geom(d);
         let bf16 = kconv::bf16_fits(self.isa, self.precision, &g);
-        // The ReLU's mask: where the output is not positive, no gradient.
         self.check_last_forward(d, bf16);
+        // The ReLU's mask: where the output is not positive, no gradient.
         let mask = self.relu.then(|| output.data());
         // Bias gradient: the masked output gradient summed over every pixel.
         bias_grad(
@@ -451,12 +490,12 @@ impl Layer for Conv2d {
     }
 }
 
-/// `dy`, zero where `mask` is given and not positive.
+/// `dy`, zero where `mask` is given and the ReLU passes no gradient.
 fn masked_copy(dy: &[f32], mask: Option<&[f32]>) -> Vec<f32> {
     let mut out = dy.to_vec();
     if let Some(m) = mask {
         out.par_iter_mut().zip(m.par_iter()).for_each(|(g, &y)| {
-            if y <= 0.0 {
+            if !relu_passes(y) {
                 *g = 0.0;
             }
         });
@@ -464,45 +503,8 @@ fn masked_copy(dy: &[f32], mask: Option<&[f32]>) -> Vec<f32> {
     out
 }
 
-/// Copies `[n, h, w, c]` (zero where `mask` is given and not positive) into
-/// the middle of `[n, h+2p, w+2p, c]` zeros in bf16, with [`BF16_SLACK`]
-/// zeros after it.
-#[allow(clippy::too_many_arguments)]
-fn pad_to_bf16(
-    x: &[f32],
-    mask: Option<&[f32]>,
-    n: usize,
-    h: usize,
-    w: usize,
-    c: usize,
-    p: usize,
-    out: &mut Vec<u16>,
-) {
-    let (ph, pw) = (h + 2 * p, w + 2 * p);
-    out.clear();
-    out.resize(n * ph * pw * c + BF16_SLACK, 0);
-    out[..n * ph * pw * c]
-        .par_chunks_mut(ph * pw * c)
-        .enumerate()
-        .for_each(|(s, o)| {
-            for r in 0..h {
-                let src = (s * h + r) * w * c;
-                let dst = ((r + p) * pw + p) * c;
-                let d = &mut o[dst..dst + w * c];
-                let xs = &x[src..src + w * c];
-                match mask {
-                    Some(m) => d
-                        .iter_mut()
-                        .zip(xs.iter().zip(&m[src..src + w * c]))
-                        .for_each(|(d, (&v, &y))| *d = if y > 0.0 { to_bf16(v) } else { 0 }),
-                    None => d.iter_mut().zip(xs).for_each(|(d, &v)| *d = to_bf16(v)),
-                }
-            }
-        });
-}
-
 /// Adds to `db` the sum over every pixel of every sample of `dy` (zero where
-/// `mask` is not positive); per sample in parallel, the samples summed in
+/// `mask` is given and the ReLU passes no gradient); per sample in parallel, the samples summed in
 /// order, so that the result does not depend on the threads.
 fn bias_grad(dy: &[f32], mask: Option<&[f32]>, sample: usize, db: &mut [f32]) {
     let c = db.len();
@@ -517,7 +519,7 @@ fn bias_grad(dy: &[f32], mask: Option<&[f32]>, sample: usize, db: &mut [f32]) {
                     Some(m) => acc
                         .iter_mut()
                         .zip(px.iter().zip(&m[i * c..(i + 1) * c]))
-                        .for_each(|(a, (&v, &y))| *a += if y > 0.0 { v } else { 0.0 }),
+                        .for_each(|(a, (&v, &y))| *a += if relu_passes(y) { v } else { 0.0 }),
                     None => acc.iter_mut().zip(px).for_each(|(a, v)| *a += v),
                 }
             }
@@ -606,12 +608,24 @@ impl Conv2d {
                 }
                 let wb = self.packed.flip_bf16.as_ref().expect("packed above");
                 let mut dyb = Vec::new();
-                pad_to_bf16(dy, mask, n, g.out_h, g.out_w, g.cout, e, &mut dyb);
+                let (oh, ow, co) = (g.out_h, g.out_w, g.cout);
+                pad_nhwc(dy, mask, n, oh, ow, co, e, BF16_SLACK, to_bf16, &mut dyb);
                 kconv::forward_bf16(&gb, &dyb, wb, &zero, false, out);
             } else {
                 let dy = masked.unwrap_or_else(|| masked_copy(dy, mask));
                 let mut dyp = Vec::new();
-                pad_nhwc(&dy, n, g.out_h, g.out_w, g.cout, e, &mut dyp);
+                pad_nhwc(
+                    &dy,
+                    None,
+                    n,
+                    g.out_h,
+                    g.out_w,
+                    g.cout,
+                    e,
+                    0,
+                    |v| v,
+                    &mut dyp,
+                );
                 kconv::forward(self.isa, &gb, &dyp, wf, &zero, false, out);
             }
             if p == 0 {

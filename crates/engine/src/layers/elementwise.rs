@@ -4,6 +4,7 @@ use std::fmt;
 
 use rayon::prelude::*;
 
+use crate::kernels::relu_passes;
 use crate::{Layer, Tensor};
 
 /// `nn.ReLU`: `max(0, x)`, any shape.
@@ -36,7 +37,7 @@ impl Layer for Relu {
             .iter_mut()
             .zip(output.data())
             .for_each(|(g, &y)| {
-                if y <= 0.0 {
+                if !relu_passes(y) {
                     *g = 0.0;
                 }
             });
