@@ -39,6 +39,11 @@ section!(Motion {
     approach_distance_min: f64,
     approach_distance_max: f64,
     phone_distance_min: f64,
+    phone_distance_max: f64,
+    photo_distance_min: f64,
+    photo_distance_max: f64,
+    talk_distance_min: f64,
+    talk_distance_max: f64,
     turn_rate: f64
 });
 section!(Attention {
@@ -76,7 +81,9 @@ section!(Activities {
     photo_min: f64,
     photo_max: f64,
     phone_talk_min: f64,
-    phone_talk_max: f64
+    phone_talk_max: f64,
+    laptop_min: f64,
+    laptop_max: f64
 });
 section!(ActionTimes {
     frames_at: FramesAt,
@@ -153,8 +160,7 @@ impl Behaviour {
     }
 
     /// Refuses values the model cannot run with: chances outside 0…1, and
-    /// a phone distance past the farthest callers stand
-    /// ([`crate::world::PHONE_DISTANCE_MAX`]).
+    /// spans of time or distance that are empty or infinite.
     pub fn check(&self) -> Result<(), String> {
         let chances = [
             ("arrivals.group_chance", self.arrivals.group_chance),
@@ -174,29 +180,39 @@ impl Behaviour {
                 return Err(format!("{name} = {v} is a chance: it must lie in 0…1"));
             }
         }
-        let a = &self.activities;
+        let (a, m) = (&self.activities, &self.motion);
         let spans = [
-            ("approach", a.approach_min, a.approach_max),
-            ("photo", a.photo_min, a.photo_max),
-            ("phone_talk", a.phone_talk_min, a.phone_talk_max),
+            ("activities.approach", a.approach_min, a.approach_max),
+            ("activities.photo", a.photo_min, a.photo_max),
+            ("activities.phone_talk", a.phone_talk_min, a.phone_talk_max),
+            ("activities.laptop", a.laptop_min, a.laptop_max),
+            (
+                "motion.photo_distance",
+                m.photo_distance_min,
+                m.photo_distance_max,
+            ),
+            (
+                "motion.talk_distance",
+                m.talk_distance_min,
+                m.talk_distance_max,
+            ),
         ];
         for (name, min, max) in spans {
             // Drawn in f32: the check is of what will be drawn.
             let (lo, hi) = (min as f32, max as f32);
             if !(0.0 < lo && lo < hi && hi.is_finite()) {
                 return Err(format!(
-                    "activities.{name}_min = {min} and activities.{name}_max = {max}: \
-                     seconds, with 0 < min < max, both finite"
+                    "{name}_min = {min} and {name}_max = {max}: \
+                     0 < min < max, both finite"
                 ));
             }
         }
-        let (d, max) = (
-            self.motion.phone_distance_min,
-            crate::world::PHONE_DISTANCE_MAX as f64,
-        );
-        if !(0.0..max).contains(&d) {
+        let (lo, hi) = (m.phone_distance_min as f32, m.phone_distance_max as f32);
+        if !(0.0 <= lo && lo < hi && hi.is_finite()) {
             return Err(format!(
-                "motion.phone_distance_min = {d} must lie in 0…{max} (metres)"
+                "motion.phone_distance_min = {} and motion.phone_distance_max = {}: \
+                 metres, with 0 ≤ min < max, both finite",
+                m.phone_distance_min, m.phone_distance_max
             ));
         }
         Ok(())

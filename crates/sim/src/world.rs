@@ -32,8 +32,12 @@ pub const DT: f32 = 0.1;
 pub const HEAD_YAW_MAX: f32 = 2.0857; // 119.5°
 /// How far a wait turns the head either way (34°).
 pub const WAIT_YAW: f32 = 0.6;
-/// The farthest from the robot (m) that people on the phone stop.
-pub const PHONE_DISTANCE_MAX: f32 = 5.5;
+/// A span of the behaviour file (f64) as it is drawn (f32); `check` has
+/// refused empty ones.
+fn span(min: f64, max: f64) -> std::ops::Range<f32> {
+    (min as f32)..(max as f32)
+}
+
 /// Pepper's head pitch range (down positive in NAOqi; here up positive).
 pub const HEAD_PITCH: [f32; 2] = [-0.637, 0.706];
 
@@ -229,7 +233,7 @@ impl World {
                 p.group = Some(gid);
             }
             if intention == Intention::WorkLaptop {
-                p.timer = rng.random_range(60.0..400.0);
+                p.timer = rng.random_range(span(b.activities.laptop_min, b.activities.laptop_max));
             }
             self.add_person(p);
         }
@@ -262,7 +266,11 @@ impl World {
                 b.motion.approach_distance_min as f32,
                 b.motion.approach_distance_max as f32,
             ),
-            Intention::Photo => Self::spot_in_front(rng, 1.0, 1.9),
+            Intention::Photo => Self::spot_in_front(
+                rng,
+                b.motion.photo_distance_min as f32,
+                b.motion.photo_distance_max as f32,
+            ),
             Intention::Engaged => Self::spot_in_front(
                 rng,
                 b.motion.stop_distance_min as f32,
@@ -274,9 +282,15 @@ impl World {
             }
             Intention::Phone => [
                 rng.random_range(-2.0..2.0),
-                rng.random_range(b.motion.phone_distance_min as f32..PHONE_DISTANCE_MAX),
+                rng.random_range(span(
+                    b.motion.phone_distance_min,
+                    b.motion.phone_distance_max,
+                )),
             ],
-            Intention::Talk => [rng.random_range(-2.0..2.0), rng.random_range(2.5..5.5)],
+            Intention::Talk => [
+                rng.random_range(-2.0..2.0),
+                rng.random_range(span(b.motion.talk_distance_min, b.motion.talk_distance_max)),
+            ],
         }
     }
 
@@ -471,7 +485,6 @@ impl World {
             | Intention::WorkLaptop => {
                 if p.timer <= 0.0 && !p.sitting && intention != Intention::Engaged {
                     let a = &b.activities;
-                    let span = |min: f64, max: f64| (min as f32)..(max as f32);
                     p.timer = match intention {
                         Intention::Approach => {
                             rng.random_range(span(a.approach_min, a.approach_max))

@@ -349,45 +349,66 @@ fn behaviour_files_override_and_errors_name_the_file() {
     std::fs::write(&p, "[activities]\nphoto_max = inf\n").unwrap();
     let e = Behaviour::from_file(&p).unwrap_err().to_string();
     assert!(e.contains("activities.photo_max = inf"), "{e}");
+    std::fs::write(&p, "[motion]\ntalk_distance_max = 2.0\n").unwrap();
+    let e = Behaviour::from_file(&p).unwrap_err().to_string();
+    assert!(e.contains("motion.talk_distance_max = 2"), "{e}");
+    std::fs::write(&p, "[motion]\nphone_distance_max = 0.5\n").unwrap();
+    let e = Behaviour::from_file(&p).unwrap_err().to_string();
+    assert!(e.contains("motion.phone_distance_max = 0.5"), "{e}");
     assert_eq!(Behaviour::default().check(), Ok(()));
 }
 
-#[test]
-fn people_take_pictures_for_as_long_as_the_behaviour_says() {
-    let mut b = Behaviour::default();
+/// For 20 arrivals of people who all come for `intention`, alone, the
+/// seconds each holds `hands` before leaving.
+fn seconds_holding(b: &Behaviour, intention: Intention, hands: Hands) -> Vec<f32> {
+    let mut b = b.clone();
     let i = &mut b.intentions;
-    (
-        i.pass_by,
-        i.approach,
-        i.work_laptop,
-        i.carry,
-        i.phone,
-        i.talk,
-    ) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
-    i.photo = 1.0;
+    for (w, k) in [
+        (&mut i.pass_by, Intention::PassBy),
+        (&mut i.approach, Intention::Approach),
+        (&mut i.work_laptop, Intention::WorkLaptop),
+        (&mut i.carry, Intention::Carry),
+        (&mut i.phone, Intention::Phone),
+        (&mut i.photo, Intention::Photo),
+        (&mut i.talk, Intention::Talk),
+    ] {
+        *w = if k == intention { 1.0 } else { 0.0 };
+    }
     b.arrivals.group_chance = 0.0;
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    (0..20)
+        .map(|_| {
+            let mut w = World::new(Place::new(PlaceKind::CommonRoom), 12.0);
+            w.arrivals = false;
+            w.spawn(&mut rng, &b);
+            let mut held = 0.0;
+            for _ in 0..6000 {
+                w.tick(&mut rng, &b);
+                let p = &w.people[0];
+                if p.gone || p.intention == Intention::Leave {
+                    break;
+                }
+                if p.hands == hands {
+                    held += mdqn_sim::world::DT;
+                }
+            }
+            held
+        })
+        .collect()
+}
+
+#[test]
+fn people_take_pictures_and_work_for_as_long_as_the_behaviour_says() {
+    let mut b = Behaviour::default();
     b.activities.photo_min = 20.0;
     b.activities.photo_max = 25.0;
-    let mut rng = ChaCha8Rng::seed_from_u64(5);
-    for _ in 0..20 {
-        let mut w = World::new(Place::new(PlaceKind::CommonRoom), 12.0);
-        w.arrivals = false;
-        w.spawn(&mut rng, &b);
-        let mut camera_up = 0.0;
-        for _ in 0..3000 {
-            w.tick(&mut rng, &b);
-            let p = &w.people[0];
-            if p.gone || p.intention == Intention::Leave {
-                break;
-            }
-            if p.hands == Hands::Camera {
-                camera_up += mdqn_sim::world::DT;
-            }
-        }
-        assert!(
-            (19.9..25.2).contains(&camera_up),
-            "camera up for {camera_up} s"
-        );
+    b.activities.laptop_min = 30.0;
+    b.activities.laptop_max = 40.0;
+    for s in seconds_holding(&b, Intention::Photo, Hands::Camera) {
+        assert!((19.9..25.2).contains(&s), "camera up for {s} s");
+    }
+    for s in seconds_holding(&b, Intention::WorkLaptop, Hands::Laptop) {
+        assert!((29.9..40.2).contains(&s), "at the laptop for {s} s");
     }
 }
 
