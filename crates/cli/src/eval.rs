@@ -268,11 +268,16 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         warn_if_chosen_on_test(set_name, validation.is_some());
         let out = args.out.as_deref().unwrap_or(run);
         std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-        let points = curve(run, out, &pre, &set, validation.as_deref(), fusion)?;
+        let sets = CurveSets {
+            test: set_name.clone(),
+            seeds: args.seeds,
+            validation_seeds: args.validation_seeds,
+        };
+        let points = curve(run, out, &pre, (&sets, &set, validation.as_deref()), fusion)?;
         if args.json {
             println!(
                 "{}",
-                serde_json::to_string_pretty(&curve_json(run, &points))?
+                serde_json::to_string_pretty(&curve_json(run, &sets, &points))?
             );
             return Ok(());
         }
@@ -450,11 +455,24 @@ fn best_on_validation(
         .map(|(p, _)| p)
 }
 
-/// A run's curve as JSON (`curve.json`, `eval --curve --json`): each
-/// episode's measures, and the episodes chosen on validation seeds.
-pub fn curve_json(run: &Path, points: &[CurvePoint]) -> serde_json::Value {
+/// The states a curve was judged on.
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct CurveSets {
+    /// The test set (`--test`).
+    pub test: String,
+    /// Its seeds per scenario (`--seeds`).
+    pub seeds: u64,
+    /// Validation seeds per scenario (`--validation-seeds`; 0: none).
+    pub validation_seeds: u64,
+}
+
+/// A run's curve as JSON (`curve.json`, `eval --curve --json`): the states
+/// it was judged on, each episode's measures, and the episodes chosen on
+/// validation seeds.
+pub fn curve_json(run: &Path, sets: &CurveSets, points: &[CurvePoint]) -> serde_json::Value {
     serde_json::json!({
         "run": run,
+        "sets": sets,
         "episodes": points.iter().map(|p| serde_json::json!({
             "episode": p.episode,
             "test": p.test,
@@ -482,13 +500,24 @@ pub struct ChosenFigures {
     pub false_positive_rate: f64,
 }
 
-/// What [`curve_json`] says of the choices on validation seeds: the last
-/// episode it covers, the test figures of the mean's choice and of the
-/// episode and share chosen together (`None` without validation seeds);
-/// an error names what a file made otherwise lacks.
-pub fn curve_choices(
-    json: &serde_json::Value,
-) -> Result<(u64, Option<ChosenFigures>, Option<ChosenFigures>), String> {
+/// What [`curve_json`] says of the choices on validation seeds.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CurveChoices {
+    /// The last episode the curve covers.
+    pub last_episode: u64,
+    /// The states it was judged on (`None` in files made before they were
+    /// recorded).
+    pub sets: Option<CurveSets>,
+    /// The test figures of the mean's choice (`None` without validation
+    /// seeds).
+    pub mean: Option<ChosenFigures>,
+    /// Those of the episode and grey share chosen together.
+    pub fitted: Option<ChosenFigures>,
+}
+
+/// Reads [`curve_json`]'s choices back; an error names what a file made
+/// otherwise lacks.
+pub fn curve_choices(json: &serde_json::Value) -> Result<CurveChoices, String> {
     let episodes = json["episodes"].as_array().ok_or("no \"episodes\"")?;
     let episode_of =
         |e: &serde_json::Value| e["episode"].as_u64().ok_or("an episode without its number");
@@ -537,7 +566,16 @@ pub fn curve_choices(
         }
         None => None,
     };
-    Ok((last, mean, fitted))
+    let sets = match json.get("sets") {
+        None => None,
+        Some(v) => Some(serde_json::from_value(v.clone()).map_err(|e| format!("\"sets\": {e}"))?),
+    };
+    Ok(CurveChoices {
+        last_episode: last,
+        sets,
+        mean,
+        fitted,
+    })
 }
 
 /// Evaluates every episode's checkpoint of a run on the test set (the
@@ -547,8 +585,7 @@ pub fn curve(
     run: &Path,
     out: &Path,
     pre: &Preprocessor,
-    set: &[TestState],
-    validation: Option<&[TestState]>,
+    (sets, set, validation): (&CurveSets, &[TestState], Option<&[TestState]>),
     fusion: Normalisation,
 ) -> Result<Vec<CurvePoint>> {
     let mut points = Vec::new();
@@ -614,8 +651,11 @@ pub fn curve(
     };
     figure.write(out, "curve", &pts)?;
     let json = out.join(CURVE_JSON);
-    std::fs::write(&json, serde_json::to_vec_pretty(&curve_json(run, &points))?)
-        .with_context(|| format!("writing {}", json.display()))?;
+    std::fs::write(
+        &json,
+        serde_json::to_vec_pretty(&curve_json(run, sets, &points))?,
+    )
+    .with_context(|| format!("writing {}", json.display()))?;
     eprintln!("wrote {}", json.display());
     Ok(points)
 }
@@ -693,7 +733,7 @@ impl Figure {
 
 #[cfg(test)]
 mod tests {
-    use super::{chosen, chosen_fitted, curve_choices, curve_json, CurvePoint, Fitted};
+    use super::{chosen, chosen_fitted, curve_choices, curve_json, CurvePoint, CurveSets, Fitted};
     use mdqn_learn::eval::Evaluation;
 
     fn with_accuracy(accuracy: f64) -> Evaluation {
@@ -755,9 +795,16 @@ mod tests {
             f.test.fused.false_positive_rate = 0.1 - k as f64 / 50.0;
             f.gray_share = 0.1 * k as f32;
         }
-        let json = curve_json(std::path::Path::new("run"), &pts);
-        let (last, mean, fit) = curve_choices(&json).unwrap();
-        assert_eq!(last, 3);
+        let sets = CurveSets {
+            test: "sim".into(),
+            seeds: 4,
+            validation_seeds: 2,
+        };
+        let json = curve_json(std::path::Path::new("run"), &sets, &pts);
+        let read = curve_choices(&json).unwrap();
+        assert_eq!(read.last_episode, 3);
+        assert_eq!(read.sets.as_ref(), Some(&sets));
+        let (mean, fit) = (read.mean, read.fitted);
         let near = |a: f64, b: f64| (a - b).abs() < 1e-6;
         let mean = mean.unwrap();
         assert_eq!(mean.episode, 3);
@@ -776,6 +823,9 @@ mod tests {
         let mut broken = json.clone();
         broken["chosen_on_validation"] = 9.into();
         assert!(curve_choices(&broken).unwrap_err().contains("episode 9"));
+        let mut old = json.clone();
+        old.as_object_mut().unwrap().remove("sets");
+        assert_eq!(curve_choices(&old).unwrap().sets, None);
     }
 
     #[test]

@@ -77,7 +77,18 @@ pub fn report(args: ReportArgs) -> Result<()> {
     };
     let validation = crate::eval::validation_set(args.validation_seeds, &pre.depth)?;
     crate::eval::warn_if_chosen_on_test(&args.test, validation.is_some());
-    let curve = crate::eval::curve(&args.run, &out, &pre, &set, validation.as_deref(), fusion)?;
+    let sets = crate::eval::CurveSets {
+        test: args.test.clone(),
+        seeds: args.seeds,
+        validation_seeds: args.validation_seeds,
+    };
+    let curve = crate::eval::curve(
+        &args.run,
+        &out,
+        &pre,
+        (&sets, &set, validation.as_deref()),
+        fusion,
+    )?;
     let last_point = curve.last().context("the run has no episode checkpoint")?;
     let (last, e) = (last_point.episode, &last_point.test);
     let chosen = crate::eval::chosen(&curve);

@@ -216,6 +216,35 @@ fn a_local_sweep_trains_each_penalty_and_seed_and_collects_fig_8_with_intervals(
     assert!(!std::fs::read_to_string(&run_page)
         .unwrap()
         .contains("A note by hand."));
+    // The curve records the states it was judged on: one without that
+    // record (an older file) keeps the page; one made on other seeds is
+    // made again.
+    let curve: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&run_curve).unwrap()).unwrap();
+    assert_eq!(
+        curve["sets"],
+        serde_json::json!({"test": "sim", "seeds": 1, "validation_seeds": 1})
+    );
+    let with_note = |curve: &serde_json::Value| {
+        let mut page = std::fs::read_to_string(&run_page).unwrap();
+        page.push_str("\nA note by hand.\n");
+        std::fs::write(&run_page, &page).unwrap();
+        std::fs::write(&run_curve, serde_json::to_vec(curve).unwrap()).unwrap();
+        run_ok(mdqn().args(["report", "--seeds", "1"]).arg(&base));
+        std::fs::read_to_string(&run_page)
+            .unwrap()
+            .contains("A note by hand.")
+    };
+    let mut old = curve.clone();
+    old.as_object_mut().unwrap().remove("sets");
+    assert!(with_note(&old), "an older curve.json keeps the page");
+    assert_eq!(
+        serde_json::from_slice::<serde_json::Value>(&std::fs::read(&run_curve).unwrap()).unwrap(),
+        curve
+    );
+    let mut other = curve.clone();
+    other["sets"]["seeds"] = 2.into();
+    assert!(!with_note(&other), "a curve of other seeds is made again");
     assert!(
         page.contains("| chosen on validation | with the grey share |"),
         "{page}"

@@ -396,36 +396,30 @@ pub fn sweep_report(base: &Path, eval_seeds: u64, out: Option<&Path>) -> Result<
         if r.eval.is_some() {
             let latest = crate::eval::episode_checkpoints(&dir)
                 .ok()
-                .and_then(|v| v.last().map(|(k, _)| *k));
-            let seeds = eval_seeds.to_string();
-            let seeds = ["--seeds", &seeds, "--validation-seeds", &seeds];
-            // A page made before the run went on is rewritten; one that
-            // only lacks its curve.json (made before there was one, maybe
-            // with the oracle's ceiling) keeps its page and gets the file.
-            let mut report = std::process::Command::new(&exe);
-            report
-                .arg("report")
-                .arg(&dir)
-                .args(["--rollouts", "0"])
-                .args(seeds);
-            let mut curve_only = std::process::Command::new(&exe);
-            curve_only
-                .arg("eval")
-                .args(seeds)
-                .arg("--json")
-                .arg("--curve")
-                .arg(&dir);
-            curve_only.arg("--out").arg(dir.join("report"));
-            let made = if !page.exists() {
-                Some(("report", report))
-            } else {
-                match read_choices(&curve) {
-                    Some((last, ..)) if Some(last) == latest => None,
-                    Some(_) => Some(("report", report)),
-                    None => Some(("eval --curve", curve_only)),
-                }
+                .and_then(|v| v.last().map(|(k, _)| *k))
+                .unwrap_or(0);
+            let sets = crate::eval::CurveSets {
+                test: "sim".into(),
+                seeds: eval_seeds,
+                validation_seeds: eval_seeds,
             };
-            if let Some((command, mut cmd)) = made {
+            // A page made before the run went on, or on other states, is
+            // rewritten; one whose curve.json is missing or predates its
+            // record of the states (maybe made with the oracle's ceiling)
+            // keeps its page and gets a new file.
+            let made = match (page.exists(), read_choices(&curve)) {
+                (true, Some(c)) if c.last_episode == latest && c.sets.as_ref() == Some(&sets) => {
+                    None
+                }
+                (true, None) => Some(Remake::Curve),
+                (true, Some(c)) if c.last_episode == latest && c.sets.is_none() => {
+                    Some(Remake::Curve)
+                }
+                _ => Some(Remake::Report),
+            }
+            .map(|r| (r, r.command(&exe, &dir, eval_seeds)));
+            if let Some((remake, mut cmd)) = made {
+                let command = remake.name();
                 let status = cmd
                     .stdout(std::process::Stdio::null())
                     .status()
@@ -466,15 +460,46 @@ pub fn sweep_report(base: &Path, eval_seeds: u64, out: Option<&Path>) -> Result<
     Ok(())
 }
 
+/// What the sweep's report makes again of a run's own report.
+#[derive(Clone, Copy)]
+enum Remake {
+    /// The page and its curve (`mdqn report`).
+    Report,
+    /// The curve alone, beside the page (`mdqn eval --curve`).
+    Curve,
+}
+
+impl Remake {
+    fn name(self) -> &'static str {
+        match self {
+            Remake::Report => "report",
+            Remake::Curve => "eval --curve",
+        }
+    }
+
+    /// The command, judging on `seeds` test and validation seeds.
+    fn command(self, exe: &Path, dir: &Path, seeds: u64) -> std::process::Command {
+        let seeds = seeds.to_string();
+        let seeds = ["--seeds", &seeds, "--validation-seeds", &seeds];
+        let mut cmd = std::process::Command::new(exe);
+        match self {
+            Remake::Report => cmd.arg("report").arg(dir).args(["--rollouts", "0"]),
+            Remake::Curve => cmd
+                .arg("eval")
+                .arg("--json")
+                .arg("--curve")
+                .arg(dir)
+                .arg("--out")
+                .arg(dir.join("report")),
+        };
+        cmd.args(seeds);
+        cmd
+    }
+}
+
 /// A run's `curve.json` read ([`crate::eval::curve_choices`]); `None`,
 /// with a warning naming the file where it is there but unreadable.
-fn read_choices(
-    curve: &Path,
-) -> Option<(
-    u64,
-    Option<crate::eval::ChosenFigures>,
-    Option<crate::eval::ChosenFigures>,
-)> {
+fn read_choices(curve: &Path) -> Option<crate::eval::CurveChoices> {
     let bytes = std::fs::read(curve).ok()?;
     let read = serde_json::from_slice::<serde_json::Value>(&bytes)
         .map_err(|e| e.to_string())
@@ -507,7 +532,7 @@ fn validation_choices(curve: &Path) -> [String; 2] {
         })
     };
     match read_choices(curve) {
-        Some((_, mean, fitted)) => [cell(mean, false), cell(fitted, true)],
+        Some(c) => [cell(c.mean, false), cell(c.fitted, true)],
         None => [cell(None, false), cell(None, true)],
     }
 }
