@@ -120,10 +120,13 @@ impl StoredStep {
     ) -> StoredStep {
         let prep =
             |f: &[Frame]| (!f.is_empty()).then(|| preprocess_u8(f, SIDE, range).into_boxed_slice());
+        // The two cameras at once: on a robot this is on the way to each
+        // decision.
+        let (gray, depth) = rayon::join(|| prep(gray), || prep(depth));
         StoredStep {
             episode,
-            gray: prep(gray),
-            depth: prep(depth),
+            gray,
+            depth,
             action,
             reward,
             ends_episode,

@@ -593,16 +593,61 @@ pub fn frame_unit(f: &Frame, range: &DepthRange) -> Vec<f32> {
 /// The network's view of eight frames: each scaled to `side`×`side` as
 /// Torch7 does, then quantised to 8 bits (`round(255·v)`), frames stacked.
 pub fn preprocess_u8(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<u8> {
-    let mut out = Vec::with_capacity(frames.len() * side * side);
-    for f in frames {
-        let scaled = scale_bilinear_torch(&frame_unit(f, range), f.width, f.height, side, side);
-        out.extend(
-            scaled
-                .iter()
-                .map(|&v| (v * 255.0).round().clamp(0.0, 255.0) as u8),
-        );
+    let n = side * side;
+    let mut out = vec![0u8; frames.len() * n];
+    let mut scaled = vec![0.0f32; n];
+    // Frames of one size share a scaler (its plans are made once).
+    let mut scaler: Option<Scaler> = None;
+    for (f, o) in frames.iter().zip(out.chunks_exact_mut(n)) {
+        let s = match scaler.take() {
+            Some(s) if (s.w, s.h) == (f.width, f.height) => s,
+            _ => Scaler::new(f.width, f.height, side, side),
+        };
+        let px = &f.pixels;
+        let w = f.width;
+        if f.bits == 16 {
+            s.scale_rows_with(
+                |r, row| {
+                    for (v, &p) in row.iter_mut().zip(&px[r * w..(r + 1) * w]) {
+                        *v = range.unit(p);
+                    }
+                },
+                &mut scaled,
+            );
+        } else {
+            // As `Frame::to_unit`: 8-bit samples over 255.
+            s.scale_rows_with(
+                |r, row| {
+                    for (v, &p) in row.iter_mut().zip(&px[r * w..(r + 1) * w]) {
+                        *v = p as f32 / 255.0;
+                    }
+                },
+                &mut scaled,
+            );
+        }
+        for (q, &v) in o.iter_mut().zip(&scaled) {
+            *q = quantise(v);
+        }
+        scaler = Some(s);
     }
     out
+}
+
+/// `(255·v).round().clamp(0, 255) as u8`, bit for bit, without a call to
+/// `roundf` for every sample (x86-64's baseline has no rounding
+/// instruction): below 2²³ `x − trunc(x)` is exact, so comparing it with
+/// ½ rounds half away from zero as `round` does.
+#[inline]
+pub fn quantise(v: f32) -> u8 {
+    let x = v * 255.0;
+    if !(x > 0.0) {
+        0 // also NaN, as `NaN as u8`
+    } else if x >= 255.0 {
+        255
+    } else {
+        let t = x as u32;
+        (t + u32::from(x - t as f32 >= 0.5)) as u8
+    }
 }
 
 /// The false-colour scale of depth: red at this distance (mm) or nearer…

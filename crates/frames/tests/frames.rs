@@ -2,8 +2,8 @@
 #![allow(clippy::needless_range_loop)] // the reference is written as generic/image.c is
 
 use mdqn_frames::{
-    frame_path, load_state, read_png, scale_bilinear_torch, steps_in, write_png, Camera, Frame,
-    FrameError, Preprocessor,
+    frame_path, load_state, quantise, read_png, scale_bilinear_torch, steps_in, write_png, Camera,
+    Frame, FrameError, Preprocessor,
 };
 
 /// Torch7's algorithm written out directly, one line at a time with strides,
@@ -200,4 +200,96 @@ fn a_huge_png_is_refused_before_it_is_decoded() {
         "{e}"
     );
     assert!(t.elapsed() < std::time::Duration::from_secs(1));
+}
+
+#[test]
+fn quantising_rounds_as_round_then_clamp_does() {
+    let reference = |v: f32| (v * 255.0).round().clamp(0.0, 255.0) as u8;
+    let check = |v: f32| assert_eq!(quantise(v), reference(v), "{v:e} ({:#x})", v.to_bits());
+    // Every f32 of 255·v in [0, 1) and in [127, 256), where ties to ½ lie
+    // closest together, then a thousand ulps each side of every k + ½.
+    let dense = |lo: f32, hi: f32| (lo.to_bits()..hi.to_bits()).map(|b| f32::from_bits(b) / 255.0);
+    dense(0.0, 1.0).step_by(7).for_each(check);
+    dense(127.0, 256.0).for_each(check);
+    for k in 0..=256 {
+        let tie = (k as f32 + 0.5).to_bits();
+        for b in tie - 1000..tie + 1000 {
+            check(f32::from_bits(b) / 255.0);
+            check(f32::from_bits(b));
+        }
+    }
+    for v in [
+        0.0,
+        -0.0,
+        -1e-9,
+        -0.5 / 255.0,
+        1.0,
+        1.0 + f32::EPSILON,
+        2.0,
+        1e30,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        f32::NAN,
+        f32::MIN_POSITIVE,
+    ] {
+        check(v);
+    }
+}
+
+#[test]
+fn preprocessing_is_scaling_then_quantising_each_frame() {
+    // The reference: each frame in [0, 1], scaled, rounded, one at a time.
+    let range = mdqn_frames::DepthRange::default();
+    let reference = |frames: &[Frame], side: usize| -> Vec<u8> {
+        frames
+            .iter()
+            .flat_map(|f| {
+                let unit = mdqn_frames::frame_unit(f, &range);
+                scale_bilinear_torch(&unit, f.width, f.height, side, side)
+                    .into_iter()
+                    .map(|v| (v * 255.0).round().clamp(0.0, 255.0) as u8)
+            })
+            .collect()
+    };
+    let mut x = 12345u32;
+    let mut next = move || {
+        x ^= x << 13;
+        x ^= x >> 17;
+        x ^= x << 5;
+        x
+    };
+    // Shrinking 8- and 16-bit frames, frames of two sizes in one state,
+    // and enlarging.
+    for (sizes, bits) in [
+        (vec![(320, 240); 8], 8u8),
+        (vec![(320, 240); 8], 16),
+        (vec![(320, 240), (160, 120), (320, 240)], 8),
+        (vec![(100, 90), (100, 90)], 16),
+    ] {
+        let frames: Vec<Frame> = sizes
+            .iter()
+            .map(|&(width, height)| Frame {
+                width,
+                height,
+                bits,
+                pixels: (0..width * height)
+                    .map(|_| {
+                        let r = next();
+                        if bits == 8 {
+                            (r % 256) as u16
+                        } else if r % 7 == 0 {
+                            0
+                        } else {
+                            (r % 9000) as u16
+                        }
+                    })
+                    .collect(),
+            })
+            .collect();
+        assert_eq!(
+            mdqn_frames::preprocess_u8(&frames, 198, &range),
+            reference(&frames, 198),
+            "{sizes:?}, {bits} bits"
+        );
+    }
 }
