@@ -216,9 +216,9 @@ fn a_local_sweep_trains_each_penalty_and_seed_and_collects_fig_8_with_intervals(
     assert!(!std::fs::read_to_string(&run_page)
         .unwrap()
         .contains("A note by hand."));
-    // The curve records the states it was judged on: one without that
-    // record (an older file) keeps the page; one made on other seeds is
-    // made again.
+    // The curve records the states it was judged on: a page whose curve
+    // was made on other seeds, or does not say on which (an older file),
+    // is made again.
     let curve: serde_json::Value =
         serde_json::from_slice(&std::fs::read(&run_curve).unwrap()).unwrap();
     assert_eq!(
@@ -237,14 +237,21 @@ fn a_local_sweep_trains_each_penalty_and_seed_and_collects_fig_8_with_intervals(
     };
     let mut old = curve.clone();
     old.as_object_mut().unwrap().remove("sets");
-    assert!(with_note(&old), "an older curve.json keeps the page");
+    assert!(!with_note(&old), "a curve of unknown seeds is made again");
     assert_eq!(
         serde_json::from_slice::<serde_json::Value>(&std::fs::read(&run_curve).unwrap()).unwrap(),
         curve
     );
-    let mut other = curve.clone();
-    other["sets"]["seeds"] = 2.into();
-    assert!(!with_note(&other), "a curve of other seeds is made again");
+    for (key, value) in [
+        ("seeds", serde_json::json!(2)),
+        ("validation_seeds", serde_json::json!(0)),
+        ("test", serde_json::json!("validation")),
+    ] {
+        let mut other = curve.clone();
+        other["sets"][key] = value;
+        assert!(!with_note(&other), "a curve of other {key} is made again");
+    }
+    assert!(with_note(&curve), "a current page is kept");
     assert!(
         page.contains("| chosen on validation | with the grey share |"),
         "{page}"

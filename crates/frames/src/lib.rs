@@ -598,7 +598,8 @@ pub fn preprocess_u8(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<u
     let mut scaled = vec![0.0f32; n];
     // Frames of one size share a scaler (its plans are made once).
     let mut scaler: Option<Scaler> = None;
-    for (f, o) in frames.iter().zip(out.chunks_exact_mut(n)) {
+    for (f, o) in frames.iter().zip(out.chunks_exact_mut(n.max(1))) {
+        assert_eq!(f.pixels.len(), f.width * f.height, "image size");
         let s = match scaler.take() {
             Some(s) if (s.w, s.h) == (f.width, f.height) => s,
             _ => Scaler::new(f.width, f.height, side, side),

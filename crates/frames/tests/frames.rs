@@ -265,25 +265,30 @@ fn preprocessing_is_scaling_then_quantising_each_frame() {
         (vec![(320, 240); 8], 16),
         (vec![(320, 240), (160, 120), (320, 240)], 8),
         (vec![(100, 90), (100, 90)], 16),
+        (vec![(320, 240); 4], 0), // 8 and 16 bits alternating, one scaler
     ] {
         let frames: Vec<Frame> = sizes
             .iter()
-            .map(|&(width, height)| Frame {
-                width,
-                height,
-                bits,
-                pixels: (0..width * height)
-                    .map(|_| {
-                        let r = next();
-                        if bits == 8 {
-                            (r % 256) as u16
-                        } else if r % 7 == 0 {
-                            0
-                        } else {
-                            (r % 9000) as u16
-                        }
-                    })
-                    .collect(),
+            .enumerate()
+            .map(|(k, &(width, height))| {
+                let bits = if bits == 0 { [8, 16][k % 2] } else { bits };
+                Frame {
+                    width,
+                    height,
+                    bits,
+                    pixels: (0..width * height)
+                        .map(|_| {
+                            let r = next();
+                            if bits == 8 {
+                                (r % 256) as u16
+                            } else if r % 7 == 0 {
+                                0
+                            } else {
+                                (r % 9000) as u16
+                            }
+                        })
+                        .collect(),
+                }
             })
             .collect();
         assert_eq!(

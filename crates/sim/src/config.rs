@@ -181,29 +181,37 @@ impl Behaviour {
             }
         }
         let (a, m) = (&self.activities, &self.motion);
+        let (secs, metres) = ("seconds", "metres");
         let spans = [
-            ("activities.approach", a.approach_min, a.approach_max),
-            ("activities.photo", a.photo_min, a.photo_max),
-            ("activities.phone_talk", a.phone_talk_min, a.phone_talk_max),
-            ("activities.laptop", a.laptop_min, a.laptop_max),
+            ("activities.approach", a.approach_min, a.approach_max, secs),
+            ("activities.photo", a.photo_min, a.photo_max, secs),
+            (
+                "activities.phone_talk",
+                a.phone_talk_min,
+                a.phone_talk_max,
+                secs,
+            ),
+            ("activities.laptop", a.laptop_min, a.laptop_max, secs),
             (
                 "motion.photo_distance",
                 m.photo_distance_min,
                 m.photo_distance_max,
+                metres,
             ),
             (
                 "motion.talk_distance",
                 m.talk_distance_min,
                 m.talk_distance_max,
+                metres,
             ),
         ];
-        for (name, min, max) in spans {
+        for (name, min, max, unit) in spans {
             // Drawn in f32: the check is of what will be drawn.
             let (lo, hi) = (min as f32, max as f32);
             if !(0.0 < lo && lo < hi && hi.is_finite()) {
                 return Err(format!(
                     "{name}_min = {min} and {name}_max = {max}: \
-                     0 < min < max, both finite"
+                     {unit}, with 0 < min < max, both finite"
                 ));
             }
         }

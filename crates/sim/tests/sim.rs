@@ -352,15 +352,17 @@ fn behaviour_files_override_and_errors_name_the_file() {
     std::fs::write(&p, "[motion]\ntalk_distance_max = 2.0\n").unwrap();
     let e = Behaviour::from_file(&p).unwrap_err().to_string();
     assert!(e.contains("motion.talk_distance_max = 2"), "{e}");
+    std::fs::write(&p, "[motion]\nphoto_distance_min = 0\n").unwrap();
+    let e = Behaviour::from_file(&p).unwrap_err().to_string();
+    assert!(e.contains("motion.photo_distance_min = 0"), "{e}");
     std::fs::write(&p, "[motion]\nphone_distance_max = 0.5\n").unwrap();
     let e = Behaviour::from_file(&p).unwrap_err().to_string();
     assert!(e.contains("motion.phone_distance_max = 0.5"), "{e}");
     assert_eq!(Behaviour::default().check(), Ok(()));
 }
 
-/// For 20 arrivals of people who all come for `intention`, alone, the
-/// seconds each holds `hands` before leaving.
-fn seconds_holding(b: &Behaviour, intention: Intention, hands: Hands) -> Vec<f32> {
+/// `b` with every arrival alone and coming for `intention`.
+fn only(b: &Behaviour, intention: Intention) -> Behaviour {
     let mut b = b.clone();
     let i = &mut b.intentions;
     for (w, k) in [
@@ -375,6 +377,13 @@ fn seconds_holding(b: &Behaviour, intention: Intention, hands: Hands) -> Vec<f32
         *w = if k == intention { 1.0 } else { 0.0 };
     }
     b.arrivals.group_chance = 0.0;
+    b
+}
+
+/// For 20 arrivals of people who all come for `intention`, alone, the
+/// seconds each holds `hands` before leaving.
+fn seconds_holding(b: &Behaviour, intention: Intention, hands: Hands) -> Vec<f32> {
+    let b = only(b, intention);
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     (0..20)
         .map(|_| {
@@ -409,6 +418,39 @@ fn people_take_pictures_and_work_for_as_long_as_the_behaviour_says() {
     }
     for s in seconds_holding(&b, Intention::WorkLaptop, Hands::Laptop) {
         assert!((29.9..40.2).contains(&s), "at the laptop for {s} s");
+    }
+}
+
+#[test]
+fn people_stand_where_the_behaviour_says() {
+    let mut b = Behaviour::default();
+    b.motion.photo_distance_min = 3.0;
+    b.motion.photo_distance_max = 3.5;
+    b.motion.talk_distance_min = 6.0;
+    b.motion.talk_distance_max = 6.5;
+    b.motion.phone_distance_min = 4.0;
+    b.motion.phone_distance_max = 4.5;
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    for (intention, lo, hi) in [
+        (Intention::Photo, 3.0, 3.5),
+        (Intention::Talk, 6.0, 6.5),
+        (Intention::Phone, 4.0, 4.5),
+    ] {
+        let b = only(&b, intention);
+        for _ in 0..30 {
+            let mut w = World::new(Place::new(PlaceKind::Cafeteria), 12.0);
+            w.spawn(&mut rng, &b);
+            let p = &w.people[0];
+            assert_eq!(p.intention, intention);
+            // Photo spots lie at that distance, talk and phone spots that
+            // far ahead (within 2 m either side).
+            let d = if intention == Intention::Photo {
+                p.target[0].hypot(p.target[1])
+            } else {
+                p.target[1]
+            };
+            assert!((lo..hi + 1e-4).contains(&d), "{intention:?} at {d} m");
+        }
     }
 }
 

@@ -396,25 +396,25 @@ pub fn sweep_report(base: &Path, eval_seeds: u64, out: Option<&Path>) -> Result<
         if r.eval.is_some() {
             let latest = crate::eval::episode_checkpoints(&dir)
                 .ok()
-                .and_then(|v| v.last().map(|(k, _)| *k))
-                .unwrap_or(0);
+                .and_then(|v| v.last().map(|(k, _)| *k));
             let sets = crate::eval::CurveSets {
                 test: "sim".into(),
                 seeds: eval_seeds,
                 validation_seeds: eval_seeds,
             };
-            // A page made before the run went on, or on other states, is
-            // rewritten; one whose curve.json is missing or predates its
-            // record of the states (maybe made with the oracle's ceiling)
-            // keeps its page and gets a new file.
+            // A page is kept only where its curve.json shows it judged the
+            // run's last episode on these states; one made before the run
+            // went on, on other states, or with a curve.json that does not
+            // say which, is made again. A page without a curve.json (made
+            // before there was one, maybe by hand with the oracle's
+            // ceiling) keeps its page and gets the file.
             let made = match (page.exists(), read_choices(&curve)) {
-                (true, Some(c)) if c.last_episode == latest && c.sets.as_ref() == Some(&sets) => {
+                (true, Some(c))
+                    if Some(c.last_episode) == latest && c.sets.as_ref() == Some(&sets) =>
+                {
                     None
                 }
-                (true, None) => Some(Remake::Curve),
-                (true, Some(c)) if c.last_episode == latest && c.sets.is_none() => {
-                    Some(Remake::Curve)
-                }
+                (true, None) if !curve.exists() => Some(Remake::Curve),
                 _ => Some(Remake::Report),
             }
             .map(|r| (r, r.command(&exe, &dir, eval_seeds)));
