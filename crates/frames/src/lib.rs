@@ -641,8 +641,8 @@ pub fn preprocess_u8(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<u
 #[inline]
 pub fn quantise(v: f32) -> u8 {
     let x = v * 255.0;
-    if !(x > 0.0) {
-        0 // also NaN, as `NaN as u8`
+    if x.is_nan() || x <= 0.0 {
+        0 // NaN too, as `NaN as u8`
     } else if x >= 255.0 {
         255
     } else {
