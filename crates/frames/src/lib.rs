@@ -604,27 +604,11 @@ pub fn preprocess_u8(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<u
             Some(s) if (s.w, s.h) == (f.width, f.height) => s,
             _ => Scaler::new(f.width, f.height, side, side),
         };
-        let px = &f.pixels;
-        let w = f.width;
         if f.bits == 16 {
-            s.scale_rows_with(
-                |r, row| {
-                    for (v, &p) in row.iter_mut().zip(&px[r * w..(r + 1) * w]) {
-                        *v = range.unit(p);
-                    }
-                },
-                &mut scaled,
-            );
+            scale_frame(&s, f, |p| range.unit(p), &mut scaled);
         } else {
             // As `Frame::to_unit`: 8-bit samples over 255.
-            s.scale_rows_with(
-                |r, row| {
-                    for (v, &p) in row.iter_mut().zip(&px[r * w..(r + 1) * w]) {
-                        *v = p as f32 / 255.0;
-                    }
-                },
-                &mut scaled,
-            );
+            scale_frame(&s, f, |p| p as f32 / 255.0, &mut scaled);
         }
         for (q, &v) in o.iter_mut().zip(&scaled) {
             *q = quantise(v);
@@ -632,6 +616,20 @@ pub fn preprocess_u8(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<u
         scaler = Some(s);
     }
     out
+}
+
+/// `f` scaled by `s`, each sample taken to [0, 1] by `unit` as its row is
+/// read (one body per conversion, so the inner loop has no branch).
+fn scale_frame(s: &Scaler, f: &Frame, unit: impl Fn(u16) -> f32, out: &mut [f32]) {
+    let w = f.width;
+    s.scale_rows_with(
+        |r, row| {
+            for (v, &p) in row.iter_mut().zip(&f.pixels[r * w..(r + 1) * w]) {
+                *v = unit(p);
+            }
+        },
+        out,
+    );
 }
 
 /// `(255·v).round().clamp(0, 255) as u8`, bit for bit, without a call to

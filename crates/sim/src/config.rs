@@ -182,46 +182,58 @@ impl Behaviour {
         }
         let (a, m) = (&self.activities, &self.motion);
         let (secs, metres) = ("seconds", "metres");
+        // (name, min, max, unit, whether min may be 0)
         let spans = [
-            ("activities.approach", a.approach_min, a.approach_max, secs),
-            ("activities.photo", a.photo_min, a.photo_max, secs),
+            (
+                "activities.approach",
+                a.approach_min,
+                a.approach_max,
+                secs,
+                false,
+            ),
+            ("activities.photo", a.photo_min, a.photo_max, secs, false),
             (
                 "activities.phone_talk",
                 a.phone_talk_min,
                 a.phone_talk_max,
                 secs,
+                false,
             ),
-            ("activities.laptop", a.laptop_min, a.laptop_max, secs),
+            ("activities.laptop", a.laptop_min, a.laptop_max, secs, false),
             (
                 "motion.photo_distance",
                 m.photo_distance_min,
                 m.photo_distance_max,
                 metres,
+                false,
             ),
             (
                 "motion.talk_distance",
                 m.talk_distance_min,
                 m.talk_distance_max,
                 metres,
+                false,
+            ),
+            // Callers may stand right at the robot.
+            (
+                "motion.phone_distance",
+                m.phone_distance_min,
+                m.phone_distance_max,
+                metres,
+                true,
             ),
         ];
-        for (name, min, max, unit) in spans {
+        for (name, min, max, unit, zero_ok) in spans {
             // Drawn in f32: the check is of what will be drawn.
             let (lo, hi) = (min as f32, max as f32);
-            if !(0.0 < lo && lo < hi && hi.is_finite()) {
+            let above_floor = if zero_ok { 0.0 <= lo } else { 0.0 < lo };
+            if !(above_floor && lo < hi && hi.is_finite()) {
+                let floor = if zero_ok { "0 ≤ min" } else { "0 < min" };
                 return Err(format!(
                     "{name}_min = {min} and {name}_max = {max}: \
-                     {unit}, with 0 < min < max, both finite"
+                     {unit}, with {floor} < max, both finite"
                 ));
             }
-        }
-        let (lo, hi) = (m.phone_distance_min as f32, m.phone_distance_max as f32);
-        if !(0.0 <= lo && lo < hi && hi.is_finite()) {
-            return Err(format!(
-                "motion.phone_distance_min = {} and motion.phone_distance_max = {}: \
-                 metres, with 0 ≤ min < max, both finite",
-                m.phone_distance_min, m.phone_distance_max
-            ));
         }
         Ok(())
     }

@@ -164,8 +164,8 @@ impl World {
         }
     }
 
-    fn spot_in_front(rng: &mut ChaCha8Rng, min: f32, max: f32) -> [f32; 2] {
-        let d = rng.random_range(min..max);
+    fn spot_in_front(rng: &mut ChaCha8Rng, distance: std::ops::Range<f32>) -> [f32; 2] {
+        let d = rng.random_range(distance);
         let a = rng.random_range(-0.35f32..0.35);
         [d * a.sin(), d * a.cos()]
     }
@@ -263,18 +263,18 @@ impl World {
             Intention::PassBy | Intention::Carry | Intention::Leave => exit,
             Intention::Approach => Self::spot_in_front(
                 rng,
-                b.motion.approach_distance_min as f32,
-                b.motion.approach_distance_max as f32,
+                span(
+                    b.motion.approach_distance_min,
+                    b.motion.approach_distance_max,
+                ),
             ),
             Intention::Photo => Self::spot_in_front(
                 rng,
-                b.motion.photo_distance_min as f32,
-                b.motion.photo_distance_max as f32,
+                span(b.motion.photo_distance_min, b.motion.photo_distance_max),
             ),
             Intention::Engaged => Self::spot_in_front(
                 rng,
-                b.motion.stop_distance_min as f32,
-                b.motion.stop_distance_max as f32,
+                span(b.motion.stop_distance_min, b.motion.stop_distance_max),
             ),
             Intention::WorkLaptop => {
                 let s = self.place.work_spots[rng.random_range(0..self.place.work_spots.len())];
