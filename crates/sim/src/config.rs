@@ -38,6 +38,8 @@ section!(Motion {
     stop_distance_max: f64,
     approach_distance_min: f64,
     approach_distance_max: f64,
+    front_angle_max: f64,
+    sideways_max: f64,
     phone_distance_min: f64,
     phone_distance_max: f64,
     photo_distance_min: f64,
@@ -223,6 +225,17 @@ impl Behaviour {
                 true,
             ),
         ];
+        let halves = [
+            ("motion.front_angle_max", m.front_angle_max, "radians", 1.5),
+            ("motion.sideways_max", m.sideways_max, metres, 50.0),
+        ];
+        for (name, v, unit, limit) in halves {
+            if !(0.0 < v && v <= limit) {
+                return Err(format!(
+                    "{name} = {v}: {unit} either side, with 0 < {name} ≤ {limit}"
+                ));
+            }
+        }
         for (name, min, max, unit, zero_ok) in spans {
             // Drawn in f32: the check is of what will be drawn.
             let (lo, hi) = (min as f32, max as f32);

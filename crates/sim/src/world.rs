@@ -20,6 +20,7 @@
 use mdqn_env::Action;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
+use std::ops::Range;
 
 use crate::config::Behaviour;
 use crate::person::{angle_diff, yaw_towards, Hands, Intention, Person};
@@ -34,7 +35,7 @@ pub const HEAD_YAW_MAX: f32 = 2.0857; // 119.5°
 pub const WAIT_YAW: f32 = 0.6;
 /// A span of the behaviour file (f64) as it is drawn (f32); `check` has
 /// refused empty ones.
-fn span(min: f64, max: f64) -> std::ops::Range<f32> {
+fn span(min: f64, max: f64) -> Range<f32> {
     (min as f32)..(max as f32)
 }
 
@@ -164,9 +165,9 @@ impl World {
         }
     }
 
-    fn spot_in_front(rng: &mut ChaCha8Rng, distance: std::ops::Range<f32>) -> [f32; 2] {
+    fn spot_in_front(rng: &mut ChaCha8Rng, b: &Behaviour, distance: Range<f32>) -> [f32; 2] {
         let d = rng.random_range(distance);
-        let a = rng.random_range(-0.35f32..0.35);
+        let a = rng.random_range(span(-b.motion.front_angle_max, b.motion.front_angle_max));
         [d * a.sin(), d * a.cos()]
     }
 
@@ -263,6 +264,7 @@ impl World {
             Intention::PassBy | Intention::Carry | Intention::Leave => exit,
             Intention::Approach => Self::spot_in_front(
                 rng,
+                b,
                 span(
                     b.motion.approach_distance_min,
                     b.motion.approach_distance_max,
@@ -270,10 +272,12 @@ impl World {
             ),
             Intention::Photo => Self::spot_in_front(
                 rng,
+                b,
                 span(b.motion.photo_distance_min, b.motion.photo_distance_max),
             ),
             Intention::Engaged => Self::spot_in_front(
                 rng,
+                b,
                 span(b.motion.stop_distance_min, b.motion.stop_distance_max),
             ),
             Intention::WorkLaptop => {
@@ -281,14 +285,14 @@ impl World {
                 [s[0], s[1]]
             }
             Intention::Phone => [
-                rng.random_range(-2.0..2.0),
+                rng.random_range(span(-b.motion.sideways_max, b.motion.sideways_max)),
                 rng.random_range(span(
                     b.motion.phone_distance_min,
                     b.motion.phone_distance_max,
                 )),
             ],
             Intention::Talk => [
-                rng.random_range(-2.0..2.0),
+                rng.random_range(span(-b.motion.sideways_max, b.motion.sideways_max)),
                 rng.random_range(span(b.motion.talk_distance_min, b.motion.talk_distance_max)),
             ],
         }

@@ -358,6 +358,12 @@ fn behaviour_files_override_and_errors_name_the_file() {
     std::fs::write(&p, "[motion]\nphone_distance_max = 0.5\n").unwrap();
     let e = Behaviour::from_file(&p).unwrap_err().to_string();
     assert!(e.contains("motion.phone_distance_max = 0.5"), "{e}");
+    std::fs::write(&p, "[motion]\nfront_angle_max = 0\n").unwrap();
+    let e = Behaviour::from_file(&p).unwrap_err().to_string();
+    assert!(e.contains("motion.front_angle_max = 0: radians"), "{e}");
+    std::fs::write(&p, "[motion]\nsideways_max = nan\n").unwrap();
+    let e = Behaviour::from_file(&p).unwrap_err().to_string();
+    assert!(e.contains("motion.sideways_max = NaN: metres"), "{e}");
     assert_eq!(Behaviour::default().check(), Ok(()));
 }
 
@@ -430,6 +436,8 @@ fn people_stand_where_the_behaviour_says() {
     b.motion.talk_distance_max = 6.5;
     b.motion.phone_distance_min = 4.0;
     b.motion.phone_distance_max = 4.5;
+    b.motion.front_angle_max = 0.05;
+    b.motion.sideways_max = 0.5;
     let mut rng = ChaCha8Rng::seed_from_u64(8);
     for (intention, lo, hi) in [
         (Intention::Photo, 3.0, 3.5),
@@ -442,14 +450,16 @@ fn people_stand_where_the_behaviour_says() {
             w.spawn(&mut rng, &b);
             let p = &w.people[0];
             assert_eq!(p.intention, intention);
-            // Photo spots lie at that distance, talk and phone spots that
-            // far ahead (within 2 m either side).
-            let d = if intention == Intention::Photo {
-                p.target[0].hypot(p.target[1])
+            // Photo spots lie at that distance, within the front angle;
+            // talk and phone spots that far ahead, within the sideways span.
+            let [x, y] = p.target;
+            let (d, side, most) = if intention == Intention::Photo {
+                (x.hypot(y), x.atan2(y), 0.05)
             } else {
-                p.target[1]
+                (y, x, 0.5)
             };
             assert!((lo..hi + 1e-4).contains(&d), "{intention:?} at {d} m");
+            assert!(side.abs() <= most + 1e-4, "{intention:?} {side} aside");
         }
     }
 }
