@@ -28,19 +28,9 @@ pub struct EvalArgs {
     /// the run directory).
     #[arg(long, requires = "curve")]
     out: Option<PathBuf>,
-    /// Test set: `sim` (the scenario catalogue with held-out seeds),
-    /// `validation` (the same scenarios on the validation seeds, on which
-    /// settings are chosen), or a dataset whose states were judged (`mdqn
-    /// dataset judge`, or recorded from the simulator with its ground truth).
-    #[arg(long, default_value = "sim")]
-    test: String,
-    /// Held-out seeds per scenario.
-    #[arg(long, default_value_t = 10)]
-    seeds: u64,
-    /// Validation seeds per scenario, on which `--curve` chooses a
-    /// checkpoint (0: none).
-    #[arg(long, default_value_t = 10)]
-    validation_seeds: u64,
+    /// The states to judge on.
+    #[command(flatten)]
+    states: CurveSets,
     /// Fusion normalisation (default: the one the checkpoint's run acted
     /// with).
     #[arg(long)]
@@ -259,25 +249,21 @@ impl EvalArgs {
 }
 
 pub fn eval(args: EvalArgs) -> Result<()> {
-    let set_name = &args.test;
+    let set_name = &args.states.test;
     if let Some(run) = &args.curve {
         let (pre, fusion) = run_settings(run)?;
         let fusion = args.fusion.unwrap_or(fusion);
-        let set = test_set(set_name, args.seeds, &pre.depth)?;
-        let validation = validation_set(args.validation_seeds, &pre.depth)?;
+        let set = test_set(set_name, args.states.seeds, &pre.depth)?;
+        let validation = validation_set(args.states.validation_seeds, &pre.depth)?;
         warn_if_chosen_on_test(set_name, validation.is_some());
         let out = args.out.as_deref().unwrap_or(run);
         std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-        let sets = CurveSets {
-            test: set_name.clone(),
-            seeds: args.seeds,
-            validation_seeds: args.validation_seeds,
-        };
-        let points = curve(run, out, &pre, (&sets, &set, validation.as_deref()), fusion)?;
+        let sets = &args.states;
+        let points = curve(run, out, &pre, (sets, &set, validation.as_deref()), fusion)?;
         if args.json {
             println!(
                 "{}",
-                serde_json::to_string_pretty(&curve_json(run, &sets, &points))?
+                serde_json::to_string_pretty(&CurveFile::new(run, sets, &points))?
             );
             return Ok(());
         }
@@ -289,7 +275,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                 "Table I of the checkpoint chosen on validation seeds (episode {}; validation MDQN accuracy {:.1} % on {}):",
                 c.episode,
                 100.0 * c.validation().expect("validated").fused.accuracy,
-                validation_words(args.validation_seeds, v.len())
+                validation_words(args.states.validation_seeds, v.len())
             );
             print!("{}", eval::table(&c.test));
         }
@@ -300,7 +286,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                 c.episode,
                 f.gray_share,
                 100.0 * f.validation.fused.accuracy,
-                validation_words(args.validation_seeds, v.len())
+                validation_words(args.states.validation_seeds, v.len())
             );
             print!("{}", eval::table(&f.test));
         }
@@ -327,11 +313,11 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         if !args.json {
             println!("oracle's reward and γ from {from}");
         }
-        let (set, worlds) = test_set_with_worlds(set_name, args.seeds, &pre.depth)?;
+        let (set, worlds) = test_set_with_worlds(set_name, args.states.seeds, &pre.depth)?;
         let o = measure_oracle(&set, &worlds, &ocfg);
         (set, Some(o))
     } else {
-        (test_set(set_name, args.seeds, &pre.depth)?, None)
+        (test_set(set_name, args.states.seeds, &pre.depth)?, None)
     };
     let decided = match acting {
         Some((mut m, settings)) => {
@@ -455,36 +441,121 @@ fn best_on_validation(
         .map(|(p, _)| p)
 }
 
-/// The states a curve was judged on.
-#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+/// The states a checkpoint or a curve is judged on: the options of `eval`
+/// and `report`, and what `curve.json` records of them.
+#[derive(Args, Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct CurveSets {
-    /// The test set (`--test`).
+    /// Test set: `sim` (the scenario catalogue with held-out seeds),
+    /// `validation` (the same scenarios on the validation seeds, on which
+    /// settings are chosen), or a dataset whose states were judged (`mdqn
+    /// dataset judge`, or recorded from the simulator with its ground truth).
+    #[arg(long, default_value = "sim")]
     pub test: String,
-    /// Its seeds per scenario (`--seeds`).
+    /// Held-out seeds per scenario.
+    #[arg(long, default_value_t = 10)]
     pub seeds: u64,
-    /// Validation seeds per scenario (`--validation-seeds`; 0: none).
+    /// Validation seeds per scenario, on which a run's checkpoint is chosen
+    /// (0: none).
+    #[arg(long, default_value_t = 10)]
     pub validation_seeds: u64,
 }
 
-/// A run's curve as JSON (`curve.json`, `eval --curve --json`): the states
-/// it was judged on, each episode's measures, and the episodes chosen on
-/// validation seeds.
-pub fn curve_json(run: &Path, sets: &CurveSets, points: &[CurvePoint]) -> serde_json::Value {
-    serde_json::json!({
-        "run": run,
-        "sets": sets,
-        "episodes": points.iter().map(|p| serde_json::json!({
-            "episode": p.episode,
-            "test": p.test,
-            "validation": p.validation(),
-            "fitted": p.fitted,
-        })).collect::<Vec<_>>(),
-        "chosen_on_validation": chosen(points).map(|p| p.episode),
-        "chosen_with_share_on_validation": chosen_fitted(points).map(|p| p.episode),
-    })
+/// A run's curve as `curve.json` holds it (and `eval --curve --json`
+/// prints it): the states it was judged on, each episode's measures, and
+/// the episodes chosen on validation seeds. The file's one schema, written
+/// and read.
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+pub struct CurveFile {
+    /// The run directory.
+    pub run: PathBuf,
+    /// The states it was judged on (`None` in files made before they were
+    /// recorded).
+    pub sets: Option<CurveSets>,
+    /// Each episode's checkpoint, in order.
+    pub episodes: Vec<CurveEpisode>,
+    /// The episode [`chosen`] on validation seeds.
+    pub chosen_on_validation: Option<u64>,
+    /// The episode [`chosen_fitted`] there, with its grey share.
+    pub chosen_with_share_on_validation: Option<u64>,
 }
 
-/// The name of the file [`curve`] writes [`curve_json`] to.
+/// One episode of a [`CurveFile`].
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+pub struct CurveEpisode {
+    /// The episode (0: before training).
+    pub episode: u64,
+    /// Table I's measures on the test set.
+    pub test: Evaluation,
+    /// The mean's measures on the validation set.
+    pub validation: Option<Evaluation>,
+    /// The fusion with the grey share fitted on the validation set.
+    pub fitted: Option<Fitted>,
+}
+
+impl CurveFile {
+    /// The file of a curve judged on `sets`.
+    pub fn new(run: &Path, sets: &CurveSets, points: &[CurvePoint]) -> CurveFile {
+        CurveFile {
+            run: run.to_path_buf(),
+            sets: Some(sets.clone()),
+            episodes: points
+                .iter()
+                .map(|p| CurveEpisode {
+                    episode: p.episode,
+                    test: p.test.clone(),
+                    validation: p.validation().cloned(),
+                    fitted: p.fitted.clone(),
+                })
+                .collect(),
+            chosen_on_validation: chosen(points).map(|p| p.episode),
+            chosen_with_share_on_validation: chosen_fitted(points).map(|p| p.episode),
+        }
+    }
+
+    /// The choices on validation seeds; an error names an episode the file
+    /// names but lacks.
+    pub fn choices(&self) -> Result<CurveChoices, String> {
+        let last = self.episodes.last().ok_or("no episode")?.episode;
+        let find = |key: &str, k: Option<u64>| match k {
+            None => Ok(None),
+            Some(k) => self
+                .episodes
+                .iter()
+                .find(|e| e.episode == k)
+                .map(Some)
+                .ok_or(format!("{key} names episode {k}, which it lacks")),
+        };
+        let figures = |episode: u64, gray_share: f64, test: &Evaluation| ChosenFigures {
+            episode,
+            gray_share,
+            accuracy: test.fused.accuracy,
+            false_positive_rate: test.fused.false_positive_rate,
+        };
+        let mean = find("chosen_on_validation", self.chosen_on_validation)?
+            .map(|e| figures(e.episode, eval::MEAN_SHARE as f64, &e.test));
+        let fitted = match find(
+            "chosen_with_share_on_validation",
+            self.chosen_with_share_on_validation,
+        )? {
+            None => None,
+            Some(e) => {
+                let f = e.fitted.as_ref().ok_or(format!(
+                    "chosen_with_share_on_validation names episode {}, which has no fit",
+                    e.episode
+                ))?;
+                Some(figures(e.episode, f.gray_share as f64, &f.test))
+            }
+        };
+        Ok(CurveChoices {
+            last_episode: last,
+            sets: self.sets.clone(),
+            mean,
+            fitted,
+        })
+    }
+}
+
+/// The name of the file [`curve`] writes its [`CurveFile`] to.
 pub const CURVE_JSON: &str = "curve.json";
 
 /// Test accuracy and FPR of a chosen checkpoint.
@@ -500,7 +571,7 @@ pub struct ChosenFigures {
     pub false_positive_rate: f64,
 }
 
-/// What [`curve_json`] says of the choices on validation seeds.
+/// What a [`CurveFile`] says of the choices on validation seeds.
 #[derive(Clone, Debug, PartialEq)]
 pub struct CurveChoices {
     /// The last episode the curve covers.
@@ -513,69 +584,6 @@ pub struct CurveChoices {
     pub mean: Option<ChosenFigures>,
     /// Those of the episode and grey share chosen together.
     pub fitted: Option<ChosenFigures>,
-}
-
-/// Reads [`curve_json`]'s choices back; an error names what a file made
-/// otherwise lacks.
-pub fn curve_choices(json: &serde_json::Value) -> Result<CurveChoices, String> {
-    let episodes = json["episodes"].as_array().ok_or("no \"episodes\"")?;
-    let episode_of =
-        |e: &serde_json::Value| e["episode"].as_u64().ok_or("an episode without its number");
-    let last = episodes
-        .last()
-        .map(episode_of)
-        .transpose()?
-        .ok_or("no episode")?;
-    let find = |key: &str| -> Result<Option<&serde_json::Value>, String> {
-        let Some(k) = json[key].as_u64() else {
-            return Ok(None);
-        };
-        for e in episodes {
-            if episode_of(e)? == k {
-                return Ok(Some(e));
-            }
-        }
-        Err(format!("{key} names episode {k}, which it lacks"))
-    };
-    let figures = |episode: u64, gray_share: f64, test: &serde_json::Value| {
-        let f = &test["fused"];
-        Ok::<_, String>(ChosenFigures {
-            episode,
-            gray_share,
-            accuracy: f["accuracy"]
-                .as_f64()
-                .ok_or("a test set without accuracy")?,
-            false_positive_rate: f["false_positive_rate"]
-                .as_f64()
-                .ok_or("a test set without false_positive_rate")?,
-        })
-    };
-    let mean = match find("chosen_on_validation")? {
-        Some(e) => Some(figures(
-            episode_of(e)?,
-            eval::MEAN_SHARE as f64,
-            &e["test"],
-        )?),
-        None => None,
-    };
-    let fitted = match find("chosen_with_share_on_validation")? {
-        Some(e) => {
-            let f = &e["fitted"];
-            let share = f["gray_share"].as_f64().ok_or("a fit without gray_share")?;
-            Some(figures(episode_of(e)?, share, &f["test"])?)
-        }
-        None => None,
-    };
-    let sets = match json.get("sets") {
-        None => None,
-        Some(v) => Some(serde_json::from_value(v.clone()).map_err(|e| format!("\"sets\": {e}"))?),
-    };
-    Ok(CurveChoices {
-        last_episode: last,
-        sets,
-        mean,
-        fitted,
-    })
 }
 
 /// Evaluates every episode's checkpoint of a run on the test set (the
@@ -653,7 +661,7 @@ pub fn curve(
     let json = out.join(CURVE_JSON);
     std::fs::write(
         &json,
-        serde_json::to_vec_pretty(&curve_json(run, sets, &points))?,
+        serde_json::to_vec_pretty(&CurveFile::new(run, sets, &points))?,
     )
     .with_context(|| format!("writing {}", json.display()))?;
     eprintln!("wrote {}", json.display());
@@ -733,7 +741,7 @@ impl Figure {
 
 #[cfg(test)]
 mod tests {
-    use super::{chosen, chosen_fitted, curve_choices, curve_json, CurvePoint, CurveSets, Fitted};
+    use super::{chosen, chosen_fitted, CurveFile, CurvePoint, CurveSets, Fitted};
     use mdqn_learn::eval::Evaluation;
 
     fn with_accuracy(accuracy: f64) -> Evaluation {
@@ -800,8 +808,14 @@ mod tests {
             seeds: 4,
             validation_seeds: 2,
         };
-        let json = curve_json(std::path::Path::new("run"), &sets, &pts);
-        let read = curve_choices(&json).unwrap();
+        // Through the file's text, as the sweep's report reads it.
+        let text = serde_json::to_string(&CurveFile::new("run".as_ref(), &sets, &pts)).unwrap();
+        let file = |json: &serde_json::Value| -> CurveFile {
+            serde_json::from_value(json.clone()).unwrap()
+        };
+        let json: serde_json::Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(json["episodes"][1]["fitted"]["gray_share"], 0.1);
+        let read = file(&json).choices().unwrap();
         assert_eq!(read.last_episode, 3);
         assert_eq!(read.sets.as_ref(), Some(&sets));
         let (mean, fit) = (read.mean, read.fitted);
@@ -822,10 +836,11 @@ mod tests {
         assert!(near(fit.gray_share, 0.1), "{fit:?}");
         let mut broken = json.clone();
         broken["chosen_on_validation"] = 9.into();
-        assert!(curve_choices(&broken).unwrap_err().contains("episode 9"));
+        assert!(file(&broken).choices().unwrap_err().contains("episode 9"));
         let mut old = json.clone();
         old.as_object_mut().unwrap().remove("sets");
-        assert_eq!(curve_choices(&old).unwrap().sets, None);
+        assert_eq!(file(&old).choices().unwrap().sets, None);
+        assert!(serde_json::from_str::<CurveFile>("{\"episodes\": 3}").is_err());
     }
 
     #[test]

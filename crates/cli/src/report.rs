@@ -25,16 +25,9 @@ pub struct ReportArgs {
     /// Where to write the page and its pictures (default: RUN/report).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Held-out seeds per scenario for the evaluation.
-    #[arg(long, default_value_t = 10)]
-    seeds: u64,
-    /// Test set: `sim` (held-out simulator states), or a dataset whose
-    /// states were judged (as `mdqn eval --test`).
-    #[arg(long, default_value = "sim")]
-    test: String,
-    /// Validation seeds per scenario, on which a checkpoint is chosen (0: none).
-    #[arg(long, default_value_t = 10)]
-    validation_seeds: u64,
+    /// The states to judge on.
+    #[command(flatten)]
+    states: crate::eval::CurveSets,
     /// The reward-optimal ceiling on the simulator test set, with the run's
     /// reward and γ (`--rollouts 0` leaves it out).
     #[command(flatten)]
@@ -44,7 +37,7 @@ pub struct ReportArgs {
 /// Writes the report.
 pub fn report(args: ReportArgs) -> Result<()> {
     if args.run.join(crate::sweep::PLAN_FILE).exists() {
-        return crate::sweep::sweep_report(&args.run, args.seeds, args.out.as_deref());
+        return crate::sweep::sweep_report(&args.run, args.states.seeds, args.out.as_deref());
     }
     let out = args
         .out
@@ -56,37 +49,33 @@ pub fn report(args: ReportArgs) -> Result<()> {
         &mdqn_learn::RunDir::new(&args.run).config(),
     )
     .ok();
-    let oracle_cfg = match (&cfg, args.test == "sim") {
+    let oracle_cfg = match (&cfg, args.states.test == "sim") {
         (Some(c), true) => args.rollouts.oracle(c)?,
         _ => None,
     };
     // The states as the run's networks saw them, fused as it acted.
     let (pre, fusion) = crate::eval::run_settings(&args.run)?;
     let (set, worlds) = if oracle_cfg.is_some() {
-        crate::eval::test_set_with_worlds("sim", args.seeds, &pre.depth)?
+        crate::eval::test_set_with_worlds("sim", args.states.seeds, &pre.depth)?
     } else {
         (
-            crate::eval::test_set(&args.test, args.seeds, &pre.depth)?,
+            crate::eval::test_set(&args.states.test, args.states.seeds, &pre.depth)?,
             Vec::new(),
         )
     };
-    let judged_by = if args.test == "sim" {
+    let judged_by = if args.states.test == "sim" {
         "held-out simulator states".to_string()
     } else {
-        format!("judged states of {}", args.test)
+        format!("judged states of {}", args.states.test)
     };
-    let validation = crate::eval::validation_set(args.validation_seeds, &pre.depth)?;
-    crate::eval::warn_if_chosen_on_test(&args.test, validation.is_some());
-    let sets = crate::eval::CurveSets {
-        test: args.test.clone(),
-        seeds: args.seeds,
-        validation_seeds: args.validation_seeds,
-    };
+    let validation = crate::eval::validation_set(args.states.validation_seeds, &pre.depth)?;
+    crate::eval::warn_if_chosen_on_test(&args.states.test, validation.is_some());
+    let sets = &args.states;
     let curve = crate::eval::curve(
         &args.run,
         &out,
         &pre,
-        (&sets, &set, validation.as_deref()),
+        (sets, &set, validation.as_deref()),
         fusion,
     )?;
     let last_point = curve.last().context("the run has no episode checkpoint")?;
@@ -122,7 +111,7 @@ pub fn report(args: ReportArgs) -> Result<()> {
             c.episode,
             c.test.fused.states,
             100.0 * acc,
-            crate::eval::validation_words(args.validation_seeds, v.len())
+            crate::eval::validation_words(args.states.validation_seeds, v.len())
         )?;
         md += &eval::table_markdown(&c.test);
     }

@@ -14,7 +14,7 @@ use mdqn_frames::DepthRange;
 use mdqn_model::fusion::Normalisation;
 use mdqn_model::Mdqn;
 use mdqn_sim::{scenario, SimConfig, Simulator};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// First seed of held-out test sets: training never uses these.
 pub const TEST_SEED_BASE: u64 = 1_000_000;
@@ -211,7 +211,7 @@ pub fn dataset_state(
 }
 
 /// Table I's measures for one network.
-#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
 pub struct Measures {
     /// States judged.
     pub states: usize,
@@ -234,7 +234,7 @@ pub struct Measures {
 }
 
 /// The three networks' measures.
-#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
 pub struct Evaluation {
     /// The fusion (MDQN).
     pub fused: Measures,
@@ -250,7 +250,7 @@ pub struct Evaluation {
 
 /// The states in which the grey and the depth stream chose different
 /// actions, and whose choice was appropriate there.
-#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
 pub struct Disagreement {
     /// States where the streams' choices differ.
     pub states: usize,
@@ -393,7 +393,7 @@ pub type Valued<'a> = (&'a [StreamValues], &'a [TestState]);
 
 /// A checkpoint fused with the grey stream's share most accurate on a
 /// validation set ([`fit_gray_share`]), and judged with it on a test set.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Fitted {
     /// The grey stream's share (depth's: the rest).
     pub gray_share: f32,

@@ -497,13 +497,13 @@ impl Remake {
     }
 }
 
-/// A run's `curve.json` read ([`crate::eval::curve_choices`]); `None`,
+/// A run's `curve.json` read ([`crate::eval::CurveFile::choices`]); `None`,
 /// with a warning naming the file where it is there but unreadable.
 fn read_choices(curve: &Path) -> Option<crate::eval::CurveChoices> {
     let bytes = std::fs::read(curve).ok()?;
-    let read = serde_json::from_slice::<serde_json::Value>(&bytes)
+    let read = serde_json::from_slice::<crate::eval::CurveFile>(&bytes)
         .map_err(|e| e.to_string())
-        .and_then(|j| crate::eval::curve_choices(&j));
+        .and_then(|f| f.choices());
     match read {
         Ok(c) => Some(c),
         Err(e) => {
