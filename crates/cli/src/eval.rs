@@ -8,7 +8,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use mdqn_frames::{DepthRange, Preprocessor};
-use mdqn_learn::eval::{self, Decisions, Evaluation, Fitted, TestState};
+use mdqn_learn::eval::{self, Baselines, Decisions, Evaluation, Fitted, TestState};
 use mdqn_learn::oracle::{Discount, Oracle, OracleConfig, Relevant};
 use mdqn_learn::{CheckpointSettings, ExperimentConfig, RunDir};
 use mdqn_model::checkpoint;
@@ -263,13 +263,18 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         if args.json {
             println!(
                 "{}",
-                serde_json::to_string_pretty(&CurveFile::new(run, sets, &points))?
+                serde_json::to_string_pretty(&CurveFile::new(
+                    run,
+                    (sets, &Baselines::of(&set)),
+                    &points
+                ))?
             );
             return Ok(());
         }
         let last = points.last().expect("curve has a checkpoint");
         println!("Table I of the last episode ({}):", last.episode);
         print!("{}", eval::table(&last.test));
+        println!("{}", Baselines::of(&set).text());
         if let (Some(v), Some(c)) = (&validation, chosen(&points)) {
             println!(
                 "Table I of the checkpoint chosen on validation seeds (episode {}; validation MDQN accuracy {:.1} % on {}):",
@@ -356,6 +361,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     }
     if let Some((e, _)) = &decided {
         print!("{}", eval::table(e));
+        println!("{}", Baselines::of(&set).text());
     }
     if let Some(o) = &oracle {
         print!("{}", o.text());
@@ -471,6 +477,9 @@ pub struct CurveFile {
     /// The states it was judged on (`None` in files made before they were
     /// recorded).
     pub sets: Option<CurveSets>,
+    /// What robots blind to the frames score on the test set (`None` in
+    /// files made before it was recorded).
+    pub baselines: Option<Baselines>,
     /// Each episode's checkpoint, in order.
     pub episodes: Vec<CurveEpisode>,
     /// The episode [`chosen`] on validation seeds.
@@ -494,10 +503,15 @@ pub struct CurveEpisode {
 
 impl CurveFile {
     /// The file of a curve judged on `sets`.
-    pub fn new(run: &Path, sets: &CurveSets, points: &[CurvePoint]) -> CurveFile {
+    pub fn new(
+        run: &Path,
+        (sets, baselines): (&CurveSets, &Baselines),
+        points: &[CurvePoint],
+    ) -> CurveFile {
         CurveFile {
             run: run.to_path_buf(),
             sets: Some(sets.clone()),
+            baselines: Some(baselines.clone()),
             episodes: points
                 .iter()
                 .map(|p| CurveEpisode {
@@ -641,6 +655,9 @@ pub fn curve(
         series.push(("validation_mdqn", "MDQN, validation seeds"));
         series.push(("mdqn_fitted_share", "MDQN, fitted shares"));
     }
+    // The line to beat: the best robot blind to the frames.
+    let baselines = Baselines::of(set);
+    let (blind, blind_accuracy) = baselines.best();
     let pts: Vec<(f64, Vec<f64>)> = points
         .iter()
         .map(|p| {
@@ -656,12 +673,17 @@ pub fn curve(
         x: ("episode", "episode"),
         y: "accuracy (%)",
         series,
+        references: vec![(
+            "blind",
+            format!("always {} (blind)", blind.name()),
+            blind_accuracy,
+        )],
     };
     figure.write(out, "curve", &pts)?;
     let json = out.join(CURVE_JSON);
     std::fs::write(
         &json,
-        serde_json::to_vec_pretty(&CurveFile::new(run, sets, &points))?,
+        serde_json::to_vec_pretty(&CurveFile::new(run, (sets, &baselines), &points))?,
     )
     .with_context(|| format!("writing {}", json.display()))?;
     eprintln!("wrote {}", json.display());
@@ -691,6 +713,8 @@ pub struct Figure {
     pub y: &'static str,
     /// CSV column name and legend of each series.
     pub series: Vec<(&'static str, &'static str)>,
+    /// CSV column name, legend and height of each horizontal reference line.
+    pub references: Vec<(&'static str, String, f64)>,
 }
 
 impl Figure {
@@ -700,11 +724,14 @@ impl Figure {
         for (column, _) in &self.series {
             csv += &format!(",{column}");
         }
+        for (column, ..) in &self.references {
+            csv += &format!(",{column}");
+        }
         csv.push('\n');
         for (x, y) in pts {
             assert_eq!(y.len(), self.series.len(), "a value per series");
             csv += &x.to_string();
-            for v in y {
+            for v in y.iter().chain(self.references.iter().map(|r| &r.2)) {
                 csv += &format!(",{v:.4}");
             }
             csv.push('\n');
@@ -726,6 +753,11 @@ impl Figure {
                     name: (*legend).into(),
                     points: pts.iter().map(|p| (p.0, p.1[k])).collect(),
                 })
+                .collect(),
+            references: self
+                .references
+                .iter()
+                .map(|(_, legend, v)| (legend.clone(), *v))
                 .collect(),
         };
         let [svg, png] = mdqn_plot::write(&chart, dir, stem)?;
@@ -809,7 +841,12 @@ mod tests {
             validation_seeds: 2,
         };
         // Through the file's text, as the sweep's report reads it.
-        let text = serde_json::to_string(&CurveFile::new("run".as_ref(), &sets, &pts)).unwrap();
+        let blind = mdqn_learn::eval::Baselines {
+            always: [0.8, 0.1, 0.05, 0.2],
+            random: 0.29,
+        };
+        let text =
+            serde_json::to_string(&CurveFile::new("run".as_ref(), (&sets, &blind), &pts)).unwrap();
         let file = |json: &serde_json::Value| -> CurveFile {
             serde_json::from_value(json.clone()).unwrap()
         };
@@ -839,6 +876,8 @@ mod tests {
         assert!(file(&broken).choices().unwrap_err().contains("episode 9"));
         let mut old = json.clone();
         old.as_object_mut().unwrap().remove("sets");
+        assert_eq!(file(&json).baselines.as_ref(), Some(&blind));
+        old.as_object_mut().unwrap().remove("baselines");
         assert_eq!(file(&old).choices().unwrap().sets, None);
         assert!(serde_json::from_str::<CurveFile>("{\"episodes\": 3}").is_err());
     }

@@ -103,6 +103,7 @@ pub fn report(args: ReportArgs) -> Result<()> {
         e.fused.states
     )?;
     md += &eval::table_markdown(e);
+    writeln!(md, "\n{}", eval::Baselines::of(&set).text())?;
     if let (Some(c), Some(v)) = (chosen, &validation) {
         let acc = c.validation().expect("validated").fused.accuracy;
         writeln!(

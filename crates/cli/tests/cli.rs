@@ -479,10 +479,24 @@ fn train_killed_at_random_moments_resumes_to_the_same_weights() {
     }
     let csv = std::fs::read_to_string(straight.join("report/curve.csv")).unwrap();
     assert!(
-        csv.starts_with("episode,mdqn,grey,depth,validation_mdqn,mdqn_fitted_share\n"),
+        csv.starts_with("episode,mdqn,grey,depth,validation_mdqn,mdqn_fitted_share,blind\n"),
         "{csv}"
     );
     assert_eq!(csv.lines().count(), 5, "a header and episodes 0–3: {csv}");
+    // The best blind robot is a flat line, and the page names it.
+    let blind: Vec<f64> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.rsplit(',').next().unwrap().parse().unwrap())
+        .collect();
+    assert!(
+        blind.iter().all(|&b| b == blind[0] && b > 0.0 && b < 1.0),
+        "{csv}"
+    );
+    assert!(
+        page.contains("Robots blind to the frames score, on these states: always wait"),
+        "{page}"
+    );
     let png = std::fs::read(straight.join("report/curve.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
     assert!(

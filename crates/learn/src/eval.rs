@@ -495,6 +495,51 @@ pub fn judge(decisions: &[Decisions], set: &[TestState]) -> Evaluation {
     }
 }
 
+/// What robots blind to the frames score on a set: always one action, or
+/// a uniform random one. A network's accuracy reads against these: where
+/// most states call for waiting, waiting always is already accurate.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Baselines {
+    /// Accuracy of always choosing each action (wait, look, wave,
+    /// handshake).
+    pub always: [f64; 4],
+    /// The expected accuracy of a uniform random choice.
+    pub random: f64,
+}
+
+impl Baselines {
+    /// The baselines of `set`, judged as [`judge`] judges a network.
+    pub fn of(set: &[TestState]) -> Baselines {
+        let always = |a: usize| measures(&set.iter().map(|s| (a, s)).collect::<Vec<_>>()).accuracy;
+        Baselines {
+            always: [0, 1, 2, 3].map(always),
+            random: (0..4).map(always).sum::<f64>() / 4.0,
+        }
+    }
+
+    /// The most accurate blind robot: the action it always chooses (the
+    /// first on a tie) and its accuracy.
+    pub fn best(&self) -> (Action, f64) {
+        let k = (1..4).fold(0, |b, k| {
+            if self.always[k] > self.always[b] {
+                k
+            } else {
+                b
+            }
+        });
+        (Action::ALL[k], self.always[k])
+    }
+
+    /// One line, e.g. for beside Table I.
+    pub fn text(&self) -> String {
+        let [w, l, v, h] = self.always.map(|a| 100.0 * a);
+        format!(
+            "Robots blind to the frames score, on these states: always wait {w:.1} %, always look {l:.1} %, always wave {v:.1} %, always handshake {h:.1} %; a uniform random choice {:.1} % (expected).",
+            100.0 * self.random
+        )
+    }
+}
+
 /// Evaluates a model on a test set (the streams' decisions and the fusion's).
 pub fn evaluate(
     model: &mut Mdqn,
@@ -639,6 +684,24 @@ mod tests {
         );
         assert_eq!((d.took_gray, d.took_depth), (1, 1));
         assert_eq!(e.fused.accuracy, 0.75);
+    }
+
+    #[test]
+    fn blind_robots_score_the_share_of_states_their_action_suits() {
+        use Action::*;
+        let set = [
+            state(&[Wait]),
+            state(&[Wait, Look]),
+            state(&[Wait, Look, Wave]),
+            state(&[Handshake]),
+        ];
+        let b = Baselines::of(&set);
+        assert_eq!(b.always, [0.75, 0.5, 0.25, 0.25]);
+        // A uniform choice is right in |truth| / 4 of each state's draws.
+        assert_eq!(b.random, (1.0 + 2.0 + 3.0 + 1.0) / 16.0);
+        assert!(b.text().contains("always wait 75.0 %"), "{}", b.text());
+        assert!(b.text().contains("uniform random choice 43.8 %"));
+        assert_eq!(b.best(), (Wait, 0.75));
     }
 
     #[test]

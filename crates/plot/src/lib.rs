@@ -142,7 +142,13 @@ pub struct LineChart {
     pub percent: bool,
     /// The lines.
     pub series: Vec<Series>,
+    /// Horizontal lines to read the series against (a baseline, say): the
+    /// legend's name and the height, drawn dashed in dark grey.
+    pub references: Vec<(String, f64)>,
 }
+
+/// The colour of [`LineChart::references`].
+const REFERENCE: RGBColor = RGBColor(90, 90, 90);
 
 /// A tick label: integers as integers, others with at most two decimals.
 fn tick(v: f64) -> String {
@@ -297,6 +303,22 @@ impl LineChart {
                 .map_err(drawing)?;
             legend
                 .draw(&Text::new(s.name.clone(), (36, y - 7), label.clone()))
+                .map_err(drawing)?;
+        }
+        for (k, (name, v)) in self.references.iter().enumerate() {
+            let style = REFERENCE.stroke_width(2);
+            chart
+                .draw_series(DashedLineSeries::new([(lo, *v), (hi, *v)], 8, 5, style))
+                .map_err(drawing)?;
+            let y = 60 + 22 * (self.series.len() + k) as i32;
+            legend
+                .draw(&PathElement::new(vec![(8, y), (16, y)], style))
+                .map_err(drawing)?;
+            legend
+                .draw(&PathElement::new(vec![(22, y), (30, y)], style))
+                .map_err(drawing)?;
+            legend
+                .draw(&Text::new(name.clone(), (36, y - 7), label.clone()))
                 .map_err(drawing)?;
         }
         Ok(())

@@ -27,6 +27,7 @@ fn chart(series: Vec<Series>) -> LineChart {
         y_range: (0.0, 1.0),
         percent: true,
         series,
+        references: Vec::new(),
     }
 }
 
@@ -144,6 +145,7 @@ fn penalties_are_labelled_as_decimals() {
                 .map(|&p| (p, 0.5))
                 .collect(),
         }],
+        references: Vec::new(),
     };
     let t = texts(&mdqn_plot::svg(&c).unwrap());
     for tick in ["-0.5", "-1", "0", "-0.2"] {
@@ -222,4 +224,30 @@ fn write_puts_both_files_and_names_a_missing_folder() {
     decode(&std::fs::read(png).unwrap());
     let err = mdqn_plot::write(&bars(), &dir.path().join("absent"), "q").unwrap_err();
     assert!(err.to_string().contains("absent"), "{err}");
+}
+
+#[test]
+fn a_reference_line_is_flat_at_its_height_and_named() {
+    let mut c = chart(vec![Series {
+        name: "MDQN".into(),
+        points: (0..=14).map(|k| (k as f64, k as f64 / 14.0)).collect(),
+    }]);
+    c.references = vec![("always wait (blind)".into(), 0.8)];
+    let (w, h, px) = decode(&mdqn_plot::png(&c).unwrap());
+    // Its colour, row by row, within the plot (the legend stands right).
+    let mut rows = vec![Vec::new(); h as usize];
+    for (x, y) in where_is(w, &px, [90, 90, 90]) {
+        if x < (w - 170) as f64 {
+            rows[y as usize].push(x);
+        }
+    }
+    let (row, xs) = rows.iter().enumerate().max_by_key(|r| r.1.len()).unwrap();
+    // Dashes across some 600 px of plot, 8 px of each 13 drawn.
+    assert!(xs.len() > 300, "{} pixels in row {row}", xs.len());
+    let gaps = xs.windows(2).filter(|p| p[1] - p[0] > 2.0).count();
+    assert!(gaps > 20, "{gaps} gaps: not dashed");
+    // 80 % of the way up the y axis: well above the image's middle.
+    assert!(row < 160, "at row {row}");
+    let t = texts(&mdqn_plot::svg(&c).unwrap());
+    assert!(t.iter().any(|x| x == "always wait (blind)"), "{t:?}");
 }

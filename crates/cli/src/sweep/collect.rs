@@ -346,6 +346,7 @@ pub fn collect(base: &Path, eval_seeds: Option<u64>) -> Result<Collected> {
                 y_range: (0.0, 1.0),
                 percent: true,
                 series,
+                references: Vec::new(),
             },
             intervals: bands,
         };
