@@ -194,6 +194,38 @@ impl Coverage {
 /// scene's order): the renderer's own geometry and occlusion, each surface
 /// labelled with whose it is instead of its reflectance.
 pub fn coverage(scene: &Scene, cam: Camera) -> Vec<Coverage> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+        {
+            // SAFETY: the features were detected just above.
+            return unsafe { coverage_avx512(scene, cam) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the features were detected just above.
+            return unsafe { coverage_avx2(scene, cam) };
+        }
+    }
+    coverage_impl(scene, cam)
+}
+
+// As `render_camera`'s: the same code for wider vectors, the same counts.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
+unsafe fn coverage_avx512(scene: &Scene, cam: Camera) -> Vec<Coverage> {
+    coverage_impl(scene, cam)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn coverage_avx2(scene: &Scene, cam: Camera) -> Vec<Coverage> {
+    coverage_impl(scene, cam)
+}
+
+#[inline(always)]
+fn coverage_impl(scene: &Scene, cam: Camera) -> Vec<Coverage> {
     const NOBODY: f32 = -1.0;
     // Labels 1 + 4·person + part (body, held, face, hair); the eyes and
     // mouth keep their reflectance (below 1) and are not counted.
@@ -213,7 +245,8 @@ pub fn coverage(scene: &Scene, cam: Camera) -> Vec<Coverage> {
         fill_rays(&axes, f, dx, dy, dz);
         (dx, dy, dz)
     };
-    room(scene.place, scene.light, o, dx, dy, dz, buf);
+    // Only the room's depth matters here; its surfaces are nobody's.
+    room_depth(scene.place, o, dx, dy, dz, &mut buf.z);
     buf.albedo.fill(NOBODY);
     for mut s in scene
         .place
@@ -557,6 +590,29 @@ fn render_camera_impl(scene: &Scene, cam: Camera, seed: u32, depth: bool) -> Fra
     }
 }
 
+/// Where a ray from `o` along `d` leaves the room: its t (the nearest of
+/// the walls', the floor's or ceiling's), and the t of the side walls and of
+/// floor or ceiling, which say which surface it hit.
+#[inline(always)]
+fn room_hit(place: &Place, o: [f32; 3], [x, y, z]: [f32; 3]) -> [f32; 3] {
+    let [x0, x1, z0, z1] = place.room;
+    let tx = (if x > 0.0 { x1 } else { x0 } - o[0]) / x;
+    let ty = (if y > 0.0 { place.ceiling } else { 0.0 } - o[1]) / y;
+    let tz = (if z > 0.0 { z1 } else { z0 } - o[2]) / z;
+    [tx.min(ty).min(tz), tx, ty]
+}
+
+/// The room's distance alone along each ray, as [`room`] draws it (what
+/// [`coverage`] needs of it: what hides people).
+#[inline(always)]
+fn room_depth(place: &Place, o: [f32; 3], dx: &[f32], dy: &[f32], dz: &[f32], out: &mut [f32]) {
+    let n = dx.len();
+    let (dx, dy, dz, out) = (&dx[..n], &dy[..n], &dz[..n], &mut out[..n]);
+    for i in 0..n {
+        out[i] = room_hit(place, o, [dx[i], dy[i], dz[i]])[0];
+    }
+}
+
 /// The room: distance to the walls, floor or ceiling along each ray, and
 /// the surface there. Written without branches so that it vectorises.
 #[inline(always)]
@@ -569,14 +625,13 @@ fn room(
     dz: &[f32],
     out: &mut Buffers,
 ) {
-    let [x0, x1, z0, z1] = place.room;
+    let [x0, x1, ..] = place.room;
     let [wz0, wz1, wy0, wy1] = place.window;
     let (fa0, fa1, wall) = (
         place.floor_albedo[0],
         place.floor_albedo[1],
         place.wall_albedo,
     );
-    let ceiling = place.ceiling;
     let n = dx.len();
     let (dx, dy, dz) = (&dx[..n], &dy[..n], &dz[..n]);
     let (oz, oa, ol, os) = (
@@ -587,10 +642,7 @@ fn room(
     );
     for i in 0..n {
         let (x, y, z) = (dx[i], dy[i], dz[i]);
-        let tx = (if x > 0.0 { x1 } else { x0 } - o[0]) / x;
-        let ty = (if y > 0.0 { ceiling } else { 0.0 } - o[1]) / y;
-        let tz = (if z > 0.0 { z1 } else { z0 } - o[2]) / z;
-        let t = tx.min(ty).min(tz);
+        let [t, tx, ty] = room_hit(place, o, [x, y, z]);
         let p = [o[0] + t * x, o[1] + t * y, o[2] + t * z];
         let window_light = 1.0 + 0.35 * light * (1.0 - (p[0] - x0) / (x1 - x0)).max(0.0);
         // (A single instruction where SSE4.1 or better is enabled, as in
@@ -835,4 +887,55 @@ fn depth_sensor(b: &Buffers, seed: u32) -> Vec<u16> {
         }
     }
     mm
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Behaviour;
+    use crate::place::PlaceKind;
+    use crate::world::World;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    /// The vector builds' promise: no operation reordered or fused, so the
+    /// same pixels and the same counts as the portable code.
+    #[test]
+    fn the_vector_builds_draw_and_count_what_the_portable_code_does() {
+        let b = Behaviour::default();
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let fresh = || SCRATCH.with(|s| *s.borrow_mut() = None);
+        let mut seen = 0;
+        for kind in PlaceKind::ALL {
+            let mut w = World::new(Place::new(kind), 12.0);
+            for _ in 0..4 {
+                w.spawn(&mut rng, &b);
+            }
+            for step in 0..6 {
+                for _ in 0..20 {
+                    w.tick(&mut rng, &b);
+                }
+                let scene = Scene {
+                    place: &w.place,
+                    people: &w.people,
+                    head: [-0.8 + 0.3 * step as f32, 0.1],
+                    light: w.light(),
+                };
+                let counts = coverage(&scene, Camera::GRAY);
+                assert_eq!(counts, coverage_impl(&scene, Camera::GRAY));
+                seen += counts.iter().filter(|c| c.total() > 0).count();
+                for (cam, depth) in [(Camera::GRAY, false), (Camera::DEPTH, true)] {
+                    fresh();
+                    let vector = render_camera(&scene, cam, 7, depth);
+                    fresh();
+                    let portable = render_camera_impl(&scene, cam, 7, depth);
+                    assert!(vector.pixels == portable.pixels, "{kind:?} step {step}");
+                }
+            }
+        }
+        assert!(
+            seen > 10,
+            "only {seen} people in view: the test shows little"
+        );
+    }
 }
