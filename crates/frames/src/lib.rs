@@ -275,6 +275,7 @@ impl Scaler {
 
     /// Scales an image whose rows `row(r, buf)` writes into `buf` (`w`
     /// values), so that callers can convert samples a row at a time.
+    #[inline(always)]
     pub fn scale_rows_with(&self, mut row: impl FnMut(usize, &mut [f32]), out: &mut [f32]) {
         let (w, h, dw) = (self.w, self.h, self.dw);
         assert_eq!(out.len(), dw * self.dh, "output size");
@@ -571,6 +572,7 @@ impl DepthRange {
     }
 
     /// A 16-bit depth sample in [0, 1].
+    #[inline(always)]
     pub fn unit(&self, mm: u16) -> f32 {
         if mm == 0 {
             return 0.0;
@@ -593,6 +595,39 @@ pub fn frame_unit(f: &Frame, range: &DepthRange) -> Vec<f32> {
 /// The network's view of eight frames: each scaled to `side`×`side` as
 /// Torch7 does, then quantised to 8 bits (`round(255·v)`), frames stacked.
 pub fn preprocess_u8(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<u8> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+        {
+            // SAFETY: the features were detected just above.
+            return unsafe { preprocess_u8_avx512(frames, side, range) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the features were detected just above.
+            return unsafe { preprocess_u8_avx2(frames, side, range) };
+        }
+    }
+    preprocess_u8_impl(frames, side, range)
+}
+
+// The same code compiled for wider vectors: Rust neither reorders nor fuses
+// float operations, so the bytes are the portable code's.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
+unsafe fn preprocess_u8_avx512(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<u8> {
+    preprocess_u8_impl(frames, side, range)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn preprocess_u8_avx2(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<u8> {
+    preprocess_u8_impl(frames, side, range)
+}
+
+#[inline(always)]
+fn preprocess_u8_impl(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<u8> {
     let n = side * side;
     let mut out = vec![0u8; frames.len() * n];
     let mut scaled = vec![0.0f32; n];
@@ -620,6 +655,7 @@ pub fn preprocess_u8(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<u
 
 /// `f` scaled by `s`, each sample taken to [0, 1] by `unit` as its row is
 /// read (one body per conversion, so the inner loop has no branch).
+#[inline(always)]
 fn scale_frame(s: &Scaler, f: &Frame, unit: impl Fn(u16) -> f32, out: &mut [f32]) {
     let w = f.width;
     s.scale_rows_with(
@@ -636,7 +672,7 @@ fn scale_frame(s: &Scaler, f: &Frame, unit: impl Fn(u16) -> f32, out: &mut [f32]
 /// `roundf` for every sample (x86-64's baseline has no rounding
 /// instruction): below 2²³ `x − trunc(x)` is exact, so comparing it with
 /// ½ rounds half away from zero as `round` does.
-#[inline]
+#[inline(always)]
 pub fn quantise(v: f32) -> u8 {
     let x = v * 255.0;
     if x.is_nan() || x <= 0.0 {
