@@ -355,6 +355,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
             "gray_share": decided.as_ref().map(|_| args.gray_share.unwrap_or(eval::MEAN_SHARE)),
             "oracle": oracle,
             "decision_relevant": relevant,
+            "baselines": Baselines::of(&set),
         });
         println!("{}", serde_json::to_string_pretty(&out)?);
         return Ok(());
@@ -461,7 +462,7 @@ pub struct CurveSets {
     #[arg(long, default_value_t = 10)]
     pub seeds: u64,
     /// Validation seeds per scenario, on which a run's checkpoint is chosen
-    /// (0: none).
+    /// (0: none; a sweep's report takes as many as --seeds).
     #[arg(long, default_value_t = 10)]
     pub validation_seeds: u64,
 }
@@ -673,11 +674,7 @@ pub fn curve(
         x: ("episode", "episode"),
         y: "accuracy (%)",
         series,
-        references: vec![(
-            "blind",
-            format!("always {} (blind)", blind.name()),
-            blind_accuracy,
-        )],
+        references: vec![("blind", format!("always {}", blind.name()), blind_accuracy)],
     };
     figure.write(out, "curve", &pts)?;
     let json = out.join(CURVE_JSON);

@@ -37,7 +37,17 @@ pub struct ReportArgs {
 /// Writes the report.
 pub fn report(args: ReportArgs) -> Result<()> {
     if args.run.join(crate::sweep::PLAN_FILE).exists() {
-        return crate::sweep::sweep_report(&args.run, args.states.seeds, args.out.as_deref());
+        let st = &args.states;
+        // (Its runs are judged on --seeds held-out and as many validation
+        // seeds per scenario, which the pages it keeps record.)
+        if st.test != "sim" {
+            return Err(crate::Usage(format!(
+                "{} is a sweep: its report judges every run on the simulator's held-out states (--seeds per scenario); --test is for one run's report",
+                args.run.display()
+            ))
+            .into());
+        }
+        return crate::sweep::sweep_report(&args.run, st.seeds, args.out.as_deref());
     }
     let out = args
         .out

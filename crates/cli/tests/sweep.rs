@@ -141,6 +141,18 @@ fn a_local_sweep_trains_each_penalty_and_seed_and_collects_fig_8_with_intervals(
     assert!(csv.lines().nth(2).unwrap().starts_with("-1,0,,,"), "{csv}");
 
     // The sweep's report links each run's own.
+    // A sweep's report judges on its own states: other ones are refused.
+    let refused = mdqn()
+        .args(["report", "--seeds", "1", "--test", "validation"])
+        .arg(&base)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert_eq!(refused.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("is a sweep") && err.contains("--test"),
+        "{err}"
+    );
     let out = run_ok(mdqn().args(["report", "--seeds", "1"]).arg(&base));
     assert!(out.contains("report.md"), "{out}");
     let page = std::fs::read_to_string(base.join("report/report.md")).unwrap();

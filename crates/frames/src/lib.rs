@@ -592,28 +592,79 @@ pub fn frame_unit(f: &Frame, range: &DepthRange) -> Vec<f32> {
     }
 }
 
+/// A build of the pixel loops (preprocessing here; the simulator's renderer
+/// and coverage): the same code compiled for wider vectors. Rust neither
+/// reorders nor fuses float operations, so every build gives the same
+/// bytes, only faster.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum VectorBuild {
+    /// AVX-512 (F, BW, DQ, VL) with AVX2 and FMA.
+    Avx512,
+    /// AVX2 with FMA.
+    Avx2,
+    /// The target's baseline.
+    Portable,
+}
+
+impl VectorBuild {
+    /// The widest build this CPU has every feature of.
+    pub fn detected() -> VectorBuild {
+        *Self::available().first().expect("the portable build")
+    }
+
+    /// The builds this CPU can run, widest first (the portable one last).
+    pub fn available() -> Vec<VectorBuild> {
+        let mut v = Vec::new();
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            let avx2 = has!("avx2") && has!("fma");
+            if avx2 && has!("avx512f") && has!("avx512bw") && has!("avx512dq") && has!("avx512vl") {
+                v.push(VectorBuild::Avx512);
+            }
+            if avx2 {
+                v.push(VectorBuild::Avx2);
+            }
+        }
+        v.push(VectorBuild::Portable);
+        v
+    }
+
+    /// Panics unless this CPU can run the build: what makes calling its
+    /// `target_feature` functions sound.
+    pub fn assert_available(self) {
+        assert!(
+            Self::available().contains(&self),
+            "this CPU cannot run the {self:?} build"
+        );
+    }
+}
+
 /// The network's view of eight frames: each scaled to `side`×`side` as
 /// Torch7 does, then quantised to 8 bits (`round(255·v)`), frames stacked.
 pub fn preprocess_u8(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<u8> {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f")
-            && std::arch::is_x86_feature_detected!("avx512bw")
-        {
-            // SAFETY: the features were detected just above.
-            return unsafe { preprocess_u8_avx512(frames, side, range) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: the features were detected just above.
-            return unsafe { preprocess_u8_avx2(frames, side, range) };
-        }
-    }
-    preprocess_u8_impl(frames, side, range)
+    preprocess_u8_in(VectorBuild::detected(), frames, side, range)
 }
 
-// The same code compiled for wider vectors: Rust neither reorders nor fuses
-// float operations, so the bytes are the portable code's.
+/// [`preprocess_u8`] in a given build (tests hold each to the portable
+/// one); panics where the CPU cannot run it.
+pub fn preprocess_u8_in(
+    build: VectorBuild,
+    frames: &[Frame],
+    side: usize,
+    range: &DepthRange,
+) -> Vec<u8> {
+    build.assert_available();
+    match build {
+        // SAFETY: the CPU has every feature of the build (asserted above).
+        #[cfg(target_arch = "x86_64")]
+        VectorBuild::Avx512 => unsafe { preprocess_u8_avx512(frames, side, range) },
+        #[cfg(target_arch = "x86_64")]
+        VectorBuild::Avx2 => unsafe { preprocess_u8_avx2(frames, side, range) },
+        _ => preprocess_u8_impl(frames, side, range),
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
 unsafe fn preprocess_u8_avx512(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<u8> {

@@ -291,10 +291,16 @@ fn preprocessing_is_scaling_then_quantising_each_frame() {
                 }
             })
             .collect();
+        let want = reference(&frames, 198);
         assert_eq!(
             mdqn_frames::preprocess_u8(&frames, 198, &range),
-            reference(&frames, 198),
+            want,
             "{sizes:?}, {bits} bits"
         );
+        // Each vector build this CPU runs gives the same bytes.
+        for build in mdqn_frames::VectorBuild::available() {
+            let got = mdqn_frames::preprocess_u8_in(build, &frames, 198, &range);
+            assert!(got == want, "{build:?}: {sizes:?}, {bits} bits");
+        }
     }
 }

@@ -212,6 +212,7 @@ pub fn dataset_state(
 
 /// Table I's measures for one network.
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
 pub struct Measures {
     /// States judged.
     pub states: usize,
@@ -235,6 +236,7 @@ pub struct Measures {
 
 /// The three networks' measures.
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
 pub struct Evaluation {
     /// The fusion (MDQN).
     pub fused: Measures,
@@ -251,6 +253,7 @@ pub struct Evaluation {
 /// The states in which the grey and the depth stream chose different
 /// actions, and whose choice was appropriate there.
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
 pub struct Disagreement {
     /// States where the streams' choices differ.
     pub states: usize,
@@ -511,9 +514,11 @@ impl Baselines {
     /// The baselines of `set`, judged as [`judge`] judges a network.
     pub fn of(set: &[TestState]) -> Baselines {
         let always = |a: usize| measures(&set.iter().map(|s| (a, s)).collect::<Vec<_>>()).accuracy;
+        let always = [0, 1, 2, 3].map(always);
+        // A uniform choice is each action a quarter of the time.
         Baselines {
-            always: [0, 1, 2, 3].map(always),
-            random: (0..4).map(always).sum::<f64>() / 4.0,
+            always,
+            random: always.iter().sum::<f64>() / 4.0,
         }
     }
 

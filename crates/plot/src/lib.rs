@@ -308,7 +308,12 @@ impl LineChart {
         for (k, (name, v)) in self.references.iter().enumerate() {
             let style = REFERENCE.stroke_width(2);
             chart
-                .draw_series(DashedLineSeries::new([(lo, *v), (hi, *v)], 8, 5, style))
+                .draw_series(DashedLineSeries::new(
+                    [(lo - pad, *v), (hi + pad, *v)],
+                    8,
+                    5,
+                    style,
+                ))
                 .map_err(drawing)?;
             let y = 60 + 22 * (self.series.len() + k) as i32;
             legend

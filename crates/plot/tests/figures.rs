@@ -232,7 +232,7 @@ fn a_reference_line_is_flat_at_its_height_and_named() {
         name: "MDQN".into(),
         points: (0..=14).map(|k| (k as f64, k as f64 / 14.0)).collect(),
     }]);
-    c.references = vec![("always wait (blind)".into(), 0.8)];
+    c.references = vec![("always wait".into(), 0.8)];
     let (w, h, px) = decode(&mdqn_plot::png(&c).unwrap());
     // Its colour, row by row, within the plot (the legend stands right).
     let mut rows = vec![Vec::new(); h as usize];
@@ -249,5 +249,5 @@ fn a_reference_line_is_flat_at_its_height_and_named() {
     // 80 % of the way up the y axis: well above the image's middle.
     assert!(row < 160, "at row {row}");
     let t = texts(&mdqn_plot::svg(&c).unwrap());
-    assert!(t.iter().any(|x| x == "always wait (blind)"), "{t:?}");
+    assert!(t.iter().any(|x| x == "always wait"), "{t:?}");
 }

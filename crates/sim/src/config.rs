@@ -203,6 +203,20 @@ impl Behaviour {
             ),
             ("activities.laptop", a.laptop_min, a.laptop_max, secs, false),
             (
+                "motion.stop_distance",
+                m.stop_distance_min,
+                m.stop_distance_max,
+                metres,
+                false,
+            ),
+            (
+                "motion.approach_distance",
+                m.approach_distance_min,
+                m.approach_distance_max,
+                metres,
+                false,
+            ),
+            (
                 "motion.photo_distance",
                 m.photo_distance_min,
                 m.photo_distance_max,
@@ -230,7 +244,8 @@ impl Behaviour {
             ("motion.sideways_max", m.sideways_max, metres, 50.0),
         ];
         for (name, v, unit, limit) in halves {
-            if !(0.0 < v && v <= limit) {
+            // Drawn in f32, as the spans below.
+            if !(0.0 < v as f32 && v <= limit) {
                 return Err(format!(
                     "{name} = {v}: {unit} either side, with 0 < {name} ≤ {limit}"
                 ));

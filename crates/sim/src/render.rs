@@ -12,7 +12,7 @@
 
 use crate::person::{Body, Person};
 use crate::place::{Place, Solid};
-use mdqn_frames::Frame;
+use mdqn_frames::{Frame, VectorBuild};
 
 /// Frame width.
 pub const WIDTH: usize = 320;
@@ -194,21 +194,20 @@ impl Coverage {
 /// scene's order): the renderer's own geometry and occlusion, each surface
 /// labelled with whose it is instead of its reflectance.
 pub fn coverage(scene: &Scene, cam: Camera) -> Vec<Coverage> {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f")
-            && std::arch::is_x86_feature_detected!("avx512bw")
-        {
-            // SAFETY: the features were detected just above.
-            return unsafe { coverage_avx512(scene, cam) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: the features were detected just above.
-            return unsafe { coverage_avx2(scene, cam) };
-        }
+    coverage_in(VectorBuild::detected(), scene, cam)
+}
+
+/// [`coverage`] in a given build; panics where the CPU cannot run it.
+fn coverage_in(build: VectorBuild, scene: &Scene, cam: Camera) -> Vec<Coverage> {
+    build.assert_available();
+    match build {
+        // SAFETY: the CPU has every feature of the build (asserted above).
+        #[cfg(target_arch = "x86_64")]
+        VectorBuild::Avx512 => unsafe { coverage_avx512(scene, cam) },
+        #[cfg(target_arch = "x86_64")]
+        VectorBuild::Avx2 => unsafe { coverage_avx2(scene, cam) },
+        _ => coverage_impl(scene, cam),
     }
-    coverage_impl(scene, cam)
 }
 
 // As `render_camera`'s: the same code for wider vectors, the same counts.
@@ -233,8 +232,10 @@ fn coverage_impl(scene: &Scene, cam: Camera) -> Vec<Coverage> {
     let f = cam.focal();
     let axes = head_axes(scene.head);
     let o = [0.0, cam.height, 0.0];
-    // The thread's own rays and buffers, reused: `fill_rays` and `room`
-    // overwrite every pixel, so nothing of the last call shows through.
+    // The thread's own rays and buffers, reused: `fill_rays`, `room_depth`
+    // and the fill below overwrite every pixel of the rays, depth and
+    // labels (the only buffers read here), so nothing of the last call
+    // shows through.
     let mut scratch = COVERAGE_SCRATCH
         .with(|s| s.borrow_mut().take())
         .unwrap_or_else(Scratch::new);
@@ -452,22 +453,27 @@ struct Buffers {
 }
 
 fn render_camera(scene: &Scene, cam: Camera, seed: u64, depth: bool) -> Frame {
+    render_camera_in(VectorBuild::detected(), scene, cam, seed, depth)
+}
+
+/// [`render_camera`] in a given build; panics where the CPU cannot run it.
+fn render_camera_in(
+    build: VectorBuild,
+    scene: &Scene,
+    cam: Camera,
+    seed: u64,
+    depth: bool,
+) -> Frame {
     let seed = (seed ^ (seed >> 32)) as u32;
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f")
-            && std::arch::is_x86_feature_detected!("avx512bw")
-        {
-            // SAFETY: the features were detected just above.
-            return unsafe { render_camera_avx512(scene, cam, seed, depth) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: the features were detected just above.
-            return unsafe { render_camera_avx2(scene, cam, seed, depth) };
-        }
+    build.assert_available();
+    match build {
+        // SAFETY: the CPU has every feature of the build (asserted above).
+        #[cfg(target_arch = "x86_64")]
+        VectorBuild::Avx512 => unsafe { render_camera_avx512(scene, cam, seed, depth) },
+        #[cfg(target_arch = "x86_64")]
+        VectorBuild::Avx2 => unsafe { render_camera_avx2(scene, cam, seed, depth) },
+        _ => render_camera_impl(scene, cam, seed, depth),
     }
-    render_camera_impl(scene, cam, seed, depth)
 }
 
 // The same code compiled for wider vectors; results are identical (no
@@ -899,12 +905,14 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     /// The vector builds' promise: no operation reordered or fused, so the
-    /// same pixels and the same counts as the portable code.
+    /// same pixels and the same counts as the portable code, in every build
+    /// this CPU runs; and coverage's depth-only room is the room's depth.
     #[test]
     fn the_vector_builds_draw_and_count_what_the_portable_code_does() {
         let b = Behaviour::default();
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let fresh = || SCRATCH.with(|s| *s.borrow_mut() = None);
+        let builds = VectorBuild::available();
         let mut seen = 0;
         for kind in PlaceKind::ALL {
             let mut w = World::new(Place::new(kind), 12.0);
@@ -915,22 +923,50 @@ mod tests {
                 for _ in 0..20 {
                     w.tick(&mut rng, &b);
                 }
+                let head = [-0.8 + 0.3 * step as f32, 0.1];
                 let scene = Scene {
                     place: &w.place,
                     people: &w.people,
-                    head: [-0.8 + 0.3 * step as f32, 0.1],
+                    head,
                     light: w.light(),
                 };
-                let counts = coverage(&scene, Camera::GRAY);
-                assert_eq!(counts, coverage_impl(&scene, Camera::GRAY));
+                let counts = coverage_in(VectorBuild::Portable, &scene, Camera::GRAY);
+                for &build in &builds {
+                    assert_eq!(
+                        counts,
+                        coverage_in(build, &scene, Camera::GRAY),
+                        "{build:?}"
+                    );
+                }
                 seen += counts.iter().filter(|c| c.total() > 0).count();
                 for (cam, depth) in [(Camera::GRAY, false), (Camera::DEPTH, true)] {
                     fresh();
-                    let vector = render_camera(&scene, cam, 7, depth);
-                    fresh();
-                    let portable = render_camera_impl(&scene, cam, 7, depth);
-                    assert!(vector.pixels == portable.pixels, "{kind:?} step {step}");
+                    let portable = render_camera_in(VectorBuild::Portable, &scene, cam, 7, depth);
+                    for &build in &builds {
+                        fresh();
+                        let frame = render_camera_in(build, &scene, cam, 7, depth);
+                        assert!(
+                            frame.pixels == portable.pixels,
+                            "{build:?}, {kind:?} {step}"
+                        );
+                    }
                 }
+                let mut s = Scratch::new();
+                let o = [0.0, Camera::GRAY.height, 0.0];
+                fill_rays(
+                    &head_axes(head),
+                    Camera::GRAY.focal(),
+                    &mut s.dx,
+                    &mut s.dy,
+                    &mut s.dz,
+                );
+                room(&w.place, w.light(), o, &s.dx, &s.dy, &s.dz, &mut s.buf);
+                let mut z = vec![0.0; s.dx.len()];
+                room_depth(&w.place, o, &s.dx, &s.dy, &s.dz, &mut z);
+                assert!(z
+                    .iter()
+                    .zip(&s.buf.z)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()));
             }
         }
         assert!(

@@ -364,6 +364,13 @@ fn behaviour_files_override_and_errors_name_the_file() {
     std::fs::write(&p, "[motion]\nsideways_max = nan\n").unwrap();
     let e = Behaviour::from_file(&p).unwrap_err().to_string();
     assert!(e.contains("motion.sideways_max = NaN: metres"), "{e}");
+    // A value that is 0 once drawn in f32 is refused too.
+    std::fs::write(&p, "[motion]\nsideways_max = 1e-50\n").unwrap();
+    let e = Behaviour::from_file(&p).unwrap_err().to_string();
+    assert!(e.contains("motion.sideways_max = 0.0000"), "{e}");
+    std::fs::write(&p, "[motion]\nstop_distance_max = 0.5\n").unwrap();
+    let e = Behaviour::from_file(&p).unwrap_err().to_string();
+    assert!(e.contains("motion.stop_distance_max = 0.5"), "{e}");
     assert_eq!(Behaviour::default().check(), Ok(()));
 }
 
