@@ -284,16 +284,34 @@ fn bench(steps: usize) -> Result<()> {
     pool.install(|| -> Result<()> {
         let mut sim = simulator("day", 3, None, steps + 10)?;
         sim.reset(0)?;
-        let t = Instant::now();
+        let pre = mdqn_frames::Preprocessor::new(Default::default());
+        let (mut stepping, mut judging, mut preprocessing) = (0.0, 0.0, 0.0);
         for i in 0..steps {
-            sim.step(Action::ALL[i % 4])?;
+            let t = Instant::now();
+            let o = sim.step(Action::ALL[i % 4])?;
+            stepping += t.elapsed().as_secs_f64();
+            // The step judged its state already; again, to time the judge.
+            let t = Instant::now();
+            std::hint::black_box(sim.truth());
+            judging += t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            for frames in [&o.observation.gray, &o.observation.depth] {
+                std::hint::black_box(pre.state_u8(frames));
+            }
+            preprocessing += t.elapsed().as_secs_f64();
         }
-        let per = t.elapsed().as_secs_f64() / steps as f64;
+        let ms = |s: f64| 1e3 * s / steps as f64;
         println!(
-            "sim step (8 grey + 8 depth frames, 320x240, one core): {:.2} ms",
-            per * 1e3
+            "sim step (8 grey + 8 depth frames, 320x240, one core): {:.2} ms, of which the judge {:.2} ms",
+            ms(stepping),
+            ms(judging)
         );
-        println!("sim day of 2000 steps: {:.1} s", per * 2000.0);
+        println!(
+            "preprocessing both cameras' eight frames ({:?} build): {:.2} ms",
+            mdqn_frames::VectorBuild::detected(),
+            ms(preprocessing)
+        );
+        println!("sim day of 2000 steps: {:.1} s", stepping / steps as f64 * 2000.0);
         Ok(())
     })
 }

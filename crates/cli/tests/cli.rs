@@ -1097,3 +1097,26 @@ fn a_run_starts_from_plain_pytorch_weights() {
     assert!(!other.join("config.toml").exists());
     run_ok(mdqn().args(args(&plain, &other)));
 }
+
+#[test]
+fn sim_bench_times_a_step_its_judge_and_the_preprocessing() {
+    let out = run_ok(mdqn().args(["sim", "bench", "--steps", "3"]));
+    // Each figure a positive number of milliseconds.
+    let ms = |prefix: &str, after: &str| -> f64 {
+        let line = out
+            .lines()
+            .find(|l| l.starts_with(prefix))
+            .unwrap_or_else(|| panic!("no {prefix:?} in {out}"));
+        let rest = &line[line.find(after).unwrap_or_else(|| panic!("{line}")) + after.len()..];
+        rest.trim_start()
+            .split(' ')
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap()
+    };
+    let step = ms("sim step", "one core):");
+    let judge = ms("sim step", "of which the judge");
+    assert!(step > 0.0 && judge > 0.0, "{out}");
+    assert!(ms("preprocessing both cameras", "build):") > 0.0, "{out}");
+}
