@@ -126,7 +126,7 @@ fn options_that_would_change_an_existing_run_are_refused_and_extend_adds_days() 
         ),
         (
             vec!["--episodes", "1", "--penalty", "-0.5"],
-            "reward.penalty: -0.1 in the run, -0.5 asked",
+            "reward.penalty: -1.0 in the run, -0.5 asked",
         ),
         (vec!["--episodes", "2"], "add --extend"),
     ] {

@@ -257,7 +257,7 @@ fn settings_are_checked_and_overridable() {
     assert_eq!(c.training.minibuffer, 2000);
     assert_eq!(c.training.minibatch, 25);
     assert_eq!(c.training.experience_replays, 10);
-    assert_eq!(c.reward.penalty, -0.1);
+    assert_eq!(c.reward.penalty, -1.0);
     c.set("policy.epsilon_steps=30000").unwrap();
     assert_eq!(c.policy.epsilon_steps, 30_000);
     assert!(c
