@@ -337,6 +337,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
             );
             println!("Table I on {} held-out simulator states:", set.len());
             print!("{}", eval::table(&e));
+            println!("{}", eval::Baselines::of(&set).text());
             // The fusion weighed on validation seeds, as `eval --curve` does.
             let depth = cfg.preprocessor().depth;
             let validation = eval::simulator_validation_set(args.eval_seeds, &depth)?;

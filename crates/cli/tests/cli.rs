@@ -430,6 +430,7 @@ fn train_killed_at_random_moments_resumes_to_the_same_weights() {
         out.contains("Table I on 63 held-out simulator states"),
         "{out}"
     );
+    assert!(out.contains("Robots blind to the frames score"), "{out}");
     // And the fusion weighed on the validation seeds: the mean, or a share.
     let seeds = "63 states: the scenario catalogue on seed 2000000";
     assert!(
