@@ -331,45 +331,39 @@ fn behaviour_files_override_and_errors_name_the_file() {
     let b = Behaviour::from_file(&p).unwrap();
     assert_eq!(b.handshake.take_chance, 0.5);
     assert_eq!(b.handshake.reach, Behaviour::default().handshake.reach);
-    std::fs::write(&p, "[handshake]\ntake_chanse = 0.5\n").unwrap();
-    let e = Behaviour::from_file(&p).unwrap_err().to_string();
+    // The error of a file holding `text`.
+    let refused = |text: &str| {
+        std::fs::write(&p, text).unwrap();
+        Behaviour::from_file(&p).unwrap_err().to_string()
+    };
+    let e = refused("[handshake]\ntake_chanse = 0.5\n");
     assert!(e.contains("b.toml") && e.contains("take_chanse"), "{e}");
-    std::fs::write(&p, "[intentions]\napproach_hands_full = 1.5\n").unwrap();
-    let e = Behaviour::from_file(&p).unwrap_err().to_string();
+    let e = refused("[intentions]\napproach_hands_full = 1.5\n");
     assert!(
         e.contains("b.toml") && e.contains("intentions.approach_hands_full = 1.5"),
         "{e}"
     );
-    std::fs::write(&p, "[activities]\nphoto_min = 9.0\n").unwrap();
-    let e = Behaviour::from_file(&p).unwrap_err().to_string();
+    let e = refused("[activities]\nphoto_min = 9.0\n");
     assert!(
         e.contains("b.toml") && e.contains("activities.photo_min = 9"),
         "{e}"
     );
-    std::fs::write(&p, "[activities]\nphoto_max = inf\n").unwrap();
-    let e = Behaviour::from_file(&p).unwrap_err().to_string();
+    let e = refused("[activities]\nphoto_max = inf\n");
     assert!(e.contains("activities.photo_max = inf"), "{e}");
-    std::fs::write(&p, "[motion]\ntalk_distance_max = 2.0\n").unwrap();
-    let e = Behaviour::from_file(&p).unwrap_err().to_string();
+    let e = refused("[motion]\ntalk_distance_max = 2.0\n");
     assert!(e.contains("motion.talk_distance_max = 2"), "{e}");
-    std::fs::write(&p, "[motion]\nphoto_distance_min = 0\n").unwrap();
-    let e = Behaviour::from_file(&p).unwrap_err().to_string();
+    let e = refused("[motion]\nphoto_distance_min = 0\n");
     assert!(e.contains("motion.photo_distance_min = 0"), "{e}");
-    std::fs::write(&p, "[motion]\nphone_distance_max = 0.5\n").unwrap();
-    let e = Behaviour::from_file(&p).unwrap_err().to_string();
+    let e = refused("[motion]\nphone_distance_max = 0.5\n");
     assert!(e.contains("motion.phone_distance_max = 0.5"), "{e}");
-    std::fs::write(&p, "[motion]\nfront_angle_max = 0\n").unwrap();
-    let e = Behaviour::from_file(&p).unwrap_err().to_string();
+    let e = refused("[motion]\nfront_angle_max = 0\n");
     assert!(e.contains("motion.front_angle_max = 0: radians"), "{e}");
-    std::fs::write(&p, "[motion]\nsideways_max = nan\n").unwrap();
-    let e = Behaviour::from_file(&p).unwrap_err().to_string();
+    let e = refused("[motion]\nsideways_max = nan\n");
     assert!(e.contains("motion.sideways_max = NaN: metres"), "{e}");
     // A value that is 0 once drawn in f32 is refused too.
-    std::fs::write(&p, "[motion]\nsideways_max = 1e-50\n").unwrap();
-    let e = Behaviour::from_file(&p).unwrap_err().to_string();
+    let e = refused("[motion]\nsideways_max = 1e-50\n");
     assert!(e.contains("motion.sideways_max = 0.0000"), "{e}");
-    std::fs::write(&p, "[motion]\nstop_distance_max = 0.5\n").unwrap();
-    let e = Behaviour::from_file(&p).unwrap_err().to_string();
+    let e = refused("[motion]\nstop_distance_max = 0.5\n");
     assert!(e.contains("motion.stop_distance_max = 0.5"), "{e}");
     assert_eq!(Behaviour::default().check(), Ok(()));
 }
