@@ -259,22 +259,20 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         let out = args.out.as_deref().unwrap_or(run);
         std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
         let sets = &args.states;
-        let points = curve(run, out, &pre, (sets, &set, validation.as_deref()), fusion)?;
+        let blind = Baselines::of(&set);
+        let judged = (sets, &set[..], validation.as_deref(), &blind);
+        let points = curve(run, out, &pre, judged, fusion)?;
         if args.json {
             println!(
                 "{}",
-                serde_json::to_string_pretty(&CurveFile::new(
-                    run,
-                    (sets, &Baselines::of(&set)),
-                    &points
-                ))?
+                serde_json::to_string_pretty(&CurveFile::new(run, (sets, &blind), &points))?
             );
             return Ok(());
         }
         let last = points.last().expect("curve has a checkpoint");
         println!("Table I of the last episode ({}):", last.episode);
         print!("{}", eval::table(&last.test));
-        println!("{}", Baselines::of(&set).text());
+        println!("{}", blind.text());
         if let (Some(v), Some(c)) = (&validation, chosen(&points)) {
             println!(
                 "Table I of the checkpoint chosen on validation seeds (episode {}; validation MDQN accuracy {:.1} % on {}):",
@@ -608,7 +606,12 @@ pub fn curve(
     run: &Path,
     out: &Path,
     pre: &Preprocessor,
-    (sets, set, validation): (&CurveSets, &[TestState], Option<&[TestState]>),
+    (sets, set, validation, baselines): (
+        &CurveSets,
+        &[TestState],
+        Option<&[TestState]>,
+        &Baselines,
+    ),
     fusion: Normalisation,
 ) -> Result<Vec<CurvePoint>> {
     let mut points = Vec::new();
@@ -657,7 +660,6 @@ pub fn curve(
         series.push(("mdqn_fitted_share", "MDQN, fitted shares"));
     }
     // The line to beat: the best robot blind to the frames.
-    let baselines = Baselines::of(set);
     let (blind, blind_accuracy) = baselines.best();
     let pts: Vec<(f64, Vec<f64>)> = points
         .iter()
@@ -680,7 +682,7 @@ pub fn curve(
     let json = out.join(CURVE_JSON);
     std::fs::write(
         &json,
-        serde_json::to_vec_pretty(&CurveFile::new(run, (sets, &baselines), &points))?,
+        serde_json::to_vec_pretty(&CurveFile::new(run, (sets, baselines), &points))?,
     )
     .with_context(|| format!("writing {}", json.display()))?;
     eprintln!("wrote {}", json.display());

@@ -81,11 +81,12 @@ pub fn report(args: ReportArgs) -> Result<()> {
     let validation = crate::eval::validation_set(args.states.validation_seeds, &pre.depth)?;
     crate::eval::warn_if_chosen_on_test(&args.states.test, validation.is_some());
     let sets = &args.states;
+    let blind = eval::Baselines::of(&set);
     let curve = crate::eval::curve(
         &args.run,
         &out,
         &pre,
-        (sets, &set, validation.as_deref()),
+        (sets, &set, validation.as_deref(), &blind),
         fusion,
     )?;
     let last_point = curve.last().context("the run has no episode checkpoint")?;
@@ -113,7 +114,7 @@ pub fn report(args: ReportArgs) -> Result<()> {
         e.fused.states
     )?;
     md += &eval::table_markdown(e);
-    writeln!(md, "\n{}", eval::Baselines::of(&set).text())?;
+    writeln!(md, "\n{}", blind.text())?;
     if let (Some(c), Some(v)) = (chosen, &validation) {
         let acc = c.validation().expect("validated").fused.accuracy;
         writeln!(
