@@ -1,5 +1,7 @@
 //! A dense, row-major `f32` tensor.
 
+use std::sync::Mutex;
+
 use crate::EngineError;
 
 /// A dense row-major `f32` tensor: a list of dimensions and the values.
@@ -18,6 +20,24 @@ impl Tensor {
         Self {
             dims: dims.to_vec(),
             data: vec![0.0; dims.iter().product()],
+        }
+    }
+
+    /// A tensor whose values a kernel is about to write, every one of them:
+    /// their values are unspecified (those of a dropped tensor of the same
+    /// size, or zeros; NaN in debug builds, so that a value left unwritten
+    /// shows in the tests). The layers' outputs and gradients have the same
+    /// sizes in every update, and zeroing fresh ones each time cost about a
+    /// tenth of a bf16 update (memset and page faults).
+    pub fn for_overwrite(dims: &[usize]) -> Self {
+        let len = dims.iter().product();
+        #[allow(unused_mut)]
+        let mut data = recycled(len).unwrap_or_else(|| vec![0.0; len]);
+        #[cfg(debug_assertions)]
+        data.fill(f32::NAN);
+        Self {
+            dims: dims.to_vec(),
+            data,
         }
     }
 
@@ -64,8 +84,8 @@ impl Tensor {
     }
 
     /// Takes the values out.
-    pub fn into_vec(self) -> Vec<f32> {
-        self.data
+    pub fn into_vec(mut self) -> Vec<f32> {
+        std::mem::take(&mut self.data)
     }
 
     /// Same values under new dimensions of the same total size.
@@ -89,5 +109,80 @@ impl Tensor {
     pub fn sample(&self, n: usize) -> &[f32] {
         let per = self.data.len() / self.dims[0].max(1);
         &self.data[n * per..(n + 1) * per]
+    }
+}
+
+impl Drop for Tensor {
+    fn drop(&mut self) {
+        recycle(std::mem::take(&mut self.data));
+    }
+}
+
+/// Buffers of dropped tensors, kept for [`Tensor::for_overwrite`]: only of
+/// sizes it has asked for (the layers' outputs), the most recent first, at
+/// most [`KEPT_VALUES`] values in all.
+struct Pool {
+    wanted: Vec<usize>,
+    kept: Vec<Vec<f32>>,
+}
+
+static POOL: Mutex<Pool> = Mutex::new(Pool {
+    wanted: Vec::new(),
+    kept: Vec::new(),
+});
+
+/// Values kept at most (256 MiB): several times what one update drops.
+const KEPT_VALUES: usize = 1 << 26;
+/// Sizes remembered at most (the layers' outputs at a few batch sizes).
+const WANTED: usize = 256;
+/// Tensors smaller than this are cheap to zero and are not kept.
+const MIN_LEN: usize = 1 << 14;
+
+fn recycled(len: usize) -> Option<Vec<f32>> {
+    if len < MIN_LEN {
+        return None;
+    }
+    let mut pool = POOL.lock().unwrap_or_else(|e| e.into_inner());
+    if !pool.wanted.contains(&len) && pool.wanted.len() < WANTED {
+        pool.wanted.push(len);
+    }
+    let i = pool.kept.iter().rposition(|b| b.len() == len)?;
+    Some(pool.kept.remove(i))
+}
+
+fn recycle(data: Vec<f32>) {
+    if data.len() < MIN_LEN {
+        return;
+    }
+    let mut pool = POOL.lock().unwrap_or_else(|e| e.into_inner());
+    if pool.wanted.contains(&data.len()) {
+        pool.kept.push(data);
+        let mut total: usize = pool.kept.iter().map(Vec::len).sum();
+        while total > KEPT_VALUES {
+            total -= pool.kept.remove(0).len();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_dropped_buffer_is_handed_to_the_next_tensor_of_its_size() {
+        // A size no other test uses: the pool is shared between threads.
+        let dims = [3, 7, 1009];
+        let first = Tensor::for_overwrite(&dims);
+        assert_eq!(first.len(), 3 * 7 * 1009);
+        let at = first.data().as_ptr();
+        drop(first);
+        let second = Tensor::for_overwrite(&dims);
+        assert_eq!(second.data().as_ptr(), at, "the buffer was recycled");
+        // Tensors of sizes nobody asked to overwrite are not kept.
+        let other = Tensor::zeros(&[5, 5, 1009]);
+        drop(other);
+        assert!(recycled(5 * 5 * 1009).is_none());
+        // Small ones are never kept.
+        assert!(recycled(10).is_none());
     }
 }

@@ -58,6 +58,9 @@ pub struct Conv2d {
     /// The last forward's input in bf16, padded and channels-last, as the
     /// bf16 kernels read it in forward and again for the weight gradient.
     input_bf16: Vec<u16>,
+    /// The output gradient, masked and padded in bf16, for the input
+    /// gradient's kernel (kept to be reused).
+    grad_bf16: Vec<u16>,
     /// The last forward's input dimensions and whether it ran in bf16: the
     /// buffers above belong to it, and backward checks that it follows it.
     last_forward: Option<(Vec<usize>, bool)>,
@@ -82,6 +85,7 @@ impl Conv2d {
             bias: Param::new("bias", Tensor::zeros(&[cout])),
             padded: Vec::new(),
             input_bf16: Vec::new(),
+            grad_bf16: Vec::new(),
             last_forward: None,
             packed: Packed::default(),
         }
@@ -257,16 +261,22 @@ fn pad_nhwc<T: Copy + Default + Send + Sync>(
 ) {
     let (ph, pw) = (h + 2 * p, w + 2 * p);
     let len = n * ph * pw * c;
-    out.clear();
     out.resize(len + slack, T::default());
+    out[len..].fill(T::default());
+    // Every value is written, borders included: a reused buffer needs no
+    // clearing.
     out[..len]
         .par_chunks_mut(ph * pw * c)
         .enumerate()
         .for_each(|(s, o)| {
+            o[..p * pw * c].fill(T::default());
+            o[(h + p) * pw * c..].fill(T::default());
             for r in 0..h {
                 let src = (s * h + r) * w * c;
-                let dst = ((r + p) * pw + p) * c;
-                let d = &mut o[dst..dst + w * c];
+                let row = &mut o[(r + p) * pw * c..(r + p + 1) * pw * c];
+                row[..p * c].fill(T::default());
+                row[(w + p) * c..].fill(T::default());
+                let d = &mut row[p * c..(w + p) * c];
                 let xs = &x[src..src + w * c];
                 match mask {
                     Some(m) => d
@@ -317,7 +327,8 @@ impl Layer for Conv2d {
             let w = kconv::pack_bf16(&g, self.packed.fwd.as_ref().expect("packed above"));
             self.packed.fwd_bf16 = Some(w);
         }
-        let mut y = Tensor::zeros(&[g.n, g.out_h, g.out_w, g.cout]);
+        // Every kernel writes each output (bias first, then the products).
+        let mut y = Tensor::for_overwrite(&[g.n, g.out_h, g.out_w, g.cout]);
         self.last_forward = Some((d.to_vec(), bf16));
         if bf16 {
             // The bf16 kernels read (and the weight gradient reads again)
@@ -458,7 +469,7 @@ impl Layer for Conv2d {
         }
         // Back to [N, C, H, W].
         let [n, h, w, c] = self.nhwc_dims(d);
-        let mut out = Tensor::zeros(d);
+        let mut out = Tensor::for_overwrite(d);
         let (src, dst) = (dx.data(), out.data_mut());
         for s in 0..n {
             for px in 0..h * w {
@@ -576,7 +587,13 @@ impl Conv2d {
         masked: Option<Vec<f32>>,
     ) -> Tensor {
         let (n, h, w) = (d[0], d[1], d[2]);
-        let mut dx = Tensor::zeros(d);
+        // Stride 1 writes each value (the kernel, or the crop below); other
+        // strides add into zeros.
+        let mut dx = if self.stride == 1 {
+            Tensor::for_overwrite(d)
+        } else {
+            Tensor::zeros(d)
+        };
         if self.stride == 1 {
             let e = self.k - 1;
             let gb = Geom::new(
@@ -607,10 +624,11 @@ impl Conv2d {
                     self.packed.flip_bf16 = Some(kconv::pack_bf16(&gb, wf));
                 }
                 let wb = self.packed.flip_bf16.as_ref().expect("packed above");
-                let mut dyb = Vec::new();
+                let mut dyb = std::mem::take(&mut self.grad_bf16);
                 let (oh, ow, co) = (g.out_h, g.out_w, g.cout);
                 pad_nhwc(dy, mask, n, oh, ow, co, e, BF16_SLACK, to_bf16, &mut dyb);
                 kconv::forward_bf16(&gb, &dyb, wb, &zero, false, out);
+                self.grad_bf16 = dyb;
             } else {
                 let dy = masked.unwrap_or_else(|| masked_copy(dy, mask));
                 let mut dyp = Vec::new();

@@ -87,7 +87,7 @@ impl Layer for ToChannelsLast {
 
     fn forward(&mut self, input: &Tensor) -> Tensor {
         let d = input.dims();
-        let mut y = Tensor::zeros(&[d[0], d[2], d[3], d[1]]);
+        let mut y = Tensor::for_overwrite(&[d[0], d[2], d[3], d[1]]);
         transpose_samples(input.data(), d[0], d[1], d[2] * d[3], y.data_mut());
         y
     }
@@ -103,7 +103,7 @@ impl Layer for ToChannelsLast {
             return None;
         }
         let d = input.dims();
-        let mut dx = Tensor::zeros(d);
+        let mut dx = Tensor::for_overwrite(d);
         transpose_samples(grad_output.data(), d[0], d[2] * d[3], d[1], dx.data_mut());
         Some(dx)
     }
@@ -130,7 +130,7 @@ impl Layer for Flatten {
 
     fn forward(&mut self, input: &Tensor) -> Tensor {
         let d = input.dims();
-        let mut y = Tensor::zeros(&[d[0], d[1] * d[2] * d[3]]);
+        let mut y = Tensor::for_overwrite(&[d[0], d[1] * d[2] * d[3]]);
         transpose_samples(input.data(), d[0], d[1] * d[2], d[3], y.data_mut());
         y
     }
@@ -146,7 +146,7 @@ impl Layer for Flatten {
             return None;
         }
         let d = input.dims();
-        let mut dx = Tensor::zeros(d);
+        let mut dx = Tensor::for_overwrite(d);
         transpose_samples(grad_output.data(), d[0], d[3], d[1] * d[2], dx.data_mut());
         Some(dx)
     }

@@ -50,8 +50,8 @@ impl Layer for MaxPool2d {
         let od = self.output_dims(d).expect("shape checked by the network");
         let (h, w, c) = (d[1], d[2], d[3]);
         let (oh, ow) = (od[1], od[2]);
-        let mut y = Tensor::zeros(&od);
-        self.argmax.clear();
+        // Each output and its argmax is written below.
+        let mut y = Tensor::for_overwrite(&od);
         self.argmax.resize(y.len(), 0);
         let (k, s) = (self.k, self.stride);
         let x = input.data();
@@ -125,7 +125,14 @@ impl Layer for MaxPool2d {
         let (h, w, c) = (d[1], d[2], d[3]);
         let (oh, ow) = (output.dims()[1], output.dims()[2]);
         let (k, s) = (self.k, self.stride);
-        let mut dx = Tensor::zeros(d);
+        // Windows that do not overlap and tile the input write each value
+        // once; otherwise the gradients add into zeros.
+        let tiled = k == s && h.is_multiple_of(s) && w.is_multiple_of(s);
+        let mut dx = if tiled {
+            Tensor::for_overwrite(d)
+        } else {
+            Tensor::zeros(d)
+        };
         let gy = grad_output.data();
         let am = &self.argmax;
         dx.data_mut()
