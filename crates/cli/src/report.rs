@@ -207,6 +207,7 @@ pub fn report(args: ReportArgs) -> Result<()> {
         md.push('\n');
     }
     md += &last_episodes_summary(&curve, 5);
+    md += &learning_summary(&curve, 5, &blind);
     md += &episode_log(&args.run)?;
     md += &handshakes_taken(&args.run)?;
     let (mut model, _) =
@@ -398,6 +399,52 @@ fn last_episodes_summary(curve: &[CurvePoint], k: usize) -> String {
         stats(&|c| c.fused.accuracy),
         stats(&|c| c.gray.accuracy),
         stats(&|c| c.depth.accuracy),
+    )
+}
+
+/// What training added: the fused accuracy and TPR before training, after
+/// the first episode and over the last `k`, beside the best robot blind to
+/// the frames. On a test set where waiting is right in most states, the
+/// first episode often learns that already; the blind robot says how much
+/// of an accuracy is the frames'.
+fn learning_summary(curve: &[CurvePoint], k: usize, blind: &eval::Baselines) -> String {
+    let trained: Vec<_> = curve.iter().filter(|p| p.episode > 0).collect();
+    let last = &trained[trained.len().saturating_sub(k)..];
+    let (Some(first), Some(end)) = (trained.first(), last.last()) else {
+        return String::new();
+    };
+    let n = last.len() as f64;
+    let acc = 100.0 * last.iter().map(|p| p.test.fused.accuracy).sum::<f64>() / n;
+    let tpr = 100.0
+        * last
+            .iter()
+            .map(|p| p.test.fused.true_positive_rate)
+            .sum::<f64>()
+        / n;
+    let before = curve
+        .iter()
+        .find(|p| p.episode == 0)
+        .map(|p| {
+            format!(
+                "before training (episode 0) {:.1} % accurate (TPR {:.1} %), ",
+                100.0 * p.test.fused.accuracy,
+                100.0 * p.test.fused.true_positive_rate
+            )
+        })
+        .unwrap_or_default();
+    let (action, best) = blind.best();
+    format!(
+        "\nWhat training added (fusion): {before}after episode {} {:.1} % (TPR {:.1} %), over episodes {}–{} {acc:.1} % (TPR {tpr:.1} %), {:+.1} points over episode {}. The best robot blind to the frames (always {}) scores {:.1} %: the last episodes' mean is {:+.1} points against it.\n",
+        first.episode,
+        100.0 * first.test.fused.accuracy,
+        100.0 * first.test.fused.true_positive_rate,
+        last[0].episode,
+        end.episode,
+        acc - 100.0 * first.test.fused.accuracy,
+        first.episode,
+        action.name(),
+        100.0 * best,
+        acc - 100.0 * best,
     )
 }
 

@@ -461,6 +461,8 @@ fn train_killed_at_random_moments_resumes_to_the_same_weights() {
         "(Fig. 4)",
         "| 3 | 8 |",
         "Over episodes 1–3, accuracy averages MDQN ",
+        "What training added (fusion): before training (episode 0) ",
+        "The best robot blind to the frames (always ",
         "## Example decisions",
         "Decisions of the fusion by situation",
         "| nobody |",
