@@ -555,9 +555,10 @@ fn render_camera_impl(scene: &Scene, cam: Camera, seed: u32, depth: bool) -> Fra
     }
     let people_hash = h;
     let full_slot = &mut full[depth as usize];
-    if let Some((_, fb)) = full_slot.as_ref().filter(|(k, _)| *k == (key, people_hash)) {
-        buf.copy_from(fb);
-    } else {
+    let still = full_slot
+        .as_ref()
+        .is_some_and(|(k, _)| *k == (key, people_hash));
+    if !still {
         let slot = &mut background[depth as usize];
         match slot {
             Some((k, bg)) if *k == key => buf.copy_from(bg),
@@ -580,12 +581,23 @@ fn render_camera_impl(scene: &Scene, cam: Camera, seed: u32, depth: bool) -> Fra
         for hd in &heads {
             draw_head(hd, o, dx, dy, dz, buf);
         }
-        keep(full_slot, (key, people_hash), buf);
+        // The frame becomes the cache by a swap, not a copy: the cache's
+        // old buffers are drawn over next time (the background, copied or
+        // traced, writes every pixel).
+        match full_slot {
+            Some((k, b)) => {
+                *k = (key, people_hash);
+                std::mem::swap(b, buf);
+            }
+            None => *full_slot = Some(((key, people_hash), buf.clone())),
+        }
     }
+    // The sensors read the cached frame where it is.
+    let drawn = &full_slot.as_ref().expect("drawn above or still").1;
     let pixels = if depth {
-        depth_sensor(buf, seed)
+        depth_sensor(drawn, seed)
     } else {
-        grey_sensor(buf, scene.light, seed)
+        grey_sensor(drawn, scene.light, seed)
     };
     SCRATCH.with(|s| *s.borrow_mut() = Some(scratch));
     Frame {
