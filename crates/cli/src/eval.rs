@@ -460,7 +460,7 @@ pub struct CurveSets {
     #[arg(long, default_value_t = 10)]
     pub seeds: u64,
     /// Validation seeds per scenario, on which a run's checkpoint is chosen
-    /// (0: none; a sweep's report takes as many as --seeds).
+    /// (0: none).
     #[arg(long, default_value_t = 10)]
     pub validation_seeds: u64,
 }

@@ -38,8 +38,8 @@ pub struct ReportArgs {
 pub fn report(args: ReportArgs) -> Result<()> {
     if args.run.join(crate::sweep::PLAN_FILE).exists() {
         let st = &args.states;
-        // (Its runs are judged on --seeds held-out and as many validation
-        // seeds per scenario, which the pages it keeps record.)
+        // (Its runs are judged on --seeds held-out and --validation-seeds
+        // validation seeds per scenario, which the pages it keeps record.)
         if st.test != "sim" {
             return Err(crate::Usage(format!(
                 "{} is a sweep: its report judges every run on the simulator's held-out states (--seeds per scenario); --test is for one run's report",
@@ -47,7 +47,7 @@ pub fn report(args: ReportArgs) -> Result<()> {
             ))
             .into());
         }
-        return crate::sweep::sweep_report(&args.run, st.seeds, args.out.as_deref());
+        return crate::sweep::sweep_report(&args.run, st, args.out.as_deref());
     }
     let out = args
         .out

@@ -153,7 +153,11 @@ fn a_local_sweep_trains_each_penalty_and_seed_and_collects_fig_8_with_intervals(
         err.contains("is a sweep") && err.contains("--test"),
         "{err}"
     );
-    let out = run_ok(mdqn().args(["report", "--seeds", "1"]).arg(&base));
+    let out = run_ok(
+        mdqn()
+            .args(["report", "--seeds", "1", "--validation-seeds", "1"])
+            .arg(&base),
+    );
     assert!(out.contains("report.md"), "{out}");
     let page = std::fs::read_to_string(base.join("report/report.md")).unwrap();
     assert!(page.contains("![Fig. 8](sweep.svg)"), "{page}");
@@ -213,7 +217,11 @@ fn a_local_sweep_trains_each_penalty_and_seed_and_collects_fig_8_with_intervals(
     kept.push_str("\nA note by hand.\n");
     std::fs::write(&run_page, &kept).unwrap();
     std::fs::remove_file(&run_curve).unwrap();
-    run_ok(mdqn().args(["report", "--seeds", "1"]).arg(&base));
+    run_ok(
+        mdqn()
+            .args(["report", "--seeds", "1", "--validation-seeds", "1"])
+            .arg(&base),
+    );
     assert_eq!(std::fs::read_to_string(&run_page).unwrap(), kept);
     let mut short: serde_json::Value =
         serde_json::from_slice(&std::fs::read(&run_curve).unwrap()).unwrap();
@@ -224,7 +232,11 @@ fn a_local_sweep_trains_each_penalty_and_seed_and_collects_fig_8_with_intervals(
     short["chosen_on_validation"] = last.clone();
     short["chosen_with_share_on_validation"] = last;
     std::fs::write(&run_curve, serde_json::to_vec(&short).unwrap()).unwrap();
-    run_ok(mdqn().args(["report", "--seeds", "1"]).arg(&base));
+    run_ok(
+        mdqn()
+            .args(["report", "--seeds", "1", "--validation-seeds", "1"])
+            .arg(&base),
+    );
     assert!(!std::fs::read_to_string(&run_page)
         .unwrap()
         .contains("A note by hand."));
@@ -242,7 +254,11 @@ fn a_local_sweep_trains_each_penalty_and_seed_and_collects_fig_8_with_intervals(
         page.push_str("\nA note by hand.\n");
         std::fs::write(&run_page, &page).unwrap();
         std::fs::write(&run_curve, serde_json::to_vec(curve).unwrap()).unwrap();
-        run_ok(mdqn().args(["report", "--seeds", "1"]).arg(&base));
+        run_ok(
+            mdqn()
+                .args(["report", "--seeds", "1", "--validation-seeds", "1"])
+                .arg(&base),
+        );
         std::fs::read_to_string(&run_page)
             .unwrap()
             .contains("A note by hand.")

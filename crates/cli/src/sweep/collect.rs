@@ -377,8 +377,16 @@ pub fn collect(base: &Path, eval_seeds: Option<u64>) -> Result<Collected> {
 /// `mdqn report` of a sweep: its figures and tables on one page, and a link
 /// to each run's own report (written where it is missing, without the
 /// oracle's rollouts).
-pub fn sweep_report(base: &Path, eval_seeds: u64, out: Option<&Path>) -> Result<()> {
+/// Each run is judged on `--seeds` held-out and `--validation-seeds`
+/// validation seeds per scenario of `states` (whose test set is the
+/// simulator's).
+pub fn sweep_report(
+    base: &Path,
+    states: &crate::eval::CurveSets,
+    out: Option<&Path>,
+) -> Result<()> {
     let exe = std::env::current_exe().context("finding the mdqn binary")?;
+    let eval_seeds = states.seeds;
     let c = collect(base, Some(eval_seeds))?;
     let out = out.map_or_else(|| base.join("report"), Path::to_path_buf);
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
@@ -400,8 +408,7 @@ pub fn sweep_report(base: &Path, eval_seeds: u64, out: Option<&Path>) -> Result<
                 .and_then(|v| v.last().map(|(k, _)| *k));
             let sets = crate::eval::CurveSets {
                 test: "sim".into(),
-                seeds: eval_seeds,
-                validation_seeds: eval_seeds,
+                ..states.clone()
             };
             // A page is kept only where its curve.json shows it judged the
             // run's last episode on these states; one made before the run
@@ -418,7 +425,7 @@ pub fn sweep_report(base: &Path, eval_seeds: u64, out: Option<&Path>) -> Result<
                 (true, None) if !curve.exists() => Some(Remake::Curve),
                 _ => Some(Remake::Report),
             }
-            .map(|r| (r, r.command(&exe, &dir, eval_seeds)));
+            .map(|r| (r, r.command(&exe, &dir, &sets)));
             if let Some((remake, mut cmd)) = made {
                 let command = remake.name();
                 let status = cmd
@@ -479,9 +486,14 @@ impl Remake {
     }
 
     /// The command, judging on `seeds` test and validation seeds.
-    fn command(self, exe: &Path, dir: &Path, seeds: u64) -> std::process::Command {
-        let seeds = seeds.to_string();
-        let seeds = ["--seeds", &seeds, "--validation-seeds", &seeds];
+    fn command(
+        self,
+        exe: &Path,
+        dir: &Path,
+        sets: &crate::eval::CurveSets,
+    ) -> std::process::Command {
+        let (seeds, validation) = (sets.seeds.to_string(), sets.validation_seeds.to_string());
+        let seeds = ["--seeds", &seeds, "--validation-seeds", &validation];
         let mut cmd = std::process::Command::new(exe);
         match self {
             Remake::Report => cmd.arg("report").arg(dir).args(["--rollouts", "0"]),
