@@ -660,6 +660,18 @@ fn conv_in_bf16_is_within_bf16_tolerance_of_the_fp32_reference() {
             s: 3,
             p: 1,
         },
+        // C1's full row of 64 pixels and one more: four tiles of pixels,
+        // then one overlapping the last.
+        ConvCase {
+            n: 1,
+            cin: 8,
+            cout: 16,
+            h: 14,
+            w: 200,
+            k: 9,
+            s: 3,
+            p: 1,
+        },
         ConvCase {
             n: 2,
             cin: 16,
