@@ -432,16 +432,24 @@ fn learning_summary(curve: &[CurvePoint], k: usize, blind: &eval::Baselines) -> 
             )
         })
         .unwrap_or_default();
+    // Only where the last episodes do not include the first.
+    let rise = if last[0].episode > first.episode {
+        format!(
+            ", {:+.1} points over episode {}",
+            acc - 100.0 * first.test.fused.accuracy,
+            first.episode
+        )
+    } else {
+        String::new()
+    };
     let (action, best) = blind.best();
     format!(
-        "\nWhat training added (fusion): {before}after episode {} {:.1} % (TPR {:.1} %), over episodes {}–{} {acc:.1} % (TPR {tpr:.1} %), {:+.1} points over episode {}. The best robot blind to the frames (always {}) scores {:.1} %: the last episodes' mean is {:+.1} points against it.\n",
+        "\nWhat training added (fusion): {before}after episode {} {:.1} % (TPR {:.1} %), over episodes {}–{} {acc:.1} % (TPR {tpr:.1} %){rise}. The best robot blind to the frames (always {}) scores {:.1} %: the last episodes' mean is {:+.1} points against it.\n",
         first.episode,
         100.0 * first.test.fused.accuracy,
         100.0 * first.test.fused.true_positive_rate,
         last[0].episode,
         end.episode,
-        acc - 100.0 * first.test.fused.accuracy,
-        first.episode,
         action.name(),
         100.0 * best,
         acc - 100.0 * best,

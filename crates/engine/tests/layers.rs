@@ -926,3 +926,25 @@ fn mdqn_isa_is_obeyed() {
     assert_eq!(got, best.to_string());
     assert!(err.contains("MDQN_ISA=sse9: unknown"), "{err}");
 }
+
+#[test]
+fn pooling_forgets_the_last_batch_where_no_value_wins() {
+    // Three channels (the loop for channels not in sixteens): the first
+    // batch's maxima lie last in each window; then a window where nothing
+    // beats −∞ (NaN) takes the first element, as Torch7 does on ties, not
+    // the last batch's winner.
+    let mut pool = MaxPool2d::new(2, 2);
+    let x = Tensor::from_vec(&[1, 2, 2, 3], (0..12).map(|v| v as f32).collect()).unwrap();
+    let y = pool.forward(&x);
+    assert_eq!(y.data(), &[9.0, 10.0, 11.0]);
+    let nan = Tensor::from_vec(&[1, 2, 2, 3], vec![f32::NAN; 12]).unwrap();
+    let y = pool.forward(&nan);
+    let g = Tensor::from_vec(&[1, 1, 1, 3], vec![1.0; 3]).unwrap();
+    let dx = pool.backward(&nan, &y, &g, true).unwrap();
+    assert_eq!(
+        &dx.data()[..3],
+        &[1.0; 3],
+        "the first element of the window"
+    );
+    assert!(dx.data()[3..].iter().all(|&v| v == 0.0));
+}

@@ -485,7 +485,7 @@ impl Remake {
         }
     }
 
-    /// The command, judging on `seeds` test and validation seeds.
+    /// The command, judging on `sets`' test and validation seeds.
     fn command(
         self,
         exe: &Path,

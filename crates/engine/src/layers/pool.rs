@@ -91,6 +91,7 @@ impl Layer for MaxPool2d {
                             continue;
                         }
                         yo.fill(f32::NEG_INFINITY);
+                        ao.fill(0);
                         for kh in 0..k {
                             for kw in 0..k {
                                 let xi = tap(kh, kw);
