@@ -206,8 +206,7 @@ pub fn report(args: ReportArgs) -> Result<()> {
         }
         md.push('\n');
     }
-    md += &last_episodes_summary(&curve, 5);
-    md += &learning_summary(&curve, 5, &blind);
+    md += &last_episodes_summary(&curve, 5, &blind);
     md += &episode_log(&args.run)?;
     md += &handshakes_taken(&args.run)?;
     let (mut model, _) =
@@ -377,50 +376,39 @@ fn q_bars(values: &[f32], chosen: usize, s: &TestState) -> mdqn_plot::Bars {
     }
 }
 
-/// How much the last `k` trained episodes' accuracies vary: Table I reads
-/// one checkpoint, and the greedy policy can swing from one day to the next.
-fn last_episodes_summary(curve: &[CurvePoint], k: usize) -> String {
-    let trained: Vec<_> = curve.iter().filter(|p| p.episode > 0).collect();
-    let last = &trained[trained.len().saturating_sub(k)..];
-    let (Some(first), Some(end)) = (last.first(), last.last()) else {
-        return String::new();
-    };
-    let stats = |f: &dyn Fn(&eval::Evaluation) -> f64| {
-        let v: Vec<f64> = last.iter().map(|p| 100.0 * f(&p.test)).collect();
-        let mean = v.iter().sum::<f64>() / v.len() as f64;
-        let lo = v.iter().cloned().fold(f64::INFINITY, f64::min);
-        let hi = v.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-        format!("{mean:.1} % (from {lo:.1} to {hi:.1})")
-    };
-    format!(
-        "\nOver episodes {}–{}, accuracy averages MDQN {}, grey {}, depth {}.\n",
-        first.episode,
-        end.episode,
-        stats(&|c| c.fused.accuracy),
-        stats(&|c| c.gray.accuracy),
-        stats(&|c| c.depth.accuracy),
-    )
-}
-
-/// What training added: the fused accuracy and TPR before training, after
-/// the first episode and over the last `k`, beside the best robot blind to
-/// the frames. On a test set where waiting is right in most states, the
-/// first episode often learns that already; the blind robot says how much
-/// of an accuracy is the frames'.
-fn learning_summary(curve: &[CurvePoint], k: usize, blind: &eval::Baselines) -> String {
+/// How much the last `k` trained episodes' accuracies vary (Table I reads
+/// one checkpoint, and the greedy policy can swing from one day to the
+/// next), and what training added: the fusion before training, after the
+/// first episode and over the last `k`, beside the best robot blind to the
+/// frames. On a test set where waiting is right in most states, the first
+/// episode often learns that already; the blind robot says how much of an
+/// accuracy is the frames'.
+fn last_episodes_summary(curve: &[CurvePoint], k: usize, blind: &eval::Baselines) -> String {
     let trained: Vec<_> = curve.iter().filter(|p| p.episode > 0).collect();
     let last = &trained[trained.len().saturating_sub(k)..];
     let (Some(first), Some(end)) = (trained.first(), last.last()) else {
         return String::new();
     };
-    let n = last.len() as f64;
-    let acc = 100.0 * last.iter().map(|p| p.test.fused.accuracy).sum::<f64>() / n;
-    let tpr = 100.0
-        * last
-            .iter()
-            .map(|p| p.test.fused.true_positive_rate)
-            .sum::<f64>()
-        / n;
+    let percents = |f: &dyn Fn(&eval::Evaluation) -> f64| -> Vec<f64> {
+        last.iter().map(|p| 100.0 * f(&p.test)).collect()
+    };
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let stats = |f: &dyn Fn(&eval::Evaluation) -> f64| {
+        let v = percents(f);
+        let lo = v.iter().cloned().fold(f64::INFINITY, f64::min);
+        let hi = v.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        format!("{:.1} % (from {lo:.1} to {hi:.1})", mean(&v))
+    };
+    let mut md = format!(
+        "\nOver episodes {}–{}, accuracy averages MDQN {}, grey {}, depth {}.\n",
+        last[0].episode,
+        end.episode,
+        stats(&|c| c.fused.accuracy),
+        stats(&|c| c.gray.accuracy),
+        stats(&|c| c.depth.accuracy),
+    );
+    let acc = mean(&percents(&|c| c.fused.accuracy));
+    let tpr = mean(&percents(&|c| c.fused.true_positive_rate));
     let before = curve
         .iter()
         .find(|p| p.episode == 0)
@@ -443,7 +431,7 @@ fn learning_summary(curve: &[CurvePoint], k: usize, blind: &eval::Baselines) -> 
         String::new()
     };
     let (action, best) = blind.best();
-    format!(
+    md += &format!(
         "\nWhat training added (fusion): {before}after episode {} {:.1} % (TPR {:.1} %), over episodes {}–{} {acc:.1} % (TPR {tpr:.1} %){rise}. The best robot blind to the frames (always {}) scores {:.1} %: the last episodes' mean is {:+.1} points against it.\n",
         first.episode,
         100.0 * first.test.fused.accuracy,
@@ -453,7 +441,8 @@ fn learning_summary(curve: &[CurvePoint], k: usize, blind: &eval::Baselines) -> 
         action.name(),
         100.0 * best,
         acc - 100.0 * best,
-    )
+    );
+    md
 }
 
 /// The reward-optimal ceiling, and how near the last and the chosen

@@ -27,8 +27,8 @@ impl Tensor {
     /// their values are unspecified (those of a dropped tensor of the same
     /// size, or zeros; NaN in debug builds, so that a value left unwritten
     /// shows in the tests). The layers' outputs and gradients have the same
-    /// sizes in every update, and zeroing fresh ones each time cost about a
-    /// tenth of a bf16 update (memset and page faults).
+    /// sizes in every update, and zeroing fresh ones each time cost about 5 %
+    /// of a bf16 update (memset and page faults).
     pub fn for_overwrite(dims: &[usize]) -> Self {
         let len = dims.iter().product();
         #[allow(unused_mut)]
