@@ -146,6 +146,27 @@ pub fn decode_plane(bytes: &[u8], width: usize, len: usize) -> Result<Vec<u8>, C
     if n != len {
         return Err(CodecError(format!("{n} bytes where {len} were expected")));
     }
+    undo_left_delta(&mut plane, width);
+    Ok(plane)
+}
+
+/// Undoes [`encode_plane`]'s prefilter in place, rows `width` wide: each
+/// byte becomes the wrapping sum of its row up to it. The replay memory
+/// runs this on each state of every minibatch, so it is vectorised where
+/// the CPU has AVX-512 BW (a prefix sum 64 bytes at a time).
+pub fn undo_left_delta(plane: &mut [u8], width: usize) {
+    let width = width.max(1);
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512bw") {
+        // SAFETY: the CPU has AVX-512 F and BW (BW implies F).
+        unsafe { undo_left_delta_avx512(plane, width) };
+        return;
+    }
+    undo_left_delta_portable(plane, width);
+}
+
+/// [`undo_left_delta`] one byte at a time (the reference of the tests).
+pub fn undo_left_delta_portable(plane: &mut [u8], width: usize) {
     for row in plane.chunks_mut(width.max(1)) {
         let mut acc = 0u8;
         for p in row {
@@ -153,7 +174,45 @@ pub fn decode_plane(bytes: &[u8], width: usize, len: usize) -> Result<Vec<u8>, C
             *p = acc;
         }
     }
-    Ok(plane)
+}
+
+/// Each 64 bytes: prefix sums within the four 128-bit lanes (shifts by 1,
+/// 2, 4 and 8 bytes), then each lane's total added to the lanes above it,
+/// then the sum of the row so far (`carry`, the previous block's last byte).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw")]
+unsafe fn undo_left_delta_avx512(plane: &mut [u8], width: usize) {
+    use std::arch::x86_64::*;
+    let zero = _mm512_setzero_si512();
+    let last_of_lane = _mm512_set1_epi8(15);
+    for row in plane.chunks_mut(width) {
+        let mut carry = zero;
+        for block in row.chunks_mut(64) {
+            let mask: __mmask64 = if block.len() == 64 {
+                !0
+            } else {
+                (1u64 << block.len()) - 1
+            };
+            let p = block.as_mut_ptr() as *mut i8;
+            // SAFETY: the mask covers only the block's bytes.
+            let mut v = unsafe { _mm512_maskz_loadu_epi8(mask, p) };
+            v = _mm512_add_epi8(v, _mm512_bslli_epi128::<1>(v));
+            v = _mm512_add_epi8(v, _mm512_bslli_epi128::<2>(v));
+            v = _mm512_add_epi8(v, _mm512_bslli_epi128::<4>(v));
+            v = _mm512_add_epi8(v, _mm512_bslli_epi128::<8>(v));
+            // Lane totals, each broadcast over its lane, moved up one, two
+            // and three lanes (zeros shifted in).
+            let t = _mm512_shuffle_epi8(v, last_of_lane);
+            v = _mm512_add_epi8(v, _mm512_alignr_epi64::<6>(t, zero));
+            v = _mm512_add_epi8(v, _mm512_alignr_epi64::<4>(t, zero));
+            v = _mm512_add_epi8(v, _mm512_alignr_epi64::<2>(t, zero));
+            v = _mm512_add_epi8(v, carry);
+            // SAFETY: as the load.
+            unsafe { _mm512_mask_storeu_epi8(p, mask, v) };
+            let l = _mm512_shuffle_epi8(v, last_of_lane);
+            carry = _mm512_shuffle_i32x4::<0xFF>(l, l);
+        }
+    }
 }
 
 /// Decodes a frame of known size and depth.

@@ -293,9 +293,9 @@ thread_local! {
         const { std::cell::RefCell::new(None) };
 }
 
-/// Decodes an [`encode_state`] blob of this process's making into `f`'s
-/// view of the plane's deltas (the left-delta is undone by `f`).
-fn with_deltas<R>(blob: &[u8], f: impl FnOnce(&[u8]) -> R) -> R {
+/// Decodes an [`encode_state`] blob of this process's making into a plane
+/// of the state's bytes (the left-delta undone), which `f` sees.
+fn with_plane<R>(blob: &[u8], f: impl FnOnce(&[u8]) -> R) -> R {
     DECODER.with(|d| {
         let mut d = d.borrow_mut();
         let (dec, plane) = d.get_or_insert_with(|| {
@@ -311,6 +311,7 @@ fn with_deltas<R>(blob: &[u8], f: impl FnOnce(&[u8]) -> R) -> R {
             .decompress_to_buffer(planes, &mut plane[..])
             .expect("a compressed state of the memory decodes");
         assert_eq!(n, STATE_BYTES, "a compressed state of the memory's size");
+        crate::codec::undo_left_delta(plane, SIDE);
         f(plane)
     })
 }
@@ -346,46 +347,20 @@ impl Store {
         match self {
             Store::Raw(slab) => Cow::Borrowed(slab.get(slot)),
             Store::Compressed(blobs) => {
-                let mut out = vec![0u8; STATE_BYTES];
-                with_deltas(Self::blob(blobs, slot), |d| {
-                    for (o, row) in out.chunks_mut(SIDE).zip(d.chunks(SIDE)) {
-                        let mut acc = 0u8;
-                        for (o, &v) in o.iter_mut().zip(row) {
-                            acc = acc.wrapping_add(v);
-                            *o = acc;
-                        }
-                    }
-                });
-                Cow::Owned(out)
+                Cow::Owned(with_plane(Self::blob(blobs, slot), |p| p.to_vec()))
             }
         }
     }
 
-    /// The state as `f` makes each pixel a float, into `out`.
-    #[inline(always)]
-    fn to_floats(&self, slot: usize, out: &mut [f32], f: impl Fn(u8) -> f32) {
+    /// The state as the network's input ([`mdqn_frames::input_values`]),
+    /// into `out`.
+    fn to_unit(&self, slot: usize, out: &mut [f32]) {
         match self {
-            Store::Raw(slab) => {
-                for (d, &v) in out.iter_mut().zip(slab.get(slot)) {
-                    *d = f(v);
-                }
-            }
-            // The left-delta undone and the pixels converted in one pass.
-            Store::Compressed(blobs) => with_deltas(Self::blob(blobs, slot), |d| {
-                for (o, row) in out.chunks_mut(SIDE).zip(d.chunks(SIDE)) {
-                    let mut acc = 0u8;
-                    for (o, &v) in o.iter_mut().zip(row) {
-                        acc = acc.wrapping_add(v);
-                        *o = f(acc);
-                    }
-                }
+            Store::Raw(slab) => mdqn_frames::input_values(slab.get(slot), out),
+            Store::Compressed(blobs) => with_plane(Self::blob(blobs, slot), |p| {
+                mdqn_frames::input_values(p, out)
             }),
         }
-    }
-
-    /// The state as the network's input ([`mdqn_frames::input_value`]).
-    fn to_unit(&self, slot: usize, out: &mut [f32]) {
-        self.to_floats(slot, out, mdqn_frames::input_value);
     }
 
     fn bytes(&self) -> usize {
@@ -556,23 +531,18 @@ impl ReplayMemory {
         }
     }
 
-    /// One camera's state at a position as `f` makes each pixel a float,
-    /// into `out` (`STATE_BYTES` long), decoded without a copy in a
-    /// compressed memory; false where the step has no such state.
-    pub fn state_floats(
-        &self,
-        pos: usize,
-        camera: Camera,
-        out: &mut [f32],
-        f: impl Fn(u8) -> f32,
-    ) -> bool {
+    /// One camera's state at a position as the network's input
+    /// ([`mdqn_frames::input_values`]), into `out` (`STATE_BYTES` long),
+    /// decoded without a copy in a compressed memory; false where the step
+    /// has no such state.
+    pub fn state_input(&self, pos: usize, camera: Camera, out: &mut [f32]) -> bool {
         let e = &self.steps[pos];
         let (store, has) = match camera {
             Camera::Gray => (&self.gray, e.gray),
             Camera::Depth => (&self.depth, e.depth),
         };
         if has {
-            store.to_floats(e.slot, &mut out[..STATE_BYTES], f);
+            store.to_unit(e.slot, &mut out[..STATE_BYTES]);
         }
         has
     }
@@ -589,24 +559,49 @@ impl ReplayMemory {
     /// Assembles a minibatch of one camera from positions, converting the
     /// 8-bit states to [0, 1].
     pub fn batch(&self, positions: &[usize], camera: Camera) -> Option<Batch> {
-        self.assemble(positions, camera, true)
+        let len = positions.len() * STATE_BYTES;
+        self.assemble(positions, camera, vec![0.0; len], Some(vec![0.0; len]))
     }
 
     /// The same without the next states (`next_states` left empty), for a
     /// learner that has max Q̂(s′) of every state already.
     pub fn batch_without_next(&self, positions: &[usize], camera: Camera) -> Option<Batch> {
-        self.assemble(positions, camera, false)
+        self.batch_without_next_into(positions, camera, vec![0.0; positions.len() * STATE_BYTES])
     }
 
-    fn assemble(&self, positions: &[usize], camera: Camera, with_next: bool) -> Option<Batch> {
+    /// [`Self::batch_without_next`] with the states written into `states`,
+    /// whatever it holds (`positions.len() · STATE_BYTES` values, every one
+    /// overwritten): a recycled buffer saves zeroing 31 MB each minibatch.
+    ///
+    /// # Panics
+    /// If `states` is not of that length.
+    pub fn batch_without_next_into(
+        &self,
+        positions: &[usize],
+        camera: Camera,
+        states: Vec<f32>,
+    ) -> Option<Batch> {
+        assert_eq!(
+            states.len(),
+            positions.len() * STATE_BYTES,
+            "a minibatch's states"
+        );
+        self.assemble(positions, camera, states, None)
+    }
+
+    /// `next_states`: zeros, kept for terminal transitions.
+    fn assemble(
+        &self,
+        positions: &[usize],
+        camera: Camera,
+        states: Vec<f32>,
+        next_states: Option<Vec<f32>>,
+    ) -> Option<Batch> {
         let n = positions.len();
+        let with_next = next_states.is_some();
         let mut b = Batch {
-            states: vec![0.0; n * STATE_BYTES],
-            next_states: if with_next {
-                vec![0.0; n * STATE_BYTES]
-            } else {
-                Vec::new()
-            },
+            states,
+            next_states: next_states.unwrap_or_default(),
             actions: Vec::with_capacity(n),
             rewards: Vec::with_capacity(n),
             terminal: Vec::with_capacity(n),

@@ -319,3 +319,34 @@ fn handshakes_are_counted_by_what_the_judge_said() {
         [("someone".to_string(), false, 8, 4)]
     );
 }
+
+/// The replay memory's vectorised undoing of the left-delta gives the same
+/// bytes as the one-byte-at-a-time loop, at every row width around its
+/// 64-byte blocks, and `encode_plane` then `decode_plane` round-trips.
+#[test]
+fn undoing_the_left_delta_matches_the_byte_loop() {
+    use mdqn_data::codec::{decode_plane, encode_plane, undo_left_delta, undo_left_delta_portable};
+    let mut x = 0x2545_f491_4f6c_dd1du64;
+    let bytes: Vec<u8> = (0..198 * 198 * 2)
+        .map(|_| {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x as u8
+        })
+        .collect();
+    for width in [1, 15, 16, 17, 63, 64, 65, 127, 128, 129, 198, 200] {
+        let len = bytes.len() / width * width;
+        let mut want = bytes[..len].to_vec();
+        undo_left_delta_portable(&mut want, width);
+        let mut got = bytes[..len].to_vec();
+        undo_left_delta(&mut got, width);
+        assert_eq!(got, want, "rows of {width}");
+        let blob = encode_plane(&bytes[..len], width);
+        assert_eq!(
+            decode_plane(&blob, width, len).unwrap(),
+            &bytes[..len],
+            "rows of {width}"
+        );
+    }
+}

@@ -223,9 +223,12 @@ pub struct Scaler {
     h: usize,
     dw: usize,
     dh: usize,
-    /// Row pass: for each output column, `TAPS` (input index, weight) pairs
-    /// padded with zero weights, and the divisor.
-    rows: Vec<([(usize, f32); TAPS], f32)>,
+    /// Row pass, tap k of every output column (padded with zero weights,
+    /// index the column's first): input indices and weights, so that a
+    /// vector build gathers 16 columns at a time; and each column's divisor.
+    row_idx: [Vec<u32>; TAPS],
+    row_wt: [Vec<f32>; TAPS],
+    row_n: Vec<f32>,
     cols: LinePlan,
     /// Whether every row output fits in `TAPS` taps (else the general path).
     rows_fit: bool,
@@ -241,23 +244,27 @@ impl Scaler {
     pub fn new(w: usize, h: usize, dw: usize, dh: usize) -> Scaler {
         let rows_plan = LinePlan::new(w, dw);
         let rows_fit = rows_plan.taps.iter().all(|(_, wts, _)| wts.len() <= TAPS);
-        let rows = rows_plan
-            .taps
-            .iter()
-            .map(|(start, wts, n)| {
-                let mut t = [(*start, 0.0f32); TAPS];
-                for (k, &wt) in wts.iter().enumerate().take(TAPS) {
-                    t[k] = (start + k, wt);
-                }
-                (t, *n)
-            })
-            .collect();
+        let mut row_idx: [Vec<u32>; TAPS] = Default::default();
+        let mut row_wt: [Vec<f32>; TAPS] = Default::default();
+        for (start, wts, _) in &rows_plan.taps {
+            for k in 0..TAPS {
+                let wt = wts.get(k).copied().filter(|_| rows_fit);
+                row_idx[k].push(if wt.is_some() { start + k } else { *start } as u32);
+                row_wt[k].push(wt.unwrap_or(0.0));
+            }
+        }
+        assert!(
+            row_idx.iter().flatten().all(|&i| (i as usize) < w),
+            "a row tap inside the image"
+        );
         Scaler {
             w,
             h,
             dw,
             dh,
-            rows,
+            row_idx,
+            row_wt,
+            row_n: rows_plan.taps.iter().map(|t| t.2).collect(),
             cols: LinePlan::new(h, dh),
             rows_fit,
             rows_plan,
@@ -276,7 +283,14 @@ impl Scaler {
     /// Scales an image whose rows `row(r, buf)` writes into `buf` (`w`
     /// values), so that callers can convert samples a row at a time.
     #[inline(always)]
-    pub fn scale_rows_with(&self, mut row: impl FnMut(usize, &mut [f32]), out: &mut [f32]) {
+    pub fn scale_rows_with(&self, row: impl FnMut(usize, &mut [f32]), out: &mut [f32]) {
+        self.scale_rows_in(false, row, out)
+    }
+
+    /// [`Self::scale_rows_with`]; `gather`: the row pass with AVX-512
+    /// gathers, which the caller has checked the CPU for.
+    #[inline(always)]
+    fn scale_rows_in(&self, gather: bool, mut row: impl FnMut(usize, &mut [f32]), out: &mut [f32]) {
         let (w, h, dw) = (self.w, self.h, self.dw);
         assert_eq!(out.len(), dw * self.dh, "output size");
         let mut tmp = vec![0.0; dw * h];
@@ -284,12 +298,20 @@ impl Scaler {
         for r in 0..h {
             row(r, &mut s);
             let d = &mut tmp[r * dw..(r + 1) * dw];
-            if self.rows_fit {
+            if self.rows_fit && gather {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: the caller checked the CPU has AVX-512 F; the
+                // indices are below `w` (checked in `new`).
+                unsafe {
+                    row_pass_avx512(&s, &self.row_idx, &self.row_wt, &self.row_n, d)
+                };
+            } else if self.rows_fit {
                 // Padding taps add 0·x = +0, so the sum is Torch7's exactly.
-                for (o, (t, n)) in d.iter_mut().zip(&self.rows) {
-                    let mut acc = t[0].1 * s[t[0].0];
-                    for &(i, wt) in &t[1..] {
-                        acc += wt * s[i];
+                for (j, (o, &n)) in d.iter_mut().zip(&self.row_n).enumerate() {
+                    let tap = |k: usize| self.row_wt[k][j] * s[self.row_idx[k][j] as usize];
+                    let mut acc = tap(0);
+                    for k in 1..TAPS {
+                        acc += tap(k);
                     }
                     *o = acc / n;
                 }
@@ -315,6 +337,45 @@ impl Scaler {
                 }
             }
             orow.iter_mut().for_each(|o| *o /= n);
+        }
+    }
+}
+
+/// The row pass 16 output columns at a time: each tap's inputs gathered,
+/// its products added in the scalar loop's order, then the division, all
+/// IEEE single precision lane by lane: the same floats as the scalar loop.
+///
+/// # Safety
+/// The CPU must have AVX-512 F, and every index must be below `s.len()`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn row_pass_avx512(
+    s: &[f32],
+    idx: &[Vec<u32>; TAPS],
+    wt: &[Vec<f32>; TAPS],
+    n: &[f32],
+    d: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    for j in (0..d.len()).step_by(16) {
+        let k = (d.len() - j).min(16);
+        let m: __mmask16 = if k == 16 { !0 } else { (1u16 << k) - 1 };
+        let mut acc = _mm512_setzero_ps();
+        for t in 0..TAPS {
+            // SAFETY: the mask covers columns j..j + k of the plans, whose
+            // indices lie inside `s` (the caller's promise).
+            let p = unsafe {
+                let i = _mm512_maskz_loadu_epi32(m, idx[t].as_ptr().add(j) as *const i32);
+                let w = _mm512_maskz_loadu_ps(m, wt[t].as_ptr().add(j));
+                let x = _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), m, i, s.as_ptr());
+                _mm512_mul_ps(w, x)
+            };
+            acc = if t == 0 { p } else { _mm512_add_ps(acc, p) };
+        }
+        // SAFETY: as above, for the divisors and the outputs.
+        unsafe {
+            let nn = _mm512_maskz_loadu_ps(m, n.as_ptr().add(j));
+            _mm512_mask_storeu_ps(d.as_mut_ptr().add(j), m, _mm512_maskz_div_ps(m, acc, nn));
         }
     }
 }
@@ -427,23 +488,54 @@ pub const FRAMES: usize = 8;
 /// Side of a preprocessed frame (the paper's 198).
 pub const SIDE: usize = 198;
 
-/// Each state byte's value in the network's input, v / 255 rounded once:
-/// the one map from a state's bytes to the input, so that acting, learning,
-/// evaluating and judging see the very same floats.
-const INPUT_VALUES: [f32; 256] = {
-    let mut t = [0.0; 256];
-    let mut i = 0;
-    while i < 256 {
-        t[i] = i as f32 / 255.0;
-        i += 1;
-    }
-    t
-};
-
-/// A state byte's value in the network's input: v / 255, from the table above.
-#[inline]
+/// A state byte's value in the network's input: v / 255, rounded once (an
+/// IEEE division, so that every build gives the same float): the one map
+/// from a state's bytes to the input, so that acting, learning, evaluating
+/// and judging see the very same floats.
+#[inline(always)]
 pub fn input_value(v: u8) -> f32 {
-    INPUT_VALUES[v as usize]
+    v as f32 / 255.0
+}
+
+/// A state's bytes as the network's input ([`input_value`] of each), into
+/// `out`; in the widest [`VectorBuild`] (16 divisions at a time with
+/// AVX-512: a state is 313 632 values, converted for every minibatch).
+pub fn input_values(state: &[u8], out: &mut [f32]) {
+    input_values_in(VectorBuild::detected(), state, out)
+}
+
+/// [`input_values`] in a given build (tests hold each to the portable
+/// one); panics where the CPU cannot run it.
+pub fn input_values_in(build: VectorBuild, state: &[u8], out: &mut [f32]) {
+    assert_eq!(state.len(), out.len(), "a float for each byte");
+    build.assert_available();
+    match build {
+        // SAFETY: the CPU has every feature of the build (asserted above).
+        #[cfg(target_arch = "x86_64")]
+        VectorBuild::Avx512 => unsafe { input_values_avx512(state, out) },
+        #[cfg(target_arch = "x86_64")]
+        VectorBuild::Avx2 => unsafe { input_values_avx2(state, out) },
+        _ => input_values_impl(state, out),
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
+unsafe fn input_values_avx512(state: &[u8], out: &mut [f32]) {
+    input_values_impl(state, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn input_values_avx2(state: &[u8], out: &mut [f32]) {
+    input_values_impl(state, out)
+}
+
+#[inline(always)]
+fn input_values_impl(state: &[u8], out: &mut [f32]) {
+    for (o, &b) in out.iter_mut().zip(state) {
+        *o = input_value(b);
+    }
 }
 
 /// How camera frames become the network's input, the one owner of that
@@ -491,7 +583,9 @@ impl Preprocessor {
 
     /// The network's input from a state's bytes.
     pub fn to_input(&self, state: &[u8]) -> Vec<f32> {
-        state.iter().map(|&v| input_value(v)).collect()
+        let mut out = vec![0.0; state.len()];
+        input_values(state, &mut out);
+        out
     }
 
     /// The checkpoint metadata entry (JSON) that records this preprocessing.
@@ -609,7 +703,8 @@ pub enum VectorBuild {
 impl VectorBuild {
     /// The widest build this CPU has every feature of.
     pub fn detected() -> VectorBuild {
-        *Self::available().first().expect("the portable build")
+        static DETECTED: std::sync::OnceLock<VectorBuild> = std::sync::OnceLock::new();
+        *DETECTED.get_or_init(|| *Self::available().first().expect("the portable build"))
     }
 
     /// The builds this CPU can run, widest first (the portable one last).
@@ -661,24 +756,25 @@ pub fn preprocess_u8_in(
         VectorBuild::Avx512 => unsafe { preprocess_u8_avx512(frames, side, range) },
         #[cfg(target_arch = "x86_64")]
         VectorBuild::Avx2 => unsafe { preprocess_u8_avx2(frames, side, range) },
-        _ => preprocess_u8_impl(frames, side, range),
+        _ => preprocess_u8_impl(frames, side, range, false),
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
 unsafe fn preprocess_u8_avx512(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<u8> {
-    preprocess_u8_impl(frames, side, range)
+    preprocess_u8_impl(frames, side, range, true)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn preprocess_u8_avx2(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<u8> {
-    preprocess_u8_impl(frames, side, range)
+    preprocess_u8_impl(frames, side, range, false)
 }
 
 #[inline(always)]
-fn preprocess_u8_impl(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<u8> {
+/// `gather`: the row pass with AVX-512 gathers (the AVX-512 build).
+fn preprocess_u8_impl(frames: &[Frame], side: usize, range: &DepthRange, gather: bool) -> Vec<u8> {
     let n = side * side;
     let mut out = vec![0u8; frames.len() * n];
     let mut scaled = vec![0.0f32; n];
@@ -691,10 +787,10 @@ fn preprocess_u8_impl(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<
             _ => Scaler::new(f.width, f.height, side, side),
         };
         if f.bits == 16 {
-            scale_frame(&s, f, |p| range.unit(p), &mut scaled);
+            scale_frame(&s, gather, f, |p| range.unit(p), &mut scaled);
         } else {
             // As `Frame::to_unit`: 8-bit samples over 255.
-            scale_frame(&s, f, |p| p as f32 / 255.0, &mut scaled);
+            scale_frame(&s, gather, f, |p| p as f32 / 255.0, &mut scaled);
         }
         for (q, &v) in o.iter_mut().zip(&scaled) {
             *q = quantise(v);
@@ -707,9 +803,10 @@ fn preprocess_u8_impl(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<
 /// `f` scaled by `s`, each sample taken to [0, 1] by `unit` as its row is
 /// read (one body per conversion, so the inner loop has no branch).
 #[inline(always)]
-fn scale_frame(s: &Scaler, f: &Frame, unit: impl Fn(u16) -> f32, out: &mut [f32]) {
+fn scale_frame(s: &Scaler, gather: bool, f: &Frame, unit: impl Fn(u16) -> f32, out: &mut [f32]) {
     let w = f.width;
-    s.scale_rows_with(
+    s.scale_rows_in(
+        gather,
         |r, row| {
             for (v, &p) in row.iter_mut().zip(&f.pixels[r * w..(r + 1) * w]) {
                 *v = unit(p);

@@ -304,3 +304,30 @@ fn preprocessing_is_scaling_then_quantising_each_frame() {
         }
     }
 }
+
+/// Every build converts a state's bytes to the same floats, each the byte
+/// over 255 rounded once, for every byte value and at every length (the
+/// vector loops' tails).
+#[test]
+fn every_build_converts_state_bytes_to_the_same_input() {
+    for v in 0..=255u8 {
+        assert_eq!(mdqn_frames::input_value(v), v as f32 / 255.0, "byte {v}");
+    }
+    let bytes: Vec<u8> = (0..1000u32).map(|i| (i * 97 % 256) as u8).collect();
+    for len in [0, 1, 15, 16, 17, 63, 64, 65, 255, 256, 1000] {
+        let want: Vec<f32> = bytes[..len]
+            .iter()
+            .map(|&b| mdqn_frames::input_value(b))
+            .collect();
+        for build in mdqn_frames::VectorBuild::available() {
+            let mut got = vec![f32::NAN; len];
+            mdqn_frames::input_values_in(build, &bytes[..len], &mut got);
+            assert!(
+                got.iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{build:?} at length {len}"
+            );
+        }
+    }
+}

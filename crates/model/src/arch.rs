@@ -14,13 +14,19 @@ pub const STATE_DIMS: [usize; 3] = [FRAMES, SIDE, SIDE];
 pub const STATE_LEN: usize = FRAMES * SIDE * SIDE;
 
 /// The network's input for a minibatch of one stream's states, as the
-/// replay memory and the dataset hold them (bytes, [`mdqn_frames::input_value`]).
+/// replay memory and the dataset hold them (bytes, [`mdqn_frames::input_values`]).
 pub fn input_tensor(states: &[&[u8]]) -> Result<mdqn_engine::Tensor, mdqn_engine::EngineError> {
-    let v: Vec<f32> = states
-        .iter()
-        .flat_map(|s| s.iter().map(|&b| mdqn_frames::input_value(b)))
-        .collect();
-    mdqn_engine::Tensor::from_vec(&[states.len(), FRAMES, SIDE, SIDE], v)
+    if let Some(s) = states.iter().find(|s| s.len() != STATE_LEN) {
+        return Err(mdqn_engine::EngineError::Shape(format!(
+            "a state of {} bytes, where one stream's is {STATE_LEN}",
+            s.len()
+        )));
+    }
+    let mut t = mdqn_engine::Tensor::for_overwrite(&[states.len(), FRAMES, SIDE, SIDE]);
+    for (s, out) in states.iter().zip(t.data_mut().chunks_exact_mut(STATE_LEN)) {
+        mdqn_frames::input_values(s, out);
+    }
+    Ok(t)
 }
 
 /// The robot's actions, in the order of the network's outputs (shared with

@@ -303,6 +303,11 @@ pub(crate) fn forward(g: &Geom, x: &[u16], wb: &[u16], bias: &[f32], relu: bool,
         });
 }
 
+thread_local! {
+    /// [`weight_grad`]'s paired input rows, kept by each thread.
+    static PAIRS: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
 /// Adds to `dw` (packed `[kh][kw][ci][co]`) the weight gradient
 /// `Σ_{n,oh,ow} x[n, oh·s+kh, ow·s+kw, ci] · dy[n, oh, ow, co]` with bf16
 /// operands and fp32 accumulation, where [`fits`]; `x` is the padded input
@@ -344,17 +349,22 @@ pub(crate) fn weight_grad(g: &Geom, x: &[u16], dy: &[f32], mask: Option<&[f32]>,
             let xs = &x[n * g.in_sample()..(n + 1) * g.in_sample()];
             let dys = &dy[n * g.out_sample()..(n + 1) * g.out_sample()];
             let ms = mask.map(|m| &m[n * g.out_sample()..(n + 1) * g.out_sample()]);
-            let mut p = vec![0u32; g.in_h * plen];
-            for (r, pr) in p.chunks_exact_mut(plen).enumerate() {
+            // Each thread's P is kept from call to call and overwritten
+            // whole (zeroing 1.3 MB a sample had cost a few percent).
+            let mut p = PAIRS.with(|b| std::mem::take(&mut *b.borrow_mut()));
+            p.resize(g.in_h * plen, 0);
+            for (r, pr) in p[..g.in_h * plen].chunks_exact_mut(plen).enumerate() {
                 let a = &xs[r * row..(r + 1) * row];
+                let (pa, tail) = pr.split_at_mut(row);
                 if r + s < g.in_h {
                     let b = &xs[(r + s) * row..(r + s + 1) * row];
-                    for ((d, &lo), &hi) in pr.iter_mut().zip(a).zip(b) {
+                    for ((d, &lo), &hi) in pa.iter_mut().zip(a).zip(b) {
                         *d = lo as u32 | (hi as u32) << 16;
                     }
                 } else {
-                    pr.iter_mut().zip(a).for_each(|(d, &lo)| *d = lo as u32);
+                    pa.iter_mut().zip(a).for_each(|(d, &lo)| *d = lo as u32);
                 }
+                tail.fill(0);
             }
             let mut at = vec![0u16; npair * nq * ncb * 512];
             for oh in 0..g.out_h {
@@ -437,6 +447,7 @@ pub(crate) fn weight_grad(g: &Geom, x: &[u16], dy: &[f32], mask: Option<&[f32]>,
                 }
                 asm!("tilerelease", options(nostack, nomem));
             }
+            PAIRS.with(|b| *b.borrow_mut() = p);
         });
     for p in partial.chunks_exact(dw.len()) {
         dw.iter_mut().zip(p).for_each(|(d, v)| *d += v);

@@ -187,7 +187,8 @@ pub(super) fn assemble(
         if !used {
             None
         } else if pre.is_some() {
-            memory.batch_without_next(positions, cam)
+            let states = Tensor::for_overwrite(&[positions.len(), FRAMES, SIDE, SIDE]);
+            memory.batch_without_next_into(positions, cam, states.into_vec())
         } else {
             memory.batch(positions, cam)
         }
@@ -424,15 +425,14 @@ pub fn target_max_q(
     pipelined(
         chunks,
         |chunk| {
-            let mut data = vec![0.0; chunk.len() * STATE_BYTES];
-            for (&p, out) in chunk.iter().zip(data.chunks_mut(STATE_BYTES)) {
-                let present = memory.state_floats(p, cam, out, mdqn_frames::input_value);
+            let mut t = Tensor::for_overwrite(&[chunk.len(), FRAMES, SIDE, SIDE]);
+            for (&p, out) in chunk.iter().zip(t.data_mut().chunks_mut(STATE_BYTES)) {
+                let present = memory.state_input(p, cam, out);
                 debug_assert!(present, "filtered above");
             }
-            data
+            t
         },
-        |chunk, data| -> Result<bool, LearnError> {
-            let t = Tensor::from_vec(&[chunk.len(), FRAMES, SIDE, SIDE], data)?;
+        |chunk, t| -> Result<bool, LearnError> {
             let q = model.stream_mut(cam).target_max_q(t)?;
             for (&p, v) in chunk.iter().zip(q) {
                 out[p] = Some(v);
