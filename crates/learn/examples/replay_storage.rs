@@ -76,9 +76,11 @@ fn phase(memory: &ReplayMemory, model: &mut Mdqn, positions: &[usize]) -> Result
     pipelined(
         batches,
         |b| {
+            // As the learner assembles them: into recycled buffers.
             [Camera::Gray, Camera::Depth].map(|cam| {
+                let states = Tensor::for_overwrite(&[b.len(), FRAMES, SIDE, SIDE]);
                 memory
-                    .batch_without_next(b, cam)
+                    .batch_without_next_into(b, cam, states.into_vec())
                     .expect("both cameras recorded")
             })
         },
