@@ -703,12 +703,21 @@ pub enum VectorBuild {
 impl VectorBuild {
     /// The widest build this CPU has every feature of.
     pub fn detected() -> VectorBuild {
-        static DETECTED: std::sync::OnceLock<VectorBuild> = std::sync::OnceLock::new();
-        *DETECTED.get_or_init(|| *Self::available().first().expect("the portable build"))
+        *Self::on_this_cpu().first().expect("the portable build")
     }
 
     /// The builds this CPU can run, widest first (the portable one last).
     pub fn available() -> Vec<VectorBuild> {
+        Self::on_this_cpu().to_vec()
+    }
+
+    /// [`Self::available`], found once (the dispatchers ask for every state).
+    fn on_this_cpu() -> &'static [VectorBuild] {
+        static BUILDS: std::sync::OnceLock<Vec<VectorBuild>> = std::sync::OnceLock::new();
+        BUILDS.get_or_init(Self::detect)
+    }
+
+    fn detect() -> Vec<VectorBuild> {
         let mut v = Vec::new();
         #[cfg(target_arch = "x86_64")]
         {
@@ -729,7 +738,7 @@ impl VectorBuild {
     /// `target_feature` functions sound.
     pub fn assert_available(self) {
         assert!(
-            Self::available().contains(&self),
+            Self::on_this_cpu().contains(&self),
             "this CPU cannot run the {self:?} build"
         );
     }

@@ -259,8 +259,9 @@ fn preprocessing_is_scaling_then_quantising_each_frame() {
         x
     };
     // Shrinking 8- and 16-bit frames, frames of two sizes in one state,
-    // and enlarging.
+    // enlarging, and shrinking by more than the fast row pass's 2.5×.
     for (sizes, bits) in [
+        (vec![(640, 480), (640, 480)], 8u8),
         (vec![(320, 240); 8], 8u8),
         (vec![(320, 240); 8], 16),
         (vec![(320, 240), (160, 120), (320, 240)], 8),
