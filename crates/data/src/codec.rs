@@ -157,10 +157,8 @@ pub fn decode_plane(bytes: &[u8], width: usize, len: usize) -> Result<Vec<u8>, C
 pub fn undo_left_delta(plane: &mut [u8], width: usize) {
     let width = width.max(1);
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f")
-        && std::arch::is_x86_feature_detected!("avx512bw")
-    {
-        // SAFETY: the CPU has AVX-512 F and BW.
+    if mdqn_frames::VectorBuild::detected() == mdqn_frames::VectorBuild::Avx512 {
+        // SAFETY: the AVX-512 build's CPU has AVX-512 F and BW.
         unsafe { undo_left_delta_avx512(plane, width) };
         return;
     }

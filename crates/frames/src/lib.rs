@@ -504,35 +504,15 @@ pub fn input_values(state: &[u8], out: &mut [f32]) {
     input_values_in(VectorBuild::detected(), state, out)
 }
 
-/// [`input_values`] in a given build (tests hold each to the portable
-/// one); panics where the CPU cannot run it.
-pub fn input_values_in(build: VectorBuild, state: &[u8], out: &mut [f32]) {
-    assert_eq!(state.len(), out.len(), "a float for each byte");
-    build.assert_available();
-    match build {
-        // SAFETY: the CPU has every feature of the build (asserted above).
-        #[cfg(target_arch = "x86_64")]
-        VectorBuild::Avx512 => unsafe { input_values_avx512(state, out) },
-        #[cfg(target_arch = "x86_64")]
-        VectorBuild::Avx2 => unsafe { input_values_avx2(state, out) },
-        _ => input_values_impl(state, out),
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
-unsafe fn input_values_avx512(state: &[u8], out: &mut [f32]) {
-    input_values_impl(state, out)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn input_values_avx2(state: &[u8], out: &mut [f32]) {
-    input_values_impl(state, out)
+vector_dispatch! {
+    /// [`input_values`] in a given build (tests hold each to the portable
+    /// one); panics where the CPU cannot run it.
+    pub fn input_values_in(state: &[u8], out: &mut [f32]) => input_values_impl
 }
 
 #[inline(always)]
-fn input_values_impl(state: &[u8], out: &mut [f32]) {
+fn input_values_impl(_: VectorBuild, state: &[u8], out: &mut [f32]) {
+    assert_eq!(state.len(), out.len(), "a float for each byte");
     for (o, &b) in out.iter_mut().zip(state) {
         *o = input_value(b);
     }
@@ -744,46 +724,61 @@ impl VectorBuild {
     }
 }
 
+/// Defines `fn NAME(build: VectorBuild, args…)`, which runs `IMPL(build,
+/// args…)` compiled for `build`, after asserting the CPU can run it. This is
+/// the one place that knows each build's target features (beside
+/// [`VectorBuild::available`], which detects them). `IMPL` should be
+/// `#[inline(always)]`, so that its loops are compiled inside each build.
+#[macro_export]
+macro_rules! vector_dispatch {
+    ($(#[$m:meta])* $vis:vis fn $name:ident($($a:ident: $t:ty),* $(,)?) $(-> $r:ty)? => $imp:path) => {
+        $(#[$m])*
+        $vis fn $name(build: $crate::VectorBuild, $($a: $t),*) $(-> $r)? {
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
+            unsafe fn avx512($($a: $t),*) $(-> $r)? {
+                $imp($crate::VectorBuild::Avx512, $($a),*)
+            }
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2,fma")]
+            unsafe fn avx2($($a: $t),*) $(-> $r)? {
+                $imp($crate::VectorBuild::Avx2, $($a),*)
+            }
+            build.assert_available();
+            match build {
+                // SAFETY: the CPU has every feature of the build (asserted above).
+                #[cfg(target_arch = "x86_64")]
+                $crate::VectorBuild::Avx512 => unsafe { avx512($($a),*) },
+                #[cfg(target_arch = "x86_64")]
+                $crate::VectorBuild::Avx2 => unsafe { avx2($($a),*) },
+                _ => $imp($crate::VectorBuild::Portable, $($a),*),
+            }
+        }
+    };
+}
+
 /// The network's view of eight frames: each scaled to `side`×`side` as
 /// Torch7 does, then quantised to 8 bits (`round(255·v)`), frames stacked.
 pub fn preprocess_u8(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<u8> {
     preprocess_u8_in(VectorBuild::detected(), frames, side, range)
 }
 
-/// [`preprocess_u8`] in a given build (tests hold each to the portable
-/// one); panics where the CPU cannot run it.
-pub fn preprocess_u8_in(
+vector_dispatch! {
+    /// [`preprocess_u8`] in a given build (tests hold each to the portable
+    /// one); panics where the CPU cannot run it.
+    pub fn preprocess_u8_in(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<u8>
+        => preprocess_u8_impl
+}
+
+/// In the AVX-512 build the row pass gathers.
+#[inline(always)]
+fn preprocess_u8_impl(
     build: VectorBuild,
     frames: &[Frame],
     side: usize,
     range: &DepthRange,
 ) -> Vec<u8> {
-    build.assert_available();
-    match build {
-        // SAFETY: the CPU has every feature of the build (asserted above).
-        #[cfg(target_arch = "x86_64")]
-        VectorBuild::Avx512 => unsafe { preprocess_u8_avx512(frames, side, range) },
-        #[cfg(target_arch = "x86_64")]
-        VectorBuild::Avx2 => unsafe { preprocess_u8_avx2(frames, side, range) },
-        _ => preprocess_u8_impl(frames, side, range, false),
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
-unsafe fn preprocess_u8_avx512(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<u8> {
-    preprocess_u8_impl(frames, side, range, true)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn preprocess_u8_avx2(frames: &[Frame], side: usize, range: &DepthRange) -> Vec<u8> {
-    preprocess_u8_impl(frames, side, range, false)
-}
-
-#[inline(always)]
-/// `gather`: the row pass with AVX-512 gathers (the AVX-512 build).
-fn preprocess_u8_impl(frames: &[Frame], side: usize, range: &DepthRange, gather: bool) -> Vec<u8> {
+    let gather = build == VectorBuild::Avx512;
     let n = side * side;
     let mut out = vec![0u8; frames.len() * n];
     let mut scaled = vec![0.0f32; n];

@@ -12,7 +12,7 @@
 
 use crate::person::{Body, Person};
 use crate::place::{Place, Solid};
-use mdqn_frames::{Frame, VectorBuild};
+use mdqn_frames::{vector_dispatch, Frame, VectorBuild};
 
 /// Frame width.
 pub const WIDTH: usize = 320;
@@ -197,34 +197,14 @@ pub fn coverage(scene: &Scene, cam: Camera) -> Vec<Coverage> {
     coverage_in(VectorBuild::detected(), scene, cam)
 }
 
-/// [`coverage`] in a given build; panics where the CPU cannot run it.
-fn coverage_in(build: VectorBuild, scene: &Scene, cam: Camera) -> Vec<Coverage> {
-    build.assert_available();
-    match build {
-        // SAFETY: the CPU has every feature of the build (asserted above).
-        #[cfg(target_arch = "x86_64")]
-        VectorBuild::Avx512 => unsafe { coverage_avx512(scene, cam) },
-        #[cfg(target_arch = "x86_64")]
-        VectorBuild::Avx2 => unsafe { coverage_avx2(scene, cam) },
-        _ => coverage_impl(scene, cam),
-    }
+vector_dispatch! {
+    /// [`coverage`] in a given build; panics where the CPU cannot run it.
+    fn coverage_in(scene: &Scene, cam: Camera) -> Vec<Coverage> => coverage_impl
 }
 
 // As `render_camera`'s: the same code for wider vectors, the same counts.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
-unsafe fn coverage_avx512(scene: &Scene, cam: Camera) -> Vec<Coverage> {
-    coverage_impl(scene, cam)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn coverage_avx2(scene: &Scene, cam: Camera) -> Vec<Coverage> {
-    coverage_impl(scene, cam)
-}
-
 #[inline(always)]
-fn coverage_impl(scene: &Scene, cam: Camera) -> Vec<Coverage> {
+fn coverage_impl(_: VectorBuild, scene: &Scene, cam: Camera) -> Vec<Coverage> {
     const NOBODY: f32 = -1.0;
     // Labels 1 + 4·person + part (body, held, face, hair); the eyes and
     // mouth keep their reflectance (below 1) and are not counted.
@@ -456,42 +436,17 @@ fn render_camera(scene: &Scene, cam: Camera, seed: u64, depth: bool) -> Frame {
     render_camera_in(VectorBuild::detected(), scene, cam, seed, depth)
 }
 
-/// [`render_camera`] in a given build; panics where the CPU cannot run it.
-fn render_camera_in(
-    build: VectorBuild,
-    scene: &Scene,
-    cam: Camera,
-    seed: u64,
-    depth: bool,
-) -> Frame {
-    let seed = (seed ^ (seed >> 32)) as u32;
-    build.assert_available();
-    match build {
-        // SAFETY: the CPU has every feature of the build (asserted above).
-        #[cfg(target_arch = "x86_64")]
-        VectorBuild::Avx512 => unsafe { render_camera_avx512(scene, cam, seed, depth) },
-        #[cfg(target_arch = "x86_64")]
-        VectorBuild::Avx2 => unsafe { render_camera_avx2(scene, cam, seed, depth) },
-        _ => render_camera_impl(scene, cam, seed, depth),
-    }
+vector_dispatch! {
+    /// [`render_camera`] in a given build; panics where the CPU cannot run it.
+    fn render_camera_in(scene: &Scene, cam: Camera, seed: u64, depth: bool) -> Frame
+        => render_camera_impl
 }
 
 // The same code compiled for wider vectors; results are identical (no
 // operation is reordered or fused), only faster.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
-unsafe fn render_camera_avx512(scene: &Scene, cam: Camera, seed: u32, depth: bool) -> Frame {
-    render_camera_impl(scene, cam, seed, depth)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn render_camera_avx2(scene: &Scene, cam: Camera, seed: u32, depth: bool) -> Frame {
-    render_camera_impl(scene, cam, seed, depth)
-}
-
 #[inline(always)]
-fn render_camera_impl(scene: &Scene, cam: Camera, seed: u32, depth: bool) -> Frame {
+fn render_camera_impl(_: VectorBuild, scene: &Scene, cam: Camera, seed: u64, depth: bool) -> Frame {
+    let seed = (seed ^ (seed >> 32)) as u32;
     let f = cam.focal();
     let [yaw, pitch] = scene.head;
     let axes = head_axes(scene.head);
