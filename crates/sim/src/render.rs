@@ -357,6 +357,16 @@ fn prepare(s: &Solid, o: [f32; 3], axes: &[[f32; 3]; 3], f: f32) -> Option<Prepa
 }
 
 impl Buffers {
+    /// The four buffers' pixels in `r`, each its own slice.
+    fn rows(&mut self, r: std::ops::Range<usize>) -> [&mut [f32]; 4] {
+        [
+            &mut self.z[r.clone()],
+            &mut self.albedo[r.clone()],
+            &mut self.loss[r.clone()],
+            &mut self.shade[r],
+        ]
+    }
+
     fn copy_from(&mut self, o: &Buffers) {
         self.z.copy_from_slice(&o.z);
         self.albedo.copy_from_slice(&o.albedo);
@@ -673,65 +683,93 @@ fn room(
 #[inline(always)]
 fn draw_box(s: &Prepared, dx: &[f32], dy: &[f32], dz: &[f32], out: &mut Buffers) {
     let [u0, u1, v0, v1] = s.bounds;
-    let fs = s.face_shade;
     for v in v0..v1 {
-        let r = v * WIDTH + u0..v * WIDTH + u1;
-        let n = r.len();
-        // Slices of one length, so that the loop has no bounds checks and vectorises.
-        let (dx, dy, dz) = (&dx[r.clone()], &dy[r.clone()], &dz[r.clone()]);
-        let (zb, ab, lb, sb) = (
-            &mut out.z[r.clone()],
-            &mut out.albedo[r.clone()],
-            &mut out.loss[r.clone()],
-            &mut out.shade[r],
+        let (r, n) = padded_row(v, u0, u1);
+        let [zb, ab, lb, sb] = out.rows(r.clone());
+        box_row(s, n, &dx[r.clone()], &dy[r.clone()], &dz[r], zb, ab, lb, sb);
+    }
+}
+
+/// Row `v`'s pixels `u0..u1` (how many: the second value), the range
+/// carried on to a multiple of [`LANES`] pixels where the frame allows:
+/// the row loops leave the pixels past `u1` as they were, and whole vectors
+/// spare them a scalar tail (most boxes are a few vectors wide).
+fn padded_row(v: usize, u0: usize, u1: usize) -> (std::ops::Range<usize>, usize) {
+    let (start, n) = (v * WIDTH + u0, u1 - u0);
+    (
+        start..(start + n.next_multiple_of(LANES)).min(WIDTH * HEIGHT),
+        n,
+    )
+}
+
+/// Pixels in a vector register of the widest build (AVX2: 8; AVX-512 runs
+/// two of these).
+const LANES: usize = 8;
+
+/// One row of [`draw_box`], its first `inside` pixels. Each buffer a slice argument of its own, which
+/// tells the compiler that they do not overlap: the loop then vectorises
+/// (borrowed from one `&mut Buffers` it did not, in the AVX2 build).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn box_row(
+    s: &Prepared,
+    inside: usize,
+    dx: &[f32],
+    dy: &[f32],
+    dz: &[f32],
+    zb: &mut [f32],
+    ab: &mut [f32],
+    lb: &mut [f32],
+    sb: &mut [f32],
+) {
+    let fs = s.face_shade;
+    let n = zb.len();
+    // Slices of one length, so that the loop has no bounds checks.
+    let (dx, dy, dz, ab, lb, sb) = (
+        &dx[..n],
+        &dy[..n],
+        &dz[..n],
+        &mut ab[..n],
+        &mut lb[..n],
+        &mut sb[..n],
+    );
+    for j in 0..n {
+        // The ray's direction in the box's frame, then the slab test.
+        let d = [
+            s.cs * dx[j] - s.sn * dz[j],
+            dy[j],
+            s.sn * dx[j] + s.cs * dz[j],
+        ];
+        let slab = |k: usize| {
+            let inv = 1.0 / d[k];
+            let a = (-s.half[k] - s.o[k]) * inv;
+            let b = (s.half[k] - s.o[k]) * inv;
+            (a.min(b), a.max(b))
+        };
+        let (l0, h0) = slab(0);
+        let (l1, h1) = slab(1);
+        let (l2, h2) = slab(2);
+        let tn = l0.max(l1).max(l2);
+        let tf = h0.min(h1).min(h2);
+        // The face it enters through: the axis of the latest entry, its side
+        // by the direction of travel.
+        let (s0, s1, s2) = (
+            if d[0] < 0.0 { fs[1] } else { fs[0] },
+            if d[1] < 0.0 { fs[3] } else { fs[2] },
+            if d[2] < 0.0 { fs[5] } else { fs[4] },
         );
-        let (dx, dy, dz, zb, ab, lb, sb) = (
-            &dx[..n],
-            &dy[..n],
-            &dz[..n],
-            &mut zb[..n],
-            &mut ab[..n],
-            &mut lb[..n],
-            &mut sb[..n],
-        );
-        for j in 0..n {
-            // The ray's direction in the box's frame, then the slab test.
-            let d = [
-                s.cs * dx[j] - s.sn * dz[j],
-                dy[j],
-                s.sn * dx[j] + s.cs * dz[j],
-            ];
-            let slab = |k: usize| {
-                let inv = 1.0 / d[k];
-                let a = (-s.half[k] - s.o[k]) * inv;
-                let b = (s.half[k] - s.o[k]) * inv;
-                (a.min(b), a.max(b))
-            };
-            let (l0, h0) = slab(0);
-            let (l1, h1) = slab(1);
-            let (l2, h2) = slab(2);
-            let tn = l0.max(l1).max(l2);
-            let tf = h0.min(h1).min(h2);
-            // The face it enters through: the axis of the latest entry, its side
-            // by the direction of travel.
-            let (s0, s1, s2) = (
-                if d[0] < 0.0 { fs[1] } else { fs[0] },
-                if d[1] < 0.0 { fs[3] } else { fs[2] },
-                if d[2] < 0.0 { fs[5] } else { fs[4] },
-            );
-            let shade = if tn == l0 {
-                s0
-            } else if tn == l1 {
-                s1
-            } else {
-                s2
-            };
-            let hit = (tn <= tf) & (tn > 0.0) & (tn < zb[j]);
-            zb[j] = if hit { tn } else { zb[j] };
-            ab[j] = if hit { s.albedo } else { ab[j] };
-            lb[j] = if hit { s.loss } else { lb[j] };
-            sb[j] = if hit { shade } else { sb[j] };
-        }
+        let shade = if tn == l0 {
+            s0
+        } else if tn == l1 {
+            s1
+        } else {
+            s2
+        };
+        let hit = (j < inside) & (tn <= tf) & (tn > 0.0) & (tn < zb[j]);
+        zb[j] = if hit { tn } else { zb[j] };
+        ab[j] = if hit { s.albedo } else { ab[j] };
+        lb[j] = if hit { s.loss } else { lb[j] };
+        sb[j] = if hit { shade } else { sb[j] };
     }
 }
 
@@ -741,51 +779,83 @@ fn draw_head(h: &Head, o: [f32; 3], dx: &[f32], dy: &[f32], dz: &[f32], out: &mu
     let oc = [o[0] - h.c[0], o[1] - h.c[1], o[2] - h.c[2]];
     let c = dot(oc, oc) - h.r * h.r;
     for v in v0..v1 {
-        let r = v * WIDTH + u0..v * WIDTH + u1;
-        let n = r.len();
-        let (dx, dy, dz) = (
-            &dx[r.clone()][..n],
-            &dy[r.clone()][..n],
-            &dz[r.clone()][..n],
+        let (r, n) = padded_row(v, u0, u1);
+        let [zb, ab, lb, sb] = out.rows(r.clone());
+        head_row(
+            h,
+            oc,
+            c,
+            n,
+            &dx[r.clone()],
+            &dy[r.clone()],
+            &dz[r],
+            zb,
+            ab,
+            lb,
+            sb,
         );
-        let out_z = &mut out.z[r.clone()][..n];
-        let out_albedo = &mut out.albedo[r.clone()][..n];
-        let out_loss = &mut out.loss[r.clone()][..n];
-        let out_shade = &mut out.shade[r][..n];
-        for i in 0..n {
-            let d = [dx[i], dy[i], dz[i]];
-            let a = dot(d, d);
-            let b = dot(oc, d);
-            let disc = b * b - a * c;
-            let t = (-b - disc.max(0.0).sqrt()) / a;
-            let hit = (disc >= 0.0) & (t > 0.0) & (t < out_z[i]);
-            let nrm = [
-                (oc[0] + t * d[0]) / h.r,
-                (oc[1] + t * d[1]) / h.r,
-                (oc[2] + t * d[2]) / h.r,
-            ];
-            let facing = dot(nrm, h.fwd);
-            // The face: skin on the side the head faces, with eyes and a
-            // mouth; hair elsewhere and on top.
-            let side = nrm[0] * h.fwd[2] - nrm[2] * h.fwd[0];
-            let face = (facing > 0.3) & (nrm[1] < 0.55);
-            let eye = (nrm[1] > 0.08) & (nrm[1] < 0.3) & ((side.abs() - 0.33).abs() < 0.12);
-            let mouth = (nrm[1] < -0.28) & (nrm[1] > -0.42) & (side.abs() < 0.22);
-            let skin = if eye {
-                0.08
-            } else if mouth {
-                0.25
-            } else {
-                h.skin
-            };
-            let albedo = if face { skin } else { h.hair };
-            let loss = if face { 0.0 } else { 0.25 };
-            let shade = 0.55 + 0.45 * dot(nrm, LIGHT_DIR).max(0.0);
-            out_z[i] = if hit { t } else { out_z[i] };
-            out_albedo[i] = if hit { albedo } else { out_albedo[i] };
-            out_loss[i] = if hit { loss } else { out_loss[i] };
-            out_shade[i] = if hit { shade } else { out_shade[i] };
-        }
+    }
+}
+
+/// One row of [`draw_head`], its first `inside` pixels; its buffers apart
+/// as in [`box_row`].
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn head_row(
+    h: &Head,
+    oc: [f32; 3],
+    c: f32,
+    inside: usize,
+    dx: &[f32],
+    dy: &[f32],
+    dz: &[f32],
+    zb: &mut [f32],
+    ab: &mut [f32],
+    lb: &mut [f32],
+    sb: &mut [f32],
+) {
+    let n = zb.len();
+    let (dx, dy, dz, ab, lb, sb) = (
+        &dx[..n],
+        &dy[..n],
+        &dz[..n],
+        &mut ab[..n],
+        &mut lb[..n],
+        &mut sb[..n],
+    );
+    for i in 0..n {
+        let d = [dx[i], dy[i], dz[i]];
+        let a = dot(d, d);
+        let b = dot(oc, d);
+        let disc = b * b - a * c;
+        let t = (-b - disc.max(0.0).sqrt()) / a;
+        let hit = (i < inside) & (disc >= 0.0) & (t > 0.0) & (t < zb[i]);
+        let nrm = [
+            (oc[0] + t * d[0]) / h.r,
+            (oc[1] + t * d[1]) / h.r,
+            (oc[2] + t * d[2]) / h.r,
+        ];
+        let facing = dot(nrm, h.fwd);
+        // The face: skin on the side the head faces, with eyes and a
+        // mouth; hair elsewhere and on top.
+        let side = nrm[0] * h.fwd[2] - nrm[2] * h.fwd[0];
+        let face = (facing > 0.3) & (nrm[1] < 0.55);
+        let eye = (nrm[1] > 0.08) & (nrm[1] < 0.3) & ((side.abs() - 0.33).abs() < 0.12);
+        let mouth = (nrm[1] < -0.28) & (nrm[1] > -0.42) & (side.abs() < 0.22);
+        let skin = if eye {
+            0.08
+        } else if mouth {
+            0.25
+        } else {
+            h.skin
+        };
+        let albedo = if face { skin } else { h.hair };
+        let loss = if face { 0.0 } else { 0.25 };
+        let shade = 0.55 + 0.45 * dot(nrm, LIGHT_DIR).max(0.0);
+        zb[i] = if hit { t } else { zb[i] };
+        ab[i] = if hit { albedo } else { ab[i] };
+        lb[i] = if hit { loss } else { lb[i] };
+        sb[i] = if hit { shade } else { sb[i] };
     }
 }
 
@@ -820,7 +890,11 @@ fn grey_sensor(b: &Buffers, light: f32, seed: u32) -> Vec<u16> {
         // Triangular noise of about ±2.5 levels.
         let noise = (n1[i] + n2[i] - 1.0) * 5.0;
         // Non-negative after the clamp, so +½ and truncation rounds.
-        out[i] = ((gain * al[i] * sh[i] + noise).clamp(0.0, 255.0) + 0.5) as i32 as u16;
+        // `max` then `min` is `clamp` but for NaN, which `as` made 0 and
+        // these make 0.5: the same pixel, and always in [0.5, 255.5].
+        let v = (gain * al[i] * sh[i] + noise).max(0.0).min(255.0) + 0.5;
+        // SAFETY: finite and within i32 (above).
+        out[i] = unsafe { v.to_int_unchecked::<i32>() } as u16;
     }
     out
 }
@@ -841,22 +915,38 @@ fn depth_sensor(b: &Buffers, seed: u32) -> Vec<u16> {
         // half a step, lost readings on dark or shiny surfaces; rounding by
         // +½ and truncation (the values are positive).
         let step = 0.00285 * z * z;
-        let zq =
-            (((z + 0.5 * step * (n2[i] + n3[i] - 1.0) * 2.0) / step + 0.5) as i32) as f32 * step;
-        let ok = (0.5..=4.0).contains(&z) & (n1[i] >= lb[i]);
-        mm[i] = if ok {
-            (zq * 1000.0 + 0.5) as i32 as u16
-        } else {
-            0
-        };
+        let ok = (0.5 <= z) & (z <= 4.0) & (n1[i] >= lb[i]);
+        // Where `ok`, both values are finite and small (z in [0.5, 4], the
+        // noise in [0, 1)), so truncating them is what `as i32` does; the
+        // others are replaced by 0 first. Saturating `as i32` on all pixels
+        // had been converted one lane at a time.
+        let q = (z + 0.5 * step * (n2[i] + n3[i] - 1.0) * 2.0) / step + 0.5;
+        let q = if ok { q } else { 0.0 };
+        // SAFETY: `q` is finite and within i32 (above).
+        let zq = unsafe { q.to_int_unchecked::<i32>() } as f32 * step;
+        let mm_value = if ok { zq * 1000.0 + 0.5 } else { 0.0 };
+        // SAFETY: as `q`: at most about 4100.5, or 0.
+        mm[i] = unsafe { mm_value.to_int_unchecked::<i32>() } as u16;
     }
-    // Edge dropout: where depth jumps, the projected pattern is lost.
+    // Edge dropout: where depth jumps, the projected pattern is lost. Each
+    // row's pixels from the second on, beside their left and upper
+    // neighbours: slices of one length, so that the loop vectorises.
     let drop = &noise(seed, 6)[..n];
     for v in 1..HEIGHT {
-        let row = v * WIDTH;
-        for i in row + 1..row + WIDTH {
-            let jump = ((zb[i] - zb[i - 1]).abs() > 0.12) | ((zb[i] - zb[i - WIDTH]).abs() > 0.12);
-            mm[i] = if jump & (drop[i] < 0.6) { 0 } else { mm[i] };
+        let row = v * WIDTH + 1..(v + 1) * WIDTH;
+        let k = row.len();
+        let (z, left, up) = (
+            &zb[row.clone()][..k],
+            &zb[row.start - 1..row.end - 1][..k],
+            &zb[row.start - WIDTH..row.end - WIDTH][..k],
+        );
+        let (dr, out) = (&drop[row.clone()][..k], &mut mm[row][..k]);
+        for i in 0..k {
+            let jump = ((z[i] - left[i]).abs() > 0.12) | ((z[i] - up[i]).abs() > 0.12);
+            // A mask, not `if … { 0 } else { out[i] }`: that one became a
+            // branch and a store of the old value, which AVX2 (no 16-bit
+            // masked stores) did not vectorise.
+            out[i] &= (!(jump & (dr[i] < 0.6)) as u16).wrapping_neg();
         }
     }
     mm
