@@ -225,7 +225,8 @@ pub struct Scaler {
     dh: usize,
     /// Row pass, tap k of every output column (padded with zero weights,
     /// index the column's first): input indices and weights, so that a
-    /// vector build gathers 16 columns at a time; and each column's divisor.
+    /// vector build gathers 16 (AVX-512) or 8 (AVX2) columns at a time; and
+    /// each column's divisor.
     row_idx: [Vec<u32>; TAPS],
     row_wt: [Vec<f32>; TAPS],
     row_n: Vec<f32>,
@@ -284,13 +285,18 @@ impl Scaler {
     /// values), so that callers can convert samples a row at a time.
     #[inline(always)]
     pub fn scale_rows_with(&self, row: impl FnMut(usize, &mut [f32]), out: &mut [f32]) {
-        self.scale_rows_in(false, row, out)
+        self.scale_rows_in(VectorBuild::Portable, row, out)
     }
 
-    /// [`Self::scale_rows_with`]; `gather`: the row pass with AVX-512
-    /// gathers, which the caller has checked the CPU for.
+    /// [`Self::scale_rows_with`], the row pass gathering in `build` (AVX-512
+    /// or AVX2), which the caller has checked the CPU for.
     #[inline(always)]
-    fn scale_rows_in(&self, gather: bool, mut row: impl FnMut(usize, &mut [f32]), out: &mut [f32]) {
+    fn scale_rows_in(
+        &self,
+        build: VectorBuild,
+        mut row: impl FnMut(usize, &mut [f32]),
+        out: &mut [f32],
+    ) {
         let (w, h, dw) = (self.w, self.h, self.dw);
         assert_eq!(out.len(), dw * self.dh, "output size");
         let mut tmp = vec![0.0; dw * h];
@@ -298,14 +304,20 @@ impl Scaler {
         for r in 0..h {
             row(r, &mut s);
             let d = &mut tmp[r * dw..(r + 1) * dw];
-            if self.rows_fit && gather {
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: the caller checked the CPU has AVX-512 F; the
-                // indices are below `w` (checked in `new`).
+            #[cfg(target_arch = "x86_64")]
+            if self.rows_fit && build != VectorBuild::Portable {
+                // SAFETY: the caller checked the CPU has the build's
+                // features; the indices are below `w` (checked in `new`).
                 unsafe {
-                    row_pass_avx512(&s, &self.row_idx, &self.row_wt, &self.row_n, d)
+                    if build == VectorBuild::Avx512 {
+                        row_pass_avx512(&s, &self.row_idx, &self.row_wt, &self.row_n, d)
+                    } else {
+                        row_pass_avx2(&s, &self.row_idx, &self.row_wt, &self.row_n, d)
+                    }
                 };
-            } else if self.rows_fit {
+                continue;
+            }
+            if self.rows_fit {
                 // Padding taps add 0·x = +0, so the sum is Torch7's exactly.
                 for (j, (o, &n)) in d.iter_mut().zip(&self.row_n).enumerate() {
                     let tap = |k: usize| self.row_wt[k][j] * s[self.row_idx[k][j] as usize];
@@ -376,6 +388,56 @@ unsafe fn row_pass_avx512(
         unsafe {
             let nn = _mm512_maskz_loadu_ps(m, n.as_ptr().add(j));
             _mm512_mask_storeu_ps(d.as_mut_ptr().add(j), m, _mm512_maskz_div_ps(m, acc, nn));
+        }
+    }
+}
+
+/// [`row_pass_avx512`] 8 columns at a time with AVX2's gathers.
+///
+/// # Safety
+/// The CPU must have AVX2, and every index must be below `s.len()`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn row_pass_avx2(
+    s: &[f32],
+    idx: &[Vec<u32>; TAPS],
+    wt: &[Vec<f32>; TAPS],
+    n: &[f32],
+    d: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    for j in (0..d.len()).step_by(8) {
+        let k = (d.len() - j).min(8) as i32;
+        // All ones in the lanes of columns j..j + k.
+        let m = _mm256_cmpgt_epi32(_mm256_set1_epi32(k), lane);
+        let mut acc = _mm256_setzero_ps();
+        for t in 0..TAPS {
+            // SAFETY: the mask covers columns j..j + k of the plans, whose
+            // indices lie inside `s` (the caller's promise).
+            let p = unsafe {
+                let i = _mm256_maskload_epi32(idx[t].as_ptr().add(j) as *const i32, m);
+                let w = _mm256_maskload_ps(wt[t].as_ptr().add(j), m);
+                let x = _mm256_mask_i32gather_ps::<4>(
+                    _mm256_setzero_ps(),
+                    s.as_ptr(),
+                    i,
+                    _mm256_castsi256_ps(m),
+                );
+                _mm256_mul_ps(w, x)
+            };
+            acc = if t == 0 { p } else { _mm256_add_ps(acc, p) };
+        }
+        // SAFETY: as above, for the divisors and the outputs. Lanes past
+        // the row divide 0 by 1 and are not stored.
+        unsafe {
+            let one = _mm256_set1_ps(1.0);
+            let nn = _mm256_blendv_ps(
+                one,
+                _mm256_maskload_ps(n.as_ptr().add(j), m),
+                _mm256_castsi256_ps(m),
+            );
+            _mm256_maskstore_ps(d.as_mut_ptr().add(j), m, _mm256_div_ps(acc, nn));
         }
     }
 }
@@ -770,7 +832,7 @@ vector_dispatch! {
         => preprocess_u8_impl
 }
 
-/// In the AVX-512 build the row pass gathers.
+/// In the vector builds the row pass gathers.
 #[inline(always)]
 fn preprocess_u8_impl(
     build: VectorBuild,
@@ -778,7 +840,6 @@ fn preprocess_u8_impl(
     side: usize,
     range: &DepthRange,
 ) -> Vec<u8> {
-    let gather = build == VectorBuild::Avx512;
     let n = side * side;
     let mut out = vec![0u8; frames.len() * n];
     let mut scaled = vec![0.0f32; n];
@@ -791,10 +852,10 @@ fn preprocess_u8_impl(
             _ => Scaler::new(f.width, f.height, side, side),
         };
         if f.bits == 16 {
-            scale_frame(&s, gather, f, |p| range.unit(p), &mut scaled);
+            scale_frame(&s, build, f, |p| range.unit(p), &mut scaled);
         } else {
             // As `Frame::to_unit`: 8-bit samples over 255.
-            scale_frame(&s, gather, f, |p| p as f32 / 255.0, &mut scaled);
+            scale_frame(&s, build, f, |p| p as f32 / 255.0, &mut scaled);
         }
         for (q, &v) in o.iter_mut().zip(&scaled) {
             *q = quantise(v);
@@ -807,10 +868,16 @@ fn preprocess_u8_impl(
 /// `f` scaled by `s`, each sample taken to [0, 1] by `unit` as its row is
 /// read (one body per conversion, so the inner loop has no branch).
 #[inline(always)]
-fn scale_frame(s: &Scaler, gather: bool, f: &Frame, unit: impl Fn(u16) -> f32, out: &mut [f32]) {
+fn scale_frame(
+    s: &Scaler,
+    build: VectorBuild,
+    f: &Frame,
+    unit: impl Fn(u16) -> f32,
+    out: &mut [f32],
+) {
     let w = f.width;
     s.scale_rows_in(
-        gather,
+        build,
         |r, row| {
             for (v, &p) in row.iter_mut().zip(&f.pixels[r * w..(r + 1) * w]) {
                 *v = unit(p);
@@ -823,18 +890,16 @@ fn scale_frame(s: &Scaler, gather: bool, f: &Frame, unit: impl Fn(u16) -> f32, o
 /// `(255·v).round().clamp(0, 255) as u8`, bit for bit, without a call to
 /// `roundf` for every sample (x86-64's baseline has no rounding
 /// instruction): below 2²³ `x − trunc(x)` is exact, so comparing it with
-/// ½ rounds half away from zero as `round` does.
+/// ½ rounds half away from zero as `round` does. Without branches, and
+/// truncating a value known to be in [0, 255], so that a loop of it
+/// vectorises (a saturating `as` went one lane at a time in AVX2).
 #[inline(always)]
 pub fn quantise(v: f32) -> u8 {
-    let x = v * 255.0;
-    if x.is_nan() || x <= 0.0 {
-        0 // NaN too, as `NaN as u8`
-    } else if x >= 255.0 {
-        255
-    } else {
-        let t = x as u32;
-        (t + u32::from(x - t as f32 >= 0.5)) as u8
-    }
+    // `max` gives 0 for NaN (as `NaN as u8`) and for x ≤ 0.
+    let x = (v * 255.0).max(0.0).min(255.0);
+    // SAFETY: x is finite and in [0, 255].
+    let t = unsafe { x.to_int_unchecked::<u32>() };
+    (t + u32::from(x - t as f32 >= 0.5)) as u8
 }
 
 /// The false-colour scale of depth: red at this distance (mm) or nearer…
