@@ -895,7 +895,9 @@ fn scale_frame(
 /// vectorises (a saturating `as` went one lane at a time in AVX2).
 #[inline(always)]
 pub fn quantise(v: f32) -> u8 {
-    // `max` gives 0 for NaN (as `NaN as u8`) and for x ≤ 0.
+    // `max` gives 0 for NaN (as `NaN as u8`) and for x ≤ 0; `clamp` would
+    // keep the NaN.
+    #[allow(clippy::manual_clamp)]
     let x = (v * 255.0).max(0.0).min(255.0);
     // SAFETY: x is finite and in [0, 255].
     let t = unsafe { x.to_int_unchecked::<u32>() };

@@ -892,6 +892,7 @@ fn grey_sensor(b: &Buffers, light: f32, seed: u32) -> Vec<u16> {
         // Non-negative after the clamp, so +½ and truncation rounds.
         // `max` then `min` is `clamp` but for NaN, which `as` made 0 and
         // these make 0.5: the same pixel, and always in [0.5, 255.5].
+        #[allow(clippy::manual_clamp)]
         let v = (gain * al[i] * sh[i] + noise).max(0.0).min(255.0) + 0.5;
         // SAFETY: finite and within i32 (above).
         out[i] = unsafe { v.to_int_unchecked::<i32>() } as u16;
@@ -915,7 +916,7 @@ fn depth_sensor(b: &Buffers, seed: u32) -> Vec<u16> {
         // half a step, lost readings on dark or shiny surfaces; rounding by
         // +½ and truncation (the values are positive).
         let step = 0.00285 * z * z;
-        let ok = (0.5 <= z) & (z <= 4.0) & (n1[i] >= lb[i]);
+        let ok = (0.5..=4.0).contains(&z) & (n1[i] >= lb[i]);
         // Where `ok`, both values are finite and small (z in [0.5, 4], the
         // noise in [0, 1)), so truncating them is what `as i32` does; the
         // others are replaced by 0 first. Saturating `as i32` on all pixels
