@@ -722,7 +722,10 @@ fn box_row(
     lb: &mut [f32],
     sb: &mut [f32],
 ) {
-    let fs = s.face_shade;
+    // The box's numbers as locals: read through `s` inside the loop, one
+    // of the two places that draw boxes was left scalar.
+    let (fs, o, half, cs, sn, albedo, loss) =
+        (s.face_shade, s.o, s.half, s.cs, s.sn, s.albedo, s.loss);
     let n = zb.len();
     // Slices of one length, so that the loop has no bounds checks.
     let (dx, dy, dz, ab, lb, sb) = (
@@ -735,15 +738,11 @@ fn box_row(
     );
     for j in 0..n {
         // The ray's direction in the box's frame, then the slab test.
-        let d = [
-            s.cs * dx[j] - s.sn * dz[j],
-            dy[j],
-            s.sn * dx[j] + s.cs * dz[j],
-        ];
+        let d = [cs * dx[j] - sn * dz[j], dy[j], sn * dx[j] + cs * dz[j]];
         let slab = |k: usize| {
             let inv = 1.0 / d[k];
-            let a = (-s.half[k] - s.o[k]) * inv;
-            let b = (s.half[k] - s.o[k]) * inv;
+            let a = (-half[k] - o[k]) * inv;
+            let b = (half[k] - o[k]) * inv;
             (a.min(b), a.max(b))
         };
         let (l0, h0) = slab(0);
@@ -767,8 +766,8 @@ fn box_row(
         };
         let hit = (j < inside) & (tn <= tf) & (tn > 0.0) & (tn < zb[j]);
         zb[j] = if hit { tn } else { zb[j] };
-        ab[j] = if hit { s.albedo } else { ab[j] };
-        lb[j] = if hit { s.loss } else { lb[j] };
+        ab[j] = if hit { albedo } else { ab[j] };
+        lb[j] = if hit { loss } else { lb[j] };
         sb[j] = if hit { shade } else { sb[j] };
     }
 }
@@ -814,6 +813,8 @@ fn head_row(
     lb: &mut [f32],
     sb: &mut [f32],
 ) {
+    // As in [`box_row`], the head's numbers as locals.
+    let (r, fwd, head_skin, hair) = (h.r, h.fwd, h.skin, h.hair);
     let n = zb.len();
     let (dx, dy, dz, ab, lb, sb) = (
         &dx[..n],
@@ -831,14 +832,14 @@ fn head_row(
         let t = (-b - disc.max(0.0).sqrt()) / a;
         let hit = (i < inside) & (disc >= 0.0) & (t > 0.0) & (t < zb[i]);
         let nrm = [
-            (oc[0] + t * d[0]) / h.r,
-            (oc[1] + t * d[1]) / h.r,
-            (oc[2] + t * d[2]) / h.r,
+            (oc[0] + t * d[0]) / r,
+            (oc[1] + t * d[1]) / r,
+            (oc[2] + t * d[2]) / r,
         ];
-        let facing = dot(nrm, h.fwd);
+        let facing = dot(nrm, fwd);
         // The face: skin on the side the head faces, with eyes and a
         // mouth; hair elsewhere and on top.
-        let side = nrm[0] * h.fwd[2] - nrm[2] * h.fwd[0];
+        let side = nrm[0] * fwd[2] - nrm[2] * fwd[0];
         let face = (facing > 0.3) & (nrm[1] < 0.55);
         let eye = (nrm[1] > 0.08) & (nrm[1] < 0.3) & ((side.abs() - 0.33).abs() < 0.12);
         let mouth = (nrm[1] < -0.28) & (nrm[1] > -0.42) & (side.abs() < 0.22);
@@ -847,9 +848,9 @@ fn head_row(
         } else if mouth {
             0.25
         } else {
-            h.skin
+            head_skin
         };
-        let albedo = if face { skin } else { h.hair };
+        let albedo = if face { skin } else { hair };
         let loss = if face { 0.0 } else { 0.25 };
         let shade = 0.55 + 0.45 * dot(nrm, LIGHT_DIR).max(0.0);
         zb[i] = if hit { t } else { zb[i] };
