@@ -153,16 +153,25 @@ pub fn decode_plane(bytes: &[u8], width: usize, len: usize) -> Result<Vec<u8>, C
 /// Undoes [`encode_plane`]'s prefilter in place, rows `width` wide: each
 /// byte becomes the wrapping sum of its row up to it. The replay memory
 /// runs this on each state of every minibatch, so it is vectorised where
-/// the CPU has AVX-512 BW (a prefix sum 64 bytes at a time).
+/// the CPU has AVX-512 BW (a prefix sum 64 bytes at a time) or AVX2 (32).
 pub fn undo_left_delta(plane: &mut [u8], width: usize) {
+    undo_left_delta_in(mdqn_frames::VectorBuild::detected(), plane, width)
+}
+
+/// [`undo_left_delta`] in a given build (the tests hold each to the byte
+/// loop); panics where the CPU cannot run it.
+pub fn undo_left_delta_in(build: mdqn_frames::VectorBuild, plane: &mut [u8], width: usize) {
     let width = width.max(1);
-    #[cfg(target_arch = "x86_64")]
-    if mdqn_frames::VectorBuild::detected() == mdqn_frames::VectorBuild::Avx512 {
-        // SAFETY: the AVX-512 build's CPU has AVX-512 F and BW.
-        unsafe { undo_left_delta_avx512(plane, width) };
-        return;
+    build.assert_available();
+    match build {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the AVX-512 build's CPU has AVX-512 F and BW (asserted).
+        mdqn_frames::VectorBuild::Avx512 => unsafe { undo_left_delta_avx512(plane, width) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the AVX2 build's CPU has AVX2 (asserted).
+        mdqn_frames::VectorBuild::Avx2 => unsafe { undo_left_delta_avx2(plane, width) },
+        _ => undo_left_delta_portable(plane, width),
     }
-    undo_left_delta_portable(plane, width);
 }
 
 /// [`undo_left_delta`] one byte at a time (the reference of the tests).
@@ -179,6 +188,42 @@ pub fn undo_left_delta_portable(plane: &mut [u8], width: usize) {
 /// Each 64 bytes: prefix sums within the four 128-bit lanes (shifts by 1,
 /// 2, 4 and 8 bytes), then each lane's total added to the lanes above it,
 /// then the sum of the row so far (`carry`, the previous block's last byte).
+/// Each 32 bytes: prefix sums within the two 128-bit lanes, the low lane's
+/// total added to the high lane, then the row's sum so far; the row's last
+/// bytes past a whole block one at a time.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn undo_left_delta_avx2(plane: &mut [u8], width: usize) {
+    use std::arch::x86_64::*;
+    let last_of_lane = _mm256_set1_epi8(15);
+    for row in plane.chunks_mut(width) {
+        let mut carry = _mm256_setzero_si256();
+        let whole = row.len() / 32 * 32;
+        for block in row[..whole].chunks_exact_mut(32) {
+            let p = block.as_mut_ptr() as *mut __m256i;
+            // SAFETY: the block is 32 bytes.
+            let mut v = unsafe { _mm256_loadu_si256(p) };
+            v = _mm256_add_epi8(v, _mm256_bslli_epi128::<1>(v));
+            v = _mm256_add_epi8(v, _mm256_bslli_epi128::<2>(v));
+            v = _mm256_add_epi8(v, _mm256_bslli_epi128::<4>(v));
+            v = _mm256_add_epi8(v, _mm256_bslli_epi128::<8>(v));
+            // The low lane's total over the high lane (zeros below).
+            let t = _mm256_shuffle_epi8(v, last_of_lane);
+            v = _mm256_add_epi8(v, _mm256_permute2x128_si256::<0x08>(t, t));
+            v = _mm256_add_epi8(v, carry);
+            // SAFETY: as the load.
+            unsafe { _mm256_storeu_si256(p, v) };
+            let l = _mm256_shuffle_epi8(v, last_of_lane);
+            carry = _mm256_permute2x128_si256::<0x11>(l, l);
+        }
+        let mut acc = if whole > 0 { row[whole - 1] } else { 0 };
+        for p in &mut row[whole..] {
+            acc = acc.wrapping_add(*p);
+            *p = acc;
+        }
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw")]
 unsafe fn undo_left_delta_avx512(plane: &mut [u8], width: usize) {

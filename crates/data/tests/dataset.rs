@@ -321,11 +321,14 @@ fn handshakes_are_counted_by_what_the_judge_said() {
 }
 
 /// The replay memory's vectorised undoing of the left-delta gives the same
-/// bytes as the one-byte-at-a-time loop, at every row width around its
-/// 64-byte blocks, and `encode_plane` then `decode_plane` round-trips.
+/// bytes as the one-byte-at-a-time loop, in every build this CPU runs, at
+/// every row width around its 32- and 64-byte blocks, and `encode_plane`
+/// then `decode_plane` round-trips.
 #[test]
 fn undoing_the_left_delta_matches_the_byte_loop() {
-    use mdqn_data::codec::{decode_plane, encode_plane, undo_left_delta, undo_left_delta_portable};
+    use mdqn_data::codec::{
+        decode_plane, encode_plane, undo_left_delta, undo_left_delta_in, undo_left_delta_portable,
+    };
     let mut x = 0x2545_f491_4f6c_dd1du64;
     let bytes: Vec<u8> = (0..198 * 198 * 2)
         .map(|_| {
@@ -335,13 +338,21 @@ fn undoing_the_left_delta_matches_the_byte_loop() {
             x as u8
         })
         .collect();
-    for width in [1, 15, 16, 17, 63, 64, 65, 127, 128, 129, 198, 200] {
+    let builds = mdqn_frames::VectorBuild::available();
+    for width in [
+        1, 15, 16, 17, 31, 32, 33, 63, 64, 65, 127, 128, 129, 198, 200,
+    ] {
         let len = bytes.len() / width * width;
         let mut want = bytes[..len].to_vec();
         undo_left_delta_portable(&mut want, width);
         let mut got = bytes[..len].to_vec();
         undo_left_delta(&mut got, width);
         assert_eq!(got, want, "rows of {width}");
+        for &build in &builds {
+            let mut got = bytes[..len].to_vec();
+            undo_left_delta_in(build, &mut got, width);
+            assert_eq!(got, want, "rows of {width}, {build:?}");
+        }
         let blob = encode_plane(&bytes[..len], width);
         assert_eq!(
             decode_plane(&blob, width, len).unwrap(),
