@@ -177,17 +177,19 @@ pub fn undo_left_delta_in(build: mdqn_frames::VectorBuild, plane: &mut [u8], wid
 /// [`undo_left_delta`] one byte at a time (the reference of the tests).
 pub fn undo_left_delta_portable(plane: &mut [u8], width: usize) {
     for row in plane.chunks_mut(width.max(1)) {
-        let mut acc = 0u8;
-        for p in row {
-            acc = acc.wrapping_add(*p);
-            *p = acc;
-        }
+        running_sum(row, 0);
     }
 }
 
-/// Each 64 bytes: prefix sums within the four 128-bit lanes (shifts by 1,
-/// 2, 4 and 8 bytes), then each lane's total added to the lanes above it,
-/// then the sum of the row so far (`carry`, the previous block's last byte).
+/// Each byte of `bytes` becomes the wrapping sum of `acc` and the bytes up
+/// to it.
+fn running_sum(bytes: &mut [u8], mut acc: u8) {
+    for p in bytes {
+        acc = acc.wrapping_add(*p);
+        *p = acc;
+    }
+}
+
 /// Each 32 bytes: prefix sums within the two 128-bit lanes, the low lane's
 /// total added to the high lane, then the row's sum so far; the row's last
 /// bytes past a whole block one at a time.
@@ -216,14 +218,14 @@ unsafe fn undo_left_delta_avx2(plane: &mut [u8], width: usize) {
             let l = _mm256_shuffle_epi8(v, last_of_lane);
             carry = _mm256_permute2x128_si256::<0x11>(l, l);
         }
-        let mut acc = if whole > 0 { row[whole - 1] } else { 0 };
-        for p in &mut row[whole..] {
-            acc = acc.wrapping_add(*p);
-            *p = acc;
-        }
+        let acc = if whole > 0 { row[whole - 1] } else { 0 };
+        running_sum(&mut row[whole..], acc);
     }
 }
 
+/// Each 64 bytes: prefix sums within the four 128-bit lanes (shifts by 1,
+/// 2, 4 and 8 bytes), then each lane's total added to the lanes above it,
+/// then the sum of the row so far (`carry`, the previous block's last byte).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw")]
 unsafe fn undo_left_delta_avx512(plane: &mut [u8], width: usize) {

@@ -348,10 +348,17 @@ fn undoing_the_left_delta_matches_the_byte_loop() {
         let mut got = bytes[..len].to_vec();
         undo_left_delta(&mut got, width);
         assert_eq!(got, want, "rows of {width}");
+        // Also with a short last row.
+        let short = len - width / 2;
+        let mut want_short = bytes[..short].to_vec();
+        undo_left_delta_portable(&mut want_short, width);
         for &build in &builds {
             let mut got = bytes[..len].to_vec();
             undo_left_delta_in(build, &mut got, width);
             assert_eq!(got, want, "rows of {width}, {build:?}");
+            let mut got = bytes[..short].to_vec();
+            undo_left_delta_in(build, &mut got, width);
+            assert_eq!(got, want_short, "rows of {width}, short last, {build:?}");
         }
         let blob = encode_plane(&bytes[..len], width);
         assert_eq!(

@@ -317,6 +317,8 @@ impl Scaler {
                 };
                 continue;
             }
+            #[cfg(not(target_arch = "x86_64"))]
+            let _ = build;
             if self.rows_fit {
                 // Padding taps add 0·x = +0, so the sum is Torch7's exactly.
                 for (j, (o, &n)) in d.iter_mut().zip(&self.row_n).enumerate() {

@@ -702,13 +702,15 @@ fn padded_row(v: usize, u0: usize, u1: usize) -> (std::ops::Range<usize>, usize)
     )
 }
 
-/// Pixels in a vector register of the widest build (AVX2: 8; AVX-512 runs
-/// two of these).
+/// Pixels in an AVX2 vector. The AVX-512 build, 16 wide, is left a tail of
+/// at most 8 (up to 15 before); 16 here cost AVX2 a little (not measured
+/// on AVX-512).
 const LANES: usize = 8;
 
-/// One row of [`draw_box`], its first `inside` pixels. Each buffer a slice argument of its own, which
-/// tells the compiler that they do not overlap: the loop then vectorises
-/// (borrowed from one `&mut Buffers` it did not, in the AVX2 build).
+/// One row of [`draw_box`], its first `inside` pixels. Each buffer is a
+/// slice argument of its own, which tells the compiler that they do not
+/// overlap: the loop then vectorises (borrowed from one `&mut Buffers`, it
+/// did not in the AVX2 build).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn box_row(
@@ -814,7 +816,7 @@ fn head_row(
     sb: &mut [f32],
 ) {
     // As in [`box_row`], the head's numbers as locals.
-    let (r, fwd, head_skin, hair) = (h.r, h.fwd, h.skin, h.hair);
+    let (radius, fwd, head_skin, hair) = (h.r, h.fwd, h.skin, h.hair);
     let n = zb.len();
     let (dx, dy, dz, ab, lb, sb) = (
         &dx[..n],
@@ -832,9 +834,9 @@ fn head_row(
         let t = (-b - disc.max(0.0).sqrt()) / a;
         let hit = (i < inside) & (disc >= 0.0) & (t > 0.0) & (t < zb[i]);
         let nrm = [
-            (oc[0] + t * d[0]) / r,
-            (oc[1] + t * d[1]) / r,
-            (oc[2] + t * d[2]) / r,
+            (oc[0] + t * d[0]) / radius,
+            (oc[1] + t * d[1]) / radius,
+            (oc[2] + t * d[2]) / radius,
         ];
         let facing = dot(nrm, fwd);
         // The face: skin on the side the head faces, with eyes and a
