@@ -326,6 +326,18 @@ fn conv_backward_matches_finite_differences() {
             let x = random(&mut rng, &[2, h, h, cin], 1.0);
             finite_difference_check(&format!("{conv} {isa}"), &mut conv, x, 3);
         }
+        // The first convolution with 8×8 outputs in bf16 where that is
+        // Winograd's form (AMX's bf16 rounding is checked against the
+        // reference instead, below).
+        if !matches!(isa, Isa::Avx2 | Isa::Portable) {
+            continue;
+        }
+        let mut conv = Conv2d::new(8, 16, 9, 3, 1, false)
+            .with_isa(isa)
+            .with_precision(Precision::Bf16);
+        randomise(&mut conv, &mut rng);
+        let x = random(&mut rng, &[2, 28, 28, 8], 1.0);
+        finite_difference_check(&format!("{conv} {isa} bf16"), &mut conv, x, 3);
     }
 }
 
@@ -486,7 +498,9 @@ fn gradients_are_identical_on_any_number_of_threads() {
                         .with_nchw_input()
                         .with_precision(p);
                     randomise(&mut conv, &mut rng);
-                    let x = random(&mut rng, &[5, 8, 60, 60], 1.0);
+                    // 64×64: 20×20 outputs, whole 4×4 tiles, so that bf16 runs
+                    // Winograd's form where the CPU has no AMX.
+                    let x = random(&mut rng, &[5, 8, 64, 64], 1.0);
                     let y = conv.forward(&x);
                     let gy = random(&mut rng, y.dims(), 1.0);
                     conv.backward(&x, &y, &gy, false);
@@ -600,6 +614,15 @@ fn check_conv_bf16(c: &ConvCase, isa: Isa, relu: bool, nchw: bool) -> bool {
     if y32 == y {
         return false;
     }
+    if winograd_runs(c, isa) {
+        // fp32 by Winograd's F(4×4, 3×3): the fp32 layer's products to
+        // within its rounding (about 1e-5 of their size).
+        let (ry, _, rdw, _) = reference_conv_act(c, x.data(), w.data(), b.data(), gy.data(), relu);
+        let dw = conv.params()[0].grad.data().to_vec();
+        assert_close(&name("y, Winograd"), y.data(), &to_nhwc64(&ry), 1e-5);
+        assert_close(&name("dw, Winograd"), &dw, &rdw, 1e-5);
+        return true;
+    }
     // A bf16 kernel ran: its forward and input gradient are the reference's
     // on rounded operands (the mask of the ReLU is the rounded output's).
     let (xr, wr, gr) = (
@@ -636,6 +659,17 @@ impl std::fmt::Debug for ConvCase {
     }
 }
 
+/// Whether bf16 runs the convolution of `c` by Winograd's F(4×4, 3×3) on
+/// `isa`: a kernel of three strides, whole 4×4 tiles of outputs, AVX2 or
+/// the portable loops (the engine's rule, `kernels::conv::winograd_fits`).
+fn winograd_runs(c: &ConvCase, isa: Isa) -> bool {
+    let out = |side: usize| (side + 2 * c.p - c.k) / c.s + 1;
+    matches!(isa, Isa::Avx2 | Isa::Portable)
+        && c.k == 3 * c.s
+        && out(c.h).is_multiple_of(4)
+        && out(c.w).is_multiple_of(4)
+}
+
 /// Every instruction set this CPU runs, the best first.
 fn supported_isas() -> Vec<Isa> {
     [Isa::Amx, Isa::Avx512, Isa::Avx2, Isa::Portable]
@@ -656,6 +690,18 @@ fn conv_in_bf16_is_within_bf16_tolerance_of_the_fp32_reference() {
             cout: 16,
             h: 53,
             w: 56,
+            k: 9,
+            s: 3,
+            p: 1,
+        },
+        // C1 with whole 4×4 tiles of outputs (8×12): Winograd's form
+        // without AMX.
+        ConvCase {
+            n: 2,
+            cin: 8,
+            cout: 16,
+            h: 28,
+            w: 40,
             k: 9,
             s: 3,
             p: 1,
@@ -749,9 +795,11 @@ fn conv_in_bf16_is_within_bf16_tolerance_of_the_fp32_reference() {
         for c in &cases {
             for relu in [false, true] {
                 for nchw in [true, false] {
-                    let ran_bf16 = check_conv_bf16(c, isa, relu, nchw);
-                    // bf16 kernels exist on AMX for channels in multiples of 16.
-                    assert_eq!(ran_bf16, isa == Isa::Amx && c.cout % 16 == 0, "{isa} {c:?}");
+                    let differs = check_conv_bf16(c, isa, relu, nchw);
+                    // bf16 kernels exist on AMX for channels in multiples
+                    // of 16; Winograd's form runs elsewhere where it fits.
+                    let amx = isa == Isa::Amx && c.cout % 16 == 0;
+                    assert_eq!(differs, amx || winograd_runs(c, isa), "{isa} {c:?}");
                 }
             }
         }
@@ -880,7 +928,11 @@ fn isa_names_and_kernel_paths() {
     assert!(Isa::Amx.path(Precision::Bf16).starts_with("AMX bf16"));
     assert_eq!(Isa::Amx.path(Precision::Fp32), "AVX-512 fp32");
     assert_eq!(Isa::Avx512.path(Precision::Bf16), "AVX-512 fp32");
-    assert_eq!(Isa::Portable.path(Precision::Bf16), "portable fp32");
+    assert!(Isa::Portable
+        .path(Precision::Bf16)
+        .starts_with("portable fp32"));
+    assert!(Isa::Avx2.path(Precision::Bf16).contains("Winograd"));
+    assert!(!Isa::Avx2.path(Precision::Fp32).contains("Winograd"));
     assert!(Isa::Avx2.path(Precision::Bf16).starts_with("AVX2 fp32"));
     assert_eq!("bf16".parse::<Precision>(), Ok(Precision::Bf16));
     assert!("fp16".parse::<Precision>().is_err());

@@ -76,7 +76,8 @@ setting!(
     PrecisionSetting {
         /// fp32 operands.
         Fp32 = "fp32",
-        /// bf16 operands, fp32 accumulation.
+        /// bf16 operands, fp32 accumulation (AMX); elsewhere fp32, the
+        /// first convolution by Winograd's form with AVX2.
         Bf16 = "bf16",
     }
 );

@@ -136,6 +136,21 @@ fn weight_grad_row(isa: Isa, g: &Geom, xs: &[f32], dys: &[f32], kh: usize, dw_kh
     portable::weight_grad_row(g, xs, dys, kh, dw_kh, 0, g.kc());
 }
 
+/// Whether the fp32 kernels run this geometry by Winograd's F(4×4, 3×3)
+/// ([`super::winograd`]): in [`super::Precision::Bf16`] where it runs no
+/// bf16 kernel, for a kernel of three strides (the network's first
+/// convolution), with AVX2 or the portable loops. Its rounding (about 1e-5
+/// of the sums' size) is far inside bf16's (4e-3), and it does a quarter of
+/// the direct kernels' multiply-adds: on a Zen 3 core the first
+/// convolution's forward ran 1.8 times faster, its weight gradient 2.2
+/// times (the portable loops: 3.6 and 2.8 times). The AVX-512 kernels keep
+/// the direct convolution until the same is measured there.
+pub(crate) fn winograd_fits(isa: Isa, precision: super::Precision, g: &Geom) -> bool {
+    precision == super::Precision::Bf16
+        && matches!(isa, Isa::Avx2 | Isa::Portable)
+        && super::winograd::fits(g)
+}
+
 /// Whether `forward` in `precision` with these kernels runs in bf16 for
 /// this geometry (else the fp32 kernels run).
 pub(crate) fn bf16_fits(isa: Isa, precision: super::Precision, g: &Geom) -> bool {

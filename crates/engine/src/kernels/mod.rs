@@ -18,8 +18,11 @@
 //! with the pixel distance as the tile's row stride (no im2col); so do the
 //! convolutions' weight gradients, from a copy of the bf16 input with each
 //! element paired with one a few rows below (see `amx::weight_grad`). Elsewhere bf16
-//! runs the fp32 kernels. The linear layers' weight gradients, every sum
-//! over the batch and the optimiser stay fp32.
+//! runs the fp32 kernels, and with AVX2 or the portable loops the first
+//! convolution (9×9, stride 3) by Winograd's F(4×4, 3×3) (`winograd`): a
+//! quarter of the multiply-adds, rounding far inside bf16's. The linear
+//! layers' weight gradients, every sum over the batch and the optimiser
+//! stay fp32.
 
 use std::sync::OnceLock;
 
@@ -27,6 +30,7 @@ use std::sync::OnceLock;
 pub(crate) mod amx;
 pub(crate) mod conv;
 pub(crate) mod portable;
+pub(crate) mod winograd;
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod x86;
 
@@ -53,7 +57,10 @@ pub enum Precision {
     Fp32,
     /// bf16 operands (weights and activations rounded to nearest even),
     /// fp32 accumulation, fp32 results; on CPUs without a bf16 kernel
-    /// ([`Isa::Amx`]) the fp32 kernels run instead.
+    /// ([`Isa::Amx`]) the fp32 kernels run instead, with the convolutions
+    /// of three strides (the first) by Winograd's F(4×4, 3×3) with AVX2 or
+    /// the portable loops: rounding far inside bf16's, a quarter of the
+    /// multiply-adds (`conv::winograd_fits`).
     Bf16,
 }
 
@@ -150,7 +157,13 @@ impl Isa {
         match (self, precision) {
             (Isa::Amx, Precision::Bf16) => "AMX bf16 (TDPBF16PS, fp32 accumulation)",
             (Isa::Amx | Isa::Avx512, _) => "AVX-512 fp32",
+            (Isa::Avx2, Precision::Bf16) => {
+                "AVX2 fp32 (FMA), the first convolution by Winograd F(4x4, 3x3)"
+            }
             (Isa::Avx2, _) => "AVX2 fp32 (FMA)",
+            (Isa::Portable, Precision::Bf16) => {
+                "portable fp32, the first convolution by Winograd F(4x4, 3x3)"
+            }
             (Isa::Portable, _) => "portable fp32",
         }
     }

@@ -16,7 +16,7 @@ use super::conv::Geom;
 use super::portable;
 
 /// One vector width's registers and the five operations the tiles use.
-trait Simd {
+pub(crate) trait Simd {
     type V: Copy;
     /// fp32 lanes per register.
     const LANES: usize;
@@ -36,8 +36,8 @@ trait Simd {
     unsafe fn max(a: Self::V, b: Self::V) -> Self::V;
 }
 
-struct Avx512;
-struct Avx2;
+pub(crate) struct Avx512;
+pub(crate) struct Avx2;
 
 impl Simd for Avx512 {
     type V = __m512;
@@ -128,7 +128,7 @@ impl Simd for Avx2 {
 }
 
 /// Output-channel vectors per tile for a channel count.
-fn vectors_for<S: Simd>(cout: usize) -> Option<usize> {
+pub(crate) fn vectors_for<S: Simd>(cout: usize) -> Option<usize> {
     if !cout.is_multiple_of(S::LANES) {
         return None;
     }

@@ -5,6 +5,7 @@ use std::fmt;
 use rayon::prelude::*;
 
 use crate::kernels::conv::{self as kconv, Geom};
+use crate::kernels::winograd;
 use crate::kernels::{relu_passes, to_bf16, to_bf16_buf, Isa, Precision, BF16_SLACK};
 use crate::{Layer, Param, Tensor};
 
@@ -21,6 +22,8 @@ pub(crate) struct Packed {
     pub fwd_bf16: Option<Vec<u16>>,
     /// `flip` as the bf16 kernel reads it.
     pub flip_bf16: Option<Vec<u16>>,
+    /// `fwd` transformed for Winograd's F(4×4, 3×3) (`kernels::winograd`).
+    pub winograd: Option<Vec<f32>>,
 }
 
 impl Packed {
@@ -410,11 +413,28 @@ impl Layer for Conv2d {
         } else {
             input.data()
         };
+        let fwd = self.packed.fwd.as_ref().expect("packed above");
+        if kconv::winograd_fits(self.isa, self.precision, &g) {
+            let u = self
+                .packed
+                .winograd
+                .get_or_insert_with(|| winograd::pack(&g, fwd));
+            winograd::forward(
+                self.isa,
+                &g,
+                x,
+                u,
+                self.bias.value.data(),
+                self.relu,
+                y.data_mut(),
+            );
+            return y;
+        }
         kconv::forward(
             self.isa,
             &g,
             x,
-            self.packed.fwd.as_ref().expect("packed above"),
+            fwd,
             self.bias.value.data(),
             self.relu,
             y.data_mut(),
@@ -456,7 +476,11 @@ impl Layer for Conv2d {
             } else {
                 input.data()
             };
-            kconv::weight_grad(self.isa, &g, x, &dy, &mut dwp);
+            if kconv::winograd_fits(self.isa, self.precision, &g) {
+                winograd::weight_grad(self.isa, &g, x, &dy, &mut dwp);
+            } else {
+                kconv::weight_grad(self.isa, &g, x, &dy, &mut dwp);
+            }
             masked = Some(dy);
         }
         self.unpack_weight_grad(&dwp);
