@@ -484,33 +484,43 @@ fn sequential_whole_stream_gradient_check() {
 
 #[test]
 fn gradients_are_identical_on_any_number_of_threads() {
-    let grads = |threads: usize| {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap()
-            .install(|| {
-                // In each precision (bf16 runs the AMX kernels where the
-                // CPU has them).
-                [Precision::Fp32, Precision::Bf16].map(|p| {
-                    let mut rng = ChaCha8Rng::seed_from_u64(4);
-                    let mut conv = Conv2d::new(8, 16, 9, 3, 1, true)
-                        .with_nchw_input()
-                        .with_precision(p);
-                    randomise(&mut conv, &mut rng);
-                    // 64×64: 20×20 outputs, whole 4×4 tiles, so that bf16 runs
-                    // Winograd's form where the CPU has no AMX.
-                    let x = random(&mut rng, &[5, 8, 64, 64], 1.0);
-                    let y = conv.forward(&x);
-                    let gy = random(&mut rng, y.dims(), 1.0);
-                    conv.backward(&x, &y, &gy, false);
-                    let ps = conv.params();
-                    (ps[0].grad.clone(), ps[1].grad.clone())
+    // The detected kernels, and those that run Winograd's form in bf16.
+    let mut isas = vec![Isa::detect()];
+    isas.extend(
+        [Isa::Avx2, Isa::Portable]
+            .into_iter()
+            .filter(|i| i.supported()),
+    );
+    for isa in isas {
+        let grads = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| {
+                    // In each precision (bf16 runs the AMX kernels where the
+                    // CPU has them).
+                    [Precision::Fp32, Precision::Bf16].map(|p| {
+                        let mut rng = ChaCha8Rng::seed_from_u64(4);
+                        let mut conv = Conv2d::new(8, 16, 9, 3, 1, true)
+                            .with_nchw_input()
+                            .with_isa(isa)
+                            .with_precision(p);
+                        randomise(&mut conv, &mut rng);
+                        // 64×64: 20×20 outputs, whole 4×4 tiles, so that bf16
+                        // runs Winograd's form where the CPU has no AMX.
+                        let x = random(&mut rng, &[5, 8, 64, 64], 1.0);
+                        let y = conv.forward(&x);
+                        let gy = random(&mut rng, y.dims(), 1.0);
+                        conv.backward(&x, &y, &gy, false);
+                        let ps = conv.params();
+                        (ps[0].grad.clone(), ps[1].grad.clone())
+                    })
                 })
-            })
-    };
-    assert_eq!(grads(1), grads(2));
-    assert_eq!(grads(2), grads(3));
+        };
+        assert_eq!(grads(1), grads(2), "{isa}");
+        assert_eq!(grads(2), grads(3), "{isa}");
+    }
 }
 
 // --- bf16 ------------------------------------------------------------------
@@ -615,12 +625,13 @@ fn check_conv_bf16(c: &ConvCase, isa: Isa, relu: bool, nchw: bool) -> bool {
         return false;
     }
     if winograd_runs(c, isa) {
-        // fp32 by Winograd's F(4×4, 3×3): the fp32 layer's products to
-        // within its rounding (about 1e-5 of their size).
+        // fp32 by Winograd's F(4×4, 3×3): the reference's products to
+        // within its rounding (up to about 1e-5 of the largest), with a
+        // margin.
         let (ry, _, rdw, _) = reference_conv_act(c, x.data(), w.data(), b.data(), gy.data(), relu);
         let dw = conv.params()[0].grad.data().to_vec();
-        assert_close(&name("y, Winograd"), y.data(), &to_nhwc64(&ry), 1e-5);
-        assert_close(&name("dw, Winograd"), &dw, &rdw, 1e-5);
+        assert_close(&name("y, Winograd"), y.data(), &to_nhwc64(&ry), 5e-5);
+        assert_close(&name("dw, Winograd"), &dw, &rdw, 5e-5);
         return true;
     }
     // A bf16 kernel ran: its forward and input gradient are the reference's

@@ -139,8 +139,9 @@ fn weight_grad_row(isa: Isa, g: &Geom, xs: &[f32], dys: &[f32], kh: usize, dw_kh
 /// Whether the fp32 kernels run this geometry by Winograd's F(4×4, 3×3)
 /// ([`super::winograd`]): in [`super::Precision::Bf16`] where it runs no
 /// bf16 kernel, for a kernel of three strides (the network's first
-/// convolution), with AVX2 or the portable loops. Its rounding (about 1e-5
-/// of the sums' size) is far inside bf16's (4e-3), and it does a quarter of
+/// convolution) whose outputs come in whole 4×4 tiles, with AVX2 or the
+/// portable loops. Its rounding (up to about 1e-5 of the outputs' scale)
+/// is far inside bf16's (4e-3), and it does a quarter of
 /// the direct kernels' multiply-adds: on a Zen 3 core the first
 /// convolution's forward ran 1.8 times faster, its weight gradient 2.2
 /// times (the portable loops: 3.6 and 2.8 times). The AVX-512 kernels keep

@@ -58,9 +58,10 @@ pub enum Precision {
     /// bf16 operands (weights and activations rounded to nearest even),
     /// fp32 accumulation, fp32 results; on CPUs without a bf16 kernel
     /// ([`Isa::Amx`]) the fp32 kernels run instead, with the convolutions
-    /// of three strides (the first) by Winograd's F(4×4, 3×3) with AVX2 or
-    /// the portable loops: rounding far inside bf16's, a quarter of the
-    /// multiply-adds (`conv::winograd_fits`).
+    /// of three strides whose outputs come in whole 4×4 tiles (the first)
+    /// by Winograd's F(4×4, 3×3) with AVX2 or the portable loops: rounding
+    /// far inside bf16's, a quarter of the multiply-adds
+    /// (`conv::winograd_fits`).
     Bf16,
 }
 

@@ -15,9 +15,10 @@
 //!
 //! Its sums are rounded in another order than the direct kernels', and the
 //! transforms scale values up to 100 times before the products bring them
-//! back, so its results differ from theirs by more than the last bit (the
-//! tests bound by how much: a few 1e-6 of the output's scale); for a given
-//! instruction set they do not depend on the threads.
+//! back, so its results differ from theirs by more than the last bit: by
+//! up to about 1e-5 of the outputs' scale (the tests hold them within 1e-5
+//! of Σ|x·w|); for a given instruction set they do not depend on the
+//! threads.
 //!
 //! Names: a tile's row is `ty`, its column `tx`; `ξ = 6i + j` is one of the
 //! 36 positions of a transformed block; `k = (p·s + q)·cin + c` one of the
@@ -137,7 +138,7 @@ pub(crate) fn forward(
     relu: bool,
     y: &mut [f32],
 ) {
-    assert!(fits(g));
+    assert!(fits(g) && isa.supported());
     assert_eq!(x.len(), g.n * g.in_sample());
     assert_eq!(y.len(), g.n * g.out_sample());
     assert_eq!(u.len(), packed_len(g));
@@ -158,10 +159,13 @@ pub(crate) fn forward(
 /// Adds to `dw` (packed `[kh][kw][ci][co]`) the weight gradient, as
 /// [`super::conv::weight_grad`] does.
 pub(crate) fn weight_grad(isa: Isa, g: &Geom, x: &[f32], dy: &[f32], dw: &mut [f32]) {
-    assert!(fits(g));
+    assert!(fits(g) && isa.supported());
     assert_eq!(x.len(), g.n * g.in_sample());
     assert_eq!(dy.len(), g.n * g.out_sample());
     assert_eq!(dw.len(), g.k * g.kc() * g.cout);
+    if g.n == 0 {
+        return;
+    }
     let rows = g.out_h / T;
     // Two tasks a sample (halves of its tile rows), each into its own
     // transformed gradient, summed in order afterwards: the result does not
@@ -689,36 +693,32 @@ fn weight_grad_in<P: Products>(
     s: &mut Scratch,
 ) {
     let (kk, kp, cout, tiles) = (channels(g), g.s * g.cin, g.cout, g.out_w / T);
-    // The whole tile row a block: each product sums over as many tiles as
+    // The whole tile row at once: each product sums over as many tiles as
     // it can before its accumulators go back to memory.
-    let block = tiles;
-    s.v.resize(block * XI * kp, 0.0);
-    s.m.resize(block * XI * cout, 0.0);
+    s.v.resize(tiles * XI * kp, 0.0);
+    s.m.resize(tiles * XI * cout, 0.0);
     prefetch_next_rows(g, xs, ty);
     let ow = g.out_w * cout;
     let dr = &dys[T * ty * ow..(T * ty + T) * ow];
-    for tx0 in (0..tiles).step_by(block) {
-        let nb = block.min(tiles - tx0);
-        if cout.is_multiple_of(8) {
-            grad_tiles::<8>(g, dr, tx0, nb, &mut s.m);
-        } else {
-            grad_tiles::<1>(g, dr, tx0, nb, &mut s.m);
-        }
-        for p in 0..g.s {
-            phase_tiles_for(g, xs, ty, p, tx0, nb, &mut s.col, &mut s.v);
-            for xi in 0..XI {
-                let w = (xi * kk + p * kp) * cout;
-                P::gradient(
-                    &s.v[xi * kp..],
-                    XI * kp,
-                    nb,
-                    kp,
-                    &s.m[xi * cout..],
-                    XI * cout,
-                    cout,
-                    &mut du[w..w + kp * cout],
-                );
-            }
+    if cout.is_multiple_of(8) {
+        grad_tiles::<8>(g, dr, 0, tiles, &mut s.m);
+    } else {
+        grad_tiles::<1>(g, dr, 0, tiles, &mut s.m);
+    }
+    for p in 0..g.s {
+        phase_tiles_for(g, xs, ty, p, 0, tiles, &mut s.col, &mut s.v);
+        for xi in 0..XI {
+            let w = (xi * kk + p * kp) * cout;
+            P::gradient(
+                &s.v[xi * kp..],
+                XI * kp,
+                tiles,
+                kp,
+                &s.m[xi * cout..],
+                XI * cout,
+                cout,
+                &mut du[w..w + kp * cout],
+            );
         }
     }
 }
@@ -837,11 +837,11 @@ mod x86 {
         }
     }
 
-    /// One block of the gradient's products: `T` channels × `NV` vectors,
+    /// One block of the gradient's products: `K` channels × `NV` vectors,
     /// summed over `tiles` tiles into `du`.
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn gradient_block<S: Simd, const NV: usize, const T: usize>(
+    unsafe fn gradient_block<S: Simd, const NV: usize, const K: usize>(
         v: *const f32,
         vs: usize,
         tiles: usize,
@@ -850,7 +850,7 @@ mod x86 {
         cout: usize,
         du: *mut f32,
     ) {
-        let mut acc = [[S::zero(); NV]; T];
+        let mut acc = [[S::zero(); NV]; K];
         for (j, a) in acc.iter_mut().enumerate() {
             for (n, a) in a.iter_mut().enumerate() {
                 *a = S::load(du.add(j * cout + S::LANES * n));
@@ -1107,6 +1107,9 @@ mod tests {
             g(1, 4, 5, 1, 24),
             g(1, 4, 8, 3, 32),
             g(1, 28, 16, 1, 64),
+            // Output channels off the vector width; nine tiles a row.
+            g(1, 4, 3, 2, 5),
+            g(1, 32, 8, 2, 8),
         ]
     }
 

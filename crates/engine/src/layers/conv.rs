@@ -330,7 +330,8 @@ impl Layer for Conv2d {
             let w = kconv::pack_bf16(&g, self.packed.fwd.as_ref().expect("packed above"));
             self.packed.fwd_bf16 = Some(w);
         }
-        // Every kernel writes each output (bias first, then the products).
+        // Every kernel writes each output (the direct ones the bias first,
+        // then the products; Winograd's the sum of both once).
         let mut y = Tensor::for_overwrite(&[g.n, g.out_h, g.out_w, g.cout]);
         self.last_forward = Some((d.to_vec(), bf16));
         if bf16 {
