@@ -727,7 +727,7 @@ fn weight_grad_in<P: Products>(
 mod x86 {
     use std::marker::PhantomData;
 
-    use super::super::x86::{vectors_for, Avx2, Avx512, Simd};
+    use super::super::x86::{tap_tiles, taps_for, vectors_for, Avx2, Avx512, Simd};
     use super::{forward_in, weight_grad_in, Geom, Plain, Products, Scratch};
 
     /// Tiles of the forward products' register tile for `nv` vectors.
@@ -987,12 +987,7 @@ mod x86 {
             let Some(nv) = vectors_for::<S>(cout) else {
                 return Plain::gradient(v, vs, tiles, kk, dm, ms, cout, du);
             };
-            let choices = S::taps_for(nv);
-            let tt = choices
-                .iter()
-                .copied()
-                .find(|&t| kk.is_multiple_of(t))
-                .unwrap_or(choices[choices.len() - 1]);
+            let tt = taps_for::<S>(nv, kk);
             let full = kk / tt * tt;
             assert!(v.len() > (tiles - 1) * vs + kk - 1 && dm.len() >= (tiles - 1) * ms + cout);
             assert!(du.len() >= kk * cout);
@@ -1017,23 +1012,11 @@ mod x86 {
                     }
                 }};
             }
-            match (S::LANES, nv, tt) {
-                (16, 1, 24) => run!(1, 24),
-                (16, 1, 16) => run!(1, 16),
-                (_, 1, 12) => run!(1, 12),
-                (_, 1, 8) => run!(1, 8),
-                (16, 2, 12) => run!(2, 12),
-                (16, 2, 10) => run!(2, 10),
-                (16, 2, 8) => run!(2, 8),
-                (8, 1, 6) => run!(1, 6),
-                (8, 2, 6) => run!(2, 6),
-                (8, 2, 5) => run!(2, 5),
-                (8, 2, 4) => run!(2, 4),
-                (16, 4, 6) => run!(4, 6),
-                (16, 4, 5) => run!(4, 5),
-                (16, 4, 4) => run!(4, 4),
-                _ => return Plain::gradient(v, vs, tiles, kk, dm, ms, cout, du),
-            }
+            tap_tiles!(
+                (S::LANES, nv, tt),
+                run,
+                return Plain::gradient(v, vs, tiles, kk, dm, ms, cout, du)
+            );
             if full < kk {
                 Plain::gradient_taps(v, vs, tiles, full..kk, dm, ms, cout, du);
             }

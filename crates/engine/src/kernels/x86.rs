@@ -324,9 +324,35 @@ unsafe fn fwd_tile<S: Simd, const NV: usize, const P: usize, const PS: usize>(
     }
 }
 
+/// The weight-gradient tile instances, one for each `(lanes, vectors,
+/// taps)` that [`Simd::taps_for`] offers: `$run!(NV, TT)` for the one
+/// `$key` names, else `$none`. The direct and Winograd kernels share them.
+macro_rules! tap_tiles {
+    ($key:expr, $run:ident, $none:expr) => {
+        match $key {
+            (16, 1, 24) => $run!(1, 24),
+            (16, 1, 16) => $run!(1, 16),
+            (_, 1, 12) => $run!(1, 12),
+            (_, 1, 8) => $run!(1, 8),
+            (16, 2, 12) => $run!(2, 12),
+            (16, 2, 10) => $run!(2, 10),
+            (16, 2, 8) => $run!(2, 8),
+            (8, 1, 6) => $run!(1, 6),
+            (8, 2, 6) => $run!(2, 6),
+            (8, 2, 5) => $run!(2, 5),
+            (8, 2, 4) => $run!(2, 4),
+            (16, 4, 6) => $run!(4, 6),
+            (16, 4, 5) => $run!(4, 5),
+            (16, 4, 4) => $run!(4, 4),
+            _ => $none,
+        }
+    };
+}
+pub(crate) use tap_tiles;
+
 /// Taps per weight-gradient tile: a divisor of `kc` where one is large
 /// enough, so that no edge is left.
-fn taps_for<S: Simd>(nv: usize, kc: usize) -> usize {
+pub(crate) fn taps_for<S: Simd>(nv: usize, kc: usize) -> usize {
     let choices = S::taps_for(nv);
     choices
         .iter()
@@ -422,23 +448,7 @@ fn weight_grad_row<S: Simd>(
             }
         }};
     }
-    match (S::LANES, nv, tt) {
-        (16, 1, 24) => run!(1, 24),
-        (16, 1, 16) => run!(1, 16),
-        (_, 1, 12) => run!(1, 12),
-        (_, 1, 8) => run!(1, 8),
-        (16, 2, 12) => run!(2, 12),
-        (16, 2, 10) => run!(2, 10),
-        (16, 2, 8) => run!(2, 8),
-        (8, 1, 6) => run!(1, 6),
-        (8, 2, 6) => run!(2, 6),
-        (8, 2, 5) => run!(2, 5),
-        (8, 2, 4) => run!(2, 4),
-        (16, 4, 6) => run!(4, 6),
-        (16, 4, 5) => run!(4, 5),
-        (16, 4, 4) => run!(4, 4),
-        _ => return false,
-    }
+    tap_tiles!((S::LANES, nv, tt), run, return false);
     if full < kc {
         portable::weight_grad_row(g, xs, dys, kh, dw_kh, full, kc);
     }
