@@ -20,13 +20,13 @@ use rand_chacha::ChaCha8Rng;
 #[derive(Args)]
 pub struct BenchArgs {
     /// Minibatch sizes for the training figure.
-    #[arg(long, value_delimiter = ',', default_value = "25,32,128")]
+    #[arg(long, value_delimiter = ',', default_value = "25,32,128", value_parser = positive)]
     batches: Vec<usize>,
     /// Timed training iterations per batch size (after one warm-up).
-    #[arg(long, default_value_t = 7)]
+    #[arg(long, default_value_t = 7, value_parser = positive)]
     iters: usize,
     /// Timed decisions.
-    #[arg(long, default_value_t = 50)]
+    #[arg(long, default_value_t = 50, value_parser = positive)]
     decisions: usize,
     /// Also run bench/pytorch_reference.py (where torch is importable) and
     /// print both side by side.
@@ -41,9 +41,10 @@ pub struct BenchArgs {
     precisions: Vec<Precision>,
     /// Rounds of every measurement, interleaved (mdqn in each precision,
     /// then PyTorch); each figure is the median over rounds.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = positive)]
     rounds: usize,
-    /// Print time per layer (forward and backward) of the training runs.
+    /// Print time per layer (forward and backward) of the training runs
+    /// and of the decisions.
     #[arg(long)]
     layers: bool,
     /// Also measure the replay memory: write this many synthetic 320×240
@@ -56,6 +57,14 @@ pub struct BenchArgs {
     /// Path of the reference script.
     #[arg(long, default_value = "bench/pytorch_reference.py")]
     reference: PathBuf,
+}
+
+/// A count of at least one: every figure is a median of timings.
+fn positive(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(n) if n > 0 => Ok(n),
+        _ => Err(format!("{s:?} is not a whole number of at least 1")),
+    }
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -260,6 +269,9 @@ fn measure(
     let (sg, sd) = (random_states(rng, 1), random_states(rng, 1));
     let mut times = Vec::new();
     for i in 0..args.decisions + 3 {
+        if args.layers && i == 3 {
+            mdqn_engine::profile_start();
+        }
         let (g, d) = (sg.clone(), sd.clone());
         let t = Instant::now();
         model.decide(Some(g), Some(d), Normalisation::Softmax)?;
@@ -267,6 +279,16 @@ fn measure(
             times.push(t.elapsed().as_secs_f64());
             bar.inc(1);
         }
+    }
+    if args.layers {
+        let rows = mdqn_engine::profile_take();
+        let n = args.decisions.max(1) as f64;
+        bar.suspend(|| {
+            println!("per layer, {precision}, decision batch=1, ms of both streams' forwards (run side by side):");
+            for (layer, f, _) in rows {
+                println!("  {layer:<52} {:>8.3}", f / n * 1e3);
+            }
+        });
     }
     figures.push(Figure {
         key: "decide batch=1".into(),

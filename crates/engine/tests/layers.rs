@@ -398,22 +398,42 @@ fn linear_relu_and_layouts_match_finite_differences() {
 
 #[test]
 fn linear_matches_reference() {
-    let mut rng = ChaCha8Rng::seed_from_u64(8);
-    let mut lin = Linear::new(33, 7);
-    randomise(&mut lin, &mut rng);
-    let x = random(&mut rng, &[3, 33], 1.0);
-    let y = lin.forward(&x);
-    let (w, b) = (lin.params()[0].value.clone(), lin.params()[1].value.clone());
-    let mut want = vec![0.0f64; 21];
-    for n in 0..3 {
-        for o in 0..7 {
-            want[n * 7 + o] = b.data()[o] as f64
-                + (0..33)
-                    .map(|i| x.data()[n * 33 + i] as f64 * w.data()[o * 33 + i] as f64)
-                    .sum::<f64>();
+    // Three rows and more: the matrix product. One or two (a decision):
+    // dot products along the weight's rows, whole vector pairs (1600, 64)
+    // or not (33), outputs in fours (256) or not (7, 9).
+    let cases = [
+        (3, 33, 7),
+        (5, 64, 9),
+        (1, 33, 7),
+        (2, 64, 9),
+        (1, 1600, 256),
+        (2, 96, 4),
+    ];
+    for isa in supported_isas() {
+        for &(n, i, o) in &cases {
+            let mut rng = ChaCha8Rng::seed_from_u64(8 + (n * i + o) as u64);
+            let mut lin = Linear::new(i, o).with_isa(isa);
+            randomise(&mut lin, &mut rng);
+            let x = random(&mut rng, &[n, i], 1.0);
+            let y = lin.forward(&x);
+            let (w, b) = (lin.params()[0].value.clone(), lin.params()[1].value.clone());
+            let mut want = vec![0.0f64; n * o];
+            for r in 0..n {
+                for c in 0..o {
+                    want[r * o + c] = b.data()[c] as f64
+                        + (0..i)
+                            .map(|k| x.data()[r * i + k] as f64 * w.data()[c * i + k] as f64)
+                            .sum::<f64>();
+                }
+            }
+            assert_close(
+                &format!("linear y {isa} {n}x{i}->{o}"),
+                y.data(),
+                &want,
+                1e-6,
+            );
         }
     }
-    assert_close("linear y", y.data(), &want, 1e-6);
 }
 
 #[test]

@@ -186,6 +186,39 @@ impl std::fmt::Display for Isa {
     }
 }
 
+/// `y [n, m] = bias + x [n, k] · wᵀ`, `w` given `[m][k]` (a linear layer's
+/// weight as it is stored): one dot product along a row of `w` for each
+/// output, nothing packed. For the few rows of a decision, where a matrix
+/// product's packing of `w` takes longer than the products themselves.
+pub(crate) fn dense(
+    isa: Isa,
+    k: usize,
+    m: usize,
+    x: &[f32],
+    w: &[f32],
+    bias: &[f32],
+    y: &mut [f32],
+) {
+    assert_eq!(w.len(), m * k);
+    assert_eq!(bias.len(), m);
+    assert_eq!(x.len() * m, y.len() * k);
+    if m == 0 {
+        return;
+    }
+    if k == 0 {
+        y.chunks_exact_mut(m).for_each(|r| r.copy_from_slice(bias));
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    match isa {
+        Isa::Amx | Isa::Avx512 => return x86::dense_avx512(k, m, x, w, bias, y),
+        Isa::Avx2 => return x86::dense_avx2(k, m, x, w, bias, y),
+        Isa::Portable => {}
+    }
+    let _ = isa;
+    portable::dense_rows(k, m, x, w, bias, y, 0);
+}
+
 /// `x` rounded to the nearest bf16 (ties to even), as its 16 bits.
 pub fn to_bf16(x: f32) -> u16 {
     let b = x.to_bits();

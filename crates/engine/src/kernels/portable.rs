@@ -64,3 +64,36 @@ pub(crate) fn weight_grad_row(
         }
     }
 }
+
+/// `y[r][o] = bias[o] + Σ_i x[r][i] · w[o][i]` for rows `o0..` of `w`
+/// (`[m][k]`, as PyTorch stores a linear layer's weight), one dot product
+/// per output in eight interleaved partial sums.
+pub(crate) fn dense_rows(
+    k: usize,
+    m: usize,
+    x: &[f32],
+    w: &[f32],
+    bias: &[f32],
+    y: &mut [f32],
+    o0: usize,
+) {
+    for (xr, yr) in x.chunks_exact(k).zip(y.chunks_exact_mut(m)) {
+        for o in o0..m {
+            let wr = &w[o * k..(o + 1) * k];
+            let mut acc = [0.0f32; 8];
+            let (xc, wc) = (xr.chunks_exact(8), wr.chunks_exact(8));
+            let tail: f32 = xc
+                .remainder()
+                .iter()
+                .zip(wc.remainder())
+                .map(|(a, b)| a * b)
+                .sum();
+            for (a, b) in xc.zip(wc) {
+                for l in 0..8 {
+                    acc[l] += a[l] * b[l];
+                }
+            }
+            yr[o] = bias[o] + acc.iter().sum::<f32>() + tail;
+        }
+    }
+}

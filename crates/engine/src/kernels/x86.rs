@@ -34,6 +34,8 @@ pub(crate) trait Simd {
     unsafe fn splat(x: f32) -> Self::V;
     unsafe fn fmadd(a: Self::V, b: Self::V, c: Self::V) -> Self::V;
     unsafe fn max(a: Self::V, b: Self::V) -> Self::V;
+    /// The sum of the lanes.
+    unsafe fn sum(v: Self::V) -> f32;
 }
 
 pub(crate) struct Avx512;
@@ -82,6 +84,10 @@ impl Simd for Avx512 {
     unsafe fn max(a: __m512, b: __m512) -> __m512 {
         _mm512_max_ps(a, b)
     }
+    #[inline(always)]
+    unsafe fn sum(v: __m512) -> f32 {
+        _mm512_reduce_add_ps(v)
+    }
 }
 
 impl Simd for Avx2 {
@@ -124,6 +130,12 @@ impl Simd for Avx2 {
     #[inline(always)]
     unsafe fn max(a: __m256, b: __m256) -> __m256 {
         _mm256_max_ps(a, b)
+    }
+    #[inline(always)]
+    unsafe fn sum(v: __m256) -> f32 {
+        let h = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+        let h = _mm_add_ps(h, _mm_movehl_ps(h, h));
+        _mm_cvtss_f32(_mm_add_ss(h, _mm_movehdup_ps(h)))
     }
 }
 
@@ -551,4 +563,67 @@ pub(crate) unsafe fn frames8_to_bf16_avx512(rows: &[&[f32]; 8], out: &mut [u16])
         j += 16;
     }
     j
+}
+
+/// [`super::dense`] with AVX-512F.
+pub(crate) fn dense_avx512(k: usize, m: usize, x: &[f32], w: &[f32], bias: &[f32], y: &mut [f32]) {
+    // SAFETY: the caller runs this only where `Isa::detect` found AVX-512F.
+    unsafe { dense_512(k, m, x, w, bias, y) }
+}
+
+/// [`super::dense`] with AVX2 and FMA.
+pub(crate) fn dense_avx2(k: usize, m: usize, x: &[f32], w: &[f32], bias: &[f32], y: &mut [f32]) {
+    // SAFETY: the caller runs this only where `Isa::detect` found AVX2 and FMA.
+    unsafe { dense_256(k, m, x, w, bias, y) }
+}
+
+#[target_feature(enable = "avx512f")]
+unsafe fn dense_512(k: usize, m: usize, x: &[f32], w: &[f32], bias: &[f32], y: &mut [f32]) {
+    dense::<Avx512>(k, m, x, w, bias, y)
+}
+
+#[target_feature(enable = "avx2,fma")]
+unsafe fn dense_256(k: usize, m: usize, x: &[f32], w: &[f32], bias: &[f32], y: &mut [f32]) {
+    dense::<Avx2>(k, m, x, w, bias, y)
+}
+
+/// Four outputs at a time, each a dot product of a row of `x` with a row
+/// of `w` in two vectors of partial sums (eight chains of multiply-adds in
+/// flight), the loads of `x` shared by the four. The outputs left over, and
+/// an input width that is not a whole number of vector pairs, go to the
+/// portable loop.
+#[inline(always)]
+fn dense<S: Simd>(k: usize, m: usize, x: &[f32], w: &[f32], bias: &[f32], y: &mut [f32]) {
+    const R: usize = 4;
+    let step = 2 * S::LANES;
+    if !k.is_multiple_of(step) {
+        return portable::dense_rows(k, m, x, w, bias, y, 0);
+    }
+    assert!(x.len() * m == y.len() * k && w.len() == m * k && bias.len() == m);
+    let whole = m - m % R;
+    for (xr, yr) in x.chunks_exact(k).zip(y.chunks_exact_mut(m)) {
+        for o in (0..whole).step_by(R) {
+            // SAFETY: the entry point enabled this width's features; rows
+            // o..o+R of `w` and the `k` values of `xr` are in bounds (checked
+            // above), read `step` at a time with `k` a multiple of `step`.
+            unsafe {
+                let mut acc = [[S::zero(); 2]; R];
+                let (xp, wp) = (xr.as_ptr(), w.as_ptr().add(o * k));
+                for i in (0..k).step_by(step) {
+                    let xv = [S::load(xp.add(i)), S::load(xp.add(i + S::LANES))];
+                    for (r, a) in acc.iter_mut().enumerate() {
+                        let wr = wp.add(r * k + i);
+                        a[0] = S::fmadd(xv[0], S::load(wr), a[0]);
+                        a[1] = S::fmadd(xv[1], S::load(wr.add(S::LANES)), a[1]);
+                    }
+                }
+                for (r, a) in acc.iter().enumerate() {
+                    yr[o + r] = bias[o + r] + S::sum(a[0]) + S::sum(a[1]);
+                }
+            }
+        }
+    }
+    if whole < m {
+        portable::dense_rows(k, m, x, w, bias, y, whole);
+    }
 }

@@ -3,7 +3,7 @@
 use std::fmt;
 
 use crate::kernels::conv::{self as kconv, Geom};
-use crate::kernels::{to_bf16_buf, Isa, Precision};
+use crate::kernels::{self, to_bf16_buf, Isa, Precision};
 use crate::{Layer, Param, Tensor};
 
 /// `nn.Linear(in, out)`: `y = x · Wᵀ + b`, `weight [out, in]`, `bias [out]`.
@@ -58,6 +58,12 @@ impl Linear {
         Geom::new(1, 1, n, k, 1, 1, m)
     }
 }
+
+/// Forwards of at most this many rows (a decision's one) take dot products
+/// along the stored weight's rows ([`kernels::dense`]) instead of a matrix
+/// product, which packs the whole weight for each call: on a Zen 3 core
+/// the first linear layer of a decision took 0.22 ms, most of it packing.
+const DENSE_ROWS: usize = 2;
 
 /// `y [n, m] = bias + x [n, k] · w`, `w` given `[k][m]` in the bf16 kernel's
 /// layout (packed from `value(k, m)` when absent).
@@ -134,6 +140,15 @@ impl Layer for Linear {
             let wt = |r: usize, c: usize| w[c * i + r];
             let (x, b) = (input.data(), self.bias.value.data());
             gemm_bf16(n, i, o, x, &mut self.fwd_bf16, wt, b, y.data_mut());
+            return y;
+        }
+        if n <= DENSE_ROWS {
+            let (x, w, b) = (
+                input.data(),
+                self.weight.value.data(),
+                self.bias.value.data(),
+            );
+            kernels::dense(self.isa, i, o, x, w, b, y.data_mut());
             return y;
         }
         for row in y.data_mut().chunks_exact_mut(o) {
