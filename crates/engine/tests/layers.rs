@@ -522,19 +522,21 @@ fn gradients_are_identical_on_any_number_of_threads() {
                     // CPU has them).
                     [Precision::Fp32, Precision::Bf16].map(|p| {
                         let mut rng = ChaCha8Rng::seed_from_u64(4);
-                        let mut conv = Conv2d::new(8, 16, 9, 3, 1, true)
-                            .with_nchw_input()
-                            .with_isa(isa)
-                            .with_precision(p);
-                        randomise(&mut conv, &mut rng);
-                        // 64×64: 20×20 outputs, whole 4×4 tiles, so that bf16
-                        // runs Winograd's form where the CPU has no AMX.
-                        let x = random(&mut rng, &[5, 8, 64, 64], 1.0);
-                        let y = conv.forward(&x);
-                        let gy = random(&mut rng, y.dims(), 1.0);
-                        conv.backward(&x, &y, &gy, false);
-                        let ps = conv.params();
-                        (ps[0].grad.clone(), ps[1].grad.clone())
+                        // The first and second convolutions with whole 4×4
+                        // tiles of outputs (20×20, 16×20), so that bf16 runs
+                        // Winograd's form where the CPU has no AMX.
+                        let first = Conv2d::new(8, 16, 9, 3, 1, true).with_nchw_input();
+                        let second = Conv2d::new(16, 32, 5, 1, 0, true);
+                        [(first, [5, 8, 64, 64]), (second, [5, 20, 24, 16])].map(|(c, dims)| {
+                            let mut conv = c.with_isa(isa).with_precision(p);
+                            randomise(&mut conv, &mut rng);
+                            let x = random(&mut rng, &dims, 1.0);
+                            let y = conv.forward(&x);
+                            let gy = random(&mut rng, y.dims(), 1.0);
+                            conv.backward(&x, &y, &gy, false);
+                            let ps = conv.params();
+                            (ps[0].grad.clone(), ps[1].grad.clone())
+                        })
                     })
                 })
         };
@@ -648,10 +650,14 @@ fn check_conv_bf16(c: &ConvCase, isa: Isa, relu: bool, nchw: bool) -> bool {
         // fp32 by Winograd's F(4×4, 3×3): the reference's products to
         // within its rounding (up to about 1e-5 of the largest), with a
         // margin.
-        let (ry, _, rdw, _) = reference_conv_act(c, x.data(), w.data(), b.data(), gy.data(), relu);
+        let (ry, rdx, rdw, _) =
+            reference_conv_act(c, x.data(), w.data(), b.data(), gy.data(), relu);
         let dw = conv.params()[0].grad.data().to_vec();
         assert_close(&name("y, Winograd"), y.data(), &to_nhwc64(&ry), 5e-5);
         assert_close(&name("dw, Winograd"), &dw, &rdw, 5e-5);
+        // The input gradient (Winograd's too at stride 1 where its outputs
+        // come in whole tiles).
+        assert_close(&name("dx, Winograd"), &dx, &rdx, 5e-5);
         return true;
     }
     // A bf16 kernel ran: its forward and input gradient are the reference's
@@ -691,12 +697,13 @@ impl std::fmt::Debug for ConvCase {
 }
 
 /// Whether bf16 runs the convolution of `c` by Winograd's F(4×4, 3×3) on
-/// `isa`: a kernel of three strides, whole 4×4 tiles of outputs, AVX2 or
-/// the portable loops (the engine's rule, `kernels::conv::winograd_fits`).
+/// `isa`: a kernel of three strides or one of five or six taps at stride
+/// 1, whole 4×4 tiles of outputs, AVX2 or the portable loops (the engine's
+/// rule, `kernels::conv::winograd_fits`).
 fn winograd_runs(c: &ConvCase, isa: Isa) -> bool {
     let out = |side: usize| (side + 2 * c.p - c.k) / c.s + 1;
     matches!(isa, Isa::Avx2 | Isa::Portable)
-        && c.k == 3 * c.s
+        && (c.k == 3 * c.s || (c.s == 1 && (c.k == 5 || c.k == 6)))
         && out(c.h).is_multiple_of(4)
         && out(c.w).is_multiple_of(4)
 }
@@ -755,6 +762,18 @@ fn conv_in_bf16_is_within_bf16_tolerance_of_the_fp32_reference() {
             cout: 32,
             h: 20,
             w: 19,
+            k: 5,
+            s: 1,
+            p: 0,
+        },
+        // C2 with whole 4×4 tiles of outputs (16×20): Winograd's form, in
+        // two pieces of three taps, without AMX.
+        ConvCase {
+            n: 2,
+            cin: 16,
+            cout: 32,
+            h: 20,
+            w: 24,
             k: 5,
             s: 1,
             p: 0,

@@ -77,8 +77,8 @@ setting!(
         /// fp32 operands.
         Fp32 = "fp32",
         /// bf16 operands, fp32 accumulation (AMX); elsewhere fp32, the
-        /// first convolution by Winograd's form with the AVX2 or portable
-        /// kernels.
+        /// first two convolutions by Winograd's form with the AVX2 or
+        /// portable kernels.
         Bf16 = "bf16",
     }
 );

@@ -139,13 +139,15 @@ fn weight_grad_row(isa: Isa, g: &Geom, xs: &[f32], dys: &[f32], kh: usize, dw_kh
 /// Whether the fp32 kernels run this geometry by Winograd's F(4×4, 3×3)
 /// ([`super::winograd`]): in [`super::Precision::Bf16`] where it runs no
 /// bf16 kernel, for a kernel of three strides (the network's first
-/// convolution) whose outputs come in whole 4×4 tiles, with AVX2 or the
-/// portable loops. Its rounding (up to about 1e-5 of the outputs' scale)
-/// is far inside bf16's (4e-3), and it does a quarter of
-/// the direct kernels' multiply-adds: on a Zen 3 core the first
-/// convolution's forward ran 1.8 times faster, its weight gradient 2.2
-/// times (the portable loops: 3.6 and 2.8 times). The AVX-512 kernels keep
-/// the direct convolution until the same is measured there.
+/// convolution) or of five or six taps at stride 1 (its second, and that
+/// one's input gradient) whose outputs come in whole 4×4 tiles, with AVX2
+/// or the portable loops. Its rounding (up to about 1e-5 of the outputs'
+/// scale) is far inside bf16's (4e-3), and it does a quarter of the direct
+/// kernels' multiply-adds for the first convolution, 36 % for the second:
+/// on a Zen 3 core the first convolution's forward ran 1.8 times faster,
+/// its weight gradient 2.2 times (the portable loops: 3.6 and 2.8 times).
+/// The third convolution's 10×10 outputs are not whole tiles. The AVX-512
+/// kernels keep the direct convolution until the same is measured there.
 pub(crate) fn winograd_fits(isa: Isa, precision: super::Precision, g: &Geom) -> bool {
     precision == super::Precision::Bf16
         && matches!(isa, Isa::Avx2 | Isa::Portable)

@@ -19,8 +19,9 @@
 //! convolutions' weight gradients, from a copy of the bf16 input with each
 //! element paired with one a few rows below (see `amx::weight_grad`). Elsewhere bf16
 //! runs the fp32 kernels, and with AVX2 or the portable loops the first
-//! convolution (9×9, stride 3) by Winograd's F(4×4, 3×3) (`winograd`): a
-//! quarter of the multiply-adds, rounding far inside bf16's. The linear
+//! convolution (9×9, stride 3) and the second (5×5) by Winograd's
+//! F(4×4, 3×3) (`winograd`): a quarter and 36 % of the multiply-adds,
+//! rounding far inside bf16's. The linear
 //! layers' weight gradients, every sum over the batch and the optimiser
 //! stay fp32.
 
@@ -58,10 +59,10 @@ pub enum Precision {
     /// bf16 operands (weights and activations rounded to nearest even),
     /// fp32 accumulation, fp32 results; on CPUs without a bf16 kernel
     /// ([`Isa::Amx`]) the fp32 kernels run instead, with the convolutions
-    /// of three strides whose outputs come in whole 4×4 tiles (the first)
-    /// by Winograd's F(4×4, 3×3) with AVX2 or the portable loops: rounding
-    /// far inside bf16's, a quarter of the multiply-adds
-    /// (`conv::winograd_fits`).
+    /// of three strides or of five or six taps at stride 1 whose outputs
+    /// come in whole 4×4 tiles (the first two) by Winograd's F(4×4, 3×3)
+    /// with AVX2 or the portable loops: rounding far inside bf16's, a
+    /// quarter to a third of the multiply-adds (`conv::winograd_fits`).
     Bf16,
 }
 
@@ -159,11 +160,11 @@ impl Isa {
             (Isa::Amx, Precision::Bf16) => "AMX bf16 (TDPBF16PS, fp32 accumulation)",
             (Isa::Amx | Isa::Avx512, _) => "AVX-512 fp32",
             (Isa::Avx2, Precision::Bf16) => {
-                "AVX2 fp32 (FMA), the first convolution by Winograd F(4x4, 3x3)"
+                "AVX2 fp32 (FMA), the first two convolutions by Winograd F(4x4, 3x3)"
             }
             (Isa::Avx2, _) => "AVX2 fp32 (FMA)",
             (Isa::Portable, Precision::Bf16) => {
-                "portable fp32, the first convolution by Winograd F(4x4, 3x3)"
+                "portable fp32, the first two convolutions by Winograd F(4x4, 3x3)"
             }
             (Isa::Portable, _) => "portable fp32",
         }

@@ -1,17 +1,26 @@
 //! Winograd's minimal filtering F(4×4, 3×3) (Lavin and Gray, 2016) for a
-//! convolution whose kernel is three strides wide: the network's first,
-//! 9×9 at stride 3 on eight frames.
+//! convolution whose kernel splits into 3×3 pieces: three strides wide
+//! (the network's first, 9×9 at stride 3 on eight frames), or five or six
+//! taps at stride 1 (its second, 5×5 on 16 channels).
 //!
 //! Split by the phase of each tap within a stride (`kh = s·a + p`,
-//! `kw = s·b + q`), such a convolution is a 3×3, stride-1 convolution with
-//! `s²·cin` input channels over the `s²` subsampled images. Winograd's form
-//! computes each 4×4 block of outputs (a tile) from a 6×6 block of those
-//! images with 36 products for each pair of input and output channel
-//! instead of 144: four times fewer multiply-adds. The transforms are sums
-//! with small integer weights (the weights' with fractions); what is left
-//! is 36 small matrix products per block of tiles, vectorised over output
-//! channels like the direct kernels. The weight gradient runs the same
-//! transforms the other way round.
+//! `kw = s·b + q`), a kernel three strides wide is a 3×3, stride-1
+//! convolution with `s²·cin` input channels over the `s²` subsampled
+//! images. A 5×5 or 6×6 kernel at stride 1, padded to 6×6 with zeros,
+//! splits the same way into four pieces three taps apart (`kh = a + 3p`):
+//! a 3×3 convolution over four shifted copies of the image, which the
+//! transforms read in place (a 5×5 kernel's zero sixth tap reads one
+//! column and row past the image: those come from a copy with a zero
+//! margin). Winograd's form computes each 4×4 block of outputs (a tile)
+//! from a 6×6 block of those images with 36 products for each pair of
+//! input and output channel instead of 144: four times fewer multiply-adds
+//! for the first convolution, 2.8 times fewer than the 5×5 kernel's 400 a
+//! tile for the second. The transforms are sums with small integer weights
+//! (the weights' with fractions); what is left is 36 small matrix products
+//! per block of tiles, vectorised over output channels like the direct
+//! kernels. The weight gradient runs the same transforms the other way
+//! round; the input gradient at stride 1 is the forward on the padded
+//! output gradient with flipped weights, as for the direct kernels.
 //!
 //! Its sums are rounded in another order than the direct kernels', and the
 //! transforms scale values up to 100 times before the products bring them
@@ -21,8 +30,9 @@
 //! threads.
 //!
 //! Names: a tile's row is `ty`, its column `tx`; `ξ = 6i + j` is one of the
-//! 36 positions of a transformed block; `k = (p·s + q)·cin + c` one of the
-//! `s²·cin` channels of the subsampled images.
+//! 36 positions of a transformed block; `p` and `q` a piece's row and
+//! column (`np` of each, see [`split`]); `k = (p·np + q)·cin + c` one of
+//! the `np²·cin` channels of the pieces' images.
 
 use std::cell::RefCell;
 
@@ -37,21 +47,49 @@ const T: usize = 4;
 const B: usize = T + 2;
 /// Positions of a transformed block.
 const XI: usize = B * B;
+/// The weight gradient's tasks (see [`weight_grad`]).
+const GRAD_TASKS: usize = 8;
 
 /// Whether a convolution of this geometry can run here: a kernel of three
-/// strides, and output rows and columns in whole tiles.
+/// strides, or one of five or six taps at stride 1, and output rows and
+/// columns in whole tiles.
 pub(crate) fn fits(g: &Geom) -> bool {
     g.s >= 1
-        && g.k == 3 * g.s
+        && (g.k == 3 * g.s || (g.s == 1 && (g.k == 5 || g.k == 6)))
         && g.out_h >= T
         && g.out_w >= T
         && g.out_h.is_multiple_of(T)
         && g.out_w.is_multiple_of(T)
 }
 
-/// Channels of the subsampled images.
+/// How the kernel splits into 3×3 pieces along each axis: `(np, d)`, `np`
+/// pieces, tap `a` of piece `p` being the kernel's tap `s·a + d·p` (zero
+/// past the kernel's end). Three strides wide, the pieces are the phases
+/// within a stride (`np = s`, `d = 1`); at stride 1, a kernel of five or
+/// six taps is two pieces three taps apart (`np = 2`, `d = 3`).
+fn split(g: &Geom) -> (usize, usize) {
+    if g.k == 3 * g.s {
+        (g.s, 1)
+    } else {
+        (2, 3)
+    }
+}
+
+/// Channels of the pieces' images (`np²·cin`).
 fn channels(g: &Geom) -> usize {
-    g.s * g.s * g.cin
+    let (np, _) = split(g);
+    np * np * g.cin
+}
+
+/// The image columns (and rows) past the input's that the last tile's
+/// blocks read: one for a 5×5 kernel, whose sixth tap is a zero; none
+/// otherwise. [`forward`] and [`weight_grad`] read such an input from a
+/// copy with that many zero columns and rows added.
+fn margin(g: &Geom) -> usize {
+    let (np, d) = split(g);
+    (g.s * (g.out_w + 1) + d * (np - 1) + 1)
+        .saturating_sub(g.in_w)
+        .max((g.s * (g.out_h + 1) + d * (np - 1) + 1).saturating_sub(g.in_h))
 }
 
 /// Floats of the transformed weights ([`pack`]).
@@ -88,14 +126,20 @@ pub(crate) fn pack(g: &Geom, w: &[f32]) -> Vec<f32> {
     assert!(fits(g));
     assert_eq!(w.len(), g.k * g.kc() * g.cout);
     let (s, cin, cout, kk) = (g.s, g.cin, g.cout, channels(g));
+    let (np, d) = split(g);
     let mut u = vec![0.0; packed_len(g)];
-    for p in 0..s {
-        for q in 0..s {
+    for p in 0..np {
+        for q in 0..np {
             for c in 0..cin {
-                let k = (p * s + q) * cin + c;
+                let k = (p * np + q) * cin + c;
                 for co in 0..cout {
                     let at = |a: usize, b: usize| {
-                        w[(((s * a + p) * g.k + s * b + q) * cin + c) * cout + co]
+                        let (kh, kw) = (s * a + d * p, s * b + d * q);
+                        if kh < g.k && kw < g.k {
+                            w[((kh * g.k + kw) * cin + c) * cout + co]
+                        } else {
+                            0.0
+                        }
                     };
                     // G g, then (G g) Gᵀ.
                     let cols: [[f32; B]; 3] =
@@ -113,8 +157,8 @@ pub(crate) fn pack(g: &Geom, w: &[f32]) -> Vec<f32> {
     u
 }
 
-/// Each thread's buffers for one block of tiles: one row phase's columns
-/// transformed (`col`), its blocks transformed (`v[t][ξ][k]`), and the
+/// Each thread's buffers for one block of tiles: one row piece's columns
+/// transformed (`col`), the blocks transformed (`v[t][ξ][k]`), and the
 /// products or the output gradient's transform (`m[t][ξ][co]`).
 #[derive(Default)]
 struct Scratch {
@@ -140,6 +184,8 @@ pub(crate) fn forward(
 ) {
     assert!(fits(g) && isa.supported());
     assert_eq!(x.len(), g.n * g.in_sample());
+    let wide = with_margin(g, x);
+    let (g, x) = wide.as_ref().map_or((g, x), |(h, v)| (h, &v[..]));
     assert_eq!(y.len(), g.n * g.out_sample());
     assert_eq!(u.len(), packed_len(g));
     assert_eq!(bias.len(), g.cout);
@@ -156,6 +202,27 @@ pub(crate) fn forward(
         });
 }
 
+/// `x` with [`margin`] zero columns and rows after each sample's, and its
+/// geometry (the same outputs); `None` where the margin is zero.
+fn with_margin(g: &Geom, x: &[f32]) -> Option<(Geom, Vec<f32>)> {
+    let m = margin(g);
+    if m == 0 {
+        return None;
+    }
+    let mut h = *g;
+    (h.in_h, h.in_w) = (g.in_h + m, g.in_w + m);
+    let (row, wide_row) = (g.in_w * g.cin, h.in_w * g.cin);
+    let mut v = vec![0.0; g.n * h.in_sample()];
+    v.par_chunks_mut(h.in_sample())
+        .zip(x.par_chunks(g.in_sample()))
+        .for_each(|(o, xs)| {
+            for (o, r) in o.chunks_exact_mut(wide_row).zip(xs.chunks_exact(row)) {
+                o[..row].copy_from_slice(r);
+            }
+        });
+    Some((h, v))
+}
+
 /// Adds to `dw` (packed `[kh][kw][ci][co]`) the weight gradient, as
 /// [`super::conv::weight_grad`] does.
 pub(crate) fn weight_grad(isa: Isa, g: &Geom, x: &[f32], dy: &[f32], dw: &mut [f32]) {
@@ -166,24 +233,28 @@ pub(crate) fn weight_grad(isa: Isa, g: &Geom, x: &[f32], dy: &[f32], dw: &mut [f
     if g.n == 0 {
         return;
     }
+    let wide = with_margin(g, x);
+    let (g, x) = wide.as_ref().map_or((g, x), |(h, v)| (h, &v[..]));
+    // At most `GRAD_TASKS` tasks, each over consecutive (sample, tile row)
+    // pairs into its own transformed gradient, summed in order afterwards:
+    // the result does not depend on how many threads ran them, and the
+    // partial sums stay a few MB (one per sample and tile row half, as
+    // before, zeroed 15 MB a call for the second convolution at batch 25).
     let rows = g.out_h / T;
-    // Two tasks a sample (halves of its tile rows), each into its own
-    // transformed gradient, summed in order afterwards: the result does not
-    // depend on how the work was split between threads.
-    let parts = rows.min(2);
+    let units = g.n * rows;
+    let tasks = units.min(GRAD_TASKS);
     let per = packed_len(g);
-    let mut partial = vec![0.0f32; g.n * parts * per];
+    let mut partial = vec![0.0f32; tasks * per];
     partial
         .par_chunks_mut(per)
         .enumerate()
         .for_each(|(task, du)| {
-            let (n, part) = (task / parts, task % parts);
-            let xs = &x[n * g.in_sample()..(n + 1) * g.in_sample()];
-            let dys = &dy[n * g.out_sample()..(n + 1) * g.out_sample()];
-            let tys = part * rows / parts..(part + 1) * rows / parts;
             SCRATCH.with(|s| {
                 let s = &mut *s.borrow_mut();
-                for ty in tys {
+                for unit in task * units / tasks..(task + 1) * units / tasks {
+                    let (n, ty) = (unit / rows, unit % rows);
+                    let xs = &x[n * g.in_sample()..(n + 1) * g.in_sample()];
+                    let dys = &dy[n * g.out_sample()..(n + 1) * g.out_sample()];
                     weight_grad_tile_row(isa, g, xs, dys, ty, du, s);
                 }
             });
@@ -196,12 +267,15 @@ pub(crate) fn weight_grad(isa: Isa, g: &Geom, x: &[f32], dy: &[f32], dw: &mut [f
 }
 
 /// `dw += Gᵀ du G` for each pair of channels, back in `[kh][kw][ci][co]`.
+// The column index reads one value of each row: no iterator is simpler.
+#[allow(clippy::needless_range_loop)]
 fn untransform_grad(g: &Geom, du: &[f32], dw: &mut [f32]) {
     let (s, cin, cout, kk) = (g.s, g.cin, g.cout, channels(g));
-    for p in 0..s {
-        for q in 0..s {
+    let (np, d) = split(g);
+    for p in 0..np {
+        for q in 0..np {
             for c in 0..cin {
-                let k = (p * s + q) * cin + c;
+                let k = (p * np + q) * cin + c;
                 for co in 0..cout {
                     let at = |i: usize, j: usize| du[((i * B + j) * kk + k) * cout + co];
                     let rows: [[f32; 3]; B] =
@@ -209,7 +283,10 @@ fn untransform_grad(g: &Geom, du: &[f32], dw: &mut [f32]) {
                     for b in 0..3 {
                         let col = gt6(std::array::from_fn(|i| rows[i][b]));
                         for (a, &v) in col.iter().enumerate() {
-                            dw[(((s * a + p) * g.k + s * b + q) * cin + c) * cout + co] += v;
+                            let (kh, kw) = (s * a + d * p, s * b + d * q);
+                            if kh < g.k && kw < g.k {
+                                dw[((kh * g.k + kw) * cin + c) * cout + co] += v;
+                            }
                         }
                     }
                 }
@@ -454,13 +531,15 @@ fn a6<const W: usize>(y: [Lanes<W>; T]) -> [Lanes<W>; B] {
     ]
 }
 
-/// For tiles `tx0..tx0 + nb` of tile row `ty` and row phase `p`: Bᵀ d B
-/// of each tile's blocks of the `s` subsampled images of that phase, as
-/// `v[t][ξ][q·cin + c]`. Bᵀ along the columns first, over the image
-/// columns the tiles read (neighbouring tiles share a third of theirs),
-/// into `col[a][x][c]`; then along each block's rows. `W` channels at a
-/// time; `S` and `C`, the stride and channels where known at compile time
-/// (0: not), make every offset a constant.
+/// For tiles `tx0..tx0 + nb` of tile row `ty` and row piece `p`: Bᵀ d B
+/// of each tile's blocks of the `np` images of that row piece, as
+/// `v[(t·36 + ξ)·vk + q·cin + c]` (`vk`: `np·cin` for this piece's
+/// channels alone, or all `np²·cin`, the caller offsetting `v` by the
+/// piece's). Bᵀ along the columns first, over the image columns the tiles
+/// read (neighbouring tiles share some), into `col[a][x][c]`; then along
+/// each block's rows. `W` channels at a time; `S` and `C`, the stride and
+/// channels of a phase split where known at compile time (0: not), make
+/// every offset a constant.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn phase_tiles<const W: usize, const S: usize, const C: usize>(
@@ -470,19 +549,21 @@ fn phase_tiles<const W: usize, const S: usize, const C: usize>(
     p: usize,
     tx0: usize,
     nb: usize,
+    vk: usize,
     col: &mut Vec<f32>,
     v: &mut [f32],
 ) {
     let s = if S == 0 { g.s } else { S };
+    let (np, d) = if S == 0 { split(g) } else { (S, 1) };
     let cin = if C == 0 { g.cin } else { C };
     assert!((S == 0 || S == g.s) && (C == 0 || C == g.cin) && cin.is_multiple_of(W));
-    let (kp, rs) = (s * cin, g.in_w * cin);
+    let (kp, rs) = (np * cin, g.in_w * cin);
     // Image columns the tiles read, from T·s·tx0.
-    let width = s * (T * nb + 2);
-    assert!(p < s && tx0 + nb <= g.out_w / T && g.in_w >= s * (g.out_w + 2));
+    let width = s * (T * nb + 1) + d * (np - 1) + 1;
+    assert!(p < np && tx0 + nb <= g.out_w / T && margin(g) == 0);
     // The last row any block of the tile row reads.
-    assert!(xs.len() >= (T * ty + B) * s * rs);
-    assert!(v.len() >= nb * XI * kp);
+    assert!(xs.len() >= (s * (T * ty + B - 1) + d * (np - 1) + 1) * rs);
+    assert!(vk >= kp && v.len() >= (nb * XI - 1) * vk + kp);
     col.resize(B * width * cin, 0.0);
     let (x, cp, v) = (xs.as_ptr(), col.as_mut_ptr(), v.as_mut_ptr());
     // SAFETY: rows T·s·ty + p + s·a (a < B) and columns T·s·tx0 + x
@@ -490,7 +571,7 @@ fn phase_tiles<const W: usize, const S: usize, const C: usize>(
     // pixels; tile t's writes stay inside its XI·kp values of `v` (asserts
     // above).
     unsafe {
-        let x0 = x.add((T * s * ty + p) * rs + T * s * tx0 * cin);
+        let x0 = x.add((T * s * ty + d * p) * rs + T * s * tx0 * cin);
         for i in (0..width * cin).step_by(W) {
             let t = bt::<W>(std::array::from_fn(|a| load(x0.add(a * s * rs + i))));
             for (a, &t) in t.iter().enumerate() {
@@ -498,15 +579,15 @@ fn phase_tiles<const W: usize, const S: usize, const C: usize>(
             }
         }
         for t in 0..nb {
-            for q in 0..s {
+            for q in 0..np {
                 for c in (0..cin).step_by(W) {
-                    let c0 = cp.add((T * s * t + q) * cin + c);
-                    let o = v.add(t * XI * kp + q * cin + c);
+                    let c0 = cp.add((T * s * t + d * q) * cin + c);
+                    let o = v.add(t * XI * vk + q * cin + c);
                     for i in 0..B {
                         let r = c0.add(i * width * cin);
                         let row = bt::<W>(std::array::from_fn(|b| load(r.add(b * s * cin))));
                         for (j, &val) in row.iter().enumerate() {
-                            store(o.add((i * B + j) * kp), val);
+                            store(o.add((i * B + j) * vk), val);
                         }
                     }
                 }
@@ -548,13 +629,26 @@ fn phase_tiles_for(
     p: usize,
     tx0: usize,
     nb: usize,
+    vk: usize,
     col: &mut Vec<f32>,
     v: &mut [f32],
 ) {
     match (g.s, g.cin) {
-        (3, 8) => phase_tiles::<8, 3, 8>(g, xs, ty, p, tx0, nb, col, v),
-        (_, c) if c.is_multiple_of(8) => phase_tiles::<8, 0, 0>(g, xs, ty, p, tx0, nb, col, v),
-        _ => phase_tiles::<1, 0, 0>(g, xs, ty, p, tx0, nb, col, v),
+        (3, 8) => phase_tiles::<8, 3, 8>(g, xs, ty, p, tx0, nb, vk, col, v),
+        (_, c) if c.is_multiple_of(8) => phase_tiles::<8, 0, 0>(g, xs, ty, p, tx0, nb, vk, col, v),
+        _ => phase_tiles::<1, 0, 0>(g, xs, ty, p, tx0, nb, vk, col, v),
+    }
+}
+
+/// How many of the `left` tiles go in the next block of at most `block`:
+/// the last tiles go in two blocks of about the same size rather than a
+/// whole one and a few (7 by 6: 4 + 3, not 6 + 1), so that every block
+/// keeps enough sums in flight.
+fn next_block(left: usize, block: usize) -> usize {
+    if left > block && left < block + block / 2 {
+        left.div_ceil(2)
+    } else {
+        left.min(block)
     }
 }
 
@@ -649,37 +743,44 @@ fn forward_in<P: Products>(
     yr: &mut [f32],
     s: &mut Scratch,
 ) {
-    let (kk, kp, cout, tiles) = (channels(g), g.s * g.cin, g.cout, g.out_w / T);
-    // Tiles a block: one phase's transformed input, the products and the
-    // weights of a position stay in the first-level cache.
+    let (kk, cout, tiles) = (channels(g), g.cout, g.out_w / T);
+    let (np, _) = split(g);
+    let kp = np * g.cin;
+    // Tiles a block: the products' register tile. Every piece's transformed
+    // input of a block is made first, so that each position's product
+    // sums over all `kk` channels in registers, its weights read once a
+    // block in order (about 20 % faster for the first convolution than a
+    // piece at a time, whose sums went back to memory between pieces).
     let block = P::block(cout).min(tiles);
-    s.v.resize(block * XI * kp, 0.0);
+    s.v.resize(block * XI * kk, 0.0);
     s.m.resize(block * XI * cout, 0.0);
     prefetch_next_rows(g, xs, ty);
-    for tx0 in (0..tiles).step_by(block) {
-        let nb = block.min(tiles - tx0);
-        for p in 0..g.s {
-            phase_tiles_for(g, xs, ty, p, tx0, nb, &mut s.col, &mut s.v);
-            for xi in 0..XI {
-                let w = (xi * kk + p * kp) * cout;
-                P::forward(
-                    &s.v[xi * kp..],
-                    XI * kp,
-                    nb,
-                    kp,
-                    &u[w..w + kp * cout],
-                    cout,
-                    &mut s.m[xi * cout..],
-                    XI * cout,
-                    p > 0,
-                );
-            }
+    let mut tx0 = 0;
+    while tx0 < tiles {
+        let nb = next_block(tiles - tx0, block);
+        for p in 0..np {
+            phase_tiles_for(g, xs, ty, p, tx0, nb, kk, &mut s.col, &mut s.v[p * kp..]);
+        }
+        for xi in 0..XI {
+            let w = xi * kk * cout;
+            P::forward(
+                &s.v[xi * kk..],
+                XI * kk,
+                nb,
+                kk,
+                &u[w..w + kk * cout],
+                cout,
+                &mut s.m[xi * cout..],
+                XI * cout,
+                false,
+            );
         }
         if cout.is_multiple_of(8) {
             output_tiles::<8>(g, &s.m, tx0, nb, bias, relu, yr);
         } else {
             output_tiles::<1>(g, &s.m, tx0, nb, bias, relu, yr);
         }
+        tx0 += nb;
     }
 }
 
@@ -692,7 +793,9 @@ fn weight_grad_in<P: Products>(
     du: &mut [f32],
     s: &mut Scratch,
 ) {
-    let (kk, kp, cout, tiles) = (channels(g), g.s * g.cin, g.cout, g.out_w / T);
+    let (kk, cout, tiles) = (channels(g), g.cout, g.out_w / T);
+    let (np, _) = split(g);
+    let kp = np * g.cin;
     // The whole tile row at once: each product sums over as many tiles as
     // it can before its accumulators go back to memory.
     s.v.resize(tiles * XI * kp, 0.0);
@@ -705,8 +808,8 @@ fn weight_grad_in<P: Products>(
     } else {
         grad_tiles::<1>(g, dr, 0, tiles, &mut s.m);
     }
-    for p in 0..g.s {
-        phase_tiles_for(g, xs, ty, p, 0, tiles, &mut s.col, &mut s.v);
+    for p in 0..np {
+        phase_tiles_for(g, xs, ty, p, 0, tiles, kp, &mut s.col, &mut s.v);
         for xi in 0..XI {
             let w = (xi * kk + p * kp) * cout;
             P::gradient(
@@ -728,7 +831,7 @@ mod x86 {
     use std::marker::PhantomData;
 
     use super::super::x86::{tap_tiles, taps_for, vectors_for, Avx2, Avx512, Simd};
-    use super::{forward_in, weight_grad_in, Geom, Plain, Products, Scratch};
+    use super::{forward_in, next_block, weight_grad_in, Geom, Plain, Products, Scratch};
 
     /// Tiles of the forward products' register tile for `nv` vectors.
     fn forward_tiles<S: Simd>(nv: usize) -> usize {
@@ -903,28 +1006,42 @@ mod x86 {
                 return Plain::forward(v, vs, tiles, kk, u, cout, m, ms, add);
             };
             let p = forward_tiles::<S>(nv);
-            let full = tiles / p * p;
             assert!(tiles == 0 || (v.len() > (tiles - 1) * vs + kk - 1 && u.len() >= kk * cout));
             assert!(tiles == 0 || m.len() >= (tiles - 1) * ms + cout);
+            // Blocks of `p` tiles, then the tiles left over (fewer
+            // accumulators, still in registers).
             macro_rules! run {
                 ($nv:literal, $p:literal) => {{
                     for cb in (0..cout).step_by(S::LANES * $nv) {
-                        for t0 in (0..full).step_by($p) {
+                        let mut t0 = 0;
+                        while t0 < tiles {
+                            let nb = next_block(tiles - t0, $p);
                             // SAFETY: the entry point enabled this width's
                             // features; reads and writes stay inside `v`,
-                            // `u` and `m`, as the asserts above check.
+                            // `u` and `m` (tiles t0.. of `tiles`), as the
+                            // asserts above check.
                             unsafe {
-                                forward_block::<S, $nv, $p>(
-                                    v.as_ptr().add(t0 * vs),
-                                    vs,
-                                    kk,
-                                    u.as_ptr().add(cb),
-                                    cout,
-                                    m.as_mut_ptr().add(t0 * ms + cb),
-                                    ms,
-                                    add,
-                                )
-                            };
+                                let (vp, up) = (v.as_ptr().add(t0 * vs), u.as_ptr().add(cb));
+                                let mp = m.as_mut_ptr().add(t0 * ms + cb);
+                                macro_rules! block {
+                                    ($t:literal) => {
+                                        forward_block::<S, $nv, $t>(
+                                            vp, vs, kk, up, cout, mp, ms, add,
+                                        )
+                                    };
+                                }
+                                match nb {
+                                    8 => block!(8),
+                                    7 => block!(7),
+                                    6 => block!(6),
+                                    5 => block!(5),
+                                    4 => block!(4),
+                                    3 => block!(3),
+                                    2 => block!(2),
+                                    _ => block!(1),
+                                }
+                            }
+                            t0 += nb;
                         }
                     }
                 }};
@@ -935,41 +1052,7 @@ mod x86 {
                 (16, 4, 5) => run!(4, 5),
                 (8, 1, 8) => run!(1, 8),
                 (8, 2, 6) => run!(2, 6),
-                _ => return Plain::forward(v, vs, tiles, kk, u, cout, m, ms, add),
-            }
-            // Four more tiles in registers where they are left (a row of
-            // 16 tiles is 6 + 6 + 4 with AVX2).
-            let mut full = full;
-            if (S::LANES, nv) == (8, 2) && tiles - full >= 4 {
-                for cb in (0..cout).step_by(S::LANES * 2) {
-                    // SAFETY: as above, tiles full..full + 4.
-                    unsafe {
-                        forward_block::<S, 2, 4>(
-                            v.as_ptr().add(full * vs),
-                            vs,
-                            kk,
-                            u.as_ptr().add(cb),
-                            cout,
-                            m.as_mut_ptr().add(full * ms + cb),
-                            ms,
-                            add,
-                        )
-                    };
-                }
-                full += 4;
-            }
-            if full < tiles {
-                Plain::forward(
-                    &v[full * vs..],
-                    vs,
-                    tiles - full,
-                    kk,
-                    u,
-                    cout,
-                    &mut m[full * ms..],
-                    ms,
-                    add,
-                );
+                _ => Plain::forward(v, vs, tiles, kk, u, cout, m, ms, add),
             }
         }
 
@@ -1093,6 +1176,12 @@ mod tests {
             // Output channels off the vector width; nine tiles a row.
             g(1, 4, 3, 2, 5),
             g(1, 32, 8, 2, 8),
+            // Five and six taps at stride 1, as two pieces: the network's
+            // second convolution (read with a zero margin), wider than
+            // high, and channels off the vector width.
+            Geom::new(2, 32, 32, 16, 5, 1, 32),
+            Geom::new(1, 13, 17, 8, 6, 1, 16),
+            Geom::new(1, 8, 12, 3, 5, 1, 5),
         ]
     }
 

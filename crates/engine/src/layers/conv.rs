@@ -24,6 +24,8 @@ pub(crate) struct Packed {
     pub flip_bf16: Option<Vec<u16>>,
     /// `fwd` transformed for Winograd's F(4×4, 3×3) (`kernels::winograd`).
     pub winograd: Option<Vec<f32>>,
+    /// `flip` transformed the same way, for the input gradient.
+    pub winograd_flip: Option<Vec<f32>>,
 }
 
 impl Packed {
@@ -669,7 +671,15 @@ impl Conv2d {
                     |v| v,
                     &mut dyp,
                 );
-                kconv::forward(self.isa, &gb, &dyp, wf, &zero, false, out);
+                if kconv::winograd_fits(self.isa, self.precision, &gb) {
+                    let u = self
+                        .packed
+                        .winograd_flip
+                        .get_or_insert_with(|| winograd::pack(&gb, wf));
+                    winograd::forward(self.isa, &gb, &dyp, u, &zero, false, out);
+                } else {
+                    kconv::forward(self.isa, &gb, &dyp, wf, &zero, false, out);
+                }
             }
             if p == 0 {
                 return dx;
