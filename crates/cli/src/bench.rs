@@ -44,7 +44,8 @@ pub struct BenchArgs {
     #[arg(long, default_value_t = 1, value_parser = positive)]
     rounds: usize,
     /// Print time per layer (forward and backward) of the training runs
-    /// and of the decisions.
+    /// and of the decisions (their figures then include the timing's own
+    /// cost).
     #[arg(long)]
     layers: bool,
     /// Also measure the replay memory: write this many synthetic 320×240
@@ -125,7 +126,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
             isa.path(p)
         );
     }
-    let rounds = args.rounds.max(1);
+    let rounds = args.rounds;
     if rounds > 1 || args.compare_pytorch {
         println!(
             "{rounds} rounds, each mdqn in every precision then PyTorch, interleaved; each figure the median over rounds of each round's median"
@@ -282,7 +283,7 @@ fn measure(
     }
     if args.layers {
         let rows = mdqn_engine::profile_take();
-        let n = args.decisions.max(1) as f64;
+        let n = args.decisions as f64;
         bar.suspend(|| {
             println!("per layer, {precision}, decision batch=1, ms of both streams' forwards (run side by side):");
             for (layer, f, _) in rows {

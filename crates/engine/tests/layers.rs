@@ -533,9 +533,11 @@ fn gradients_are_identical_on_any_number_of_threads() {
                             let x = random(&mut rng, &dims, 1.0);
                             let y = conv.forward(&x);
                             let gy = random(&mut rng, y.dims(), 1.0);
-                            conv.backward(&x, &y, &gy, false);
+                            // The input gradient too: the second's is
+                            // Winograd's form in bf16.
+                            let dx = conv.backward(&x, &y, &gy, true);
                             let ps = conv.params();
-                            (ps[0].grad.clone(), ps[1].grad.clone())
+                            (y, ps[0].grad.clone(), ps[1].grad.clone(), dx)
                         })
                     })
                 })

@@ -62,7 +62,7 @@ pub enum Precision {
     /// of three strides or of five or six taps at stride 1 whose outputs
     /// come in whole 4×4 tiles (the first two) by Winograd's F(4×4, 3×3)
     /// with AVX2 or the portable loops: rounding far inside bf16's, a
-    /// quarter to a third of the multiply-adds (`conv::winograd_fits`).
+    /// quarter and 36 % of the multiply-adds (`conv::winograd_fits`).
     Bf16,
 }
 
@@ -200,9 +200,11 @@ pub(crate) fn dense(
     bias: &[f32],
     y: &mut [f32],
 ) {
+    assert!(isa.supported());
     assert_eq!(w.len(), m * k);
     assert_eq!(bias.len(), m);
     assert_eq!(x.len() * m, y.len() * k);
+    assert!(k == 0 || x.len().is_multiple_of(k));
     if m == 0 {
         return;
     }

@@ -48,6 +48,9 @@ const B: usize = T + 2;
 /// Positions of a transformed block.
 const XI: usize = B * B;
 /// The weight gradient's tasks (see [`weight_grad`]).
+/// A fixed number, so that the sums' order depends on the batch alone; it
+/// caps the weight gradient at 8 threads a convolution (with two streams
+/// side by side, 16), enough for the laptops' CPUs this form runs on.
 const GRAD_TASKS: usize = 8;
 
 /// Whether a convolution of this geometry can run here: a kernel of three
@@ -158,7 +161,8 @@ pub(crate) fn pack(g: &Geom, w: &[f32]) -> Vec<f32> {
 }
 
 /// Each thread's buffers for one block of tiles: one row piece's columns
-/// transformed (`col`), the blocks transformed (`v[t][ξ][k]`), and the
+/// transformed (`col`), the blocks transformed (`v[t][ξ][k]`: every piece's
+/// channels in the forward, one row piece's in the gradient), and the
 /// products or the output gradient's transform (`m[t][ξ][co]`).
 #[derive(Default)]
 struct Scratch {
@@ -238,8 +242,9 @@ pub(crate) fn weight_grad(isa: Isa, g: &Geom, x: &[f32], dy: &[f32], dw: &mut [f
     // At most `GRAD_TASKS` tasks, each over consecutive (sample, tile row)
     // pairs into its own transformed gradient, summed in order afterwards:
     // the result does not depend on how many threads ran them, and the
-    // partial sums stay a few MB (one per sample and tile row half, as
-    // before, zeroed 15 MB a call for the second convolution at batch 25).
+    // partial sums stay small (one for each half of a sample's tile rows
+    // meant 15 MB zeroed and summed a call for the second convolution at
+    // batch 25).
     let rows = g.out_h / T;
     let units = g.n * rows;
     let tasks = units.min(GRAD_TASKS);
@@ -345,8 +350,7 @@ fn weight_grad_tile_row(
 trait Products {
     /// Tiles a block for `cout` output channels.
     fn block(cout: usize) -> usize;
-    /// `m[t·ms + co] = Σ_k v[t·vs + k] · u[k·cout + co]` for `tiles` tiles
-    /// (`+=` where `add`).
+    /// `m[t·ms + co] = Σ_k v[t·vs + k] · u[k·cout + co]` for `tiles` tiles.
     #[allow(clippy::too_many_arguments)]
     fn forward(
         v: &[f32],
@@ -357,7 +361,6 @@ trait Products {
         cout: usize,
         m: &mut [f32],
         ms: usize,
-        add: bool,
     );
     /// `du[k·cout + co] += Σ_t v[t·vs + k] · dm[t·ms + co]`.
     #[allow(clippy::too_many_arguments)]
@@ -415,13 +418,10 @@ impl Products for Plain {
         cout: usize,
         m: &mut [f32],
         ms: usize,
-        add: bool,
     ) {
         for t in 0..tiles {
             let acc = &mut m[t * ms..t * ms + cout];
-            if !add {
-                acc.fill(0.0);
-            }
+            acc.fill(0.0);
             for k in 0..kk {
                 let x = v[t * vs + k];
                 let w = &u[k * cout..(k + 1) * cout];
@@ -566,9 +566,9 @@ fn phase_tiles<const W: usize, const S: usize, const C: usize>(
     assert!(vk >= kp && v.len() >= (nb * XI - 1) * vk + kp);
     col.resize(B * width * cin, 0.0);
     let (x, cp, v) = (xs.as_ptr(), col.as_mut_ptr(), v.as_mut_ptr());
-    // SAFETY: rows T·s·ty + p + s·a (a < B) and columns T·s·tx0 + x
+    // SAFETY: rows T·s·ty + d·p + s·a (a < B) and columns T·s·tx0 + x
     // (x < width) lie inside the sample; `col` holds B rows of `width`
-    // pixels; tile t's writes stay inside its XI·kp values of `v` (asserts
+    // pixels; tile t's writes stay inside its XI·vk values of `v` (asserts
     // above).
     unsafe {
         let x0 = x.add((T * s * ty + d * p) * rs + T * s * tx0 * cin);
@@ -603,9 +603,10 @@ fn phase_tiles<const W: usize, const S: usize, const C: usize>(
 fn prefetch_next_rows(g: &Geom, xs: &[f32], ty: usize) {
     #[cfg(target_arch = "x86_64")]
     {
-        let rs = g.in_w * g.cin;
-        let from = (T * ty + B) * g.s * rs;
-        let to = ((T * ty + T + B) * g.s * rs).min(xs.len());
+        let (rs, (np, d)) = (g.in_w * g.cin, split(g));
+        // Past the last row that `ty` reads, the `T·s` more that `ty + 1` does.
+        let from = (g.s * (T * ty + B - 1) + d * (np - 1) + 1) * rs;
+        let to = (from + T * g.s * rs).min(xs.len());
         for i in (from..to).step_by(16) {
             // SAFETY: a prefetch does not fault, and `i` is inside `xs`.
             unsafe {
@@ -772,7 +773,6 @@ fn forward_in<P: Products>(
                 cout,
                 &mut s.m[xi * cout..],
                 XI * cout,
-                false,
             );
         }
         if cout.is_multiple_of(8) {
@@ -911,16 +911,8 @@ mod x86 {
         cout: usize,
         m: *mut f32,
         ms: usize,
-        add: bool,
     ) {
         let mut acc = [[S::zero(); NV]; P];
-        if add {
-            for (j, a) in acc.iter_mut().enumerate() {
-                for (n, a) in a.iter_mut().enumerate() {
-                    *a = S::load(m.add(j * ms + S::LANES * n));
-                }
-            }
-        }
         for k in 0..kk {
             let mut w = [S::zero(); NV];
             for (n, w) in w.iter_mut().enumerate() {
@@ -982,8 +974,9 @@ mod x86 {
         #[inline(always)]
         fn block(cout: usize) -> usize {
             // The products' register tile: 6 tiles × 2 vectors with AVX2,
-            // 8 × 1 with AVX-512 (the network's 16 channels), so that one
-            // phase of a block stays in the first-level cache.
+            // 8 × 1 with AVX-512 (the network's 16 channels): as many
+            // accumulators as the registers hold beside the weights and a
+            // broadcast.
             match vectors_for::<S>(cout) {
                 Some(nv) => forward_tiles::<S>(nv),
                 None => 4,
@@ -1000,10 +993,9 @@ mod x86 {
             cout: usize,
             m: &mut [f32],
             ms: usize,
-            add: bool,
         ) {
             let Some(nv) = vectors_for::<S>(cout) else {
-                return Plain::forward(v, vs, tiles, kk, u, cout, m, ms, add);
+                return Plain::forward(v, vs, tiles, kk, u, cout, m, ms);
             };
             let p = forward_tiles::<S>(nv);
             assert!(tiles == 0 || (v.len() > (tiles - 1) * vs + kk - 1 && u.len() >= kk * cout));
@@ -1025,9 +1017,7 @@ mod x86 {
                                 let mp = m.as_mut_ptr().add(t0 * ms + cb);
                                 macro_rules! block {
                                     ($t:literal) => {
-                                        forward_block::<S, $nv, $t>(
-                                            vp, vs, kk, up, cout, mp, ms, add,
-                                        )
+                                        forward_block::<S, $nv, $t>(vp, vs, kk, up, cout, mp, ms)
                                     };
                                 }
                                 match nb {
@@ -1052,7 +1042,7 @@ mod x86 {
                 (16, 4, 5) => run!(4, 5),
                 (8, 1, 8) => run!(1, 8),
                 (8, 2, 6) => run!(2, 6),
-                _ => Plain::forward(v, vs, tiles, kk, u, cout, m, ms, add),
+                _ => Plain::forward(v, vs, tiles, kk, u, cout, m, ms),
             }
         }
 

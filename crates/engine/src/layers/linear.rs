@@ -63,6 +63,9 @@ impl Linear {
 /// along the stored weight's rows ([`kernels::dense`]) instead of a matrix
 /// product, which packs the whole weight for each call: on a Zen 3 core
 /// the first linear layer of a decision took 0.22 ms, most of it packing.
+/// Their sums run in another order than a batch's (in fp32 too), so a
+/// decision's Q-values can differ from the same state's in a batch in the
+/// last bits.
 const DENSE_ROWS: usize = 2;
 
 /// `y [n, m] = bias + x [n, k] · w`, `w` given `[k][m]` in the bf16 kernel's
