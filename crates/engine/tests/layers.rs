@@ -396,6 +396,22 @@ fn linear_relu_and_layouts_match_finite_differences() {
     );
 }
 
+/// `b + x·wᵀ` in f64: rows of `i` inputs into `o` outputs, `w` `[o][i]`.
+fn linear_reference(x: &[f32], w: &[f32], b: &[f32], i: usize, o: usize) -> Vec<f64> {
+    x.chunks_exact(i)
+        .flat_map(|xr| {
+            (0..o).map(move |c| {
+                let row = &w[c * i..(c + 1) * i];
+                b[c] as f64
+                    + xr.iter()
+                        .zip(row)
+                        .map(|(&p, &q)| p as f64 * q as f64)
+                        .sum::<f64>()
+            })
+        })
+        .collect()
+}
+
 #[test]
 fn linear_matches_reference() {
     // Three rows and more: the matrix product. One or two (a decision):
@@ -417,15 +433,7 @@ fn linear_matches_reference() {
             let x = random(&mut rng, &[n, i], 1.0);
             let y = lin.forward(&x);
             let (w, b) = (lin.params()[0].value.clone(), lin.params()[1].value.clone());
-            let mut want = vec![0.0f64; n * o];
-            for r in 0..n {
-                for c in 0..o {
-                    want[r * o + c] = b.data()[c] as f64
-                        + (0..i)
-                            .map(|k| x.data()[r * i + k] as f64 * w.data()[c * i + k] as f64)
-                            .sum::<f64>();
-                }
-            }
+            let want = linear_reference(x.data(), w.data(), b.data(), i, o);
             assert_close(
                 &format!("linear y {isa} {n}x{i}->{o}"),
                 y.data(),
@@ -885,12 +893,7 @@ fn linear_in_bf16_is_within_bf16_tolerance_of_the_fp32_reference() {
             let dx = lin.backward(&x, &y, &gy, true).unwrap();
             let (w, b) = (lin.params()[0].value.clone(), lin.params()[1].value.clone());
             let (w, b) = (w.data(), b.data());
-            let dot = |a: &[f32], b: &[f32]| -> f64 {
-                a.iter().zip(b).map(|(&p, &q)| p as f64 * q as f64).sum()
-            };
-            let want_y: Vec<f64> = (0..n * o)
-                .map(|k| b[k % o] as f64 + dot(&x.data()[k / o * i..][..i], &w[k % o * i..][..i]))
-                .collect();
+            let want_y = linear_reference(x.data(), w, b, i, o);
             let want_dx: Vec<f64> = (0..n * i)
                 .map(|k| {
                     (0..o)
@@ -913,9 +916,7 @@ fn linear_in_bf16_is_within_bf16_tolerance_of_the_fp32_reference() {
             // rounded operands.
             if isa == Isa::Amx {
                 let (xr, wr, gr) = (round_bf16(x.data()), round_bf16(w), round_bf16(gy.data()));
-                let rounded_y: Vec<f64> = (0..n * o)
-                    .map(|k| b[k % o] as f64 + dot(&xr[k / o * i..][..i], &wr[k % o * i..][..i]))
-                    .collect();
+                let rounded_y = linear_reference(&xr, &wr, b, i, o);
                 let rounded_dx: Vec<f64> = (0..n * i)
                     .map(|k| {
                         (0..o)

@@ -416,28 +416,13 @@ impl Layer for Conv2d {
         } else {
             input.data()
         };
-        let fwd = self.packed.fwd.as_ref().expect("packed above");
-        if kconv::winograd_fits(self.isa, self.precision, &g) {
-            let u = self
-                .packed
-                .winograd
-                .get_or_insert_with(|| winograd::pack(&g, fwd));
-            winograd::forward(
-                self.isa,
-                &g,
-                x,
-                u,
-                self.bias.value.data(),
-                self.relu,
-                y.data_mut(),
-            );
-            return y;
-        }
-        kconv::forward(
+        forward_fp32(
             self.isa,
+            self.precision,
             &g,
             x,
-            fwd,
+            self.packed.fwd.as_ref().expect("packed above"),
+            &mut self.packed.winograd,
             self.bias.value.data(),
             self.relu,
             y.data_mut(),
@@ -525,6 +510,30 @@ impl Layer for Conv2d {
 
     fn set_precision(&mut self, precision: Precision) {
         self.precision = precision;
+    }
+}
+
+/// The fp32 forward product of `g` (the layer's, or its input gradient's):
+/// by Winograd's form where [`kconv::winograd_fits`], from `w` (packed
+/// `[kh][kw][ci][co]`) transformed once into `transformed`; else the direct
+/// kernel on `w`.
+#[allow(clippy::too_many_arguments)]
+fn forward_fp32(
+    isa: Isa,
+    precision: Precision,
+    g: &Geom,
+    x: &[f32],
+    w: &[f32],
+    transformed: &mut Option<Vec<f32>>,
+    bias: &[f32],
+    relu: bool,
+    y: &mut [f32],
+) {
+    if kconv::winograd_fits(isa, precision, g) {
+        let u = transformed.get_or_insert_with(|| winograd::pack(g, w));
+        winograd::forward(isa, g, x, u, bias, relu, y);
+    } else {
+        kconv::forward(isa, g, x, w, bias, relu, y);
     }
 }
 
@@ -671,15 +680,9 @@ impl Conv2d {
                     |v| v,
                     &mut dyp,
                 );
-                if kconv::winograd_fits(self.isa, self.precision, &gb) {
-                    let u = self
-                        .packed
-                        .winograd_flip
-                        .get_or_insert_with(|| winograd::pack(&gb, wf));
-                    winograd::forward(self.isa, &gb, &dyp, u, &zero, false, out);
-                } else {
-                    kconv::forward(self.isa, &gb, &dyp, wf, &zero, false, out);
-                }
+                let (isa, precision) = (self.isa, self.precision);
+                let u = &mut self.packed.winograd_flip;
+                forward_fp32(isa, precision, &gb, &dyp, wf, u, &zero, false, out);
             }
             if p == 0 {
                 return dx;
