@@ -368,3 +368,25 @@ fn undoing_the_left_delta_matches_the_byte_loop() {
         );
     }
 }
+
+/// A frame's hash (which the `frames` table dedups by, and `verify`
+/// checks) is BLAKE3 of its width and height (u64), bits, then each sample
+/// as two little-endian bytes: the same in every version of mdqn.
+#[test]
+fn a_frames_hash_is_blake3_of_its_little_endian_bytes() {
+    for bits in [8, 16] {
+        let f = common::frame(7, bits, 33, 5);
+        let mut bytes = Vec::new();
+        bytes.extend((f.width as u64).to_le_bytes());
+        bytes.extend((f.height as u64).to_le_bytes());
+        bytes.push(f.bits);
+        for p in &f.pixels {
+            bytes.extend(p.to_le_bytes());
+        }
+        assert_eq!(
+            mdqn_data::dataset::frame_hash(&f),
+            *blake3::hash(&bytes).as_bytes(),
+            "{bits} bits"
+        );
+    }
+}

@@ -394,7 +394,9 @@ unsafe fn row_pass_avx512(
     }
 }
 
-/// [`row_pass_avx512`] 8 columns at a time with AVX2's gathers.
+/// [`row_pass_avx512`] 8 columns at a time with AVX2's gathers. Whole
+/// groups of 8 load and store plainly (AMD's masked stores are slow), the
+/// rest of the row masked; the lanes compute the same either way.
 ///
 /// # Safety
 /// The CPU must have AVX2, and every index must be below `s.len()`.
@@ -408,39 +410,59 @@ unsafe fn row_pass_avx2(
     d: &mut [f32],
 ) {
     use std::arch::x86_64::*;
-    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-    for j in (0..d.len()).step_by(8) {
-        let k = (d.len() - j).min(8) as i32;
-        // All ones in the lanes of columns j..j + k.
-        let m = _mm256_cmpgt_epi32(_mm256_set1_epi32(k), lane);
+    let whole = d.len() / 8 * 8;
+    for j in (0..whole).step_by(8) {
         let mut acc = _mm256_setzero_ps();
         for t in 0..TAPS {
-            // SAFETY: the mask covers columns j..j + k of the plans, whose
-            // indices lie inside `s` (the caller's promise).
+            // SAFETY: columns j..j + 8 are inside the plans, whose indices
+            // lie inside `s` (the caller's promise).
             let p = unsafe {
-                let i = _mm256_maskload_epi32(idx[t].as_ptr().add(j) as *const i32, m);
-                let w = _mm256_maskload_ps(wt[t].as_ptr().add(j), m);
-                let x = _mm256_mask_i32gather_ps::<4>(
-                    _mm256_setzero_ps(),
-                    s.as_ptr(),
-                    i,
-                    _mm256_castsi256_ps(m),
-                );
-                _mm256_mul_ps(w, x)
+                let i = _mm256_loadu_si256(idx[t].as_ptr().add(j) as *const __m256i);
+                let w = _mm256_loadu_ps(wt[t].as_ptr().add(j));
+                _mm256_mul_ps(w, _mm256_i32gather_ps::<4>(s.as_ptr(), i))
             };
             acc = if t == 0 { p } else { _mm256_add_ps(acc, p) };
         }
-        // SAFETY: as above, for the divisors and the outputs. Lanes past
-        // the row divide 0 by 1 and are not stored.
+        // SAFETY: as above, for the divisors and the outputs.
         unsafe {
-            let one = _mm256_set1_ps(1.0);
-            let nn = _mm256_blendv_ps(
-                one,
-                _mm256_maskload_ps(n.as_ptr().add(j), m),
+            let nn = _mm256_loadu_ps(n.as_ptr().add(j));
+            _mm256_storeu_ps(d.as_mut_ptr().add(j), _mm256_div_ps(acc, nn));
+        }
+    }
+    if whole == d.len() {
+        return;
+    }
+    let j = whole;
+    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    // All ones in the lanes of columns j..d.len().
+    let m = _mm256_cmpgt_epi32(_mm256_set1_epi32((d.len() - j) as i32), lane);
+    let mut acc = _mm256_setzero_ps();
+    for t in 0..TAPS {
+        // SAFETY: the mask covers columns j..d.len() of the plans, whose
+        // indices lie inside `s` (the caller's promise).
+        let p = unsafe {
+            let i = _mm256_maskload_epi32(idx[t].as_ptr().add(j) as *const i32, m);
+            let w = _mm256_maskload_ps(wt[t].as_ptr().add(j), m);
+            let x = _mm256_mask_i32gather_ps::<4>(
+                _mm256_setzero_ps(),
+                s.as_ptr(),
+                i,
                 _mm256_castsi256_ps(m),
             );
-            _mm256_maskstore_ps(d.as_mut_ptr().add(j), m, _mm256_div_ps(acc, nn));
-        }
+            _mm256_mul_ps(w, x)
+        };
+        acc = if t == 0 { p } else { _mm256_add_ps(acc, p) };
+    }
+    // SAFETY: as above, for the divisors and the outputs. Lanes past the
+    // row divide 0 by 1 and are not stored.
+    unsafe {
+        let one = _mm256_set1_ps(1.0);
+        let nn = _mm256_blendv_ps(
+            one,
+            _mm256_maskload_ps(n.as_ptr().add(j), m),
+            _mm256_castsi256_ps(m),
+        );
+        _mm256_maskstore_ps(d.as_mut_ptr().add(j), m, _mm256_div_ps(acc, nn));
     }
 }
 

@@ -292,16 +292,23 @@ fn preprocessing_is_scaling_then_quantising_each_frame() {
                 }
             })
             .collect();
-        let want = reference(&frames, 198);
-        assert_eq!(
-            mdqn_frames::preprocess_u8(&frames, 198, &range),
-            want,
-            "{sizes:?}, {bits} bits"
-        );
-        // Each vector build this CPU runs gives the same bytes.
-        for build in mdqn_frames::VectorBuild::available() {
-            let got = mdqn_frames::preprocess_u8_in(build, &frames, 198, &range);
-            assert!(got == want, "{build:?}: {sizes:?}, {bits} bits");
+        // The network's side (198: a row pass's last group of 8 is part
+        // full), and one of whole groups.
+        for side in [198, 200] {
+            let want = reference(&frames, side);
+            assert_eq!(
+                mdqn_frames::preprocess_u8(&frames, side, &range),
+                want,
+                "{sizes:?}, {bits} bits, side {side}"
+            );
+            // Each vector build this CPU runs gives the same bytes.
+            for build in mdqn_frames::VectorBuild::available() {
+                let got = mdqn_frames::preprocess_u8_in(build, &frames, side, &range);
+                assert!(
+                    got == want,
+                    "{build:?}: {sizes:?}, {bits} bits, side {side}"
+                );
+            }
         }
     }
 }

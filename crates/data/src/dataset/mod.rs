@@ -779,6 +779,26 @@ impl Dataset {
         states: Option<&CompressedState>,
         judgement: Option<&Judgement>,
     ) -> Result<(), DataError> {
+        let frames = EncodedFrames::of(rec, self.codec);
+        self.record_step_encoded(rec, &frames, states, judgement)
+    }
+
+    /// How this dataset compresses frames, for [`EncodedFrames::of`].
+    pub fn frame_codec(&self) -> Codec {
+        self.codec
+    }
+
+    /// [`Dataset::record_step_compressed`] with the step's frames already
+    /// encoded (by [`EncodedFrames::of`], with this dataset's
+    /// [`Dataset::frame_codec`]), so that a recorder can encode one step
+    /// while the one before is written.
+    pub fn record_step_encoded(
+        &mut self,
+        rec: &StepRecord,
+        encoded: &EncodedFrames,
+        states: Option<&CompressedState>,
+        judgement: Option<&Judgement>,
+    ) -> Result<(), DataError> {
         if let Some(j) = judgement {
             self.check_judgement(rec.episode, rec.step, j)?;
         }
@@ -795,29 +815,16 @@ impl Dataset {
                 });
             }
         }
-        // Compress outside the transaction (and in parallel): the lock is
-        // held only for the inserts.
+        if encoded.codec != self.codec || encoded.frames.len() != rec.gray.len() + rec.depth.len() {
+            return Err(DataError::Invalid {
+                path: self.path.clone(),
+                message: format!(
+                    "step {}/{}: its frames were encoded for another step or codec",
+                    rec.episode, rec.step
+                ),
+            });
+        }
         let codec = self.codec;
-        // (camera, index 1…8, hash, frame, compressed bytes)
-        type Encoded<'a> = (&'a str, usize, [u8; 32], &'a Frame, Vec<u8>);
-        let encoded: Vec<Encoded> = {
-            use rayon::prelude::*;
-            let all: Vec<(&str, usize, &Frame)> = rec
-                .gray
-                .iter()
-                .enumerate()
-                .map(|(i, f)| ("gray", i + 1, f))
-                .chain(
-                    rec.depth
-                        .iter()
-                        .enumerate()
-                        .map(|(i, f)| ("depth", i + 1, f)),
-                )
-                .collect();
-            all.into_par_iter()
-                .map(|(cam, i, f)| (cam, i, frame_hash(f), f, codec::encode(f, codec)))
-                .collect()
-        };
         let path = self.path.clone();
         let e = |source| DataError::Sqlite {
             path: path.clone(),
@@ -856,19 +863,19 @@ impl Dataset {
                 .prepare_cached("SELECT id FROM frames WHERE hash = ?1")
                 .map_err(e)?;
             let mut link = tx.prepare_cached("INSERT INTO step_frames (episode, step, camera, i, frame) VALUES (?1, ?2, ?3, ?4, ?5)").map_err(e)?;
-            for (cam, i, hash, f, data) in &encoded {
+            for f in &encoded.frames {
                 ins.execute(params![
-                    &hash[..],
-                    cam,
+                    &f.hash[..],
+                    f.camera,
                     f.width as i64,
                     f.height as i64,
                     f.bits,
                     codec.name(),
-                    data
+                    f.data
                 ])
                 .map_err(e)?;
-                let id: i64 = find.query_row([&hash[..]], |r| r.get(0)).map_err(e)?;
-                link.execute(params![rec.episode, rec.step, cam, *i as i64, id])
+                let id: i64 = find.query_row([&f.hash[..]], |r| r.get(0)).map_err(e)?;
+                link.execute(params![rec.episode, rec.step, f.camera, f.index as i64, id])
                     .map_err(e)?;
             }
         }
@@ -920,15 +927,82 @@ impl Dataset {
     }
 }
 
-/// BLAKE3 of a frame's size, depth and pixels.
+/// BLAKE3 of a frame's size, depth and pixels (each sample as two bytes,
+/// little-endian).
 pub fn frame_hash(f: &Frame) -> [u8; 32] {
     let mut h = blake3::Hasher::new();
     h.update(&(f.width as u64).to_le_bytes());
     h.update(&(f.height as u64).to_le_bytes());
     h.update(&[f.bits]);
-    let bytes: Vec<u8> = f.pixels.iter().flat_map(|p| p.to_le_bytes()).collect();
-    h.update(&bytes);
+    #[cfg(target_endian = "little")]
+    {
+        // SAFETY: u16 has no padding and any byte is a valid u8; on a
+        // little-endian CPU its bytes in memory are its little-endian bytes.
+        let bytes = unsafe {
+            std::slice::from_raw_parts(f.pixels.as_ptr().cast::<u8>(), 2 * f.pixels.len())
+        };
+        h.update(bytes);
+    }
+    #[cfg(not(target_endian = "little"))]
+    {
+        let bytes: Vec<u8> = f.pixels.iter().flat_map(|p| p.to_le_bytes()).collect();
+        h.update(&bytes);
+    }
     *h.finalize().as_bytes()
+}
+
+/// One frame of a step, hashed and compressed.
+#[derive(Clone, Debug)]
+struct EncodedStepFrame {
+    camera: &'static str,
+    /// 1…8.
+    index: usize,
+    hash: [u8; 32],
+    width: usize,
+    height: usize,
+    bits: u8,
+    data: Vec<u8>,
+}
+
+/// A step's frames hashed and compressed for the `frames` table: the part
+/// of recording a step that needs no connection.
+#[derive(Clone, Debug)]
+pub struct EncodedFrames {
+    codec: Codec,
+    frames: Vec<EncodedStepFrame>,
+}
+
+impl EncodedFrames {
+    /// `rec`'s frames, grey then depth, compressed by `codec` (in
+    /// parallel).
+    pub fn of(rec: &StepRecord, codec: Codec) -> EncodedFrames {
+        use rayon::prelude::*;
+        let all: Vec<(&'static str, usize, &Frame)> = rec
+            .gray
+            .iter()
+            .enumerate()
+            .map(|(i, f)| ("gray", i + 1, f))
+            .chain(
+                rec.depth
+                    .iter()
+                    .enumerate()
+                    .map(|(i, f)| ("depth", i + 1, f)),
+            )
+            .collect();
+        let frames = all
+            .into_par_iter()
+            .map(|(camera, index, f)| EncodedStepFrame {
+                camera,
+                index,
+                hash: frame_hash(f),
+                width: f.width,
+                height: f.height,
+                bits: f.bits,
+                data: codec::encode(f, codec),
+            })
+            .collect();
+        EncodedFrames { codec, frames }
+    }
 }
 
 /// A frame as stored: compressed, with what is needed to decode it.

@@ -2,10 +2,11 @@
 //! minibatches assembled one ahead, progress bars, batched targets.
 
 use indicatif::{ProgressBar, ProgressStyle};
+use mdqn_data::codec::Codec;
 use mdqn_data::replay::{
     Batch, Camera, CompressedStates, Minibuffer, ReplayMemory, StoredStep, STATE_BYTES,
 };
-use mdqn_data::{Dataset, Judgement, StepRecord};
+use mdqn_data::{CompressedState, Dataset, EncodedFrames, Judgement, StepRecord};
 use mdqn_engine::Tensor;
 use mdqn_model::{Minibatch, NextValues, FRAMES, SIDE};
 
@@ -124,23 +125,48 @@ impl Commit {
         }
     }
 
-    /// Compresses its states where they are recorded or kept compressed,
-    /// commits it, and hands back what the replay memory takes.
-    pub(super) fn commit(
+    /// Compresses its frames, and its states where they are recorded or
+    /// kept compressed: the part of its commit that needs no connection.
+    fn encode(self, codec: Codec, preprocessing: &str, compress: bool) -> Encoded {
+        let (frames, states) = rayon::join(
+            || EncodedFrames::of(&self.record, codec),
+            || compress.then(|| self.stored.prepared(preprocessing).compress()),
+        );
+        Encoded {
+            commit: self,
+            frames,
+            states,
+        }
+    }
+}
+
+/// A step encoded for its commit.
+struct Encoded {
+    commit: Commit,
+    frames: EncodedFrames,
+    states: Option<CompressedState>,
+}
+
+impl Encoded {
+    /// Commits it, and hands back what the replay memory takes.
+    fn write(
         self,
         ds: &mut Dataset,
-        preprocessing: &str,
         record_states: bool,
-        compress: bool,
     ) -> Result<(StoredStep, CompressedStates), LearnError> {
-        let compressed = compress.then(|| self.stored.prepared(preprocessing).compress());
-        ds.record_step_compressed(
-            &self.record,
-            compressed.as_ref().filter(|_| record_states),
-            self.judgement.as_ref(),
+        let Encoded {
+            commit,
+            frames,
+            states,
+        } = self;
+        ds.record_step_encoded(
+            &commit.record,
+            &frames,
+            states.as_ref().filter(|_| record_states),
+            commit.judgement.as_ref(),
         )?;
-        let blobs = compressed.map_or([None, None], |c| [c.gray, c.depth]);
-        Ok((self.stored, blobs))
+        let blobs = states.map_or([None, None], |c| [c.gray, c.depth]);
+        Ok((commit.stored, blobs))
     }
 }
 
@@ -317,19 +343,23 @@ pub(super) fn unix_now() -> f64 {
         .map_or(0.0, |d| d.as_secs_f64())
 }
 
-/// Commits each step of a data-generation phase by a thread with its own
-/// connection while the next one is decided and simulated. A step counts
-/// (enters the replay memory) once its commit has returned, and the phase
-/// ends only when the last one has.
+/// Commits each step of a data-generation phase while the next ones are
+/// decided and simulated: one thread encodes a step (its frames and states
+/// compressed) while another writes the step before on a connection of its
+/// own. A step counts (enters the replay memory) once its commit has
+/// returned, in order; the phase ends only when the last one has. After a
+/// failed commit nothing later is written, and the error is returned.
 pub(super) struct Recorder {
     jobs: Option<std::sync::mpsc::SyncSender<Commit>>,
     done: std::sync::mpsc::Receiver<Result<(StoredStep, CompressedStates), LearnError>>,
-    thread: Option<std::thread::JoinHandle<()>>,
-    in_flight: bool,
+    threads: Vec<std::thread::JoinHandle<()>>,
+    /// Steps sent and not yet in the memory.
+    in_flight: usize,
 }
 
 impl Recorder {
-    /// A committing thread on its own connection to `dataset`.
+    /// The encoding and writing threads, the latter on its own connection
+    /// to `dataset`.
     pub(super) fn start(
         dataset: &Dataset,
         durability: mdqn_data::Durability,
@@ -339,13 +369,27 @@ impl Recorder {
     ) -> Result<Recorder, LearnError> {
         let mut writer = Dataset::open(dataset.path())?;
         writer.set_durability(durability)?;
+        let codec = writer.frame_codec();
         let compress = record_states || compressed_memory;
+        // One step waiting at each stage, one in it.
         let (job_tx, job_rx) = std::sync::mpsc::sync_channel::<Commit>(1);
-        let (done_tx, done_rx) = std::sync::mpsc::sync_channel(1);
-        let thread = std::thread::spawn(move || {
+        let (encoded_tx, encoded_rx) = std::sync::mpsc::sync_channel::<Encoded>(1);
+        let (done_tx, done_rx) = std::sync::mpsc::channel();
+        let encoding = std::thread::spawn(move || {
             for job in job_rx {
-                let r = job.commit(&mut writer, &preprocessing, record_states, compress);
-                if done_tx.send(r).is_err() {
+                if encoded_tx
+                    .send(job.encode(codec, &preprocessing, compress))
+                    .is_err()
+                {
+                    return;
+                }
+            }
+        });
+        let writing = std::thread::spawn(move || {
+            for step in encoded_rx {
+                let r = step.write(&mut writer, record_states);
+                let failed = r.is_err();
+                if done_tx.send(r).is_err() || failed {
                     return;
                 }
             }
@@ -353,51 +397,69 @@ impl Recorder {
         Ok(Recorder {
             jobs: Some(job_tx),
             done: done_rx,
-            thread: Some(thread),
-            in_flight: false,
+            threads: vec![encoding, writing],
+            in_flight: 0,
         })
     }
 
-    /// The step in flight, once committed, into `memory`.
-    fn settle(&mut self, memory: &mut ReplayMemory) -> Result<(), LearnError> {
-        if std::mem::take(&mut self.in_flight) {
-            let (stored, blobs) = self
-                .done
-                .recv()
-                .expect("the committing thread answers each step")?;
-            memory.push_compressed(stored, blobs);
+    /// The next committed step into `memory`, waiting for it if `wait`;
+    /// false when none was ready.
+    fn settle_one(&mut self, memory: &mut ReplayMemory, wait: bool) -> Result<bool, LearnError> {
+        if self.in_flight == 0 {
+            return Ok(false);
         }
-        Ok(())
+        let r = if wait {
+            self.done.recv().ok()
+        } else {
+            match self.done.try_recv() {
+                Ok(r) => Some(r),
+                Err(std::sync::mpsc::TryRecvError::Empty) => return Ok(false),
+                Err(std::sync::mpsc::TryRecvError::Disconnected) => None,
+            }
+        };
+        let (stored, blobs) = r.expect("the writing thread answers each step until one fails")?;
+        self.in_flight -= 1;
+        memory.push_compressed(stored, blobs);
+        Ok(true)
     }
 
-    /// Sends a step to be committed, after the step before has been.
+    /// Sends a step to be committed, after taking the committed ones into
+    /// `memory`.
     pub(super) fn record(
         &mut self,
         job: Commit,
         memory: &mut ReplayMemory,
     ) -> Result<(), LearnError> {
-        self.settle(memory)?;
-        self.jobs
+        while self.settle_one(memory, false)? {}
+        let sent = self
+            .jobs
             .as_ref()
             .expect("open until finished")
             .send(job)
-            .expect("the committing thread takes each step");
-        self.in_flight = true;
+            .is_ok();
+        if !sent {
+            // A commit failed and the threads ended: its error is waiting.
+            while self.settle_one(memory, true)? {}
+            unreachable!("a thread that ends early reports why");
+        }
+        self.in_flight += 1;
         Ok(())
     }
 
-    /// Waits for the last step's commit; the thread ends.
+    /// Waits for the last step's commit; the threads end.
     pub(super) fn finish(mut self, memory: &mut ReplayMemory) -> Result<(), LearnError> {
-        self.settle(memory)
+        self.jobs = None;
+        while self.settle_one(memory, true)? {}
+        Ok(())
     }
 }
 
 impl Drop for Recorder {
-    /// The thread ends once its last step is committed, also when the
-    /// phase stopped early or by an error (that step is whole).
+    /// The threads end once the last step sent is committed, also when
+    /// the phase stopped early or by an error (each step is whole).
     fn drop(&mut self) {
         self.jobs = None;
-        if let Some(t) = self.thread.take() {
+        for t in self.threads.drain(..) {
             let _ = t.join();
         }
     }
@@ -441,4 +503,112 @@ pub fn target_max_q(
         },
     )?;
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mdqn_data::replay::ReplayConfig;
+    use mdqn_data::{Durability, EpisodeMeta, Judgement};
+    use mdqn_frames::{DepthRange, Frame};
+
+    fn commit(step: i64, appropriate: u8) -> Commit {
+        let frame = |bits: u8, k: i64| Frame {
+            width: 32,
+            height: 24,
+            bits,
+            pixels: (0..32 * 24)
+                .map(|p| ((p as i64 * 7 + k * 131 + step * 977) % 250) as u16)
+                .collect(),
+        };
+        let gray: Vec<Frame> = (0..8).map(|k| frame(8, k)).collect();
+        let depth: Vec<Frame> = (0..8).map(|k| frame(16, k + 8)).collect();
+        let stored = StoredStep::from_frames(
+            1,
+            &gray,
+            &depth,
+            (step % 4) as u8,
+            0.0,
+            false,
+            &DepthRange::default(),
+        );
+        Commit {
+            record: StepRecord {
+                episode: 1,
+                step,
+                gray,
+                depth,
+                action: (step % 4) as u8,
+                raw_reward: 0.0,
+                reward: 0.0,
+                terminal: false,
+                started_at: None,
+                ended_at: None,
+                decision: None,
+            },
+            stored,
+            judgement: Some(Judgement {
+                judge: "test".into(),
+                appropriate,
+                note: String::new(),
+            }),
+        }
+    }
+
+    /// Steps in flight are committed in order; a failed commit is reported,
+    /// the steps before it are recorded and counted, none after it.
+    #[test]
+    fn a_failed_commit_ends_the_phase_keeping_every_step_before_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("d.sqlite");
+        let mut ds = Dataset::create(&path).unwrap();
+        ds.add_episode(Some(1), &EpisodeMeta::default()).unwrap();
+        let mut memory = ReplayMemory::new(ReplayConfig::default());
+        let mut rec = Recorder::start(&ds, Durability::Normal, "p".into(), true, true).unwrap();
+        let mut failed = None;
+        for step in 1..=12 {
+            // Step 6's judgement names no action: the dataset refuses it.
+            let appropriate = if step == 6 { 0 } else { 1 };
+            if let Err(e) = rec.record(commit(step, appropriate), &mut memory) {
+                failed = Some(e);
+                break;
+            }
+        }
+        let failed = match failed {
+            Some(e) => e,
+            None => rec.finish(&mut memory).unwrap_err(),
+        };
+        assert!(failed.to_string().contains("appropriate"), "{failed}");
+        assert_eq!(ds.steps_of(1).unwrap(), vec![1, 2, 3, 4, 5]);
+        assert_eq!(memory.len_steps(), 5);
+
+        // Without a failure every step is recorded, and counted in order.
+        let mut memory = ReplayMemory::new(ReplayConfig::default());
+        ds.add_episode(Some(2), &EpisodeMeta::default()).unwrap();
+        let mut rec = Recorder::start(&ds, Durability::Normal, "p".into(), true, true).unwrap();
+        let mut want = Vec::new();
+        for step in 1..=7 {
+            let mut c = commit(step, 1);
+            c.record.episode = 2;
+            c.stored.episode = 2;
+            want.push(c.stored.action as usize);
+            rec.record(c, &mut memory).unwrap();
+        }
+        rec.finish(&mut memory).unwrap();
+        assert_eq!(ds.steps_of(2).unwrap(), (1..=7).collect::<Vec<_>>());
+        assert_eq!(memory.len_steps(), 7);
+        // Steps 1…6 have a next state: the memory holds them in order, each
+        // with its own states.
+        let positions: Vec<usize> = (0..6).collect();
+        let batch = memory
+            .batch_without_next(&positions, Camera::Depth)
+            .unwrap();
+        assert_eq!(batch.actions, want[..6]);
+        for (k, state) in batch.states.chunks(STATE_BYTES).enumerate() {
+            let c = commit(k as i64 + 1, 1);
+            let bytes = c.stored.depth.as_deref().unwrap();
+            let want: Vec<f32> = bytes.iter().map(|&b| mdqn_frames::input_value(b)).collect();
+            assert!(state == &want[..], "step {}", k + 1);
+        }
+    }
 }
