@@ -112,11 +112,29 @@ fn unfilter(bytes: &[u8], w: usize, h: usize, bits: u8) -> Result<Vec<u16>, Code
 /// and its data-generation phase ran 10 % faster.
 pub const ZSTD_LEVEL: i32 = 1;
 
+thread_local! {
+    /// A thread's zstd context at [`ZSTD_LEVEL`], reused: a fresh one for
+    /// each frame allocated and cleared its tables every time.
+    static COMPRESSOR: std::cell::RefCell<Option<zstd::bulk::Compressor<'static>>> =
+        const { std::cell::RefCell::new(None) };
+}
+
+/// `bytes` compressed by zstd at [`ZSTD_LEVEL`] (the same bytes as
+/// `zstd::bulk::compress`).
+fn zstd_compress(bytes: &[u8]) -> Vec<u8> {
+    COMPRESSOR.with(|c| {
+        c.borrow_mut()
+            .get_or_insert_with(|| zstd::bulk::Compressor::new(ZSTD_LEVEL).expect("a zstd context"))
+            .compress(bytes)
+            .expect("zstd into memory")
+    })
+}
+
 /// Encodes a frame.
 pub fn encode(f: &Frame, codec: Codec) -> Vec<u8> {
     match codec {
         Codec::Png => mdqn_frames::encode_png(f).expect("PNG into memory"),
-        Codec::Zstd => zstd::bulk::compress(&prefilter(f), ZSTD_LEVEL).expect("zstd into memory"),
+        Codec::Zstd => zstd_compress(&prefilter(f)),
         Codec::Lz4 => lz4_flex::compress_prepend_size(&prefilter(f)),
     }
 }
@@ -135,7 +153,7 @@ pub fn encode_plane(plane: &[u8], width: usize) -> Vec<u8> {
             prev = p;
         }
     }
-    zstd::bulk::compress(&delta, ZSTD_LEVEL).expect("zstd into memory")
+    zstd_compress(&delta)
 }
 
 /// Undoes [`encode_plane`]: exactly `len` bytes, rows `width` wide.

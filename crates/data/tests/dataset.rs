@@ -390,3 +390,45 @@ fn a_frames_hash_is_blake3_of_its_little_endian_bytes() {
         );
     }
 }
+
+/// Frames and states compress to the bytes of a fresh zstd context at the
+/// codec's level, however many a thread has compressed before (its context
+/// is reused).
+#[test]
+fn compression_is_zstds_at_its_level_with_a_reused_context() {
+    use mdqn_data::codec::{encode, encode_plane, Codec, ZSTD_LEVEL};
+    for k in 0..4u64 {
+        let f = common::frame(k, if k % 2 == 0 { 8 } else { 16 }, 320, 240);
+        // The left-neighbour prefilter, as the codec's format says: 16-bit
+        // differences as a plane of low bytes, then one of high bytes.
+        let mut d = Vec::new();
+        for row in f.pixels.chunks(f.width) {
+            let mut prev = 0u16;
+            for &p in row {
+                d.push(if f.bits == 16 {
+                    p.wrapping_sub(prev)
+                } else {
+                    (p as u8).wrapping_sub(prev as u8) as u16
+                });
+                prev = p;
+            }
+        }
+        let mut delta: Vec<u8> = d.iter().map(|&v| v as u8).collect();
+        if f.bits == 16 {
+            delta.extend(d.iter().map(|&v| (v >> 8) as u8));
+        }
+        let want = zstd::bulk::compress(&delta, ZSTD_LEVEL).unwrap();
+        assert_eq!(encode(&f, Codec::Zstd), want, "frame {k}");
+        let plane: Vec<u8> = f.pixels.iter().map(|&p| p as u8).collect();
+        let mut delta = Vec::new();
+        for row in plane.chunks(320) {
+            let mut prev = 0u8;
+            for &p in row {
+                delta.push(p.wrapping_sub(prev));
+                prev = p;
+            }
+        }
+        let want = zstd::bulk::compress(&delta, ZSTD_LEVEL).unwrap();
+        assert_eq!(encode_plane(&plane, 320), want, "plane {k}");
+    }
+}
