@@ -17,8 +17,8 @@ pub mod replay;
 pub mod reward;
 
 pub use dataset::{
-    CompressedState, DataError, Dataset, DecisionRecord, Durability, EncodedFrame, EncodedFrames,
-    EncodedState, EpisodeMeta, EpisodeSummary, Judgement, PreparedState, StepRecord,
+    CompressedFrames, CompressedState, DataError, Dataset, DecisionRecord, Durability,
+    EncodedFrame, EncodedState, EpisodeMeta, EpisodeSummary, Judgement, PreparedState, StepRecord,
     SIMULATOR_JUDGE,
 };
 pub use reward::RewardRule;

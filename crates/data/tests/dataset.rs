@@ -432,3 +432,26 @@ fn compression_is_zstds_at_its_level_with_a_reused_context() {
         assert_eq!(encode_plane(&plane, 320), want, "plane {k}");
     }
 }
+
+/// A step's frames compressed ahead of its commit are checked against the
+/// step they are recorded with: another step's are refused, nothing stored.
+#[test]
+fn frames_compressed_for_another_step_are_refused() {
+    use mdqn_data::CompressedFrames;
+    let dir = tempfile::tempdir().unwrap();
+    let mut ds = Dataset::create(&dir.path().join("d.sqlite")).unwrap();
+    ds.add_episode(Some(1), &meta()).unwrap();
+    let (a, b) = (common::step(1, 1, 32, 24), common::step(1, 2, 32, 24));
+    let of_a = CompressedFrames::of(&a, ds.frame_codec());
+    let err = ds.record_step_encoded(&b, &of_a, None, None).unwrap_err();
+    assert!(err.to_string().contains("another step"), "{err}");
+    // The same step with its depth frames dropped: the frames differ too.
+    let mut grey_only = a.clone();
+    grey_only.depth.clear();
+    assert!(ds
+        .record_step_encoded(&grey_only, &of_a, None, None)
+        .is_err());
+    assert!(ds.steps_of(1).unwrap().is_empty());
+    ds.record_step_encoded(&a, &of_a, None, None).unwrap();
+    assert_eq!(ds.load_step(1, 1).unwrap(), a);
+}

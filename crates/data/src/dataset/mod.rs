@@ -770,35 +770,9 @@ impl Dataset {
         self.record_step_compressed(rec, compressed.as_ref(), judgement)
     }
 
-    /// [`Dataset::record_step_prepared`] with the states already compressed
-    /// (by [`PreparedState::compress`]: a caller that keeps them compressed
-    /// compresses once).
-    pub fn record_step_compressed(
-        &mut self,
-        rec: &StepRecord,
-        states: Option<&CompressedState>,
-        judgement: Option<&Judgement>,
-    ) -> Result<(), DataError> {
-        let frames = EncodedFrames::of(rec, self.codec);
-        self.record_step_encoded(rec, &frames, states, judgement)
-    }
-
-    /// How this dataset compresses frames, for [`EncodedFrames::of`].
-    pub fn frame_codec(&self) -> Codec {
-        self.codec
-    }
-
-    /// [`Dataset::record_step_compressed`] with the step's frames already
-    /// encoded (by [`EncodedFrames::of`], with this dataset's
-    /// [`Dataset::frame_codec`]), so that a recorder can encode one step
-    /// while the one before is written.
-    pub fn record_step_encoded(
-        &mut self,
-        rec: &StepRecord,
-        encoded: &EncodedFrames,
-        states: Option<&CompressedState>,
-        judgement: Option<&Judgement>,
-    ) -> Result<(), DataError> {
+    /// What a step must be before it is recorded: 8 frames of each camera
+    /// or none, and a judgement that names an action and a judge.
+    fn check_step(&self, rec: &StepRecord, judgement: Option<&Judgement>) -> Result<(), DataError> {
         if let Some(j) = judgement {
             self.check_judgement(rec.episode, rec.step, j)?;
         }
@@ -815,16 +789,50 @@ impl Dataset {
                 });
             }
         }
-        if encoded.codec != self.codec || encoded.frames.len() != rec.gray.len() + rec.depth.len() {
+        Ok(())
+    }
+
+    /// [`Dataset::record_step_prepared`] with the states already compressed
+    /// (by [`PreparedState::compress`]: a caller that keeps them compressed
+    /// compresses once).
+    pub fn record_step_compressed(
+        &mut self,
+        rec: &StepRecord,
+        states: Option<&CompressedState>,
+        judgement: Option<&Judgement>,
+    ) -> Result<(), DataError> {
+        self.check_step(rec, judgement)?;
+        let frames = CompressedFrames::of(rec, self.codec);
+        self.record_step_encoded(rec, &frames, states, judgement)
+    }
+
+    /// How this dataset compresses frames, for [`CompressedFrames::of`].
+    pub fn frame_codec(&self) -> Codec {
+        self.codec
+    }
+
+    /// [`Dataset::record_step_compressed`] with the step's frames already
+    /// compressed (by [`CompressedFrames::of`], with this dataset's
+    /// [`Dataset::frame_codec`]), so that a recorder can compress one step
+    /// while another is written.
+    pub fn record_step_encoded(
+        &mut self,
+        rec: &StepRecord,
+        frames: &CompressedFrames,
+        states: Option<&CompressedState>,
+        judgement: Option<&Judgement>,
+    ) -> Result<(), DataError> {
+        self.check_step(rec, judgement)?;
+        if !frames.are_of(rec, self.codec) {
             return Err(DataError::Invalid {
                 path: self.path.clone(),
                 message: format!(
-                    "step {}/{}: its frames were encoded for another step or codec",
+                    "step {}/{}: its frames were compressed for another step or codec",
                     rec.episode, rec.step
                 ),
             });
         }
-        let codec = self.codec;
+        let (codec, encoded) = (self.codec, frames);
         let path = self.path.clone();
         let e = |source| DataError::Sqlite {
             path: path.clone(),
@@ -953,7 +961,7 @@ pub fn frame_hash(f: &Frame) -> [u8; 32] {
 
 /// One frame of a step, hashed and compressed.
 #[derive(Clone, Debug)]
-struct EncodedStepFrame {
+struct CompressedFrame {
     camera: &'static str,
     /// 1…8.
     index: usize,
@@ -967,15 +975,17 @@ struct EncodedStepFrame {
 /// A step's frames hashed and compressed for the `frames` table: the part
 /// of recording a step that needs no connection.
 #[derive(Clone, Debug)]
-pub struct EncodedFrames {
+pub struct CompressedFrames {
     codec: Codec,
-    frames: Vec<EncodedStepFrame>,
+    episode: i64,
+    step: i64,
+    frames: Vec<CompressedFrame>,
 }
 
-impl EncodedFrames {
+impl CompressedFrames {
     /// `rec`'s frames, grey then depth, compressed by `codec` (in
     /// parallel).
-    pub fn of(rec: &StepRecord, codec: Codec) -> EncodedFrames {
+    pub fn of(rec: &StepRecord, codec: Codec) -> CompressedFrames {
         use rayon::prelude::*;
         let all: Vec<(&'static str, usize, &Frame)> = rec
             .gray
@@ -991,7 +1001,7 @@ impl EncodedFrames {
             .collect();
         let frames = all
             .into_par_iter()
-            .map(|(camera, index, f)| EncodedStepFrame {
+            .map(|(camera, index, f)| CompressedFrame {
                 camera,
                 index,
                 hash: frame_hash(f),
@@ -1001,7 +1011,29 @@ impl EncodedFrames {
                 data: codec::encode(f, codec),
             })
             .collect();
-        EncodedFrames { codec, frames }
+        CompressedFrames {
+            codec,
+            episode: rec.episode,
+            step: rec.step,
+            frames,
+        }
+    }
+
+    /// Whether these are `rec`'s frames, compressed by `codec`.
+    fn are_of(&self, rec: &StepRecord, codec: Codec) -> bool {
+        let all = rec
+            .gray
+            .iter()
+            .map(|f| ("gray", f))
+            .enumerate()
+            .chain(rec.depth.iter().map(|f| ("depth", f)).enumerate());
+        self.codec == codec
+            && (self.episode, self.step) == (rec.episode, rec.step)
+            && self.frames.len() == rec.gray.len() + rec.depth.len()
+            && self.frames.iter().zip(all).all(|(c, (i, (camera, f)))| {
+                (c.camera, c.index, c.width, c.height, c.bits)
+                    == (camera, i + 1, f.width, f.height, f.bits)
+            })
     }
 }
 

@@ -6,7 +6,7 @@ use mdqn_data::codec::Codec;
 use mdqn_data::replay::{
     Batch, Camera, CompressedStates, Minibuffer, ReplayMemory, StoredStep, STATE_BYTES,
 };
-use mdqn_data::{CompressedState, Dataset, EncodedFrames, Judgement, StepRecord};
+use mdqn_data::{CompressedFrames, CompressedState, Dataset, Judgement, StepRecord};
 use mdqn_engine::Tensor;
 use mdqn_model::{Minibatch, NextValues, FRAMES, SIDE};
 
@@ -127,12 +127,12 @@ impl Commit {
 
     /// Compresses its frames, and its states where they are recorded or
     /// kept compressed: the part of its commit that needs no connection.
-    fn encode(self, codec: Codec, preprocessing: &str, compress: bool) -> Encoded {
+    fn encode(self, codec: Codec, preprocessing: &str, compress: bool) -> EncodedStep {
         let (frames, states) = rayon::join(
-            || EncodedFrames::of(&self.record, codec),
+            || CompressedFrames::of(&self.record, codec),
             || compress.then(|| self.stored.prepared(preprocessing).compress()),
         );
-        Encoded {
+        EncodedStep {
             commit: self,
             frames,
             states,
@@ -141,20 +141,20 @@ impl Commit {
 }
 
 /// A step encoded for its commit.
-struct Encoded {
+struct EncodedStep {
     commit: Commit,
-    frames: EncodedFrames,
+    frames: CompressedFrames,
     states: Option<CompressedState>,
 }
 
-impl Encoded {
+impl EncodedStep {
     /// Commits it, and hands back what the replay memory takes.
     fn write(
         self,
         ds: &mut Dataset,
         record_states: bool,
     ) -> Result<(StoredStep, CompressedStates), LearnError> {
-        let Encoded {
+        let EncodedStep {
             commit,
             frames,
             states,
@@ -344,11 +344,12 @@ pub(super) fn unix_now() -> f64 {
 }
 
 /// Commits each step of a data-generation phase while the next ones are
-/// decided and simulated: one thread encodes a step (its frames and states
-/// compressed) while another writes the step before on a connection of its
-/// own. A step counts (enters the replay memory) once its commit has
-/// returned, in order; the phase ends only when the last one has. After a
-/// failed commit nothing later is written, and the error is returned.
+/// decided and simulated: one thread compresses a step's frames and states
+/// while another writes earlier ones on a connection of its own. A step
+/// counts (enters the replay memory) once its commit has returned, in
+/// order; the phase ends only when the last one has. After a failed commit
+/// nothing later is written and the error is returned; the recorder is then
+/// done with (drop it).
 pub(super) struct Recorder {
     jobs: Option<std::sync::mpsc::SyncSender<Commit>>,
     done: std::sync::mpsc::Receiver<Result<(StoredStep, CompressedStates), LearnError>>,
@@ -371,9 +372,10 @@ impl Recorder {
         writer.set_durability(durability)?;
         let codec = writer.frame_codec();
         let compress = record_states || compressed_memory;
-        // One step waiting at each stage, one in it.
+        // One step waiting at each stage, one in it: with the one `record`
+        // hands over, at most five are simulated and not yet committed.
         let (job_tx, job_rx) = std::sync::mpsc::sync_channel::<Commit>(1);
-        let (encoded_tx, encoded_rx) = std::sync::mpsc::sync_channel::<Encoded>(1);
+        let (encoded_tx, encoded_rx) = std::sync::mpsc::sync_channel::<EncodedStep>(1);
         let (done_tx, done_rx) = std::sync::mpsc::channel();
         let encoding = std::thread::spawn(move || {
             for job in job_rx {
@@ -402,25 +404,50 @@ impl Recorder {
         })
     }
 
-    /// The next committed step into `memory`, waiting for it if `wait`;
-    /// false when none was ready.
-    fn settle_one(&mut self, memory: &mut ReplayMemory, wait: bool) -> Result<bool, LearnError> {
-        if self.in_flight == 0 {
-            return Ok(false);
-        }
-        let r = if wait {
-            self.done.recv().ok()
-        } else {
+    /// Every committed step that is ready into `memory`, without waiting.
+    fn settle_ready(&mut self, memory: &mut ReplayMemory) -> Result<(), LearnError> {
+        while self.in_flight > 0 {
             match self.done.try_recv() {
-                Ok(r) => Some(r),
-                Err(std::sync::mpsc::TryRecvError::Empty) => return Ok(false),
-                Err(std::sync::mpsc::TryRecvError::Disconnected) => None,
+                Ok(r) => self.settle(r, memory)?,
+                Err(std::sync::mpsc::TryRecvError::Empty) => break,
+                Err(std::sync::mpsc::TryRecvError::Disconnected) => self.panicked(),
             }
-        };
-        let (stored, blobs) = r.expect("the writing thread answers each step until one fails")?;
+        }
+        Ok(())
+    }
+
+    /// Every step in flight into `memory`, waiting for each commit.
+    fn settle_all(&mut self, memory: &mut ReplayMemory) -> Result<(), LearnError> {
+        while self.in_flight > 0 {
+            match self.done.recv() {
+                Ok(r) => self.settle(r, memory)?,
+                Err(_) => self.panicked(),
+            }
+        }
+        Ok(())
+    }
+
+    fn settle(
+        &mut self,
+        committed: Result<(StoredStep, CompressedStates), LearnError>,
+        memory: &mut ReplayMemory,
+    ) -> Result<(), LearnError> {
+        let (stored, blobs) = committed?;
         self.in_flight -= 1;
         memory.push_compressed(stored, blobs);
-        Ok(true)
+        Ok(())
+    }
+
+    /// A thread ended without answering a step it had: it panicked, and so
+    /// does this one, with its panic.
+    fn panicked(&mut self) -> ! {
+        self.jobs = None;
+        for t in self.threads.drain(..) {
+            if let Err(panic) = t.join() {
+                std::panic::resume_unwind(panic);
+            }
+        }
+        unreachable!("a recorder's thread ended without an answer or a panic")
     }
 
     /// Sends a step to be committed, after taking the committed ones into
@@ -430,7 +457,7 @@ impl Recorder {
         job: Commit,
         memory: &mut ReplayMemory,
     ) -> Result<(), LearnError> {
-        while self.settle_one(memory, false)? {}
+        self.settle_ready(memory)?;
         let sent = self
             .jobs
             .as_ref()
@@ -438,9 +465,10 @@ impl Recorder {
             .send(job)
             .is_ok();
         if !sent {
-            // A commit failed and the threads ended: its error is waiting.
-            while self.settle_one(memory, true)? {}
-            unreachable!("a thread that ends early reports why");
+            // A commit failed and the threads ended: its error is waiting
+            // (or a thread panicked).
+            self.settle_all(memory)?;
+            self.panicked();
         }
         self.in_flight += 1;
         Ok(())
@@ -449,14 +477,14 @@ impl Recorder {
     /// Waits for the last step's commit; the threads end.
     pub(super) fn finish(mut self, memory: &mut ReplayMemory) -> Result<(), LearnError> {
         self.jobs = None;
-        while self.settle_one(memory, true)? {}
-        Ok(())
+        self.settle_all(memory)
     }
 }
 
 impl Drop for Recorder {
-    /// The threads end once the last step sent is committed, also when
-    /// the phase stopped early or by an error (each step is whole).
+    /// The threads end once every step sent is committed (each whole), or
+    /// at a failed commit, also when the phase ended early by an error
+    /// elsewhere.
     fn drop(&mut self) {
         self.jobs = None;
         for t in self.threads.drain(..) {
@@ -575,7 +603,11 @@ mod tests {
             }
         }
         let failed = match failed {
-            Some(e) => e,
+            Some(e) => {
+                // Its threads end first: nothing after step 6 is written.
+                drop(rec);
+                e
+            }
             None => rec.finish(&mut memory).unwrap_err(),
         };
         assert!(failed.to_string().contains("appropriate"), "{failed}");
