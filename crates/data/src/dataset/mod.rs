@@ -803,7 +803,7 @@ impl Dataset {
     ) -> Result<(), DataError> {
         self.check_step(rec, judgement)?;
         let frames = CompressedFrames::of(rec, self.codec);
-        self.record_step_encoded(rec, &frames, states, judgement)
+        self.insert_step(rec, &frames, states, judgement)
     }
 
     /// How this dataset compresses frames, for [`CompressedFrames::of`].
@@ -832,7 +832,18 @@ impl Dataset {
                 ),
             });
         }
-        let (codec, encoded) = (self.codec, frames);
+        self.insert_step(rec, frames, states, judgement)
+    }
+
+    /// The step's transaction, of a step checked and its frames its own.
+    fn insert_step(
+        &mut self,
+        rec: &StepRecord,
+        frames: &CompressedFrames,
+        states: Option<&CompressedState>,
+        judgement: Option<&Judgement>,
+    ) -> Result<(), DataError> {
+        let codec = self.codec;
         let path = self.path.clone();
         let e = |source| DataError::Sqlite {
             path: path.clone(),
@@ -871,7 +882,7 @@ impl Dataset {
                 .prepare_cached("SELECT id FROM frames WHERE hash = ?1")
                 .map_err(e)?;
             let mut link = tx.prepare_cached("INSERT INTO step_frames (episode, step, camera, i, frame) VALUES (?1, ?2, ?3, ?4, ?5)").map_err(e)?;
-            for f in &encoded.frames {
+            for f in &frames.frames {
                 ins.execute(params![
                     &f.hash[..],
                     f.camera,
@@ -982,23 +993,19 @@ pub struct CompressedFrames {
     frames: Vec<CompressedFrame>,
 }
 
+/// `rec`'s frames as the `step_frames` table names them: (camera, index
+/// 1…8, frame), grey then depth.
+fn step_frames(rec: &StepRecord) -> impl Iterator<Item = (&'static str, usize, &Frame)> {
+    let gray = (1..).zip(&rec.gray).map(|(i, f)| ("gray", i, f));
+    gray.chain((1..).zip(&rec.depth).map(|(i, f)| ("depth", i, f)))
+}
+
 impl CompressedFrames {
     /// `rec`'s frames, grey then depth, compressed by `codec` (in
     /// parallel).
     pub fn of(rec: &StepRecord, codec: Codec) -> CompressedFrames {
         use rayon::prelude::*;
-        let all: Vec<(&'static str, usize, &Frame)> = rec
-            .gray
-            .iter()
-            .enumerate()
-            .map(|(i, f)| ("gray", i + 1, f))
-            .chain(
-                rec.depth
-                    .iter()
-                    .enumerate()
-                    .map(|(i, f)| ("depth", i + 1, f)),
-            )
-            .collect();
+        let all: Vec<(&'static str, usize, &Frame)> = step_frames(rec).collect();
         let frames = all
             .into_par_iter()
             .map(|(camera, index, f)| CompressedFrame {
@@ -1021,19 +1028,17 @@ impl CompressedFrames {
 
     /// Whether these are `rec`'s frames, compressed by `codec`.
     fn are_of(&self, rec: &StepRecord, codec: Codec) -> bool {
-        let all = rec
-            .gray
-            .iter()
-            .map(|f| ("gray", f))
-            .enumerate()
-            .chain(rec.depth.iter().map(|f| ("depth", f)).enumerate());
         self.codec == codec
             && (self.episode, self.step) == (rec.episode, rec.step)
             && self.frames.len() == rec.gray.len() + rec.depth.len()
-            && self.frames.iter().zip(all).all(|(c, (i, (camera, f)))| {
-                (c.camera, c.index, c.width, c.height, c.bits)
-                    == (camera, i + 1, f.width, f.height, f.bits)
-            })
+            && self
+                .frames
+                .iter()
+                .zip(step_frames(rec))
+                .all(|(c, (camera, i, f))| {
+                    (c.camera, c.index, c.width, c.height, c.bits)
+                        == (camera, i, f.width, f.height, f.bits)
+                })
     }
 }
 
