@@ -301,7 +301,18 @@ pub fn train(args: TrainArgs) -> Result<()> {
     } else {
         drop(run);
     }
-    let figures = result?;
+    let figures = result.map_err(|e| {
+        let full = matches!(&e, mdqn_learn::LearnError::Data(d) if d.is_disk_full());
+        let e = anyhow::Error::from(e);
+        if full {
+            e.context(
+                "the disk is full; make room on it and run the same command again, \
+                 which continues from the last recorded step",
+            )
+        } else {
+            e
+        }
+    })?;
     for f in &figures {
         println!(
             "episode {:>3}: {:>5} steps, handshakes {:>4} ok {:>4} failed, reward {:>7.2}, ε {:.3}, {} updates, |TD| {:.4}/{:.4}, max Q {:.3}/{:.3}, {:.0}+{:.0} s",

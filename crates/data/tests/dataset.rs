@@ -76,6 +76,7 @@ fn a_full_disk_loses_nothing_committed() {
     };
     let msg = err.to_string();
     assert!(msg.contains("full.sqlite") && msg.contains("full"), "{msg}");
+    assert!(err.is_disk_full(), "{err:?}");
     drop(ds);
     let ds = Dataset::open(&p).unwrap();
     assert_eq!(ds.steps_of(1).unwrap().len() as i64, committed);
@@ -83,6 +84,37 @@ fn a_full_disk_loses_nothing_committed() {
         assert_eq!(ds.load_step(1, s).unwrap(), common::step(1, s, 160, 120));
     }
     assert!(ds.verify().unwrap().is_empty());
+}
+
+#[test]
+fn the_room_left_is_what_df_reports_and_shrinks_as_the_dataset_grows() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut ds = Dataset::create(&dir.path().join("d.sqlite")).unwrap();
+    let df = || -> u64 {
+        let out = Command::new("df")
+            .args(["--output=avail", "-B1"])
+            .arg(dir.path())
+            .output()
+            .expect("df");
+        let text = String::from_utf8(out.stdout).unwrap();
+        text.lines().nth(1).unwrap().trim().parse().unwrap()
+    };
+    let (ours, theirs) = (ds.room_bytes().expect("statvfs"), df());
+    // Other writers on the machine move both a little between the calls.
+    let slack = 64 << 20;
+    assert!(
+        ours.abs_diff(theirs) < slack,
+        "{ours} against df's {theirs}"
+    );
+    ds.add_episode(Some(1), &meta()).unwrap();
+    let before = ds.room_bytes().unwrap();
+    for s in 1..=40 {
+        ds.record_step(&common::step(1, s, 320, 240)).unwrap();
+    }
+    ds.sync().unwrap();
+    let grown = ds.file_bytes();
+    assert!(grown > 4 << 20, "{grown} bytes for 40 steps");
+    assert!(before - ds.room_bytes().unwrap() + slack > grown);
 }
 
 #[test]
@@ -94,10 +126,9 @@ fn read_only_and_corrupt_files_give_clear_errors() {
         .add_episode(Some(1), &meta())
         .unwrap();
     let mut ro = Dataset::open_read_only(&p).unwrap();
-    let e = ro
-        .record_step(&common::step(1, 1, 32, 24))
-        .unwrap_err()
-        .to_string();
+    let refused = ro.record_step(&common::step(1, 1, 32, 24)).unwrap_err();
+    assert!(!refused.is_disk_full(), "{refused:?}");
+    let e = refused.to_string();
     assert!(e.contains("ro.sqlite") && e.contains("readonly"), "{e}");
 
     let bad = dir.path().join("corrupt.sqlite");

@@ -40,7 +40,9 @@ use crate::config::ExperimentConfig;
 use crate::run_dir::RunDir;
 
 pub use error::LearnError;
-use plumbing::{assemble, minibatch, phase_targets, unix_now, Commit, Job, Recorder};
+use plumbing::{
+    assemble, minibatch, phase_targets, unix_now, Commit, Job, Recorder, ROOM_SAMPLE_STEPS,
+};
 pub use plumbing::{pipelined, target_max_q};
 pub use position::{latest_checkpoint, progress_of, Phase, Progress};
 pub use tally::EpisodeFigures;
@@ -178,6 +180,8 @@ impl Run {
         )?;
         let (use_g, use_d) = self.cfg.streams_used();
         let mut finished = true;
+        // Once a phase, as soon as the dataset holds enough steps to say.
+        let mut room_checked = false;
         for step in done.len() as u64 + 1..=t_max {
             if stop() {
                 finished = false;
@@ -230,6 +234,14 @@ impl Run {
                 &mut self.memory,
             )?;
             self.model.counters.steps += 1;
+            let recorded = self.model.counters.steps - recorder.in_flight() as u64;
+            if !room_checked && recorded >= ROOM_SAMPLE_STEPS {
+                room_checked = true;
+                let left = self.cfg.experiment.episodes.saturating_sub(e) * t_max + (t_max - step);
+                if let Some(w) = self.room_warning(recorded, left) {
+                    day.bar.suspend(|| tracing::warn!("{w}"));
+                }
+            }
             day.count(
                 action,
                 out.raw_reward > rule.threshold,

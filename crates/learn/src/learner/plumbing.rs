@@ -48,6 +48,15 @@ impl Run {
         })
     }
 
+    /// Whether the dataset's disk has room for the run's `steps_left`
+    /// more steps, at the bytes a step the dataset has taken so far
+    /// (`recorded` steps committed): a warning where it has not.
+    pub(super) fn room_warning(&self, recorded: u64, steps_left: u64) -> Option<String> {
+        let room = self.dataset.room_bytes()?;
+        let per_step = self.dataset.file_bytes() as f64 / recorded.max(1) as f64;
+        short_of_room(self.dataset.path(), per_step, steps_left, room)
+    }
+
     pub(super) fn bar(&self, len: u64, what: &str) -> ProgressBar {
         if !self.show_progress {
             return ProgressBar::hidden();
@@ -59,6 +68,41 @@ impl Run {
             .expect("template"),
         )
     }
+}
+
+/// Steps recorded before a run estimates the room its dataset needs from
+/// their size (a day's first steps weigh no more than its others).
+pub(super) const ROOM_SAMPLE_STEPS: u64 = 100;
+
+/// The warning for a dataset at `path` that needs `per_step` bytes for each
+/// of `steps_left` more steps on a disk with `room` bytes free, if they do
+/// not fit.
+pub(super) fn short_of_room(
+    path: &std::path::Path,
+    per_step: f64,
+    steps_left: u64,
+    room: u64,
+) -> Option<String> {
+    let need = per_step * steps_left as f64;
+    if need <= room as f64 {
+        return None;
+    }
+    let size = |b: f64| {
+        if b >= 1e9 {
+            format!("{:.1} GB", b / 1e9)
+        } else {
+            format!("{:.0} MB", b / 1e6)
+        }
+    };
+    Some(format!(
+        "{}: the run's other {steps_left} steps need up to {} more ({:.0} kB a step, as \
+         recorded so far), and its disk has {} free. Make room on it: a full disk stops the \
+         run with an error, keeping every step recorded before it",
+        path.display(),
+        size(need),
+        per_step / 1e3,
+        size(room as f64),
+    ))
 }
 
 /// A data-generation phase's clock and bar. With an interaction period the
@@ -474,6 +518,11 @@ impl Recorder {
         Ok(())
     }
 
+    /// Steps sent and not yet committed.
+    pub(super) fn in_flight(&self) -> usize {
+        self.in_flight
+    }
+
     /// Waits for the last step's commit; the threads end.
     pub(super) fn finish(mut self, memory: &mut ReplayMemory) -> Result<(), LearnError> {
         self.jobs = None;
@@ -642,5 +691,29 @@ mod tests {
             let want: Vec<f32> = bytes.iter().map(|&b| mdqn_frames::input_value(b)).collect();
             assert!(state == &want[..], "step {}", k + 1);
         }
+    }
+
+    #[test]
+    fn a_run_is_warned_when_its_other_steps_will_not_fit_on_the_disk() {
+        let p = std::path::Path::new("/runs/r/dataset.sqlite");
+        // 600 kB a step: 26 000 more steps need 15.6 GB.
+        assert_eq!(short_of_room(p, 600e3, 26_000, 16_000_000_000), None);
+        let w = short_of_room(p, 600e3, 26_000, 9_000_000_000).expect("short");
+        assert!(w.starts_with("/runs/r/dataset.sqlite: "), "{w}");
+        for says in [
+            "26000 steps",
+            "15.6 GB more",
+            "600 kB a step",
+            "9.0 GB free",
+        ] {
+            assert!(w.contains(says), "{says}: {w}");
+        }
+        let w = short_of_room(p, 750e3, 400, 20_000_000).expect("short");
+        assert!(w.contains("300 MB more") && w.contains("20 MB free"), "{w}");
+        assert_eq!(
+            short_of_room(p, 750e3, 0, 0),
+            None,
+            "nothing left to record"
+        );
     }
 }
