@@ -36,22 +36,7 @@ pub fn network_fs(path: &Path) -> Option<String> {
         }
     }
     let existing = abs.ancestors().find(|p| p.exists())?;
-    fs_name(fs_type(existing)?)
-}
-
-#[cfg(target_os = "linux")]
-fn fs_type(path: &Path) -> Option<i64> {
-    use std::os::unix::ffi::OsStrExt;
-    let c = std::ffi::CString::new(path.as_os_str().as_bytes()).ok()?;
-    // SAFETY: `c` is a NUL-terminated path and `st` a writable statfs.
-    let mut st: libc::statfs = unsafe { std::mem::zeroed() };
-    let r = unsafe { libc::statfs(c.as_ptr(), &mut st) };
-    (r == 0).then_some(st.f_type as i64)
-}
-
-#[cfg(not(target_os = "linux"))]
-fn fs_type(_: &Path) -> Option<i64> {
-    None
+    fs_name(mdqn_data::fs::fs_type(existing)?)
 }
 
 /// The network filesystems by their statfs magic (linux/magic.h and the
@@ -277,7 +262,7 @@ mod tests {
         }
         // The build's own directory is local here.
         if std::env::var_os(super::NETWORK_FS_ENV).is_none() {
-            let t = super::fs_type(std::path::Path::new(env!("CARGO_MANIFEST_DIR")));
+            let t = mdqn_data::fs::fs_type(std::path::Path::new(env!("CARGO_MANIFEST_DIR")));
             assert!(t.is_some());
         }
     }

@@ -276,9 +276,22 @@ pub fn train(args: TrainArgs) -> Result<()> {
         run.progress().episode,
         run.progress().phase
     );
-    let result = run.run(env.as_mut(), &|| {
-        stop.load(Ordering::SeqCst) || TERMINATED.load(Ordering::SeqCst)
-    });
+    let result = run
+        .run(env.as_mut(), &|| {
+            stop.load(Ordering::SeqCst) || TERMINATED.load(Ordering::SeqCst)
+        })
+        .map_err(|e| {
+            let full = e.is_disk_full();
+            let e = anyhow::Error::from(e);
+            if full {
+                e.context(
+                    "the disk is full; make room on it and run the same command again, \
+                     which continues from the last recorded step",
+                )
+            } else {
+                e
+            }
+        });
     let progress = run.progress();
     if let Some(s) = &scratch {
         // At exit, also after a failure: what was recorded is kept. (A run
@@ -291,6 +304,9 @@ pub fn train(args: TrainArgs) -> Result<()> {
         };
         drop(run);
         if let Err(e) = copied {
+            if let Err(stopped) = &result {
+                eprintln!("error: {}", crate::error_text(stopped));
+            }
             eprintln!("error: {}", crate::error_text(&e));
             bail!(
                 "the dataset could not be copied back; it is still in {}",
@@ -301,18 +317,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
     } else {
         drop(run);
     }
-    let figures = result.map_err(|e| {
-        let full = matches!(&e, mdqn_learn::LearnError::Data(d) if d.is_disk_full());
-        let e = anyhow::Error::from(e);
-        if full {
-            e.context(
-                "the disk is full; make room on it and run the same command again, \
-                 which continues from the last recorded step",
-            )
-        } else {
-            e
-        }
-    })?;
+    let figures = result?;
     for f in &figures {
         println!(
             "episode {:>3}: {:>5} steps, handshakes {:>4} ok {:>4} failed, reward {:>7.2}, ε {:.3}, {} updates, |TD| {:.4}/{:.4}, max Q {:.3}/{:.3}, {:.0}+{:.0} s",

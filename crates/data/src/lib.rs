@@ -12,6 +12,7 @@
 pub mod codec;
 pub mod dataset;
 pub mod deephri;
+pub mod fs;
 pub mod logs;
 pub mod replay;
 pub mod reward;

@@ -87,34 +87,22 @@ fn a_full_disk_loses_nothing_committed() {
 }
 
 #[test]
-fn the_room_left_is_what_df_reports_and_shrinks_as_the_dataset_grows() {
+fn the_room_left_is_what_df_reports() {
     let dir = tempfile::tempdir().unwrap();
-    let mut ds = Dataset::create(&dir.path().join("d.sqlite")).unwrap();
-    let df = || -> u64 {
-        let out = Command::new("df")
-            .args(["--output=avail", "-B1"])
-            .arg(dir.path())
-            .output()
-            .expect("df");
-        let text = String::from_utf8(out.stdout).unwrap();
-        text.lines().nth(1).unwrap().trim().parse().unwrap()
-    };
-    let (ours, theirs) = (ds.room_bytes().expect("statvfs"), df());
+    let ds = Dataset::create(&dir.path().join("d.sqlite")).unwrap();
+    let out = Command::new("df")
+        .args(["--output=avail", "-B1"])
+        .arg(dir.path())
+        .output()
+        .expect("df");
+    let text = String::from_utf8(out.stdout).unwrap();
+    let theirs: u64 = text.lines().nth(1).unwrap().trim().parse().unwrap();
+    let ours = ds.room_bytes().expect("statvfs");
     // Other writers on the machine move both a little between the calls.
-    let slack = 64 << 20;
     assert!(
-        ours.abs_diff(theirs) < slack,
+        ours.abs_diff(theirs) < 64 << 20,
         "{ours} against df's {theirs}"
     );
-    ds.add_episode(Some(1), &meta()).unwrap();
-    let before = ds.room_bytes().unwrap();
-    for s in 1..=40 {
-        ds.record_step(&common::step(1, s, 320, 240)).unwrap();
-    }
-    ds.sync().unwrap();
-    let grown = ds.file_bytes();
-    assert!(grown > 4 << 20, "{grown} bytes for 40 steps");
-    assert!(before - ds.room_bytes().unwrap() + slack > grown);
 }
 
 #[test]

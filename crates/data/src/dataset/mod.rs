@@ -189,14 +189,14 @@ pub enum DataError {
 }
 
 impl DataError {
-    /// Whether the disk (or the filesystem's quota) is full: room made,
-    /// the same writes can succeed.
+    /// Whether the disk is full (SQLite's SQLITE_FULL; a quota it reports
+    /// as a write error): room made, the same writes can succeed.
     pub fn is_disk_full(&self) -> bool {
         match self {
             DataError::Sqlite { source, .. } => {
                 source.sqlite_error_code() == Some(rusqlite::ErrorCode::DiskFull)
             }
-            DataError::Io { source, .. } => source.kind() == std::io::ErrorKind::StorageFull,
+            DataError::Io { source, .. } => crate::fs::is_full(source),
             DataError::Invalid { .. } => false,
         }
     }
@@ -960,30 +960,14 @@ impl Dataset {
     }
 
     /// Bytes an unprivileged writer may still add to the filesystem that
-    /// holds the dataset (`statvfs`: available blocks × fragment size);
-    /// `None` where the system does not say.
+    /// holds the dataset ([`crate::fs::available_bytes`]).
     pub fn room_bytes(&self) -> Option<u64> {
         let dir = match self.path.parent() {
             Some(p) if !p.as_os_str().is_empty() => p,
             _ => Path::new("."),
         };
-        available_bytes(dir)
+        crate::fs::available_bytes(dir)
     }
-}
-
-#[cfg(unix)]
-fn available_bytes(dir: &Path) -> Option<u64> {
-    use std::os::unix::ffi::OsStrExt;
-    let c = std::ffi::CString::new(dir.as_os_str().as_bytes()).ok()?;
-    // SAFETY: `c` is a NUL-terminated path and `st` a writable statvfs.
-    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
-    let r = unsafe { libc::statvfs(c.as_ptr(), &mut st) };
-    (r == 0).then(|| st.f_bavail as u64 * st.f_frsize as u64)
-}
-
-#[cfg(not(unix))]
-fn available_bytes(_: &Path) -> Option<u64> {
-    None
 }
 
 /// BLAKE3 of a frame's size, depth and pixels (each sample as two bytes,

@@ -28,3 +28,17 @@ pub enum LearnError {
         message: String,
     },
 }
+
+impl LearnError {
+    /// Whether a full disk stopped the run (its dataset or a checkpoint):
+    /// room made, the same command continues.
+    pub fn is_disk_full(&self) -> bool {
+        match self {
+            LearnError::Data(e) => e.is_disk_full(),
+            LearnError::Checkpoint(checkpoint::CheckpointError::Io { source, .. }) => {
+                mdqn_data::fs::is_full(source)
+            }
+            _ => false,
+        }
+    }
+}

@@ -87,21 +87,20 @@ pub(super) fn short_of_room(
     if need <= room as f64 {
         return None;
     }
-    let size = |b: f64| {
-        if b >= 1e9 {
-            format!("{:.1} GB", b / 1e9)
-        } else {
-            format!("{:.0} MB", b / 1e6)
-        }
+    let size = |b: f64| match b {
+        b if b >= 1e9 => format!("{:.1} GB", b / 1e9),
+        b if b >= 1e6 => format!("{:.0} MB", b / 1e6),
+        b => format!("{:.0} kB", (b / 1e3).ceil()),
     };
     Some(format!(
-        "{}: the run's other {steps_left} steps need up to {} more ({:.0} kB a step, as \
-         recorded so far), and its disk has {} free. Make room on it: a full disk stops the \
-         run with an error, keeping every step recorded before it",
+        "{}: the run's remaining {steps_left} steps need up to {} more for the dataset alone \
+         ({} a step, as recorded so far), and its disk has {} free. Free at least {} more: a \
+         full disk stops the run with an error, keeping every step recorded before it",
         path.display(),
         size(need),
-        per_step / 1e3,
+        size(per_step),
         size(room as f64),
+        size(need - room as f64),
     ))
 }
 
@@ -518,7 +517,7 @@ impl Recorder {
         Ok(())
     }
 
-    /// Steps sent and not yet committed.
+    /// Steps sent and not yet in the memory (some may be committed).
     pub(super) fn in_flight(&self) -> usize {
         self.in_flight
     }
@@ -705,11 +704,16 @@ mod tests {
             "15.6 GB more",
             "600 kB a step",
             "9.0 GB free",
+            "at least 6.6 GB more",
         ] {
             assert!(w.contains(says), "{says}: {w}");
         }
         let w = short_of_room(p, 750e3, 400, 20_000_000).expect("short");
-        assert!(w.contains("300 MB more") && w.contains("20 MB free"), "{w}");
+        for says in ["300 MB more", "20 MB free", "at least 280 MB more"] {
+            assert!(w.contains(says), "{says}: {w}");
+        }
+        let w = short_of_room(p, 750e3, 1, 100).expect("short");
+        assert!(w.contains("750 kB more") && w.contains("1 kB free"), "{w}");
         assert_eq!(
             short_of_room(p, 750e3, 0, 0),
             None,
