@@ -610,29 +610,29 @@ impl ReplayMemory {
             Camera::Gray => (&self.gray, |e| e.gray),
             Camera::Depth => (&self.depth, |e| e.depth),
         };
-        for (i, &p) in positions.iter().enumerate() {
+        for &p in positions {
             let s = &self.steps[p];
             let term = self.terminal(p);
-            if !has(s) {
+            if !has(s) || (with_next && !term && !has(&self.steps[p + 1])) {
                 return None;
-            }
-            store.to_unit(
-                s.slot,
-                &mut b.states[i * STATE_BYTES..(i + 1) * STATE_BYTES],
-            );
-            if with_next && !term {
-                let next = &self.steps[p + 1];
-                if !has(next) {
-                    return None;
-                }
-                store.to_unit(
-                    next.slot,
-                    &mut b.next_states[i * STATE_BYTES..(i + 1) * STATE_BYTES],
-                );
             }
             b.actions.push(s.action as usize);
             b.rewards.push(s.reward);
             b.terminal.push(term);
+        }
+        // Decoded in parallel: one thread decoding a minibatch's 25–50
+        // states would fall behind the update on a machine of many cores.
+        use rayon::prelude::*;
+        b.states
+            .par_chunks_mut(STATE_BYTES)
+            .zip(positions.par_iter())
+            .for_each(|(out, &p)| store.to_unit(self.steps[p].slot, out));
+        if with_next {
+            b.next_states
+                .par_chunks_mut(STATE_BYTES)
+                .zip(positions.par_iter())
+                .filter(|(_, &p)| !self.terminal(p))
+                .for_each(|(out, &p)| store.to_unit(self.steps[p + 1].slot, out));
         }
         Some(b)
     }

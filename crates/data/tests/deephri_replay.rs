@@ -454,6 +454,15 @@ fn a_compressed_memory_holds_and_batches_exactly_what_a_raw_one_does() {
                 packed.batch_without_next(&positions, cam),
                 raw.batch_without_next(&positions, cam)
             );
+            // Its states are decoded in parallel, into their own places.
+            let one = rayon::ThreadPoolBuilder::new()
+                .num_threads(1)
+                .build()
+                .unwrap();
+            assert_eq!(
+                one.install(|| packed.batch(&positions, cam)),
+                packed.batch(&positions, cam)
+            );
         }
         // Frames of a camera scene: several times smaller, and within what
         // a sweep plans for a compressed state (two per transition).

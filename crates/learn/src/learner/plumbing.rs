@@ -563,11 +563,15 @@ pub fn target_max_q(
     pipelined(
         chunks,
         |chunk| {
+            use rayon::prelude::*;
             let mut t = Tensor::for_overwrite(&[chunk.len(), FRAMES, SIDE, SIDE]);
-            for (&p, out) in chunk.iter().zip(t.data_mut().chunks_mut(STATE_BYTES)) {
-                let present = memory.state_input(p, cam, out);
-                debug_assert!(present, "filtered above");
-            }
+            t.data_mut()
+                .par_chunks_mut(STATE_BYTES)
+                .zip(chunk.par_iter())
+                .for_each(|(out, &p)| {
+                    let present = memory.state_input(p, cam, out);
+                    debug_assert!(present, "filtered above");
+                });
             t
         },
         |chunk, t| -> Result<bool, LearnError> {
