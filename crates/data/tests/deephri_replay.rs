@@ -454,15 +454,32 @@ fn a_compressed_memory_holds_and_batches_exactly_what_a_raw_one_does() {
                 packed.batch_without_next(&positions, cam),
                 raw.batch_without_next(&positions, cam)
             );
-            // Its states are decoded in parallel, into their own places.
-            let one = rayon::ThreadPoolBuilder::new()
-                .num_threads(1)
+            // Decoded in parallel, each state into its own place: the
+            // stored bytes through `input_value`, zeros after a terminal.
+            let four = rayon::ThreadPoolBuilder::new()
+                .num_threads(4)
                 .build()
                 .unwrap();
-            assert_eq!(
-                one.install(|| packed.batch(&positions, cam)),
-                packed.batch(&positions, cam)
-            );
+            let b = four.install(|| packed.batch(&positions, cam)).unwrap();
+            let unit = |p: usize| -> Vec<f32> {
+                let bytes = packed.state(p, cam).unwrap();
+                bytes.iter().map(|&v| mdqn_frames::input_value(v)).collect()
+            };
+            for (i, &p) in positions.iter().enumerate() {
+                let at = i * STATE_BYTES..(i + 1) * STATE_BYTES;
+                assert!(b.states[at.clone()] == unit(p)[..], "state {p}");
+                let next = if packed.terminal(p) {
+                    vec![0.0; STATE_BYTES]
+                } else {
+                    unit(p + 1)
+                };
+                assert!(b.next_states[at] == next[..], "next state of {p}");
+            }
+            let recycled = vec![f32::NAN; positions.len() * STATE_BYTES];
+            let r = four
+                .install(|| packed.batch_without_next_into(&positions, cam, recycled))
+                .unwrap();
+            assert!(r.states == b.states && r.next_states.is_empty());
         }
         // Frames of a camera scene: several times smaller, and within what
         // a sweep plans for a compressed state (two per transition).

@@ -189,8 +189,9 @@ pub enum DataError {
 }
 
 impl DataError {
-    /// Whether the disk is full (SQLite's SQLITE_FULL; a quota it reports
-    /// as a write error): room made, the same writes can succeed.
+    /// Whether the disk is full (SQLite's SQLITE_FULL, or an I/O error
+    /// saying so): room made, the same writes can succeed. A quota that
+    /// SQLite hits is not recognised: it reports it as a plain write error.
     pub fn is_disk_full(&self) -> bool {
         match self {
             DataError::Sqlite { source, .. } => {

@@ -87,9 +87,11 @@ pub(super) fn short_of_room(
     if need <= room as f64 {
         return None;
     }
+    // Rounded up: the room to free is never understated.
     let size = |b: f64| match b {
-        b if b >= 1e9 => format!("{:.1} GB", b / 1e9),
-        b if b >= 1e6 => format!("{:.0} MB", b / 1e6),
+        b if b >= 1e9 => format!("{:.1} GB", (b / 1e8).ceil() / 10.0),
+        b if b >= 1e7 => format!("{:.0} MB", (b / 1e6).ceil()),
+        b if b >= 1e6 => format!("{:.1} MB", (b / 1e5).ceil() / 10.0),
         b => format!("{:.0} kB", (b / 1e3).ceil()),
     };
     Some(format!(
@@ -546,7 +548,8 @@ impl Drop for Recorder {
 /// once: the target networks are frozen until the next sync. A state without
 /// this camera has none (`None`), and a minibatch that needs it is not
 /// trained, as when the targets are computed in each update.
-/// The states are decoded one batch ahead, by a thread of their own.
+/// The states are assembled one batch ahead by a thread of their own,
+/// each batch's decoded in parallel on the worker threads.
 pub fn target_max_q(
     model: &mut Mdqn,
     memory: &ReplayMemory,
