@@ -621,7 +621,7 @@ impl ReplayMemory {
             b.terminal.push(term);
         }
         // Decoded in parallel: one thread decoding a minibatch's 25–50
-        // states would fall behind the update on a machine of many cores.
+        // states could fall behind the update on a machine of many cores.
         use rayon::prelude::*;
         b.states
             .par_chunks_mut(STATE_BYTES)
