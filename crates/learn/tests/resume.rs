@@ -251,6 +251,23 @@ fn an_episode_line_lost_to_a_stop_is_written_on_resumption() {
 }
 
 #[test]
+fn an_episode_line_cut_short_is_written_whole_on_resumption() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    assert!(finish(&run, &small(), None));
+    let log = run.join("episodes.jsonl");
+    let whole = std::fs::read_to_string(&log).unwrap();
+    // As if the disk filled while the last episode's line was written.
+    let (before, last) = whole.trim_end().rsplit_once('\n').unwrap();
+    let cut = format!("{before}\n{}", &last[..last.len() / 2]);
+    std::fs::write(&log, &cut).unwrap();
+    Run::open(&run, small()).unwrap();
+    assert_eq!(std::fs::read_to_string(&log).unwrap(), whole);
+    Run::open(&run, small()).unwrap();
+    assert_eq!(std::fs::read_to_string(&log).unwrap(), whole);
+}
+
+#[test]
 fn settings_are_checked_and_overridable() {
     let mut c = ExperimentConfig::default();
     assert_eq!(c.policy.epsilon_steps, 28_000);

@@ -19,6 +19,14 @@ pub enum LearnError {
     /// The engine refused.
     #[error(transparent)]
     Engine(#[from] mdqn_engine::EngineError),
+    /// A file of the run directory could not be read or written.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file or directory.
+        path: PathBuf,
+        /// What the system said.
+        source: std::io::Error,
+    },
     /// The run directory is not usable.
     #[error("{path}: {message}")]
     Run {
@@ -30,15 +38,46 @@ pub enum LearnError {
 }
 
 impl LearnError {
-    /// Whether a full disk stopped the run (its dataset or a checkpoint):
-    /// room made, the same command continues.
+    /// An I/O failure on `path` of the run directory.
+    pub fn io(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> LearnError + '_ {
+        move |source| LearnError::Io {
+            path: path.to_path_buf(),
+            source,
+        }
+    }
+
+    /// Whether a full disk stopped the run (its dataset, a checkpoint or
+    /// another file of the run directory): room made, the same command
+    /// continues.
     pub fn is_disk_full(&self) -> bool {
         match self {
             LearnError::Data(e) => e.is_disk_full(),
             LearnError::Checkpoint(checkpoint::CheckpointError::Io { source, .. }) => {
                 mdqn_data::fs::is_full(source)
             }
+            LearnError::Io { source, .. } => mdqn_data::fs::is_full(source),
             _ => false,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_run_file_on_a_full_disk_says_so() {
+        let full = LearnError::io(std::path::Path::new("/r/episodes.jsonl"))(std::io::Error::from(
+            std::io::ErrorKind::StorageFull,
+        ));
+        assert!(full.is_disk_full());
+        assert!(
+            full.to_string().starts_with("/r/episodes.jsonl: "),
+            "{full}"
+        );
+        let denied = LearnError::io(std::path::Path::new("/r/episodes.jsonl"))(
+            std::io::Error::from(std::io::ErrorKind::PermissionDenied),
+        );
+        assert!(!denied.is_disk_full());
     }
 }

@@ -87,22 +87,18 @@ pub(super) fn short_of_room(
     if need <= room as f64 {
         return None;
     }
-    // Rounded up: the room to free is never understated.
-    let size = |b: f64| match b {
-        b if b >= 1e9 => format!("{:.1} GB", (b / 1e8).ceil() / 10.0),
-        b if b >= 1e7 => format!("{:.0} MB", (b / 1e6).ceil()),
-        b if b >= 1e6 => format!("{:.1} MB", (b / 1e5).ceil() / 10.0),
-        b => format!("{:.0} kB", (b / 1e3).ceil()),
-    };
+    // What is needed rounded up, what is free down: the room to free is
+    // never understated.
+    use mdqn_data::fs::{size_text, Rounding::*};
     Some(format!(
         "{}: the run's remaining {steps_left} steps need up to {} more for the dataset alone \
          ({} a step, as recorded so far), and its disk has {} free. Free at least {} more: a \
          full disk stops the run with an error, keeping every step recorded before it",
         path.display(),
-        size(need),
-        size(per_step),
-        size(room as f64),
-        size(need - room as f64),
+        size_text(need, Up),
+        size_text(per_step, Up),
+        size_text(room as f64, Down),
+        size_text(need - room as f64, Up),
     ))
 }
 
@@ -720,7 +716,7 @@ mod tests {
             assert!(w.contains(says), "{says}: {w}");
         }
         let w = short_of_room(p, 750e3, 1, 100).expect("short");
-        assert!(w.contains("750 kB more") && w.contains("1 kB free"), "{w}");
+        assert!(w.contains("750 kB more") && w.contains("0 kB free"), "{w}");
         assert_eq!(
             short_of_room(p, 750e3, 0, 0),
             None,

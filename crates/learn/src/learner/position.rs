@@ -73,8 +73,8 @@ impl Run {
             path: path.to_path_buf(),
             message,
         };
-        std::fs::create_dir_all(RunDir::new(dir).checkpoints())
-            .map_err(|e| run_err(dir, e.to_string()))?;
+        let checkpoints = RunDir::new(dir).checkpoints();
+        std::fs::create_dir_all(&checkpoints).map_err(LearnError::io(&checkpoints))?;
         let lock = lock_run_dir(dir)?;
         stage().map_err(|m| run_err(dir, m))?;
         let cfg_path = dir.join(CONFIG_FILE);
@@ -109,7 +109,7 @@ impl Run {
                 "# The experiment of this run (written by mdqn train).\n{}",
                 cfg.to_toml()
             );
-            std::fs::write(&cfg_path, text).map_err(|e| run_err(&cfg_path, e.to_string()))?;
+            std::fs::write(&cfg_path, text).map_err(LearnError::io(&cfg_path))?;
         }
         let mut dataset = Dataset::open_or_create(dataset_path)?;
         dataset.set_durability(cfg.durability())?;
@@ -163,7 +163,7 @@ impl Run {
         };
         let events = if cfg.experiment.tensorboard {
             let tb = RunDir::new(dir).tensorboard();
-            Some(EventWriter::create(&tb).map_err(|e| run_err(&tb, e.to_string()))?)
+            Some(EventWriter::create(&tb).map_err(LearnError::io(&tb))?)
         } else {
             None
         };
@@ -411,7 +411,7 @@ pub(super) fn lock_run_dir(dir: &Path) -> Result<std::fs::File, LearnError> {
         .create(true)
         .truncate(false)
         .open(&path)
-        .map_err(|e| err(e.to_string()))?;
+        .map_err(LearnError::io(&path))?;
     match f.try_lock() {
         Ok(()) => {}
         Err(std::fs::TryLockError::WouldBlock) => {
@@ -438,7 +438,7 @@ pub(super) fn lock_run_dir(dir: &Path) -> Result<std::fs::File, LearnError> {
         .and_then(|_| f.rewind())
         .and_then(|_| writeln!(f, "{}", std::process::id()))
         .and_then(|_| f.flush())
-        .map_err(|e| err(e.to_string()))?;
+        .map_err(LearnError::io(&path))?;
     Ok(f)
 }
 

@@ -154,12 +154,7 @@ impl Run {
         let text = match std::fs::read_to_string(&path) {
             Ok(t) => t,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
-            Err(e) => {
-                return Err(LearnError::Run {
-                    path,
-                    message: e.to_string(),
-                })
-            }
+            Err(e) => return Err(LearnError::io(&path)(e)),
         };
         Ok(text
             .lines()
@@ -168,19 +163,25 @@ impl Run {
             .collect())
     }
 
+    /// Appends the episode's line, after dropping the end of a line cut
+    /// short before (a full disk), so that every line is whole.
     pub(super) fn log_episode(&self, figures: &EpisodeFigures) -> Result<(), LearnError> {
-        use std::io::Write;
+        use std::io::{Read, Write};
         let path = self.episode_log();
         let line = serde_json::to_string(figures).expect("serialisable");
-        std::fs::OpenOptions::new()
+        let mut f = std::fs::OpenOptions::new()
             .create(true)
+            .read(true)
             .append(true)
             .open(&path)
-            .and_then(|mut f| writeln!(f, "{line}"))
-            .map_err(|e| LearnError::Run {
-                path,
-                message: e.to_string(),
-            })
+            .map_err(LearnError::io(&path))?;
+        let mut text = Vec::new();
+        f.read_to_end(&mut text).map_err(LearnError::io(&path))?;
+        if text.last().is_some_and(|&b| b != b'\n') {
+            let whole = text.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
+            f.set_len(whole as u64).map_err(LearnError::io(&path))?;
+        }
+        writeln!(f, "{line}").map_err(LearnError::io(&path))
     }
 
     pub(super) fn fill_episode_counts(&self, f: &mut EpisodeFigures) -> Result<(), LearnError> {
