@@ -8,6 +8,9 @@
 //! older than the latest checkpoint (the process was killed without its
 //! exit copy), the run goes back to the checkpoint of the copy's last
 //! whole episode and redoes what came after, reaching the same weights.
+//! A run resumed on the same node whose dataset on scratch is newer than
+//! the copy (its exit copy failed, say for a full disk, or was killed)
+//! goes on from the dataset on scratch.
 
 use std::path::{Path, PathBuf};
 
@@ -125,11 +128,23 @@ impl Scratch {
     /// Brings the run directory's copy of the dataset to scratch and, where
     /// the latest checkpoint is ahead of that copy, goes back to the
     /// checkpoint of the copy's last whole episode. Runs under the run's
-    /// lock.
-    pub fn stage_in(&self) -> Result<()> {
+    /// lock. True where the dataset on scratch was newer and kept: it is
+    /// then to be copied back even if the run is done.
+    pub fn stage_in(&self) -> Result<bool> {
         std::fs::create_dir_all(&self.local)
             .with_context(|| format!("creating {}", self.local.display()))?;
         let here = self.dataset();
+        let copy = self.copy_in_run();
+        let begun = learner::latest_checkpoint(&self.run).exists();
+        if let Some((ahead, copied)) = newer_on_scratch(&here, &copy)?.filter(|_| begun) {
+            tracing::warn!(
+                "{} holds {ahead} recorded steps, more than the copy in {} ({copied}): the run \
+                 goes on from it",
+                here.display(),
+                self.run.display()
+            );
+            return Ok(true);
+        }
         for ext in ["", "-wal", "-shm"] {
             let f = PathBuf::from(format!("{}{ext}", here.display()));
             match std::fs::remove_file(&f) {
@@ -138,14 +153,13 @@ impl Scratch {
                 Err(e) => return Err(e).with_context(|| format!("removing {}", f.display())),
             }
         }
-        let copy = self.copy_in_run();
         if !copy.exists() {
-            return Ok(());
+            return Ok(false);
         }
         copy_file(&copy, &here)?;
         let note = self.run.join(COPY_NOTE);
         let Ok(text) = std::fs::read_to_string(&note) else {
-            return Ok(());
+            return Ok(false);
         };
         let at: Progress = serde_json::from_str(&text)
             .with_context(|| format!("{} is not a run's position", note.display()))?;
@@ -155,12 +169,12 @@ impl Scratch {
             _ => at.episode,
         };
         let Some(latest) = learner::progress_of(&self.run) else {
-            return Ok(());
+            return Ok(false);
         };
         let ahead = latest.episode > whole + 1
             || (latest.episode == whole + 1 && latest.phase != Phase::Generate);
         if !ahead {
-            return Ok(());
+            return Ok(false);
         }
         let back = mdqn_learn::RunDir::new(&self.run).episode_checkpoint(whole);
         let bytes = std::fs::read(&back).with_context(|| {
@@ -196,7 +210,7 @@ impl Scratch {
             latest.phase,
             back.display()
         );
-        Ok(())
+        Ok(false)
     }
 
     /// Copies the dataset back into the run directory (whole, then renamed
@@ -224,15 +238,80 @@ impl Scratch {
     }
 }
 
+/// The steps recorded on scratch and in the run directory's copy, where
+/// the dataset on scratch holds more and was written after the copy was
+/// made (this node's run stopped without its exit copy); `None` where the
+/// copy is to be staged in. (Kept only for a run that has begun: a new run
+/// in the same directory starts from nothing.) A dataset on scratch that cannot be read is
+/// left to be replaced by the copy, with a warning.
+fn newer_on_scratch(here: &Path, copy: &Path) -> Result<Option<(i64, i64)>> {
+    if !here.exists() {
+        return Ok(None);
+    }
+    let steps = |ds: Dataset| -> Result<i64, mdqn_data::DataError> {
+        Ok(ds.episodes()?.iter().map(|e| e.steps).sum())
+    };
+    let on_scratch = match Dataset::open(here).and_then(steps) {
+        Ok(n) => n,
+        Err(e) => {
+            tracing::warn!("{e}: replaced by the run directory's copy");
+            return Ok(None);
+        }
+    };
+    if !copy.exists() {
+        return Ok((on_scratch > 0).then_some((on_scratch, 0)));
+    }
+    let copied = Dataset::open_read_only(copy)
+        .and_then(steps)
+        .with_context(|| format!("reading the dataset's copy {}", copy.display()))?;
+    let written = |p: &Path| {
+        ["", "-wal"]
+            .iter()
+            .filter_map(|ext| std::fs::metadata(format!("{}{ext}", p.display())).ok())
+            .filter_map(|m| m.modified().ok())
+            .max()
+    };
+    let later = written(here) > written(copy);
+    Ok((on_scratch > copied && later).then_some((on_scratch, copied)))
+}
+
 /// Copies `from` to `to` through `to.part`, synced, then renamed: `to` is
-/// always a whole copy.
+/// always a whole copy. Refused before it starts where `to`'s disk has no
+/// room for a whole copy beside the old one; a copy that fails leaves no
+/// `.part` behind.
 fn copy_file(from: &Path, to: &Path) -> Result<()> {
+    use mdqn_data::fs::{size_text, Rounding};
     let part = PathBuf::from(format!("{}.part", to.display()));
-    std::fs::copy(from, &part)
-        .with_context(|| format!("copying {} to {}", from.display(), part.display()))?;
-    std::fs::File::open(&part)
-        .and_then(|f| f.sync_all())
-        .with_context(|| format!("syncing {}", part.display()))?;
+    match std::fs::remove_file(&part) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(e) => return Err(e).with_context(|| format!("removing {}", part.display())),
+    }
+    let len = std::fs::metadata(from)
+        .with_context(|| format!("reading {}", from.display()))?
+        .len();
+    let dir = to.parent().unwrap_or(Path::new("."));
+    if let Some(room) = mdqn_data::fs::available_bytes(dir).filter(|&r| r < len) {
+        bail!(
+            "{}: a copy of {} needs {} and its disk has {} free; make room there and run the \
+             same command again",
+            to.display(),
+            from.display(),
+            size_text(len as f64, Rounding::Up),
+            size_text(room as f64, Rounding::Down)
+        );
+    }
+    let copied = std::fs::copy(from, &part)
+        .with_context(|| format!("copying {} to {}", from.display(), part.display()))
+        .and_then(|_| {
+            std::fs::File::open(&part)
+                .and_then(|f| f.sync_all())
+                .with_context(|| format!("syncing {}", part.display()))
+        });
+    if let Err(e) = copied {
+        let _ = std::fs::remove_file(&part);
+        return Err(e);
+    }
     std::fs::rename(&part, to).with_context(|| format!("renaming {}", part.display()))?;
     if !to.exists() {
         bail!("{} vanished after its copy", to.display());

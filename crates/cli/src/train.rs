@@ -230,14 +230,23 @@ pub fn train(args: TrainArgs) -> Result<()> {
     // The environment first: a run is created only once it can start.
     let (mut env, stopper) = crate::environment::environment(&cfg)?;
     let scratch = crate::scratch::Scratch::for_run(&dir, args.scratch.as_deref())?;
+    // Whether the dataset on scratch is newer than the run directory's copy
+    // (it was when the run was opened, and no episode has ended since): then
+    // copied back at exit, done or not.
+    let scratch_ahead = Arc::new(AtomicBool::new(false));
     let opened = match &scratch {
         None => Run::open(&dir, cfg),
         Some(s) => {
-            let mut stage = || s.stage_in().map_err(|e| crate::error_text(&e));
+            let mut stage = || {
+                s.stage_in()
+                    .map(|kept| scratch_ahead.store(kept, Ordering::SeqCst))
+                    .map_err(|e| crate::error_text(&e))
+            };
             Run::open_with_dataset(&dir, cfg, &s.dataset(), &mut stage).map(|run| {
-                let (s, dir) = (s.clone(), dir.clone());
+                let (s, dir, ahead) = (s.clone(), dir.clone(), scratch_ahead.clone());
                 run.after_episode(Box::new(move |ds, at| {
                     s.copy_back(ds, at)
+                        .map(|()| ahead.store(false, Ordering::SeqCst))
                         .map_err(|e| mdqn_learn::LearnError::Run {
                             path: dir.clone(),
                             message: crate::error_text(&e),
@@ -295,9 +304,14 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let progress = run.progress();
     if let Some(s) = &scratch {
         // At exit, also after a failure: what was recorded is kept. (A run
-        // done was copied at the end of its last episode, or was done and
-        // unchanged when it was opened.)
-        let copied = if progress.phase == Phase::Done {
+        // that ended done was copied at the end of its last episode, or was
+        // done and unchanged when it was opened, unless its copy back had
+        // failed. A failure can come after the position says done: its
+        // last checkpoint, say.)
+        let copied = if result.is_ok()
+            && progress.phase == Phase::Done
+            && !scratch_ahead.load(Ordering::SeqCst)
+        {
             Ok(())
         } else {
             s.copy_back(run.dataset(), progress)

@@ -963,6 +963,108 @@ fn eval_makes_test_states_as_the_checkpoint_records() {
     );
 }
 
+/// Runs `script` in a mount namespace of its own and returns what it
+/// printed, asserting that it succeeded; `None` (a skip, unless
+/// MDQN_REQUIRE_MOUNTNS is set) where `probe` shows that this machine does
+/// not let a test make `what`.
+fn in_mount_namespace(probe: &str, script: &str, what: &str) -> Option<String> {
+    let run = |script: &str| {
+        Command::new("unshare")
+            .args(["-m", "--propagation", "private", "--", "sh", "-c", script])
+            .output()
+    };
+    match run(probe) {
+        Ok(o) if o.status.success() => {}
+        other => {
+            let why = match other {
+                Ok(o) => String::from_utf8_lossy(&o.stderr).to_string(),
+                Err(e) => e.to_string(),
+            };
+            assert!(
+                std::env::var_os("MDQN_REQUIRE_MOUNTNS").is_none(),
+                "MDQN_REQUIRE_MOUNTNS is set but {what} cannot be made: {why}"
+            );
+            eprintln!("skipped: {what} cannot be made here ({why})");
+            return None;
+        }
+    }
+    let out = run(script).unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(out.status.success(), "{text}");
+    Some(text)
+}
+
+#[test]
+fn a_full_disk_stops_train_with_what_to_do_and_the_same_command_goes_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let exe = env!("CARGO_BIN_EXE_mdqn");
+    let (small, scratch) = (dir.path().join("small"), dir.path().join("scratch"));
+    std::fs::create_dir_all(small.join("a")).unwrap();
+    std::fs::create_dir_all(small.join("b")).unwrap();
+    // A day of 40 steps records about 32 MB; a checkpoint is 15.5 MB.
+    let mut args = vec!["train".to_string()];
+    args.extend(support::tiny_experiment(1));
+    args[4] = "40".into();
+    args.extend(["--eval-seeds", "0"].map(String::from));
+    let train = format!("'{exe}' {}", args.join(" "));
+    // a: the dataset fills its disk (40 MiB: the first checkpoints fit).
+    // b: a run directory on a "network filesystem" whose checkpoints fit
+    // (64 MiB: four of them while the last episode's latest is replaced)
+    // but not the dataset's copy back from scratch.
+    let script = format!(
+        "set -e; cd '{small}'; for d in a b; do mount -t tmpfs -o size=40m tmpfs $d; done; \
+         mount -o remount,size=64m b; \
+         if {train} --run a/run >a.out 2>&1; then cat a.out; exit 9; fi; cat a.out; \
+         mount -o remount,size=300m a; {train} --run a/run; \
+         '{exe}' dataset verify a/run/dataset.sqlite; echo '---'; \
+         export MDQN_NETWORK_FS='{small}/b'; \
+         if {train} --scratch '{scratch}' --run b/run >b.out 2>&1; then cat b.out; exit 9; fi; \
+         cat b.out; ls '{scratch}'/*/dataset.sqlite; \
+         mount -o remount,size=300m b; {train} --scratch '{scratch}' --run b/run; \
+         '{exe}' dataset verify b/run/dataset.sqlite; ls '{scratch}'",
+        small = small.display(),
+        scratch = scratch.display(),
+    );
+    let probe = format!(
+        "mount -t tmpfs -o size=1m tmpfs '{d}' && mount -o remount,size=2m '{d}'",
+        d = small.join("a").display()
+    );
+    let Some(text) = in_mount_namespace(&probe, &script, "a small tmpfs") else {
+        return;
+    };
+    let (a, b) = text.split_once("---").unwrap();
+    for part in [
+        "the disk is full; make room on it and run the same command again, which continues \
+         from the last recorded step",
+        "a/run/",
+        "from episode 1 (Generate)",
+        "sound (40 steps",
+    ] {
+        assert!(a.contains(part), "{part:?} missing from\n{a}");
+    }
+    for part in [
+        "b/run/dataset.sqlite: a copy of",
+        "MB free; make room there and run the same command again",
+        "the dataset could not be copied back; it is still in",
+        "holds 40 recorded steps, more than the copy in",
+        "(0): the run goes on from it",
+        "copied the dataset back",
+        "sound (40 steps",
+    ] {
+        assert!(b.contains(part), "{part:?} missing from\n{b}");
+    }
+    // Once, at the end of the episode the resumed run finished.
+    assert_eq!(b.matches("copied the dataset back").count(), 1, "{b}");
+    assert!(
+        std::fs::read_dir(&scratch).unwrap().next().is_none(),
+        "scratch kept after the copy back"
+    );
+}
+
 #[test]
 fn a_run_on_read_only_storage_can_be_read_and_reported_elsewhere() {
     let dir = tempfile::tempdir().unwrap();
@@ -992,38 +1094,14 @@ fn a_run_on_read_only_storage_can_be_read_and_reported_elsewhere() {
         ckpt = ckpt.display(),
         elsewhere = elsewhere.display(),
     );
-    let in_namespace = |script: &str| {
-        Command::new("unshare")
-            .args(["-m", "--propagation", "private", "--", "sh", "-c", script])
-            .output()
-    };
     // Whether this machine lets a test make a read-only mount at all.
     let probe = format!(
         "mount --bind '{d}' '{d}' && mount -o remount,bind,ro '{d}'",
         d = logged.display()
     );
-    match in_namespace(&probe) {
-        Ok(o) if o.status.success() => {}
-        other => {
-            let why = match other {
-                Ok(o) => String::from_utf8_lossy(&o.stderr).to_string(),
-                Err(e) => e.to_string(),
-            };
-            assert!(
-                std::env::var_os("MDQN_REQUIRE_MOUNTNS").is_none(),
-                "MDQN_REQUIRE_MOUNTNS is set but no read-only mount can be made: {why}"
-            );
-            eprintln!("skipped: no read-only mount can be made here ({why})");
-            return;
-        }
-    }
-    let out = in_namespace(&script).unwrap();
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert!(out.status.success(), "{text}");
+    let Some(text) = in_mount_namespace(&probe, &script, "a read-only mount") else {
+        return;
+    };
     for part in [
         "1 episodes, 8 steps",
         "sound (8 steps",
