@@ -401,3 +401,83 @@ fn a_run_on_a_network_filesystem_keeps_its_dataset_on_scratch_and_resumes_from_t
     let info = support::dataset_info(&run);
     assert_eq!(info["episodes"].as_array().map(Vec::len), Some(4), "{info}");
 }
+
+/// Steps a dataset holds, read beside the process writing it (WAL).
+fn steps_in(dataset: &Path) -> i64 {
+    let db =
+        rusqlite::Connection::open_with_flags(dataset, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY);
+    db.and_then(|db| db.query_row("SELECT COUNT(*) FROM steps", [], |r| r.get(0)))
+        .unwrap_or(0)
+}
+
+#[test]
+fn a_run_killed_on_a_network_filesystem_goes_on_from_scratch_on_the_same_node() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut args = tiny(3);
+    args[3] = "40".into();
+    let straight = dir.path().join("local");
+    run_ok(
+        mdqn()
+            .arg("train")
+            .args(&args)
+            .args(["--eval-seeds", "0", "--run"])
+            .arg(&straight),
+    );
+    let nfs = dir.path().join("nfs");
+    let (run, scratch) = (nfs.join("run"), dir.path().join("scratch"));
+    let train = || -> Command {
+        let mut c = mdqn();
+        c.env("MDQN_NETWORK_FS", &nfs)
+            .arg("train")
+            .args(&args)
+            .args(["--eval-seeds", "0", "--scratch"])
+            .arg(&scratch)
+            .arg("--run")
+            .arg(&run)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        c
+    };
+    // Killed hard (no exit copy) once the second day has recorded steps
+    // past the copy made at the end of the first.
+    let mut child = train().spawn().unwrap();
+    assert!(
+        wait_for(&run.join("dataset.copy.json"), &mut child),
+        "the run ended before its first copy back"
+    );
+    let local = std::fs::read_dir(&scratch)
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path()
+        .join("dataset.sqlite");
+    let t0 = Instant::now();
+    while steps_in(&local) <= 40 {
+        assert!(child.try_wait().unwrap().is_none(), "the run ended first");
+        assert!(t0.elapsed() < Duration::from_secs(600), "no second day");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(steps_in(&run.join("dataset.sqlite")) < steps_in(&local));
+    let out = train().output().unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(out.status.success(), "{text}");
+    assert!(text.contains("the run goes on from it"), "{text}");
+    assert!(
+        !text.contains("resuming from"),
+        "went back to a copy:\n{text}"
+    );
+    assert!(
+        tensors(&run) == tensors(&straight),
+        "weights differ after a kill resumed from scratch:\n{text}"
+    );
+    let info = support::dataset_info(&run);
+    assert_eq!(info["episodes"].as_array().map(Vec::len), Some(3), "{info}");
+    assert!(!scratch.read_dir().unwrap().any(|_| true), "scratch kept");
+}
