@@ -8,9 +8,11 @@
 //! older than the latest checkpoint (the process was killed without its
 //! exit copy), the run goes back to the checkpoint of the copy's last
 //! whole episode and redoes what came after, reaching the same weights.
-//! A run resumed on the same node whose dataset on scratch is newer than
-//! the copy (its exit copy failed, say for a full disk, or was killed)
-//! goes on from the dataset on scratch.
+//! A run killed before its first copy starts again. Where the
+//! exit copy itself failed (a full disk), the dataset stays on scratch with
+//! a note naming the checkpoint it goes with, and the next start on the
+//! same node (with the same `--scratch`) goes on from it while that
+//! checkpoint is still the run's latest.
 
 use std::path::{Path, PathBuf};
 
@@ -23,6 +25,10 @@ use mdqn_model::checkpoint;
 /// tests, and for filesystems statfs does not name: a FUSE mount of a
 /// cluster filesystem says only "fuse").
 pub const NETWORK_FS_ENV: &str = "MDQN_NETWORK_FS";
+
+/// In this run's scratch directory, beside a dataset whose copy back
+/// failed: the FNV-1a of the latest checkpoint it goes with (hex).
+const AHEAD_NOTE: &str = "dataset.ahead";
 
 /// Beside the copied dataset in the run directory: the run's position when
 /// the copy was made (JSON of [`Progress`]).
@@ -103,7 +109,10 @@ impl Scratch {
             .chars()
             .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
             .collect();
-        let local = base.join(format!("mdqn-{name}-{:016x}", fnv1a(&abs)));
+        let local = base.join(format!(
+            "mdqn-{name}-{:016x}",
+            fnv1a(abs.as_os_str().as_encoded_bytes())
+        ));
         tracing::info!(
             "{} is on {fs}, where SQLite's locks are not reliable: the dataset is written to {} \
              ({from}) and copied back at the end of each episode and at exit",
@@ -134,26 +143,46 @@ impl Scratch {
         std::fs::create_dir_all(&self.local)
             .with_context(|| format!("creating {}", self.local.display()))?;
         let here = self.dataset();
-        let copy = self.copy_in_run();
-        let begun = learner::latest_checkpoint(&self.run).exists();
-        if let Some((ahead, copied)) = newer_on_scratch(&here, &copy)?.filter(|_| begun) {
+        let latest = learner::latest_checkpoint(&self.run);
+        if self.ahead_of_copy(&latest)? {
             tracing::warn!(
-                "{} holds {ahead} recorded steps, more than the copy in {} ({copied}): the run \
-                 goes on from it",
+                "{}: its copy back into {} failed when the run last stopped; the run goes on \
+                 from it",
                 here.display(),
                 self.run.display()
             );
             return Ok(true);
         }
-        for ext in ["", "-wal", "-shm"] {
-            let f = PathBuf::from(format!("{}{ext}", here.display()));
+        for f in [
+            AHEAD_NOTE,
+            "dataset.sqlite",
+            "dataset.sqlite-wal",
+            "dataset.sqlite-shm",
+        ] {
+            let f = self.local.join(f);
             match std::fs::remove_file(&f) {
                 Ok(()) => {}
                 Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
                 Err(e) => return Err(e).with_context(|| format!("removing {}", f.display())),
             }
         }
+        let copy = self.copy_in_run();
         if !copy.exists() {
+            // Killed before its first copy back (none was ever noted): it
+            // starts again. (A copy noted and gone is the open's error.)
+            if latest.exists() && !self.run.join(COPY_NOTE).exists() {
+                std::fs::remove_file(&latest)
+                    .with_context(|| format!("removing {}", latest.display()))?;
+                let log = self.run.join(learner::EPISODE_LOG);
+                if log.exists() {
+                    checkpoint::write_atomic(&log, b"")?;
+                }
+                tracing::warn!(
+                    "{}: the process was killed before the dataset's first copy back, so \
+                     nothing of the run was kept: it starts again",
+                    self.run.display()
+                );
+            }
             return Ok(false);
         }
         copy_file(&copy, &here)?;
@@ -176,18 +205,30 @@ impl Scratch {
         if !ahead {
             return Ok(false);
         }
+        self.go_back_to(
+            whole,
+            &format!("the dataset's last copy ends with episode {whole}"),
+        )?;
+        Ok(false)
+    }
+
+    /// Makes the checkpoint of episode `whole` the latest, and keeps the log
+    /// of episodes up to it: the later ones are redone (`why`: what the
+    /// run directory's copy holds).
+    fn go_back_to(&self, whole: u64, why: &str) -> Result<()> {
+        let latest = learner::progress_of(&self.run);
+        let at = latest.map_or_else(
+            || "unreadable".to_string(),
+            |l| format!("at episode {} ({:?})", l.episode, l.phase),
+        );
         let back = mdqn_learn::RunDir::new(&self.run).episode_checkpoint(whole);
         let bytes = std::fs::read(&back).with_context(|| {
             format!(
-                "the dataset's last copy holds episodes 1 to {whole}, the latest checkpoint is at \
-                 episode {} ({:?}), and {} cannot be read",
-                latest.episode,
-                latest.phase,
+                "{why}, the latest checkpoint is {at}, and {} cannot be read",
                 back.display()
             )
         })?;
         checkpoint::write_atomic(&learner::latest_checkpoint(&self.run), &bytes)?;
-        // The log keeps the episodes of the copy; the later ones are redone.
         let log = self.run.join(learner::EPISODE_LOG);
         if let Ok(text) = std::fs::read_to_string(&log) {
             let kept: String = text
@@ -203,14 +244,39 @@ impl Scratch {
             checkpoint::write_atomic(&log, kept.as_bytes())?;
         }
         tracing::warn!(
-            "{}: the dataset's last copy ends with episode {whole} but the latest checkpoint was at \
-             episode {} ({:?}) (the process was killed before its exit copy): resuming from {}",
+            "{}: {why} but the latest checkpoint was {at} (the process was killed before its \
+             exit copy): resuming from {}",
             self.run.display(),
-            latest.episode,
-            latest.phase,
             back.display()
         );
-        Ok(false)
+        Ok(())
+    }
+
+    /// Whether the dataset here is the one to go on from: its copy back
+    /// failed, and the latest checkpoint is still the one it goes with.
+    fn ahead_of_copy(&self, latest: &Path) -> Result<bool> {
+        let Ok(noted) = std::fs::read_to_string(self.local.join(AHEAD_NOTE)) else {
+            return Ok(false);
+        };
+        if !self.dataset().exists() {
+            return Ok(false);
+        }
+        let Ok(bytes) = std::fs::read(latest) else {
+            return Ok(false);
+        };
+        Ok(noted.trim() == format!("{:016x}", fnv1a(&bytes)))
+    }
+
+    /// Notes that the dataset here could not be copied back, naming the
+    /// latest checkpoint it goes with, so that the next start on this node
+    /// goes on from it.
+    pub fn note_ahead(&self) -> Result<()> {
+        let latest = learner::latest_checkpoint(&self.run);
+        let bytes =
+            std::fs::read(&latest).with_context(|| format!("reading {}", latest.display()))?;
+        let note = format!("{:016x}\n", fnv1a(&bytes));
+        checkpoint::write_atomic(&self.local.join(AHEAD_NOTE), note.as_bytes())?;
+        Ok(())
     }
 
     /// Copies the dataset back into the run directory (whole, then renamed
@@ -236,43 +302,6 @@ impl Scratch {
             tracing::warn!("could not remove {}: {e}", self.local.display());
         }
     }
-}
-
-/// The steps recorded on scratch and in the run directory's copy, where
-/// the dataset on scratch holds more and was written after the copy was
-/// made (this node's run stopped without its exit copy); `None` where the
-/// copy is to be staged in. (Kept only for a run that has begun: a new run
-/// in the same directory starts from nothing.) A dataset on scratch that cannot be read is
-/// left to be replaced by the copy, with a warning.
-fn newer_on_scratch(here: &Path, copy: &Path) -> Result<Option<(i64, i64)>> {
-    if !here.exists() {
-        return Ok(None);
-    }
-    let steps = |ds: Dataset| -> Result<i64, mdqn_data::DataError> {
-        Ok(ds.episodes()?.iter().map(|e| e.steps).sum())
-    };
-    let on_scratch = match Dataset::open(here).and_then(steps) {
-        Ok(n) => n,
-        Err(e) => {
-            tracing::warn!("{e}: replaced by the run directory's copy");
-            return Ok(None);
-        }
-    };
-    if !copy.exists() {
-        return Ok((on_scratch > 0).then_some((on_scratch, 0)));
-    }
-    let copied = Dataset::open_read_only(copy)
-        .and_then(steps)
-        .with_context(|| format!("reading the dataset's copy {}", copy.display()))?;
-    let written = |p: &Path| {
-        ["", "-wal"]
-            .iter()
-            .filter_map(|ext| std::fs::metadata(format!("{}{ext}", p.display())).ok())
-            .filter_map(|m| m.modified().ok())
-            .max()
-    };
-    let later = written(here) > written(copy);
-    Ok((on_scratch > copied && later).then_some((on_scratch, copied)))
 }
 
 /// Copies `from` to `to` through `to.part`, synced, then renamed: `to` is
@@ -319,14 +348,12 @@ fn copy_file(from: &Path, to: &Path) -> Result<()> {
     Ok(())
 }
 
-/// FNV-1a of a path: a short, stable name for a run's scratch directory.
-fn fnv1a(p: &Path) -> u64 {
-    p.as_os_str()
-        .as_encoded_bytes()
-        .iter()
-        .fold(0xcbf2_9ce4_8422_2325, |h, &b| {
-            (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
-        })
+/// FNV-1a: a short, stable name for a run's scratch directory, and a
+/// checkpoint's fingerprint.
+fn fnv1a(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| {
+        (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+    })
 }
 
 #[cfg(test)]

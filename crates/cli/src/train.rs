@@ -222,6 +222,20 @@ fn run_config(args: &TrainArgs, dir: &std::path::Path) -> Result<ExperimentConfi
     .into())
 }
 
+/// A run's error, with what to do where a full disk caused it.
+fn with_disk_full_hint(e: mdqn_learn::LearnError) -> anyhow::Error {
+    let full = e.is_disk_full();
+    let e = anyhow::Error::from(e);
+    if full {
+        e.context(
+            "the disk is full; make room on it and run the same command again, which continues \
+             from the last recorded step",
+        )
+    } else {
+        e
+    }
+}
+
 /// Runs (or resumes) an experiment; Ctrl-C or SIGTERM stops it cleanly
 /// between steps.
 pub fn train(args: TrainArgs) -> Result<()> {
@@ -231,7 +245,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let (mut env, stopper) = crate::environment::environment(&cfg)?;
     let scratch = crate::scratch::Scratch::for_run(&dir, args.scratch.as_deref())?;
     // Whether the dataset on scratch is newer than the run directory's copy
-    // (it was when the run was opened, and no episode has ended since): then
+    // (its copy back had failed, and no episode has ended since): then
     // copied back at exit, done or not.
     let scratch_ahead = Arc::new(AtomicBool::new(false));
     let opened = match &scratch {
@@ -255,7 +269,9 @@ pub fn train(args: TrainArgs) -> Result<()> {
             })
         }
     };
-    let mut run = opened.with_context(|| format!("opening the run in {}", dir.display()))?;
+    let mut run = opened
+        .map_err(with_disk_full_hint)
+        .with_context(|| format!("opening the run in {}", dir.display()))?;
     let cfg = ExperimentConfig::from_recorded_file(&dir.join(mdqn_learn::learner::CONFIG_FILE))?;
     catch_sigterm();
     let stop = Arc::new(AtomicBool::new(false));
@@ -289,18 +305,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         .run(env.as_mut(), &|| {
             stop.load(Ordering::SeqCst) || TERMINATED.load(Ordering::SeqCst)
         })
-        .map_err(|e| {
-            let full = e.is_disk_full();
-            let e = anyhow::Error::from(e);
-            if full {
-                e.context(
-                    "the disk is full; make room on it and run the same command again, \
-                     which continues from the last recorded step",
-                )
-            } else {
-                e
-            }
-        });
+        .map_err(with_disk_full_hint);
     let progress = run.progress();
     if let Some(s) = &scratch {
         // At exit, also after a failure: what was recorded is kept. (A run
@@ -318,13 +323,27 @@ pub fn train(args: TrainArgs) -> Result<()> {
         };
         drop(run);
         if let Err(e) = copied {
-            if let Err(stopped) = &result {
-                eprintln!("error: {}", crate::error_text(stopped));
+            let copy_error = crate::error_text(&e);
+            match &result {
+                // The episode's copy back that stopped the run, again.
+                Err(stopped) if crate::error_text(stopped).contains(&copy_error) => {}
+                Err(stopped) => eprintln!("error: {}", crate::error_text(stopped)),
+                Ok(_) => {}
             }
-            eprintln!("error: {}", crate::error_text(&e));
+            eprintln!("error: {copy_error}");
+            let noted = s.note_ahead();
+            if let Err(e) = &noted {
+                eprintln!("error: {}", crate::error_text(e));
+            }
             bail!(
-                "the dataset could not be copied back; it is still in {}",
-                s.dataset().display()
+                "the dataset could not be copied back; it is still in {}{}",
+                s.dataset().display(),
+                if noted.is_ok() {
+                    ", and the same command on this node (with the same scratch directory) goes \
+                     on from it; elsewhere the run goes back to the copy in the run directory"
+                } else {
+                    ""
+                }
             );
         }
         s.remove();

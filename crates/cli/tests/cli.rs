@@ -1011,20 +1011,22 @@ fn a_full_disk_stops_train_with_what_to_do_and_the_same_command_goes_on() {
     args[4] = "40".into();
     args.extend(["--eval-seeds", "0"].map(String::from));
     let train = format!("'{exe}' {}", args.join(" "));
+    args[2] = "2".into();
+    let train2 = format!("'{exe}' {}", args.join(" "));
     // a: the dataset fills its disk (40 MiB: the first checkpoints fit).
-    // b: a run directory on a "network filesystem" whose checkpoints fit
-    // (64 MiB: four of them while the last episode's latest is replaced)
-    // but not the dataset's copy back from scratch.
+    // b: two days on a "network filesystem" (120 MiB) that holds the first
+    // day's copy and five checkpoints (the last episode's, the latest and
+    // its replacement) but not the second day's copy beside the first.
     let script = format!(
         "set -e; cd '{small}'; for d in a b; do mount -t tmpfs -o size=40m tmpfs $d; done; \
-         mount -o remount,size=64m b; \
+         mount -o remount,size=120m b; \
          if {train} --run a/run >a.out 2>&1; then cat a.out; exit 9; fi; cat a.out; \
          mount -o remount,size=300m a; {train} --run a/run; \
          '{exe}' dataset verify a/run/dataset.sqlite; echo '---'; \
          export MDQN_NETWORK_FS='{small}/b'; \
-         if {train} --scratch '{scratch}' --run b/run >b.out 2>&1; then cat b.out; exit 9; fi; \
+         if {train2} --scratch '{scratch}' --run b/run >b.out 2>&1; then cat b.out; exit 9; fi; \
          cat b.out; ls '{scratch}'/*/dataset.sqlite; \
-         mount -o remount,size=300m b; {train} --scratch '{scratch}' --run b/run; \
+         mount -o remount,size=300m b; {train2} --scratch '{scratch}' --run b/run; \
          '{exe}' dataset verify b/run/dataset.sqlite; ls '{scratch}'",
         small = small.display(),
         scratch = scratch.display(),
@@ -1050,15 +1052,17 @@ fn a_full_disk_stops_train_with_what_to_do_and_the_same_command_goes_on() {
         "b/run/dataset.sqlite: a copy of",
         "MB free; make room there and run the same command again",
         "the dataset could not be copied back; it is still in",
-        "holds 40 recorded steps, more than the copy in",
-        "(0): the run goes on from it",
+        "and the same command on this node (with the same scratch directory) goes on from it",
+        "its copy back into b/run failed when the run last stopped; the run goes on from it",
         "copied the dataset back",
-        "sound (40 steps",
+        "sound (80 steps",
     ] {
         assert!(b.contains(part), "{part:?} missing from\n{b}");
     }
-    // Once, at the end of the episode the resumed run finished.
-    assert_eq!(b.matches("copied the dataset back").count(), 1, "{b}");
+    // The failed copy said once; copied at the end of the first day, then
+    // once by the resumed run, done, at its exit.
+    assert_eq!(b.matches("make room there and run").count(), 1, "{b}");
+    assert_eq!(b.matches("copied the dataset back").count(), 2, "{b}");
     assert!(
         std::fs::read_dir(&scratch).unwrap().next().is_none(),
         "scratch kept after the copy back"

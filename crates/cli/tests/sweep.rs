@@ -411,9 +411,9 @@ fn steps_in(dataset: &Path) -> i64 {
 }
 
 #[test]
-fn a_run_killed_on_a_network_filesystem_goes_on_from_scratch_on_the_same_node() {
+fn a_run_on_a_network_filesystem_killed_before_its_first_copy_starts_again() {
     let dir = tempfile::tempdir().unwrap();
-    let mut args = tiny(3);
+    let mut args = tiny(2);
     args[3] = "40".into();
     let straight = dir.path().join("local");
     run_ok(
@@ -438,29 +438,29 @@ fn a_run_killed_on_a_network_filesystem_goes_on_from_scratch_on_the_same_node() 
             .stderr(Stdio::piped());
         c
     };
-    // Killed hard (no exit copy) once the second day has recorded steps
-    // past the copy made at the end of the first.
+    // Killed hard once the first day has recorded steps on scratch, before
+    // anything was copied back.
     let mut child = train().spawn().unwrap();
-    assert!(
-        wait_for(&run.join("dataset.copy.json"), &mut child),
-        "the run ended before its first copy back"
-    );
-    let local = std::fs::read_dir(&scratch)
-        .unwrap()
-        .next()
-        .unwrap()
-        .unwrap()
-        .path()
-        .join("dataset.sqlite");
     let t0 = Instant::now();
-    while steps_in(&local) <= 40 {
+    let local = loop {
         assert!(child.try_wait().unwrap().is_none(), "the run ended first");
-        assert!(t0.elapsed() < Duration::from_secs(600), "no second day");
+        assert!(t0.elapsed() < Duration::from_secs(600), "no steps");
+        let found = std::fs::read_dir(&scratch).ok().and_then(|mut d| d.next());
+        if let Some(d) = found {
+            let ds = d.unwrap().path().join("dataset.sqlite");
+            if steps_in(&ds) >= 5 {
+                break ds;
+            }
+        }
         std::thread::sleep(Duration::from_millis(5));
-    }
+    };
     child.kill().unwrap();
     child.wait().unwrap();
-    assert!(steps_in(&run.join("dataset.sqlite")) < steps_in(&local));
+    assert!(
+        !run.join("dataset.sqlite").exists(),
+        "copied back before the kill"
+    );
+    assert!(steps_in(&local) >= 5);
     let out = train().output().unwrap();
     let text = format!(
         "{}{}",
@@ -468,16 +468,15 @@ fn a_run_killed_on_a_network_filesystem_goes_on_from_scratch_on_the_same_node() 
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(out.status.success(), "{text}");
-    assert!(text.contains("the run goes on from it"), "{text}");
     assert!(
-        !text.contains("resuming from"),
-        "went back to a copy:\n{text}"
+        text.contains("killed before the dataset's first copy back, so nothing of the run was kept: it starts again"),
+        "{text}"
     );
     assert!(
         tensors(&run) == tensors(&straight),
-        "weights differ after a kill resumed from scratch:\n{text}"
+        "weights differ after a kill before the first copy:\n{text}"
     );
     let info = support::dataset_info(&run);
-    assert_eq!(info["episodes"].as_array().map(Vec::len), Some(3), "{info}");
+    assert_eq!(info["episodes"].as_array().map(Vec::len), Some(2), "{info}");
     assert!(!scratch.read_dir().unwrap().any(|_| true), "scratch kept");
 }

@@ -265,6 +265,11 @@ fn an_episode_line_cut_short_is_written_whole_on_resumption() {
     assert_eq!(std::fs::read_to_string(&log).unwrap(), whole);
     Run::open(&run, small()).unwrap();
     assert_eq!(std::fs::read_to_string(&log).unwrap(), whole);
+    // Whole but for its newline: kept, and ended before the next line.
+    let (first, _) = whole.split_once('\n').unwrap();
+    std::fs::write(&log, first).unwrap();
+    Run::open(&run, small()).unwrap();
+    assert_eq!(std::fs::read_to_string(&log).unwrap(), whole);
 }
 
 #[test]

@@ -163,12 +163,14 @@ impl Run {
             .collect())
     }
 
-    /// Appends the episode's line, after dropping the end of a line cut
-    /// short before (a full disk), so that every line is whole.
+    /// Appends the episode's line in one write. A last line left without
+    /// its newline (a full disk, a kill) is ended where it is whole and
+    /// dropped where it was cut short, so that every line is whole.
     pub(super) fn log_episode(&self, figures: &EpisodeFigures) -> Result<(), LearnError> {
         use std::io::{Read, Write};
         let path = self.episode_log();
-        let line = serde_json::to_string(figures).expect("serialisable");
+        let mut line = serde_json::to_string(figures).expect("serialisable");
+        line.push('\n');
         let mut f = std::fs::OpenOptions::new()
             .create(true)
             .read(true)
@@ -178,10 +180,14 @@ impl Run {
         let mut text = Vec::new();
         f.read_to_end(&mut text).map_err(LearnError::io(&path))?;
         if text.last().is_some_and(|&b| b != b'\n') {
-            let whole = text.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
-            f.set_len(whole as u64).map_err(LearnError::io(&path))?;
+            let start = text.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
+            if serde_json::from_slice::<EpisodeFigures>(&text[start..]).is_ok() {
+                line.insert(0, '\n');
+            } else {
+                f.set_len(start as u64).map_err(LearnError::io(&path))?;
+            }
         }
-        writeln!(f, "{line}").map_err(LearnError::io(&path))
+        f.write_all(line.as_bytes()).map_err(LearnError::io(&path))
     }
 
     pub(super) fn fill_episode_counts(&self, f: &mut EpisodeFigures) -> Result<(), LearnError> {
