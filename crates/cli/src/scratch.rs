@@ -27,11 +27,11 @@ use mdqn_model::checkpoint;
 pub const NETWORK_FS_ENV: &str = "MDQN_NETWORK_FS";
 
 /// In this run's scratch directory, beside a dataset whose copy back
-/// failed: the FNV-1a of the latest checkpoint it goes with (hex).
+/// failed: the fingerprint of the run directory it goes with.
 const AHEAD_NOTE: &str = "dataset.ahead";
 
 /// Beside the copied dataset in the run directory: the run's position when
-/// the copy was made (JSON of [`Progress`]).
+/// the copy was made (JSON of [`Progress`], and a stamp of the copy).
 pub const COPY_NOTE: &str = "dataset.copy.json";
 
 /// The network filesystem `path` (or its nearest existing ancestor) lies
@@ -153,6 +153,27 @@ impl Scratch {
             );
             return Ok(true);
         }
+        let copy = self.copy_in_run();
+        let begun = learner::progress_of(&self.run);
+        // Killed before its first copy back, none ever noted, and still in
+        // its first episode: it starts again. (A run further on, say one
+        // whose dataset a sweep removed once it was done, is refused.)
+        let restart = !copy.exists()
+            && !self.run.join(COPY_NOTE).exists()
+            && begun.is_some_and(|p| p.episode == 1 && p.phase != Phase::Done);
+        if !copy.exists() && !restart {
+            if let Some(p) = begun.filter(|_| latest.exists()) {
+                bail!(
+                    "{}: is missing, but {} says the run has begun (episode {}, {:?}): its \
+                     recorded steps are the replay memory and cannot be made anew. Put the \
+                     dataset back, or start a new run in another directory",
+                    copy.display(),
+                    latest.display(),
+                    p.episode,
+                    p.phase
+                );
+            }
+        }
         for f in [
             AHEAD_NOTE,
             "dataset.sqlite",
@@ -166,23 +187,17 @@ impl Scratch {
                 Err(e) => return Err(e).with_context(|| format!("removing {}", f.display())),
             }
         }
-        let copy = self.copy_in_run();
+        if restart {
+            self.drop_episodes_after(0)?;
+            std::fs::remove_file(&latest)
+                .with_context(|| format!("removing {}", latest.display()))?;
+            tracing::warn!(
+                "{}: the process was killed in the first episode, before the dataset's first \
+                 copy back, so nothing of the run was kept: it starts again",
+                self.run.display()
+            );
+        }
         if !copy.exists() {
-            // Killed before its first copy back (none was ever noted): it
-            // starts again. (A copy noted and gone is the open's error.)
-            if latest.exists() && !self.run.join(COPY_NOTE).exists() {
-                std::fs::remove_file(&latest)
-                    .with_context(|| format!("removing {}", latest.display()))?;
-                let log = self.run.join(learner::EPISODE_LOG);
-                if log.exists() {
-                    checkpoint::write_atomic(&log, b"")?;
-                }
-                tracing::warn!(
-                    "{}: the process was killed before the dataset's first copy back, so \
-                     nothing of the run was kept: it starts again",
-                    self.run.display()
-                );
-            }
             return Ok(false);
         }
         copy_file(&copy, &here)?;
@@ -229,6 +244,28 @@ impl Scratch {
             )
         })?;
         checkpoint::write_atomic(&learner::latest_checkpoint(&self.run), &bytes)?;
+        self.drop_episodes_after(whole)?;
+        tracing::warn!(
+            "{}: {why} but the latest checkpoint was {at} (the process was killed before its \
+             exit copy): resuming from {}",
+            self.run.display(),
+            back.display()
+        );
+        Ok(())
+    }
+
+    /// Removes the checkpoints and log lines of the episodes after `whole`,
+    /// which are to be redone (an evaluation of the run's curve would
+    /// otherwise mix them in).
+    fn drop_episodes_after(&self, whole: u64) -> Result<()> {
+        let dir = mdqn_learn::RunDir::new(&self.run);
+        let listed = dir
+            .episode_checkpoints()
+            .with_context(|| format!("listing {}", dir.checkpoints().display()))?;
+        for (k, path) in listed.into_iter().filter(|&(k, _)| k > whole) {
+            std::fs::remove_file(&path)
+                .with_context(|| format!("removing episode {k}'s {}", path.display()))?;
+        }
         let log = self.run.join(learner::EPISODE_LOG);
         if let Ok(text) = std::fs::read_to_string(&log) {
             let kept: String = text
@@ -243,12 +280,6 @@ impl Scratch {
                 .collect();
             checkpoint::write_atomic(&log, kept.as_bytes())?;
         }
-        tracing::warn!(
-            "{}: {why} but the latest checkpoint was {at} (the process was killed before its \
-             exit copy): resuming from {}",
-            self.run.display(),
-            back.display()
-        );
         Ok(())
     }
 
@@ -261,10 +292,16 @@ impl Scratch {
         if !self.dataset().exists() {
             return Ok(false);
         }
-        let Ok(bytes) = std::fs::read(latest) else {
-            return Ok(false);
-        };
-        Ok(noted.trim() == format!("{:016x}", fnv1a(&bytes)))
+        Ok(noted.trim() == self.fingerprint(latest))
+    }
+
+    /// The run directory's state that a dataset on scratch goes with: the
+    /// latest checkpoint and the last copy's note (which names each copy
+    /// back apart), as FNV-1a; any process that saved or copied since
+    /// changes it.
+    fn fingerprint(&self, latest: &Path) -> String {
+        let of = |p: &Path| std::fs::read(p).map_or(0, |b| fnv1a(&b));
+        format!("{:016x} {:016x}", of(latest), of(&self.run.join(COPY_NOTE)))
     }
 
     /// Notes that the dataset here could not be copied back, naming the
@@ -272,9 +309,10 @@ impl Scratch {
     /// goes on from it.
     pub fn note_ahead(&self) -> Result<()> {
         let latest = learner::latest_checkpoint(&self.run);
-        let bytes =
-            std::fs::read(&latest).with_context(|| format!("reading {}", latest.display()))?;
-        let note = format!("{:016x}\n", fnv1a(&bytes));
+        if !latest.exists() {
+            bail!("{} is missing", latest.display());
+        }
+        let note = format!("{}\n", self.fingerprint(&latest));
         checkpoint::write_atomic(&self.local.join(AHEAD_NOTE), note.as_bytes())?;
         Ok(())
     }
@@ -285,8 +323,13 @@ impl Scratch {
         dataset.checkpoint_wal()?;
         let dest = self.copy_in_run();
         copy_file(dataset.path(), &dest)?;
-        let note = serde_json::to_string(&at).expect("serialisable");
-        checkpoint::write_atomic(&self.run.join(COPY_NOTE), note.as_bytes())?;
+        // The stamp tells this copy from any other at the same position.
+        let mut note = serde_json::to_value(at).expect("serialisable");
+        let stamp = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos());
+        note["copied"] = format!("{stamp} {}", std::process::id()).into();
+        checkpoint::write_atomic(&self.run.join(COPY_NOTE), note.to_string().as_bytes())?;
         tracing::info!(
             "copied the dataset back to {} (episode {}, {:?})",
             dest.display(),

@@ -342,7 +342,8 @@ pub fn train(args: TrainArgs) -> Result<()> {
                     ", and the same command on this node (with the same scratch directory) goes \
                      on from it; elsewhere the run goes back to the copy in the run directory"
                 } else {
-                    ""
+                    "; the next start replaces it with the run directory's copy: copy it away \
+                     first to keep it"
                 }
             );
         }

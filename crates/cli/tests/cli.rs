@@ -1018,16 +1018,18 @@ fn a_full_disk_stops_train_with_what_to_do_and_the_same_command_goes_on() {
     // day's copy and five checkpoints (the last episode's, the latest and
     // its replacement) but not the second day's copy beside the first.
     let script = format!(
-        "set -e; cd '{small}'; for d in a b; do mount -t tmpfs -o size=40m tmpfs $d; done; \
+        "set -e; exec 2>&1; cd '{small}'; for d in a b; do mount -t tmpfs -o size=40m tmpfs $d; done; \
          mount -o remount,size=120m b; \
          if {train} --run a/run >a.out 2>&1; then cat a.out; exit 9; fi; cat a.out; \
          mount -o remount,size=300m a; {train} --run a/run; \
          '{exe}' dataset verify a/run/dataset.sqlite; echo '---'; \
          export MDQN_NETWORK_FS='{small}/b'; \
          if {train2} --scratch '{scratch}' --run b/run >b.out 2>&1; then cat b.out; exit 9; fi; \
-         cat b.out; ls '{scratch}'/*/dataset.sqlite; \
+         cat b.out; ls '{scratch}'/*/dataset.sqlite; cp -a '{scratch}' '{scratch}.old'; \
          mount -o remount,size=300m b; {train2} --scratch '{scratch}' --run b/run; \
-         '{exe}' dataset verify b/run/dataset.sqlite; ls '{scratch}'",
+         '{exe}' dataset verify b/run/dataset.sqlite; ls '{scratch}'; echo '+++'; \
+         rm -rf '{scratch}'; mv '{scratch}.old' '{scratch}'; \
+         {train2} --scratch '{scratch}' --run b/run; '{exe}' dataset verify b/run/dataset.sqlite",
         small = small.display(),
         scratch = scratch.display(),
     );
@@ -1039,6 +1041,7 @@ fn a_full_disk_stops_train_with_what_to_do_and_the_same_command_goes_on() {
         return;
     };
     let (a, b) = text.split_once("---").unwrap();
+    let (b, stale) = b.split_once("+++").unwrap();
     for part in [
         "the disk is full; make room on it and run the same command again, which continues \
          from the last recorded step",
@@ -1059,6 +1062,11 @@ fn a_full_disk_stops_train_with_what_to_do_and_the_same_command_goes_on() {
     ] {
         assert!(b.contains(part), "{part:?} missing from\n{b}");
     }
+    // The first scratch back, with its note, after a later process copied
+    // back: the note no longer matches, so the run directory's copy wins.
+    assert!(!stale.contains("goes on from it"), "{stale}");
+    assert!(!stale.contains("copied the dataset back"), "{stale}");
+    assert!(stale.contains("sound (80 steps"), "{stale}");
     // The failed copy said once; copied at the end of the first day, then
     // once by the resumed run, done, at its exit.
     assert_eq!(b.matches("make room there and run").count(), 1, "{b}");

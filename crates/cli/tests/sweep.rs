@@ -469,7 +469,9 @@ fn a_run_on_a_network_filesystem_killed_before_its_first_copy_starts_again() {
     );
     assert!(out.status.success(), "{text}");
     assert!(
-        text.contains("killed before the dataset's first copy back, so nothing of the run was kept: it starts again"),
+        text.contains(
+            "before the dataset's first copy back, so nothing of the run was kept: it starts again"
+        ),
         "{text}"
     );
     assert!(
@@ -479,4 +481,19 @@ fn a_run_on_a_network_filesystem_killed_before_its_first_copy_starts_again() {
     let info = support::dataset_info(&run);
     assert_eq!(info["episodes"].as_array().map(Vec::len), Some(2), "{info}");
     assert!(!scratch.read_dir().unwrap().any(|_| true), "scratch kept");
+    // Done, its dataset removed as a sweep removes it: refused, not redone.
+    std::fs::remove_file(run.join("dataset.sqlite")).unwrap();
+    std::fs::remove_file(run.join("dataset.copy.json")).unwrap();
+    let out = train().output().unwrap();
+    let text = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{text}");
+    assert!(
+        text.contains("dataset.sqlite: is missing, but")
+            && text.contains("says the run has begun (episode 2, Done)"),
+        "{text}"
+    );
+    assert!(
+        tensors(&run) == tensors(&straight),
+        "a finished run was changed"
+    );
 }
