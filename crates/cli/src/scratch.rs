@@ -154,25 +154,34 @@ impl Scratch {
             return Ok(true);
         }
         let copy = self.copy_in_run();
+        let exists = |p: &Path| {
+            p.try_exists()
+                .with_context(|| format!("cannot tell whether {} exists", p.display()))
+        };
+        let (copied, noted) = (exists(&copy)?, exists(&self.run.join(COPY_NOTE))?);
         let begun = learner::progress_of(&self.run);
-        // Killed before its first copy back, none ever noted, and still in
-        // its first episode: it starts again. (A run further on, say one
-        // whose dataset a sweep removed once it was done, is refused.)
-        let restart = !copy.exists()
-            && !self.run.join(COPY_NOTE).exists()
-            && begun.is_some_and(|p| p.episode == 1 && p.phase != Phase::Done);
-        if !copy.exists() && !restart {
-            if let Some(p) = begun.filter(|_| latest.exists()) {
-                bail!(
-                    "{}: is missing, but {} says the run has begun (episode {}, {:?}): its \
-                     recorded steps are the replay memory and cannot be made anew. Put the \
-                     dataset back, or start a new run in another directory",
-                    copy.display(),
-                    latest.display(),
-                    p.episode,
-                    p.phase
-                );
-            }
+        // Killed before its first copy back was whole (none was ever noted),
+        // in its first episode or at the second's start: it starts again. (A
+        // run further on, say one whose dataset a sweep removed once it was
+        // done, is refused.)
+        let restart = !copied
+            && !noted
+            && begun.is_some_and(|p| {
+                (p.episode == 1 && p.phase != Phase::Done)
+                    || (p.episode == 2 && p.phase == Phase::Generate)
+            });
+        if !copied && !restart && exists(&latest)? {
+            let at = begun.map_or_else(
+                || "unreadable".to_string(),
+                |p| format!("episode {}, {:?}", p.episode, p.phase),
+            );
+            bail!(
+                "{}: is missing, but {} says the run has begun ({at}): its recorded steps are \
+                 the replay memory and cannot be made anew. Put the dataset back, or start a \
+                 new run in another directory",
+                copy.display(),
+                latest.display(),
+            );
         }
         for f in [
             AHEAD_NOTE,
@@ -192,29 +201,44 @@ impl Scratch {
             std::fs::remove_file(&latest)
                 .with_context(|| format!("removing {}", latest.display()))?;
             tracing::warn!(
-                "{}: the process was killed in the first episode, before the dataset's first \
-                 copy back, so nothing of the run was kept: it starts again",
+                "{}: the process was killed before the dataset's first copy back, so nothing \
+                 of the run was kept: it starts again",
                 self.run.display()
             );
         }
-        if !copy.exists() {
+        if !copied {
             return Ok(false);
         }
         copy_file(&copy, &here)?;
+        let Some(latest) = begun else {
+            return Ok(false);
+        };
+        // The episodes the copy holds whole: those before the last it has
+        // steps of, or up to the position noted with it, whichever is more.
+        // (The note comes after the copy's rename: a kill between leaves it
+        // behind the copy, never ahead.)
+        let last = Dataset::open_read_only(&here)
+            .and_then(|ds| ds.episodes())
+            .with_context(|| format!("reading the staged copy {}", here.display()))?
+            .iter()
+            .filter(|e| e.steps > 0)
+            .map(|e| e.id as u64)
+            .max()
+            .unwrap_or(0);
         let note = self.run.join(COPY_NOTE);
-        let Ok(text) = std::fs::read_to_string(&note) else {
-            return Ok(false);
+        let noted = match std::fs::read_to_string(&note) {
+            Ok(text) => {
+                let at: Progress = serde_json::from_str(&text)
+                    .with_context(|| format!("{} is not a run's position", note.display()))?;
+                match at.phase {
+                    Phase::Generate => at.episode - 1,
+                    _ => at.episode,
+                }
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => 0,
+            Err(e) => return Err(e).with_context(|| format!("reading {}", note.display())),
         };
-        let at: Progress = serde_json::from_str(&text)
-            .with_context(|| format!("{} is not a run's position", note.display()))?;
-        // The episodes whose steps the copy holds whole.
-        let whole = match at.phase {
-            Phase::Generate => at.episode - 1,
-            _ => at.episode,
-        };
-        let Some(latest) = learner::progress_of(&self.run) else {
-            return Ok(false);
-        };
+        let whole = noted.max(last.saturating_sub(1));
         let ahead = latest.episode > whole + 1
             || (latest.episode == whole + 1 && latest.phase != Phase::Generate);
         if !ahead {
@@ -222,7 +246,7 @@ impl Scratch {
         }
         self.go_back_to(
             whole,
-            &format!("the dataset's last copy ends with episode {whole}"),
+            &format!("the dataset's last copy holds episodes 1 to {whole} whole"),
         )?;
         Ok(false)
     }
@@ -243,8 +267,10 @@ impl Scratch {
                 back.display()
             )
         })?;
-        checkpoint::write_atomic(&learner::latest_checkpoint(&self.run), &bytes)?;
+        // The later episodes first: a stop between the two leaves a state
+        // from which the same step is taken again.
         self.drop_episodes_after(whole)?;
+        checkpoint::write_atomic(&learner::latest_checkpoint(&self.run), &bytes)?;
         tracing::warn!(
             "{}: {why} but the latest checkpoint was {at} (the process was killed before its \
              exit copy): resuming from {}",

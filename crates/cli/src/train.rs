@@ -321,6 +321,9 @@ pub fn train(args: TrainArgs) -> Result<()> {
         } else {
             s.copy_back(run.dataset(), progress)
         };
+        // Noted while the run directory is still locked, so that nothing
+        // can change what the note names in between.
+        let noted = copied.as_ref().err().map(|_| s.note_ahead());
         drop(run);
         if let Err(e) = copied {
             let copy_error = crate::error_text(&e);
@@ -331,7 +334,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
                 Ok(_) => {}
             }
             eprintln!("error: {copy_error}");
-            let noted = s.note_ahead();
+            let noted = noted.expect("noted for a failed copy");
             if let Err(e) = &noted {
                 eprintln!("error: {}", crate::error_text(e));
             }

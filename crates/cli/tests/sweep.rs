@@ -497,3 +497,62 @@ fn a_run_on_a_network_filesystem_killed_before_its_first_copy_starts_again() {
         "a finished run was changed"
     );
 }
+
+#[test]
+fn a_copy_whose_note_lags_behind_it_still_resumes_to_the_same_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut args = tiny(4);
+    args[3] = "40".into();
+    let straight = dir.path().join("local");
+    run_ok(
+        mdqn()
+            .arg("train")
+            .args(&args)
+            .args(["--eval-seeds", "0", "--run"])
+            .arg(&straight),
+    );
+    let nfs = dir.path().join("nfs");
+    let run = nfs.join("run");
+    let train = |scratch: &str| -> Command {
+        let mut c = mdqn();
+        c.env("MDQN_NETWORK_FS", &nfs)
+            .arg("train")
+            .args(&args)
+            .args(["--eval-seeds", "0", "--scratch"])
+            .arg(dir.path().join(scratch))
+            .arg("--run")
+            .arg(&run)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        c
+    };
+    // Killed hard in the third episode, after two copies back.
+    let mut child = train("scratch1").spawn().unwrap();
+    assert!(
+        wait_for(&run.join("checkpoints/episode_2.safetensors"), &mut child),
+        "the run ended first"
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    let _ = child.kill();
+    child.wait().unwrap();
+    // As if the last copies' notes had not been written: the note says
+    // nothing is whole, though the copy holds more.
+    std::fs::write(
+        run.join("dataset.copy.json"),
+        r#"{"episode":1,"phase":"Generate"}"#,
+    )
+    .unwrap();
+    let out = train("scratch2").output().unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(out.status.success(), "{text}");
+    assert!(
+        tensors(&run) == tensors(&straight),
+        "weights differ after a lagging note:\n{text}"
+    );
+    let info = support::dataset_info(&run);
+    assert_eq!(info["episodes"].as_array().map(Vec::len), Some(4), "{info}");
+}
