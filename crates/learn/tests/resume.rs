@@ -491,3 +491,48 @@ fn the_paper_exact_file_is_the_defaults_with_the_papers_reward() {
     defaults.reward = exact.reward.clone();
     assert_eq!(defaults, exact);
 }
+
+#[test]
+fn a_day_that_ended_early_is_not_extended_when_its_training_is_redone() {
+    // Days that a scenario ends before their steps run out.
+    let mut cfg = small();
+    cfg.set("experiment.steps_per_episode=40").unwrap();
+    let sim = |cfg: &ExperimentConfig| {
+        Simulator::new(SimConfig {
+            seed: cfg.experiment.seed,
+            steps_per_episode: 40,
+            scenario: Some("standing-in-front".into()),
+            ..SimConfig::default()
+        })
+    };
+    let run_to_end = |dir: &Path| {
+        let mut run = Run::open(dir, cfg.clone()).unwrap().quiet();
+        run.run(&mut sim(&cfg).unwrap(), &|| false).unwrap();
+        assert_eq!(run.progress().phase, Phase::Done);
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let straight = tmp.path().join("straight");
+    run_to_end(&straight);
+    let want = state(&straight);
+    let day2 = want.2.iter().filter(|s| s.0 == 2).count();
+    assert!(day2 < 40, "day 2 ran its {day2} steps out");
+    // As a rollback leaves it (or a kill after day 2's last step, before
+    // its training saved): at day 2's start, with day 2 recorded whole.
+    let again = tmp.path().join("again");
+    std::fs::create_dir_all(again.join("checkpoints")).unwrap();
+    for f in [
+        "config.toml",
+        "dataset.sqlite",
+        "checkpoints/episode_0.safetensors",
+    ] {
+        std::fs::copy(straight.join(f), again.join(f)).unwrap();
+    }
+    let first = straight.join("checkpoints/episode_1.safetensors");
+    std::fs::copy(&first, again.join("checkpoints/episode_1.safetensors")).unwrap();
+    std::fs::copy(&first, again.join("checkpoints/latest.safetensors")).unwrap();
+    run_to_end(&again);
+    let got = state(&again);
+    assert_eq!(got.2, want.2, "the steps recorded differ");
+    assert_eq!(got.1, want.1, "the counters differ");
+    assert!(got.0 == want.0, "the weights differ");
+}

@@ -168,6 +168,18 @@ impl Run {
         let t_max = self.cfg.experiment.steps_per_episode;
         let rule = self.cfg.reward_rule();
         let (done, mut obs, mut truth) = self.catch_up(env, &rule)?;
+        // A day whose last recorded step ended it (a scenario's end, the
+        // clock) is whole: a run stopped after that step, before training,
+        // records no step past it.
+        let ended = match done.last() {
+            Some(&last) => self.dataset.load_step_logs(e as i64, last)?.terminal,
+            None => false,
+        };
+        let first = if ended {
+            t_max + 1
+        } else {
+            done.len() as u64 + 1
+        };
         let clock = Instant::now();
         let mut day = self.open_day(&done)?;
         let mut recorder = Recorder::start(
@@ -182,7 +194,7 @@ impl Run {
         let mut finished = true;
         // Once a phase, as soon as the dataset holds enough steps to say.
         let mut room_checked = false;
-        for step in done.len() as u64 + 1..=t_max {
+        for step in first..=t_max {
             if stop() {
                 finished = false;
                 break;
