@@ -8,11 +8,12 @@
 //! older than the latest checkpoint (the process was killed without its
 //! exit copy), the run goes back to the checkpoint of the copy's last
 //! whole episode and redoes what came after, reaching the same weights.
-//! A run killed before its first copy starts again. Where the
-//! exit copy itself failed (a full disk), the dataset stays on scratch with
-//! a note naming the checkpoint it goes with, and the next start on the
-//! same node (with the same `--scratch`) goes on from it while that
-//! checkpoint is still the run's latest.
+//! A run killed before its first copy back (in its first episode, or at
+//! the second's start) starts again. Where the exit copy itself failed (a
+//! full disk), the dataset stays on scratch with a fingerprint of the run
+//! directory it goes with, and the next start on the same node (with the
+//! same `--scratch`) goes on from it while no other process has saved or
+//! copied back since.
 
 use std::path::{Path, PathBuf};
 
@@ -137,8 +138,8 @@ impl Scratch {
     /// Brings the run directory's copy of the dataset to scratch and, where
     /// the latest checkpoint is ahead of that copy, goes back to the
     /// checkpoint of the copy's last whole episode. Runs under the run's
-    /// lock. True where the dataset on scratch was newer and kept: it is
-    /// then to be copied back even if the run is done.
+    /// lock. True where the dataset on scratch was kept (its copy back had
+    /// failed): it is then to be copied back even if the run is done.
     pub fn stage_in(&self) -> Result<bool> {
         std::fs::create_dir_all(&self.local)
             .with_context(|| format!("creating {}", self.local.display()))?;
@@ -189,12 +190,7 @@ impl Scratch {
             "dataset.sqlite-wal",
             "dataset.sqlite-shm",
         ] {
-            let f = self.local.join(f);
-            match std::fs::remove_file(&f) {
-                Ok(()) => {}
-                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-                Err(e) => return Err(e).with_context(|| format!("removing {}", f.display())),
-            }
+            remove_if_present(&self.local.join(f))?;
         }
         if restart {
             self.drop_episodes_after(0)?;
@@ -246,20 +242,17 @@ impl Scratch {
         }
         self.go_back_to(
             whole,
+            latest,
             &format!("the dataset's last copy holds episodes 1 to {whole} whole"),
         )?;
         Ok(false)
     }
 
-    /// Makes the checkpoint of episode `whole` the latest, and keeps the log
-    /// of episodes up to it: the later ones are redone (`why`: what the
-    /// run directory's copy holds).
-    fn go_back_to(&self, whole: u64, why: &str) -> Result<()> {
-        let latest = learner::progress_of(&self.run);
-        let at = latest.map_or_else(
-            || "unreadable".to_string(),
-            |l| format!("at episode {} ({:?})", l.episode, l.phase),
-        );
+    /// Makes the checkpoint of episode `whole` the latest (which was at
+    /// `latest`), and keeps the log of episodes up to it: the later ones are
+    /// redone (`why`: what the run directory's copy holds).
+    fn go_back_to(&self, whole: u64, latest: Progress, why: &str) -> Result<()> {
+        let at = format!("at episode {} ({:?})", latest.episode, latest.phase);
         let back = mdqn_learn::RunDir::new(&self.run).episode_checkpoint(whole);
         let bytes = std::fs::read(&back).with_context(|| {
             format!(
@@ -310,7 +303,7 @@ impl Scratch {
     }
 
     /// Whether the dataset here is the one to go on from: its copy back
-    /// failed, and the latest checkpoint is still the one it goes with.
+    /// failed, and the run directory is still as it was then.
     fn ahead_of_copy(&self, latest: &Path) -> Result<bool> {
         let Ok(noted) = std::fs::read_to_string(self.local.join(AHEAD_NOTE)) else {
             return Ok(false);
@@ -330,9 +323,9 @@ impl Scratch {
         format!("{:016x} {:016x}", of(latest), of(&self.run.join(COPY_NOTE)))
     }
 
-    /// Notes that the dataset here could not be copied back, naming the
-    /// latest checkpoint it goes with, so that the next start on this node
-    /// goes on from it.
+    /// Notes that the dataset here could not be copied back, with the
+    /// fingerprint of the run directory it goes with, so that the next start
+    /// on this node goes on from it.
     pub fn note_ahead(&self) -> Result<()> {
         let latest = learner::latest_checkpoint(&self.run);
         if !latest.exists() {
@@ -380,11 +373,7 @@ impl Scratch {
 fn copy_file(from: &Path, to: &Path) -> Result<()> {
     use mdqn_data::fs::{size_text, Rounding};
     let part = PathBuf::from(format!("{}.part", to.display()));
-    match std::fs::remove_file(&part) {
-        Ok(()) => {}
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-        Err(e) => return Err(e).with_context(|| format!("removing {}", part.display())),
-    }
+    remove_if_present(&part)?;
     let len = std::fs::metadata(from)
         .with_context(|| format!("reading {}", from.display()))?
         .len();
@@ -415,6 +404,15 @@ fn copy_file(from: &Path, to: &Path) -> Result<()> {
         bail!("{} vanished after its copy", to.display());
     }
     Ok(())
+}
+
+/// Removes `path`; one that is not there is no error.
+fn remove_if_present(path: &Path) -> Result<()> {
+    match std::fs::remove_file(path) {
+        Ok(()) => Ok(()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+        Err(e) => Err(e).with_context(|| format!("removing {}", path.display())),
+    }
 }
 
 /// FNV-1a: a short, stable name for a run's scratch directory, and a

@@ -321,11 +321,11 @@ pub fn train(args: TrainArgs) -> Result<()> {
         } else {
             s.copy_back(run.dataset(), progress)
         };
-        // Noted while the run directory is still locked, so that nothing
-        // can change what the note names in between.
-        let noted = copied.as_ref().err().map(|_| s.note_ahead());
-        drop(run);
         if let Err(e) = copied {
+            // Noted while the run directory is still locked, so that nothing
+            // can change what the note names in between.
+            let noted = s.note_ahead();
+            drop(run);
             let copy_error = crate::error_text(&e);
             match &result {
                 // The episode's copy back that stopped the run, again.
@@ -334,7 +334,6 @@ pub fn train(args: TrainArgs) -> Result<()> {
                 Ok(_) => {}
             }
             eprintln!("error: {copy_error}");
-            let noted = noted.expect("noted for a failed copy");
             if let Err(e) = &noted {
                 eprintln!("error: {}", crate::error_text(e));
             }
@@ -350,6 +349,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
                 }
             );
         }
+        drop(run);
         s.remove();
     } else {
         drop(run);
