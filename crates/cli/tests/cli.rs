@@ -989,11 +989,7 @@ fn in_mount_namespace(probe: &str, script: &str, what: &str) -> Option<String> {
         }
     }
     let out = run(script).unwrap();
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let text = support::printed(&out);
     assert!(out.status.success(), "{text}");
     Some(text)
 }

@@ -15,6 +15,35 @@ fn tiny(episodes: u64) -> Vec<String> {
     support::tiny_experiment(episodes)
 }
 
+/// Trains `args` into `run` on this machine's own disk: what a run stopped
+/// and resumed on scratch must reach.
+fn train_straight(args: &[String], run: &Path) {
+    run_ok(
+        mdqn()
+            .arg("train")
+            .args(args)
+            .args(["--eval-seeds", "0", "--run"])
+            .arg(run),
+    );
+}
+
+/// `train` of `args` into `run` under `nfs`, a directory that says it is on
+/// a network filesystem (statfs cannot be made to say NFS without a server;
+/// see MDQN_NETWORK_FS), its dataset on `scratch`; its output piped.
+fn train_on_scratch(nfs: &Path, args: &[String], scratch: &Path, run: &Path) -> Command {
+    let mut c = mdqn();
+    c.env("MDQN_NETWORK_FS", nfs)
+        .arg("train")
+        .args(args)
+        .args(["--eval-seeds", "0", "--scratch"])
+        .arg(scratch)
+        .arg("--run")
+        .arg(run)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    c
+}
+
 fn tensors(run: &Path) -> std::collections::BTreeMap<String, (Vec<usize>, Vec<f32>)> {
     let l = mdqn_model::checkpoint::load(&run.join("checkpoints/latest.safetensors")).unwrap();
     mdqn_model::checkpoint::tensors_of(&l.model)
@@ -308,30 +337,10 @@ fn wait_for(path: &Path, child: &mut std::process::Child) -> bool {
 fn a_run_on_a_network_filesystem_keeps_its_dataset_on_scratch_and_resumes_from_the_copy() {
     let dir = tempfile::tempdir().unwrap();
     let straight = dir.path().join("local");
-    run_ok(
-        mdqn()
-            .arg("train")
-            .args(tiny(4))
-            .args(["--eval-seeds", "0", "--run"])
-            .arg(&straight),
-    );
-    // A directory that says it is on a network filesystem (statfs cannot
-    // be made to say NFS without a server; see MDQN_NETWORK_FS).
-    let nfs = dir.path().join("nfs");
+    train_straight(&tiny(4), &straight);
+    let (nfs, args) = (dir.path().join("nfs"), tiny(4));
     let run = nfs.join("run");
-    let train = |scratch: &str| -> Command {
-        let mut c = mdqn();
-        c.env("MDQN_NETWORK_FS", &nfs)
-            .arg("train")
-            .args(tiny(4))
-            .args(["--eval-seeds", "0", "--scratch"])
-            .arg(dir.path().join(scratch))
-            .arg("--run")
-            .arg(&run)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped());
-        c
-    };
+    let train = |scratch: &str| train_on_scratch(&nfs, &args, &dir.path().join(scratch), &run);
     // SIGTERM once episode 1 is done: it saves, copies back, exits 143.
     let mut child = train("scratch1").spawn().unwrap();
     assert!(
@@ -354,11 +363,7 @@ fn a_run_on_a_network_filesystem_keeps_its_dataset_on_scratch_and_resumes_from_t
         .unwrap();
     assert!(kill.success());
     let out = child.wait_with_output().unwrap();
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let text = support::printed(&out);
     assert_eq!(out.status.code(), Some(143), "{text}");
     assert!(text.contains("stopped by SIGTERM"), "{text}");
     assert!(
@@ -377,11 +382,7 @@ fn a_run_on_a_network_filesystem_keeps_its_dataset_on_scratch_and_resumes_from_t
     }
     child.wait().unwrap();
     let out = train("scratch3").output().unwrap();
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let text = support::printed(&out);
     assert!(out.status.success(), "{text}");
     assert!(
         tensors(&run) == tensors(&straight),
@@ -416,28 +417,10 @@ fn a_run_on_a_network_filesystem_killed_before_its_first_copy_starts_again() {
     let mut args = tiny(2);
     args[3] = "40".into();
     let straight = dir.path().join("local");
-    run_ok(
-        mdqn()
-            .arg("train")
-            .args(&args)
-            .args(["--eval-seeds", "0", "--run"])
-            .arg(&straight),
-    );
+    train_straight(&args, &straight);
     let nfs = dir.path().join("nfs");
     let (run, scratch) = (nfs.join("run"), dir.path().join("scratch"));
-    let train = || -> Command {
-        let mut c = mdqn();
-        c.env("MDQN_NETWORK_FS", &nfs)
-            .arg("train")
-            .args(&args)
-            .args(["--eval-seeds", "0", "--scratch"])
-            .arg(&scratch)
-            .arg("--run")
-            .arg(&run)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped());
-        c
-    };
+    let train = || train_on_scratch(&nfs, &args, &scratch, &run);
     // Killed hard once the first day has recorded steps on scratch, before
     // anything was copied back.
     let mut child = train().spawn().unwrap();
@@ -462,11 +445,7 @@ fn a_run_on_a_network_filesystem_killed_before_its_first_copy_starts_again() {
     );
     assert!(steps_in(&local) >= 5);
     let out = train().output().unwrap();
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let text = support::printed(&out);
     assert!(out.status.success(), "{text}");
     assert!(
         text.contains(
@@ -504,28 +483,10 @@ fn a_copy_whose_note_lags_behind_it_still_resumes_to_the_same_weights() {
     let mut args = tiny(4);
     args[3] = "40".into();
     let straight = dir.path().join("local");
-    run_ok(
-        mdqn()
-            .arg("train")
-            .args(&args)
-            .args(["--eval-seeds", "0", "--run"])
-            .arg(&straight),
-    );
+    train_straight(&args, &straight);
     let nfs = dir.path().join("nfs");
     let run = nfs.join("run");
-    let train = |scratch: &str| -> Command {
-        let mut c = mdqn();
-        c.env("MDQN_NETWORK_FS", &nfs)
-            .arg("train")
-            .args(&args)
-            .args(["--eval-seeds", "0", "--scratch"])
-            .arg(dir.path().join(scratch))
-            .arg("--run")
-            .arg(&run)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped());
-        c
-    };
+    let train = |scratch: &str| train_on_scratch(&nfs, &args, &dir.path().join(scratch), &run);
     // Killed hard in the third episode, after two copies back.
     let mut child = train("scratch1").spawn().unwrap();
     assert!(
@@ -543,11 +504,7 @@ fn a_copy_whose_note_lags_behind_it_still_resumes_to_the_same_weights() {
     )
     .unwrap();
     let out = train("scratch2").output().unwrap();
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let text = support::printed(&out);
     assert!(out.status.success(), "{text}");
     assert!(
         tensors(&run) == tensors(&straight),

@@ -234,42 +234,35 @@ fn figures(dir: &Path) -> Vec<EpisodeFigures> {
 }
 
 #[test]
-fn an_episode_line_lost_to_a_stop_is_written_on_resumption() {
+fn an_episode_line_lost_or_cut_short_is_written_whole_on_resumption() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     assert!(finish(&run, &small(), None));
     let log = run.join("episodes.jsonl");
     let whole = std::fs::read_to_string(&log).unwrap();
-    // As if killed between the episode's checkpoint and its line.
-    let first = whole.lines().next().unwrap();
-    std::fs::write(&log, format!("{first}\n")).unwrap();
-    Run::open(&run, small()).unwrap();
-    assert_eq!(std::fs::read_to_string(&log).unwrap(), whole);
-    // Opening again adds nothing.
-    Run::open(&run, small()).unwrap();
-    assert_eq!(std::fs::read_to_string(&log).unwrap(), whole);
-}
-
-#[test]
-fn an_episode_line_cut_short_is_written_whole_on_resumption() {
-    let dir = tempfile::tempdir().unwrap();
-    let run = dir.path().join("run");
-    assert!(finish(&run, &small(), None));
-    let log = run.join("episodes.jsonl");
-    let whole = std::fs::read_to_string(&log).unwrap();
-    // As if the disk filled while the last episode's line was written.
-    let (before, last) = whole.trim_end().rsplit_once('\n').unwrap();
-    let cut = format!("{before}\n{}", &last[..last.len() / 2]);
-    std::fs::write(&log, &cut).unwrap();
-    Run::open(&run, small()).unwrap();
-    assert_eq!(std::fs::read_to_string(&log).unwrap(), whole);
-    Run::open(&run, small()).unwrap();
-    assert_eq!(std::fs::read_to_string(&log).unwrap(), whole);
-    // Whole but for its newline: kept, and ended before the next line.
+    // The log as a stop left it; then the run opened twice (the second
+    // adds nothing).
+    let resumed_from = |left: &str, why: &str| {
+        std::fs::write(&log, left).unwrap();
+        for _ in 0..2 {
+            Run::open(&run, small()).unwrap();
+            assert_eq!(std::fs::read_to_string(&log).unwrap(), whole, "{why}");
+        }
+    };
     let (first, _) = whole.split_once('\n').unwrap();
-    std::fs::write(&log, first).unwrap();
-    Run::open(&run, small()).unwrap();
-    assert_eq!(std::fs::read_to_string(&log).unwrap(), whole);
+    resumed_from(
+        &format!("{first}\n"),
+        "killed between the episode's checkpoint and its line",
+    );
+    let (before, last) = whole.trim_end().rsplit_once('\n').unwrap();
+    resumed_from(
+        &format!("{before}\n{}", &last[..last.len() / 2]),
+        "the disk filled while the last episode's line was written",
+    );
+    resumed_from(
+        first,
+        "whole but for its newline: kept, ended before the next",
+    );
 }
 
 #[test]

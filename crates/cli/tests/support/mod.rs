@@ -9,6 +9,16 @@ pub fn mdqn() -> Command {
     Command::new(env!("CARGO_BIN_EXE_mdqn"))
 }
 
+/// What a finished process printed: its standard output, then its
+/// standard error.
+pub fn printed(out: &std::process::Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    )
+}
+
 /// Runs it, asserts it succeeded (showing what it printed if not) and
 /// returns its standard output.
 pub fn run_ok(cmd: &mut Command) -> String {
