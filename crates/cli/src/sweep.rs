@@ -129,6 +129,18 @@ pub const ATTEMPTS_FILE: &str = "attempts.jsonl";
 pub const LOG_FILE: &str = "train.log";
 
 impl Plan {
+    /// The agents in `base` not done yet (a sweep started again runs only
+    /// those: a finished agent's dataset is gone, its run cannot go on).
+    pub fn unfinished(&self, base: &Path) -> Vec<&Agent> {
+        self.runs
+            .iter()
+            .filter(|a| {
+                learner::progress_of(&base.join(&a.dir))
+                    .is_none_or(|p| p.phase != learner::Phase::Done)
+            })
+            .collect()
+    }
+
     /// The plan in `dir`.
     pub fn read(dir: &Path) -> Result<Plan> {
         let path = dir.join(PLAN_FILE);

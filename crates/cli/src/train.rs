@@ -191,6 +191,20 @@ fn run_config(args: &TrainArgs, dir: &std::path::Path) -> Result<ExperimentConfi
     let more_episodes = diff.iter().all(|d| d.0 == "experiment.episodes")
         && wanted.experiment.episodes > stored.experiment.episodes;
     if args.extend && more_episodes {
+        let dataset = mdqn_learn::RunDir::new(dir).dataset();
+        let done = mdqn_learn::learner::progress_of(dir).is_some_and(|p| p.phase == Phase::Done);
+        if done && !dataset.exists() {
+            // (Refused before the experiment is rewritten: the run stays as
+            // it was.)
+            bail!(
+                "{} is missing: an extended run's next days train on the steps of the days \
+                 before, and this run's were removed when it finished (a sweep removes them \
+                 without --keep-datasets). Put the dataset back to extend it, or train a new \
+                 run of {} episodes in another directory",
+                dataset.display(),
+                wanted.experiment.episodes
+            );
+        }
         let text = format!(
             "# The experiment of this run (written by mdqn train; extended to {} episodes).\n{}",
             wanted.experiment.episodes,
@@ -241,6 +255,18 @@ fn with_disk_full_hint(e: mdqn_learn::LearnError) -> anyhow::Error {
 pub fn train(args: TrainArgs) -> Result<()> {
     let dir = args.experiment.run_dir();
     let cfg = run_config(&args, &dir)?;
+    let run_dir = mdqn_learn::RunDir::new(&dir);
+    let finished = mdqn_learn::learner::progress_of(&dir)
+        .is_some_and(|p| p.phase == Phase::Done && p.episode >= cfg.experiment.episodes);
+    if finished && !run_dir.dataset().exists() {
+        // A sweep's finished agent (its dataset removed), started again.
+        println!(
+            "run {}: all {} episodes are done and its dataset was removed; nothing to train",
+            dir.display(),
+            cfg.experiment.episodes
+        );
+        return final_table(&cfg, &run_dir, args.eval_seeds);
+    }
     // The environment first: a run is created only once it can start.
     let (mut env, stopper) = crate::environment::environment(&cfg)?;
     let scratch = crate::scratch::Scratch::for_run(&dir, args.scratch.as_deref())?;
@@ -373,44 +399,50 @@ pub fn train(args: TrainArgs) -> Result<()> {
         use std::io::Write;
         let _ = std::io::stdout().flush();
         std::process::exit(if terminated { EXIT_TERMINATED } else { 130 });
-    } else {
-        let run_dir = mdqn_learn::RunDir::new(&dir);
-        println!("done: checkpoints in {}", run_dir.checkpoints().display());
-        if cfg.environment.kind == mdqn_learn::config::EnvironmentKind::Simulator
-            && args.eval_seeds > 0
-        {
-            // Table I of the final agent on held-out simulator states.
-            let set = crate::eval::test_set("sim", args.eval_seeds, &cfg.preprocessor().depth)?;
-            let mut m = checkpoint::load(&run_dir.latest())?.model;
-            m.set_precision(cfg.precisions());
-            let tested = eval::stream_values(&mut m, &set)?;
-            let e = eval::judge(
-                &eval::decisions_with(&tested, eval::MEAN_SHARE, cfg.fusion()),
-                &set,
-            );
-            println!("Table I on {} held-out simulator states:", set.len());
-            print!("{}", eval::table(&e));
-            println!("{}", eval::Baselines::of(&set).text());
-            // The fusion weighed on validation seeds, as `eval --curve` does.
-            let depth = cfg.preprocessor().depth;
-            let validation = eval::simulator_validation_set(args.eval_seeds, &depth)?;
-            let held = eval::stream_values(&mut m, &validation)?;
-            let f = eval::Fitted::new((&held, &validation), (&tested, &set), cfg.fusion());
-            let words = crate::eval::validation_words(args.eval_seeds, validation.len());
-            if f.gray_share == eval::MEAN_SHARE {
-                println!("The mean is also the fusion's best share on {words}.");
-            } else {
-                let mean = &f.mean_validation;
-                println!(
-                    "Table I with the fusion's share fitted on {words} \
+    }
+    final_table(&cfg, &run_dir, args.eval_seeds)
+}
+
+/// Where a finished run's checkpoints are, and Table I of its final agent
+/// on `eval_seeds` held-out simulator states (none for 0 or a robot's run).
+fn final_table(
+    cfg: &ExperimentConfig,
+    run_dir: &mdqn_learn::RunDir,
+    eval_seeds: u64,
+) -> Result<()> {
+    println!("done: checkpoints in {}", run_dir.checkpoints().display());
+    if cfg.environment.kind == mdqn_learn::config::EnvironmentKind::Simulator && eval_seeds > 0 {
+        // Table I of the final agent on held-out simulator states.
+        let set = crate::eval::test_set("sim", eval_seeds, &cfg.preprocessor().depth)?;
+        let mut m = checkpoint::load(&run_dir.latest())?.model;
+        m.set_precision(cfg.precisions());
+        let tested = eval::stream_values(&mut m, &set)?;
+        let e = eval::judge(
+            &eval::decisions_with(&tested, eval::MEAN_SHARE, cfg.fusion()),
+            &set,
+        );
+        println!("Table I on {} held-out simulator states:", set.len());
+        print!("{}", eval::table(&e));
+        println!("{}", eval::Baselines::of(&set).text());
+        // The fusion weighed on validation seeds, as `eval --curve` does.
+        let depth = cfg.preprocessor().depth;
+        let validation = eval::simulator_validation_set(eval_seeds, &depth)?;
+        let held = eval::stream_values(&mut m, &validation)?;
+        let f = eval::Fitted::new((&held, &validation), (&tested, &set), cfg.fusion());
+        let words = crate::eval::validation_words(eval_seeds, validation.len());
+        if f.gray_share == eval::MEAN_SHARE {
+            println!("The mean is also the fusion's best share on {words}.");
+        } else {
+            let mean = &f.mean_validation;
+            println!(
+                "Table I with the fusion's share fitted on {words} \
                      (grey {:.1}, depth {:.1}; there MDQN {:.1} % against the mean's {:.1} %):",
-                    f.gray_share,
-                    1.0 - f.gray_share,
-                    100.0 * f.validation.fused.accuracy,
-                    100.0 * mean.fused.accuracy,
-                );
-                print!("{}", eval::table(&f.test));
-            }
+                f.gray_share,
+                1.0 - f.gray_share,
+                100.0 * f.validation.fused.accuracy,
+                100.0 * mean.fused.accuracy,
+            );
+            print!("{}", eval::table(&f.test));
         }
     }
     Ok(())

@@ -487,5 +487,31 @@ fn a_sweep_runs_as_a_job_array_and_a_task_stopped_by_sigterm_requeues_and_resume
     assert_eq!(csv.lines().count(), 3, "{csv}");
     assert!(csv.lines().nth(1).unwrap().starts_with("0,2,"), "{csv}");
     assert!(base.join("sweep.png").exists());
+
+    // Submitted again, the sweep has nothing to run: its agents are done,
+    // their datasets gone.
+    let out = run_ok(&mut sweep(&[]));
+    assert!(
+        out.contains("every agent of the sweep in") && out.contains("nothing to submit"),
+        "{out}"
+    );
+    let jobs = std::fs::read_to_string(base.join("slurm/jobs")).unwrap();
+    assert_eq!(jobs.lines().collect::<Vec<_>>(), [job.as_str()], "{jobs}");
+    // With one agent back at an unfinished episode, only that one.
+    std::fs::copy(
+        run0.join("checkpoints/episode_1.safetensors"),
+        run0.join("checkpoints/latest.safetensors"),
+    )
+    .unwrap();
+    let script = run_ok(&mut sweep(&["--dry-run"]));
+    assert!(
+        script.contains("#SBATCH --array=0-0")
+            && script.contains("1 of its 4 agents (penalty x seed)"),
+        "{script}"
+    );
+    assert!(
+        script.contains("/penalty_0/seed_3'") && !script.contains("/seed_4'"),
+        "{script}"
+    );
     drop(cluster);
 }

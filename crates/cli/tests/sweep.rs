@@ -460,21 +460,39 @@ fn a_run_on_a_network_filesystem_killed_before_its_first_copy_starts_again() {
     let info = support::dataset_info(&run);
     assert_eq!(info["episodes"].as_array().map(Vec::len), Some(2), "{info}");
     assert!(!scratch.read_dir().unwrap().any(|_| true), "scratch kept");
-    // Done, its dataset removed as a sweep removes it: refused, not redone.
+    // Done, its dataset removed as a sweep removes it: started again (a
+    // sweep resubmitted, a task requeued), it has nothing to do.
     std::fs::remove_file(run.join("dataset.sqlite")).unwrap();
     std::fs::remove_file(run.join("dataset.copy.json")).unwrap();
     let out = train().output().unwrap();
+    let text = support::printed(&out);
+    assert!(out.status.success(), "{text}");
+    assert!(
+        text.contains("all 2 episodes are done and its dataset was removed; nothing to train"),
+        "{text}"
+    );
+    // Extended by a day, it needs the dataset: refused, not redone, its
+    // experiment unchanged.
+    let experiment = std::fs::read(run.join("config.toml")).unwrap();
+    let mut longer = args.clone();
+    longer[1] = "3".into();
+    longer.push("--extend".into());
+    let out = train_on_scratch(&nfs, &longer, &scratch, &run)
+        .output()
+        .unwrap();
     let text = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{text}");
     assert!(
-        text.contains("dataset.sqlite: is missing, but")
-            && text.contains("says the run has begun (episode 2, Done)"),
+        text.contains("dataset.sqlite is missing: an extended run's next days train on")
+            && text.contains("train a new run of 3 episodes in another directory"),
         "{text}"
     );
     assert!(
         tensors(&run) == tensors(&straight),
         "a finished run was changed"
     );
+    assert_eq!(std::fs::read(run.join("config.toml")).unwrap(), experiment);
+    assert!(!run.join("dataset.sqlite").exists(), "made anew");
 }
 
 #[test]
@@ -496,6 +514,31 @@ fn a_copy_whose_note_lags_behind_it_still_resumes_to_the_same_weights() {
     std::thread::sleep(Duration::from_millis(300));
     let _ = child.kill();
     child.wait().unwrap();
+    // Its copy gone (and its note): refused before anything is deleted.
+    let aside = dir.path().join("aside");
+    std::fs::create_dir(&aside).unwrap();
+    for f in ["dataset.sqlite", "dataset.copy.json"] {
+        std::fs::rename(run.join(f), aside.join(f)).unwrap();
+    }
+    let checkpoints = || std::fs::read_dir(run.join("checkpoints")).unwrap().count();
+    let before = (checkpoints(), tensors(&run));
+    let out = train("scratch1").output().unwrap();
+    let text = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{text}");
+    assert!(
+        text.contains(&format!(
+            "{}: is missing, but",
+            run.join("dataset.sqlite").display()
+        )) && text.contains("says the run has begun (episode 3, "),
+        "{text}"
+    );
+    assert!(
+        (checkpoints(), tensors(&run)) == before,
+        "changed by a refusal"
+    );
+    for f in ["dataset.sqlite", "dataset.copy.json"] {
+        std::fs::rename(aside.join(f), run.join(f)).unwrap();
+    }
     // As if the last copies' notes had not been written: the note says
     // nothing is whole, though the copy holds more.
     std::fs::write(

@@ -66,6 +66,68 @@ fn a_missing_dataset_is_not_made_anew_under_existing_checkpoints() {
 }
 
 #[test]
+fn recorded_steps_without_their_latest_checkpoint_are_not_trained_anew() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = small();
+    cfg.set_all(&["experiment.episodes=2"]).unwrap();
+    let mut sim = mdqn_sim::Simulator::new(mdqn_sim::SimConfig {
+        seed: cfg.experiment.seed,
+        steps_per_episode: 3,
+        ..mdqn_sim::SimConfig::default()
+    })
+    .unwrap();
+    let run = mdqn_learn::RunDir::new(dir.path());
+    // Stopped in day 2, after its first step.
+    let asked_since_day_1 = std::sync::atomic::AtomicUsize::new(0);
+    let stop = || {
+        run.episode_checkpoint(1).exists()
+            && asked_since_day_1.fetch_add(1, std::sync::atomic::Ordering::SeqCst) >= 2
+    };
+    Run::open(dir.path(), cfg.clone())
+        .unwrap()
+        .quiet()
+        .run(&mut sim, &stop)
+        .unwrap();
+    let steps = |ds: &mdqn_data::Dataset| -> Vec<(i64, i64)> {
+        ds.episodes()
+            .unwrap()
+            .iter()
+            .map(|e| (e.id, e.steps))
+            .collect()
+    };
+    let recorded = steps(&mdqn_data::Dataset::open(&run.dataset()).unwrap());
+    assert!(
+        recorded.len() == 2 && recorded[0] == (1, 3) && recorded[1].1 < 3,
+        "{recorded:?}"
+    );
+    let first = std::fs::read(run.episode_checkpoint(0)).unwrap();
+    std::fs::remove_file(run.latest()).unwrap();
+    let err = Run::open(dir.path(), cfg.clone())
+        .err()
+        .expect("refused")
+        .to_string();
+    let newest = run.episode_checkpoint(1).display().to_string();
+    assert!(
+        err.contains("dataset.sqlite")
+            && err.contains("episodes 1 to 2")
+            && err.contains("latest.safetensors is missing")
+            && err.contains(&newest),
+        "{err}"
+    );
+    assert!(!run.latest().exists(), "a new run's checkpoint was written");
+    assert_eq!(std::fs::read(run.episode_checkpoint(0)).unwrap(), first);
+    assert_eq!(
+        steps(&mdqn_data::Dataset::open(&run.dataset()).unwrap()),
+        recorded
+    );
+    // The way out the error gives goes on from day 2's recorded steps.
+    std::fs::copy(run.episode_checkpoint(1), run.latest()).unwrap();
+    let mut run_again = Run::open(dir.path(), cfg).unwrap().quiet();
+    run_again.run(&mut sim, &|| false).unwrap();
+    assert_eq!(steps(run_again.dataset()), [(1, 3), (2, 3)]);
+}
+
+#[test]
 fn settings_out_of_their_range_are_refused_naming_setting_and_range() {
     for (set, says) in [
         (

@@ -8,7 +8,6 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use mdqn_learn::learner::{self, Phase};
 
 use super::{Plan, SweepArgs, ATTEMPTS_FILE, LOG_FILE};
 
@@ -59,11 +58,7 @@ fn unix_now() -> f64 {
 /// Runs every agent of the plan that is not done; then gathers the sweep.
 pub fn run(args: &SweepArgs, base: &Path, plan: &Plan, agent: u64) -> Result<()> {
     let clock = Instant::now();
-    let todo: Vec<_> = plan
-        .runs
-        .iter()
-        .filter(|a| learner::progress_of(&base.join(&a.dir)).is_none_or(|p| p.phase != Phase::Done))
-        .collect();
+    let todo = plan.unfinished(base);
     let (at_once, threads) = side_by_side(args, todo.len(), agent);
     let exe = std::env::current_exe().context("finding the mdqn binary")?;
     let bar = ProgressBar::new(todo.len() as u64).with_style(

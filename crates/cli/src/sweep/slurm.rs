@@ -16,7 +16,7 @@ use std::process::Command;
 use anyhow::{bail, Context, Result};
 use mdqn_learn::{learner, ExperimentConfig};
 
-use super::{Plan, SweepArgs, ATTEMPTS_FILE};
+use super::{Agent, Plan, SweepArgs, ATTEMPTS_FILE};
 use crate::train::EXIT_TERMINATED;
 
 /// The default time limit of a task.
@@ -27,11 +27,12 @@ fn quote(s: &str) -> String {
     format!("'{}'", s.replace('\'', r"'\''"))
 }
 
-/// The job script of the sweep in `base` (absolute).
+/// The job script of the sweep in `base` (absolute): one task for each of
+/// `todo`, the agents of `plan` not finished.
 pub fn script(
     args: &SweepArgs,
     base: &Path,
-    plan: &Plan,
+    (plan, todo): (&Plan, &[&Agent]),
     cfg: &ExperimentConfig,
     agent: u64,
     exe: &Path,
@@ -50,11 +51,12 @@ pub fn script(
     let _ = writeln!(s, "#!/bin/bash");
     let _ = writeln!(
         s,
-        "# mdqn sweep: {} agents (penalty x seed), one array task each.",
+        "# mdqn sweep: {} of its {} agents (penalty x seed) not finished, one array task each.",
+        todo.len(),
         plan.runs.len()
     );
     let _ = writeln!(s, "#SBATCH --job-name=mdqn-sweep");
-    let _ = writeln!(s, "#SBATCH --array=0-{}", plan.runs.len() - 1);
+    let _ = writeln!(s, "#SBATCH --array=0-{}", todo.len() - 1);
     let _ = writeln!(s, "#SBATCH --ntasks=1");
     let _ = writeln!(s, "#SBATCH --cpus-per-task={cpus}");
     let _ = writeln!(
@@ -76,7 +78,7 @@ pub fn script(
     }
     let _ = writeln!(s, "set -u");
     let _ = writeln!(s, "runs=(");
-    for a in &plan.runs {
+    for a in todo {
         let _ = writeln!(s, "  {}", quote(&base.join(&a.dir).display().to_string()));
     }
     let _ = writeln!(s, ")");
@@ -148,8 +150,18 @@ pub fn submit(
     agent: u64,
 ) -> Result<()> {
     let base = std::path::absolute(base).context("the sweep's directory")?;
+    let todo = plan.unfinished(&base);
+    if todo.is_empty() {
+        println!(
+            "every agent of the sweep in {} is finished: nothing to submit; gather it with \
+             `mdqn sweep --collect {}`",
+            base.display(),
+            base.display()
+        );
+        return Ok(());
+    }
     let exe = std::env::current_exe().context("finding the mdqn binary")?;
-    let text = script(args, &base, plan, cfg, agent, &exe);
+    let text = script(args, &base, (plan, &todo), cfg, agent, &exe);
     if args.dry_run {
         print!("{text}");
         return Ok(());
@@ -183,10 +195,14 @@ pub fn submit(
         .open(dir.join("jobs"))
         .and_then(|mut f| writeln!(f, "{job}"))?;
     println!(
-        "submitted job array {job}: {} tasks ({}), script {}; watch it with `squeue -j {job}`, \
+        "submitted job array {job}: {} tasks ({}){}, script {}; watch it with `squeue -j {job}`, \
          gather it with `mdqn sweep --collect {}`",
-        plan.runs.len(),
+        todo.len(),
         super::gib(agent) + " each",
+        match plan.runs.len() - todo.len() {
+            0 => String::new(),
+            done => format!(", the other {done} agents being finished"),
+        },
         path.display(),
         base.display()
     );

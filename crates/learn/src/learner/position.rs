@@ -90,6 +90,12 @@ impl Run {
                 ),
             ));
         }
+        // Opened before the experiment is recorded: a dataset that cannot be
+        // read, or whose run is lost, leaves nothing behind to block a retry.
+        let mut dataset = Dataset::open_or_create(dataset_path)?;
+        if !latest.exists() {
+            refuse_steps_without_checkpoint(&RunDir::new(dir), dataset_path, &dataset)?;
+        }
         let recorded = cfg_path.exists();
         let cfg = if recorded {
             crate::config::ExperimentConfig::from_recorded_file(&cfg_path)
@@ -111,7 +117,6 @@ impl Run {
             );
             std::fs::write(&cfg_path, text).map_err(LearnError::io(&cfg_path))?;
         }
-        let mut dataset = Dataset::open_or_create(dataset_path)?;
         dataset.set_durability(cfg.durability())?;
         let (model, progress, tally, finished) = if latest.exists() {
             let l = checkpoint::load(&latest)?;
@@ -391,6 +396,49 @@ pub(super) fn check_progress(
         )));
     }
     Ok(())
+}
+
+/// Refuses a dataset with recorded steps where the run has no latest
+/// checkpoint: a new run would train fresh networks on another run's days
+/// and write its own steps after them.
+fn refuse_steps_without_checkpoint(
+    run: &RunDir,
+    dataset_path: &Path,
+    dataset: &Dataset,
+) -> Result<(), LearnError> {
+    let days: Vec<i64> = dataset
+        .episodes()?
+        .iter()
+        .filter(|x| x.steps > 0)
+        .map(|x| x.id)
+        .collect();
+    let (Some(first), Some(last)) = (days.first(), days.last()) else {
+        return Ok(());
+    };
+    // An episode's checkpoint says "the next episode, generating": it goes
+    // on from the dataset whatever that next day holds.
+    let newest = run
+        .episode_checkpoints()
+        .unwrap_or_default()
+        .into_iter()
+        .filter(|&(k, _)| k >= 1)
+        .last();
+    let copy = match newest {
+        Some((k, path)) if *last as u64 <= k + 1 => format!(
+            " (or copy {} over it to go on from the end of episode {k})",
+            path.display()
+        ),
+        _ => String::new(),
+    };
+    Err(LearnError::Run {
+        path: dataset_path.to_path_buf(),
+        message: format!(
+            "holds recorded steps of episodes {first} to {last}, but {} is missing: the \
+             run's position and networks are lost. Put that checkpoint back{copy}, or start \
+             a new run in another directory",
+            run.latest().display()
+        ),
+    })
 }
 
 /// Takes the run directory's exclusive lock (an advisory `flock` on
