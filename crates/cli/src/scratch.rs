@@ -9,11 +9,12 @@
 //! exit copy), the run goes back to the checkpoint of the copy's last
 //! whole episode and redoes what came after, reaching the same weights.
 //! A run killed before its first copy back (in its first episode, or at
-//! the second's start) starts again. Where the exit copy itself failed (a
-//! full disk), the dataset stays on scratch with a fingerprint of the run
-//! directory it goes with, and the next start on the same node (with the
-//! same `--scratch`) goes on from it while no other process has saved or
-//! copied back since.
+//! the second's start) starts again. The dataset on scratch carries a
+//! fingerprint of the run directory it goes with, taken at each start and
+//! where the exit copy failed (a full disk): the next start on the same
+//! node (with the same `--scratch`) goes on from it while nothing has
+//! saved or copied back since, so that a process killed in its first day's
+//! data-generation phase, or whose exit copy failed, loses no step.
 
 use std::path::{Path, PathBuf};
 
@@ -27,8 +28,9 @@ use mdqn_model::checkpoint;
 /// cluster filesystem says only "fuse").
 pub const NETWORK_FS_ENV: &str = "MDQN_NETWORK_FS";
 
-/// In this run's scratch directory, beside a dataset whose copy back
-/// failed: the fingerprint of the run directory it goes with.
+/// In this run's scratch directory, beside its dataset: the fingerprint of
+/// the run directory it goes with (taken at the start, and again where the
+/// exit copy failed).
 const AHEAD_NOTE: &str = "dataset.ahead";
 
 /// Beside the copied dataset in the run directory: the run's position when
@@ -138,8 +140,8 @@ impl Scratch {
     /// Brings the run directory's copy of the dataset to scratch and, where
     /// the latest checkpoint is ahead of that copy, goes back to the
     /// checkpoint of the copy's last whole episode. Runs under the run's
-    /// lock. True where the dataset on scratch was kept (its copy back had
-    /// failed): it is then to be copied back even if the run is done.
+    /// lock. True where the dataset on scratch was kept (it is ahead of the
+    /// copy): it is then to be copied back even if the run is done.
     pub fn stage_in(&self) -> Result<bool> {
         std::fs::create_dir_all(&self.local)
             .with_context(|| format!("creating {}", self.local.display()))?;
@@ -147,8 +149,8 @@ impl Scratch {
         let latest = learner::latest_checkpoint(&self.run);
         if self.ahead_of_copy(&latest)? {
             tracing::warn!(
-                "{}: its copy back into {} failed when the run last stopped; the run goes on \
-                 from it",
+                "{}: holds what the run recorded after its last copy back into {} (the run \
+                 stopped before its copy back, or that copy failed); the run goes on from it",
                 here.display(),
                 self.run.display()
             );
@@ -302,8 +304,8 @@ impl Scratch {
         Ok(())
     }
 
-    /// Whether the dataset here is the one to go on from: its copy back
-    /// failed, and the run directory is still as it was then.
+    /// Whether the dataset here is the one to go on from: the run directory
+    /// is still as it was when it was noted.
     fn ahead_of_copy(&self, latest: &Path) -> Result<bool> {
         let Ok(noted) = std::fs::read_to_string(self.local.join(AHEAD_NOTE)) else {
             return Ok(false);
@@ -323,9 +325,10 @@ impl Scratch {
         format!("{:016x} {:016x}", of(latest), of(&self.run.join(COPY_NOTE)))
     }
 
-    /// Notes that the dataset here could not be copied back, with the
-    /// fingerprint of the run directory it goes with, so that the next start
-    /// on this node goes on from it.
+    /// Notes the fingerprint of the run directory that the dataset here goes
+    /// with (once the run is open, and where its exit copy failed), so that
+    /// the next start on this node goes on from it, unless a checkpoint or a
+    /// copy back has been written since.
     pub fn note_ahead(&self) -> Result<()> {
         let latest = learner::latest_checkpoint(&self.run);
         if !latest.exists() {
@@ -334,6 +337,18 @@ impl Scratch {
         let note = format!("{}\n", self.fingerprint(&latest));
         checkpoint::write_atomic(&self.local.join(AHEAD_NOTE), note.as_bytes())?;
         Ok(())
+    }
+
+    /// [`Scratch::note_ahead`] once the run is open and after each copy
+    /// back: until the next checkpoint (the day's data-generation phase),
+    /// the dataset here is the run's, and a process killed then (in its
+    /// first day, before any copy back, say) goes on from it on this node.
+    /// (Only a warning where it cannot be written: the run then goes back to
+    /// its last copy, as without it.)
+    pub fn note_in_use(&self) {
+        if let Err(e) = self.note_ahead() {
+            tracing::warn!("{}", crate::error_text(&e));
+        }
     }
 
     /// Copies the dataset back into the run directory (whole, then renamed

@@ -286,11 +286,13 @@ pub fn train(args: TrainArgs) -> Result<()> {
                 let (s, dir, ahead) = (s.clone(), dir.clone(), scratch_ahead.clone());
                 run.after_episode(Box::new(move |ds, at| {
                     s.copy_back(ds, at)
-                        .map(|()| ahead.store(false, Ordering::SeqCst))
                         .map_err(|e| mdqn_learn::LearnError::Run {
                             path: dir.clone(),
                             message: crate::error_text(&e),
-                        })
+                        })?;
+                    ahead.store(false, Ordering::SeqCst);
+                    s.note_in_use();
+                    Ok(())
                 }))
             })
         }
@@ -298,6 +300,9 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let mut run = opened
         .map_err(with_disk_full_hint)
         .with_context(|| format!("opening the run in {}", dir.display()))?;
+    if let Some(s) = &scratch {
+        s.note_in_use();
+    }
     let cfg = ExperimentConfig::from_recorded_file(&dir.join(mdqn_learn::learner::CONFIG_FILE))?;
     catch_sigterm();
     let stop = Arc::new(AtomicBool::new(false));

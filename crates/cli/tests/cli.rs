@@ -1052,7 +1052,8 @@ fn a_full_disk_stops_train_with_what_to_do_and_the_same_command_goes_on() {
         "MB free; make room there and run the same command again",
         "the dataset could not be copied back; it is still in",
         "and the same command on this node (with the same scratch directory) goes on from it",
-        "its copy back into b/run failed when the run last stopped; the run goes on from it",
+        "holds what the run recorded after its last copy back into b/run (the run stopped \
+         before its copy back, or that copy failed); the run goes on from it",
         "copied the dataset back",
         "sound (80 steps",
     ] {

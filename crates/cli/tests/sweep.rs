@@ -403,48 +403,91 @@ fn a_run_on_a_network_filesystem_keeps_its_dataset_on_scratch_and_resumes_from_t
     assert_eq!(info["episodes"].as_array().map(Vec::len), Some(4), "{info}");
 }
 
-/// Steps a dataset holds, read beside the process writing it (WAL).
-fn steps_in(dataset: &Path) -> i64 {
+/// Steps of episode `k` a dataset holds, read beside the process writing
+/// it (WAL).
+fn steps_of(dataset: &Path, k: i64) -> i64 {
     let db =
         rusqlite::Connection::open_with_flags(dataset, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY);
-    db.and_then(|db| db.query_row("SELECT COUNT(*) FROM steps", [], |r| r.get(0)))
-        .unwrap_or(0)
+    db.and_then(|db| {
+        db.query_row("SELECT COUNT(*) FROM steps WHERE episode = ?1", [k], |r| {
+            r.get(0)
+        })
+    })
+    .unwrap_or(0)
 }
 
 #[test]
-fn a_run_on_a_network_filesystem_killed_before_its_first_copy_starts_again() {
+fn a_run_on_a_network_filesystem_killed_before_its_first_copy_goes_on_on_its_node_or_starts_again()
+{
     let dir = tempfile::tempdir().unwrap();
     let mut args = tiny(2);
     args[3] = "40".into();
     let straight = dir.path().join("local");
     train_straight(&args, &straight);
     let nfs = dir.path().join("nfs");
-    let (run, scratch) = (nfs.join("run"), dir.path().join("scratch"));
-    let train = || train_on_scratch(&nfs, &args, &scratch, &run);
-    // Killed hard once the first day has recorded steps on scratch, before
-    // anything was copied back.
-    let mut child = train().spawn().unwrap();
-    let t0 = Instant::now();
-    let local = loop {
-        assert!(child.try_wait().unwrap().is_none(), "the run ended first");
-        assert!(t0.elapsed() < Duration::from_secs(600), "no steps");
-        let found = std::fs::read_dir(&scratch).ok().and_then(|mut d| d.next());
-        if let Some(d) = found {
-            let ds = d.unwrap().path().join("dataset.sqlite");
-            if steps_in(&ds) >= 5 {
-                break ds;
+    let train = |scratch: &Path, run: &Path| train_on_scratch(&nfs, &args, scratch, run);
+    // Killed hard once day `k` has recorded steps on scratch (in day 1,
+    // before anything was copied back): the dataset there.
+    let kill_in_day = |k: i64, scratch: &Path, run: &Path| -> PathBuf {
+        let mut child = train(scratch, run).spawn().unwrap();
+        let t0 = Instant::now();
+        let local = loop {
+            assert!(child.try_wait().unwrap().is_none(), "the run ended first");
+            assert!(t0.elapsed() < Duration::from_secs(600), "no steps");
+            let found = std::fs::read_dir(scratch).ok().and_then(|mut d| d.next());
+            if let Some(d) = found {
+                let ds = d.unwrap().path().join("dataset.sqlite");
+                if steps_of(&ds, k) >= 5 {
+                    break ds;
+                }
             }
+            std::thread::sleep(Duration::from_millis(5));
+        };
+        child.kill().unwrap();
+        child.wait().unwrap();
+        if k == 1 {
+            assert!(
+                !run.join("dataset.sqlite").exists(),
+                "copied back before the kill"
+            );
         }
-        std::thread::sleep(Duration::from_millis(5));
+        assert!(steps_of(&local, k) >= 5);
+        local
     };
-    child.kill().unwrap();
-    child.wait().unwrap();
+    let first_step = |ds: &Path, k: i64| -> f64 {
+        let db =
+            rusqlite::Connection::open_with_flags(ds, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)
+                .unwrap();
+        db.query_row(
+            "SELECT started_at FROM steps WHERE episode = ?1 AND step = 1",
+            [k],
+            |r| r.get(0),
+        )
+        .unwrap()
+    };
+    // On the same node (the same scratch directory), it goes on from the
+    // steps it recorded there: killed in day 1, and again in day 2.
+    let (run, scratch) = (nfs.join("same"), dir.path().join("scratch_same"));
+    let day_1 = first_step(&kill_in_day(1, &scratch, &run), 1);
+    let day_2 = first_step(&kill_in_day(2, &scratch, &run), 2);
+    let out = train(&scratch, &run).output().unwrap();
+    let text = support::printed(&out);
+    assert!(out.status.success(), "{text}");
     assert!(
-        !run.join("dataset.sqlite").exists(),
-        "copied back before the kill"
+        text.contains("holds what the run recorded after its last copy back"),
+        "{text}"
     );
-    assert!(steps_in(&local) >= 5);
-    let out = train().output().unwrap();
+    let copy = run.join("dataset.sqlite");
+    assert_eq!(first_step(&copy, 1), day_1, "day 1 made again");
+    assert_eq!(first_step(&copy, 2), day_2, "day 2 made again");
+    assert!(
+        tensors(&run) == tensors(&straight),
+        "weights differ after going on from scratch:\n{text}"
+    );
+    // On another node, nothing of it was kept: it starts again.
+    let (run, scratch) = (nfs.join("run"), dir.path().join("scratch"));
+    kill_in_day(1, &dir.path().join("scratch_elsewhere"), &run);
+    let out = train(&scratch, &run).output().unwrap();
     let text = support::printed(&out);
     assert!(out.status.success(), "{text}");
     assert!(
@@ -464,7 +507,7 @@ fn a_run_on_a_network_filesystem_killed_before_its_first_copy_starts_again() {
     // sweep resubmitted, a task requeued), it has nothing to do.
     std::fs::remove_file(run.join("dataset.sqlite")).unwrap();
     std::fs::remove_file(run.join("dataset.copy.json")).unwrap();
-    let out = train().output().unwrap();
+    let out = train(&scratch, &run).output().unwrap();
     let text = support::printed(&out);
     assert!(out.status.success(), "{text}");
     assert!(
@@ -514,7 +557,8 @@ fn a_copy_whose_note_lags_behind_it_still_resumes_to_the_same_weights() {
     std::thread::sleep(Duration::from_millis(300));
     let _ = child.kill();
     child.wait().unwrap();
-    // Its copy gone (and its note): refused before anything is deleted.
+    // Its copy gone (and its note), on another node: refused before
+    // anything is deleted.
     let aside = dir.path().join("aside");
     std::fs::create_dir(&aside).unwrap();
     for f in ["dataset.sqlite", "dataset.copy.json"] {
@@ -522,7 +566,7 @@ fn a_copy_whose_note_lags_behind_it_still_resumes_to_the_same_weights() {
     }
     let checkpoints = || std::fs::read_dir(run.join("checkpoints")).unwrap().count();
     let before = (checkpoints(), tensors(&run));
-    let out = train("scratch1").output().unwrap();
+    let out = train("scratch_elsewhere").output().unwrap();
     let text = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{text}");
     assert!(

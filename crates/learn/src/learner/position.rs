@@ -421,8 +421,7 @@ fn refuse_steps_without_checkpoint(
         .episode_checkpoints()
         .unwrap_or_default()
         .into_iter()
-        .filter(|&(k, _)| k >= 1)
-        .last();
+        .rfind(|&(k, _)| k >= 1);
     let copy = match newest {
         Some((k, path)) if *last as u64 <= k + 1 => format!(
             " (or copy {} over it to go on from the end of episode {k})",
