@@ -9,12 +9,13 @@
 //! exit copy), the run goes back to the checkpoint of the copy's last
 //! whole episode and redoes what came after, reaching the same weights.
 //! A run killed before its first copy back (in its first episode, or at
-//! the second's start) starts again. The dataset on scratch carries a
-//! fingerprint of the run directory it goes with, taken at each start and
-//! where the exit copy failed (a full disk): the next start on the same
-//! node (with the same `--scratch`) goes on from it while nothing has
-//! saved or copied back since, so that a process killed in its first day's
-//! data-generation phase, or whose exit copy failed, loses no step.
+//! the second's start) starts again. But the dataset on scratch carries a
+//! fingerprint of the run directory it goes with, kept current by the
+//! process writing it (at its start, after each checkpoint and copy back,
+//! and where its exit copy failed): the next start on the same node (with
+//! the same `--scratch`) goes on from it while no other process has saved
+//! or copied back since, so that a process killed hard, or whose exit copy
+//! failed, loses nothing it recorded there.
 
 use std::path::{Path, PathBuf};
 
@@ -29,8 +30,9 @@ use mdqn_model::checkpoint;
 pub const NETWORK_FS_ENV: &str = "MDQN_NETWORK_FS";
 
 /// In this run's scratch directory, beside its dataset: the fingerprint of
-/// the run directory it goes with (taken at the start, and again where the
-/// exit copy failed).
+/// the run directory it goes with (taken once the run is open, after each
+/// write of the latest checkpoint and each copy back, and where the exit
+/// copy failed).
 const AHEAD_NOTE: &str = "dataset.ahead";
 
 /// Beside the copied dataset in the run directory: the run's position when
@@ -318,11 +320,29 @@ impl Scratch {
 
     /// The run directory's state that a dataset on scratch goes with: the
     /// latest checkpoint and the last copy's note (which names each copy
-    /// back apart), as FNV-1a; any process that saved or copied since
-    /// changes it.
+    /// back apart), as FNV-1a, and the copy's length and modification time
+    /// (a copy renamed into place by a process killed before its note);
+    /// any process that saved or copied since changes it.
     fn fingerprint(&self, latest: &Path) -> String {
         let of = |p: &Path| std::fs::read(p).map_or(0, |b| fnv1a(&b));
-        format!("{:016x} {:016x}", of(latest), of(&self.run.join(COPY_NOTE)))
+        let copy = std::fs::metadata(self.copy_in_run()).ok().map(|m| {
+            let t = m
+                .modified()
+                .ok()
+                .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok());
+            (m.len(), t.map_or(0, |t| t.as_nanos()))
+        });
+        format!(
+            "{:016x} {:016x} {copy:?}",
+            of(latest),
+            of(&self.run.join(COPY_NOTE))
+        )
+    }
+
+    /// Whether the dataset on scratch is the one the next start goes on
+    /// from (see [`Scratch::stage_in`]).
+    pub fn holds_the_run(&self) -> Result<bool> {
+        self.ahead_of_copy(&learner::latest_checkpoint(&self.run))
     }
 
     /// Notes the fingerprint of the run directory that the dataset here goes
@@ -339,12 +359,12 @@ impl Scratch {
         Ok(())
     }
 
-    /// [`Scratch::note_ahead`] once the run is open and after each copy
-    /// back: until the next checkpoint (the day's data-generation phase),
-    /// the dataset here is the run's, and a process killed then (in its
-    /// first day, before any copy back, say) goes on from it on this node.
-    /// (Only a warning where it cannot be written: the run then goes back to
-    /// its last copy, as without it.)
+    /// [`Scratch::note_ahead`] once the run is open, after each write of
+    /// the latest checkpoint and after each copy back: a process killed
+    /// hard (in its first day, before any copy back, say, or during its
+    /// exit copy) goes on from the dataset here on this node. (Only a
+    /// warning where it cannot be written: the next start then goes back
+    /// to the last copy, as without it.)
     pub fn note_in_use(&self) {
         if let Err(e) = self.note_ahead() {
             tracing::warn!("{}", crate::error_text(&e));

@@ -128,15 +128,28 @@ pub const ATTEMPTS_FILE: &str = "attempts.jsonl";
 /// What each attempt printed (local backend; Slurm writes its own files).
 pub const LOG_FILE: &str = "train.log";
 
+/// The last attempt at the run in `dir` its backend recorded.
+fn last_attempt(dir: &Path) -> Option<serde_json::Value> {
+    let text = std::fs::read_to_string(dir.join(ATTEMPTS_FILE)).ok()?;
+    text.lines()
+        .rev()
+        .find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+}
+
 impl Plan {
     /// The agents in `base` not done yet (a sweep started again runs only
-    /// those: a finished agent's dataset is gone, its run cannot go on).
+    /// those: a finished agent's dataset is gone, its run cannot go on),
+    /// and those done whose last attempt failed after its last episode (its
+    /// copy back from scratch, say), which the same command completes.
     pub fn unfinished(&self, base: &Path) -> Vec<&Agent> {
         self.runs
             .iter()
             .filter(|a| {
-                learner::progress_of(&base.join(&a.dir))
-                    .is_none_or(|p| p.phase != learner::Phase::Done)
+                let dir = base.join(&a.dir);
+                let done =
+                    learner::progress_of(&dir).is_some_and(|p| p.phase == learner::Phase::Done);
+                let failed = last_attempt(&dir).is_some_and(|l| l["exit"].as_i64() != Some(0));
+                !done || failed
             })
             .collect()
     }

@@ -256,9 +256,15 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let dir = args.experiment.run_dir();
     let cfg = run_config(&args, &dir)?;
     let run_dir = mdqn_learn::RunDir::new(&dir);
+    let scratch = crate::scratch::Scratch::for_run(&dir, args.scratch.as_deref())?;
     let finished = mdqn_learn::learner::progress_of(&dir)
         .is_some_and(|p| p.phase == Phase::Done && p.episode >= cfg.experiment.episodes);
-    if finished && !run_dir.dataset().exists() {
+    // (A dataset on scratch that the run goes on from is copied back first.)
+    let on_scratch = match &scratch {
+        Some(s) => s.holds_the_run()?,
+        None => false,
+    };
+    if finished && !run_dir.dataset().exists() && !on_scratch {
         // A sweep's finished agent (its dataset removed), started again.
         println!(
             "run {}: all {} episodes are done and its dataset was removed; nothing to train",
@@ -269,10 +275,10 @@ pub fn train(args: TrainArgs) -> Result<()> {
     }
     // The environment first: a run is created only once it can start.
     let (mut env, stopper) = crate::environment::environment(&cfg)?;
-    let scratch = crate::scratch::Scratch::for_run(&dir, args.scratch.as_deref())?;
-    // Whether the dataset on scratch is newer than the run directory's copy
-    // (its copy back had failed, and no episode has ended since): then
-    // copied back at exit, done or not.
+    // Whether the dataset on scratch may be newer than the run directory's
+    // copy (it was kept from a process that stopped without copying it
+    // back, and no episode has ended since): then copied back at exit,
+    // done or not.
     let scratch_ahead = Arc::new(AtomicBool::new(false));
     let opened = match &scratch {
         None => Run::open(&dir, cfg),
@@ -283,17 +289,19 @@ pub fn train(args: TrainArgs) -> Result<()> {
                     .map_err(|e| crate::error_text(&e))
             };
             Run::open_with_dataset(&dir, cfg, &s.dataset(), &mut stage).map(|run| {
+                let saved = s.clone();
                 let (s, dir, ahead) = (s.clone(), dir.clone(), scratch_ahead.clone());
-                run.after_episode(Box::new(move |ds, at| {
-                    s.copy_back(ds, at)
-                        .map_err(|e| mdqn_learn::LearnError::Run {
-                            path: dir.clone(),
-                            message: crate::error_text(&e),
-                        })?;
-                    ahead.store(false, Ordering::SeqCst);
-                    s.note_in_use();
-                    Ok(())
-                }))
+                run.after_save(Box::new(move || saved.note_in_use()))
+                    .after_episode(Box::new(move |ds, at| {
+                        s.copy_back(ds, at)
+                            .map_err(|e| mdqn_learn::LearnError::Run {
+                                path: dir.clone(),
+                                message: crate::error_text(&e),
+                            })?;
+                        ahead.store(false, Ordering::SeqCst);
+                        s.note_in_use();
+                        Ok(())
+                    }))
             })
         }
     };
@@ -375,8 +383,8 @@ pub fn train(args: TrainArgs) -> Result<()> {
                     ", and the same command on this node (with the same scratch directory) goes \
                      on from it; elsewhere the run goes back to the copy in the run directory"
                 } else {
-                    "; the next start replaces it with the run directory's copy: copy it away \
-                     first to keep it"
+                    "; the next start may replace it with the run directory's copy: copy it \
+                     away first to keep it"
                 }
             );
         }

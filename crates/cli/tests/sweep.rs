@@ -426,18 +426,18 @@ fn a_run_on_a_network_filesystem_killed_before_its_first_copy_goes_on_on_its_nod
     train_straight(&args, &straight);
     let nfs = dir.path().join("nfs");
     let train = |scratch: &Path, run: &Path| train_on_scratch(&nfs, &args, scratch, run);
-    // Killed hard once day `k` has recorded steps on scratch (in day 1,
-    // before anything was copied back): the dataset there.
-    let kill_in_day = |k: i64, scratch: &Path, run: &Path| -> PathBuf {
+    // Killed hard once `now` says so of the dataset on scratch (and the
+    // run's position): the dataset there.
+    let kill_when = |scratch: &Path, run: &Path, now: &dyn Fn(&Path) -> bool| -> PathBuf {
         let mut child = train(scratch, run).spawn().unwrap();
         let t0 = Instant::now();
         let local = loop {
             assert!(child.try_wait().unwrap().is_none(), "the run ended first");
-            assert!(t0.elapsed() < Duration::from_secs(600), "no steps");
+            assert!(t0.elapsed() < Duration::from_secs(600), "never the moment");
             let found = std::fs::read_dir(scratch).ok().and_then(|mut d| d.next());
             if let Some(d) = found {
                 let ds = d.unwrap().path().join("dataset.sqlite");
-                if steps_of(&ds, k) >= 5 {
+                if now(&ds) {
                     break ds;
                 }
             }
@@ -445,6 +445,12 @@ fn a_run_on_a_network_filesystem_killed_before_its_first_copy_goes_on_on_its_nod
         };
         child.kill().unwrap();
         child.wait().unwrap();
+        local
+    };
+    // In day `k`'s data-generation phase, once it has recorded steps (in
+    // day 1, before anything was copied back).
+    let kill_in_day = |k: i64, scratch: &Path, run: &Path| -> PathBuf {
+        let local = kill_when(scratch, run, &|ds| steps_of(ds, k) >= 5);
         if k == 1 {
             assert!(
                 !run.join("dataset.sqlite").exists(),
@@ -453,6 +459,25 @@ fn a_run_on_a_network_filesystem_killed_before_its_first_copy_goes_on_on_its_nod
         }
         assert!(steps_of(&local, k) >= 5);
         local
+    };
+    // In day 1's training phase, after a minibatch's checkpoint and the
+    // note that follows it. (A kill between the two falls back to the
+    // last copy, as elsewhere.)
+    let kill_in_training = |scratch: &Path, run: &Path| {
+        let modified = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
+        kill_when(scratch, run, &|ds| {
+            let training = mdqn_learn::learner::progress_of(run).is_some_and(|p| {
+                p.episode == 1
+                    && matches!(p.phase, mdqn_learn::Phase::Train { replay, minibatch } if replay + minibatch > 0)
+            });
+            let latest = modified(&run.join("checkpoints/latest.safetensors"));
+            let noted = modified(&ds.with_file_name("dataset.ahead"));
+            training && latest.is_some() && noted >= latest
+        });
+        assert!(
+            !run.join("dataset.sqlite").exists(),
+            "copied back before the kill"
+        );
     };
     let first_step = |ds: &Path, k: i64| -> f64 {
         let db =
@@ -466,9 +491,11 @@ fn a_run_on_a_network_filesystem_killed_before_its_first_copy_goes_on_on_its_nod
         .unwrap()
     };
     // On the same node (the same scratch directory), it goes on from the
-    // steps it recorded there: killed in day 1, and again in day 2.
+    // steps it recorded there: killed in day 1's data-generation phase,
+    // then in its training, then in day 2.
     let (run, scratch) = (nfs.join("same"), dir.path().join("scratch_same"));
     let day_1 = first_step(&kill_in_day(1, &scratch, &run), 1);
+    kill_in_training(&scratch, &run);
     let day_2 = first_step(&kill_in_day(2, &scratch, &run), 2);
     let out = train(&scratch, &run).output().unwrap();
     let text = support::printed(&out);
@@ -599,4 +626,38 @@ fn a_copy_whose_note_lags_behind_it_still_resumes_to_the_same_weights() {
     );
     let info = support::dataset_info(&run);
     assert_eq!(info["episodes"].as_array().map(Vec::len), Some(4), "{info}");
+}
+
+#[test]
+fn a_finished_run_whose_only_dataset_is_on_scratch_copies_it_back() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = tiny(1);
+    let nfs = dir.path().join("nfs");
+    let (run, scratch) = (nfs.join("run"), dir.path().join("scratch"));
+    // Its copy back cannot be made (a directory where the copy is
+    // written): the run ends done, its dataset only on scratch.
+    let blocker = run.join("dataset.sqlite.part");
+    std::fs::create_dir_all(&blocker).unwrap();
+    let out = train_on_scratch(&nfs, &args, &scratch, &run).output().unwrap();
+    let text = support::printed(&out);
+    assert!(!out.status.success(), "{text}");
+    assert!(
+        text.contains("the dataset could not be copied back; it is still in"),
+        "{text}"
+    );
+    assert!(!run.join("dataset.sqlite").exists());
+    std::fs::remove_dir(&blocker).unwrap();
+    // Done, with no dataset in the run directory: not "nothing to train".
+    let out = train_on_scratch(&nfs, &args, &scratch, &run).output().unwrap();
+    let text = support::printed(&out);
+    assert!(out.status.success(), "{text}");
+    assert!(!text.contains("nothing to train"), "{text}");
+    assert!(
+        text.contains("holds what the run recorded after its last copy back")
+            && text.contains("copied the dataset back"),
+        "{text}"
+    );
+    let info = support::dataset_info(&run);
+    assert_eq!(info["episodes"].as_array().map(Vec::len), Some(1), "{info}");
+    assert!(!scratch.read_dir().unwrap().any(|_| true), "scratch kept");
 }

@@ -120,6 +120,16 @@ fn recorded_steps_without_their_latest_checkpoint_are_not_trained_anew() {
         steps(&mdqn_data::Dataset::open(&run.dataset()).unwrap()),
         recorded
     );
+    // A dataset behind the newest episode's checkpoint (an older backup)
+    // is not told to take it.
+    let later = run.episode_checkpoint(5);
+    std::fs::copy(run.episode_checkpoint(1), &later).unwrap();
+    let err = Run::open(dir.path(), cfg.clone())
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(err.contains("is missing") && !err.contains("or copy"), "{err}");
+    std::fs::remove_file(&later).unwrap();
     // The way out the error gives goes on from day 2's recorded steps.
     std::fs::copy(run.episode_checkpoint(1), run.latest()).unwrap();
     let mut run_again = Run::open(dir.path(), cfg).unwrap().quiet();

@@ -16,7 +16,7 @@ use mdqn_learn::learner::{self, Phase};
 use mdqn_learn::ExperimentConfig;
 use mdqn_model::checkpoint;
 
-use super::{Agent, Plan, ATTEMPTS_FILE, LOG_FILE};
+use super::{Agent, Plan, LOG_FILE};
 
 /// Where a run stands.
 #[derive(Clone, Debug, PartialEq)]
@@ -84,14 +84,7 @@ fn why(base: &Path, dir: &Path) -> String {
             return "running".into();
         }
     }
-    let last = std::fs::read_to_string(dir.join(ATTEMPTS_FILE))
-        .ok()
-        .and_then(|t| {
-            t.lines()
-                .rev()
-                .find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-        });
-    let Some(last) = last else {
+    let Some(last) = super::last_attempt(dir) else {
         return "never started".into();
     };
     let job = last["job"].as_str();

@@ -185,6 +185,7 @@ impl Run {
             tally,
             finished,
             after_episode: None,
+            after_save: None,
         };
         if !latest.exists() {
             run.save(&RunDir::episode_name(0))?;
@@ -214,6 +215,12 @@ impl Run {
     /// Calls `hook` after each episode's checkpoints and log line.
     pub fn after_episode(mut self, hook: EpisodeHook) -> Self {
         self.after_episode = Some(hook);
+        self
+    }
+
+    /// Calls `hook` after each write of the latest checkpoint.
+    pub fn after_save(mut self, hook: SaveHook) -> Self {
+        self.after_save = Some(hook);
         self
     }
 
@@ -271,6 +278,9 @@ impl Run {
             &RunDir::new(&self.dir).checkpoint(name),
             &notes,
         )?;
+        if let (Some(hook), true) = (&self.after_save, name == RunDir::latest_name()) {
+            hook();
+        }
         Ok(())
     }
 
@@ -415,15 +425,15 @@ fn refuse_steps_without_checkpoint(
     let (Some(first), Some(last)) = (days.first(), days.last()) else {
         return Ok(());
     };
-    // An episode's checkpoint says "the next episode, generating": it goes
-    // on from the dataset whatever that next day holds.
+    // Episode k's checkpoint says "episode k + 1, generating": it fits a
+    // dataset of days 1 to k, or to k + 1 (whatever that day holds).
     let newest = run
         .episode_checkpoints()
         .unwrap_or_default()
         .into_iter()
         .rfind(|&(k, _)| k >= 1);
     let copy = match newest {
-        Some((k, path)) if *last as u64 <= k + 1 => format!(
+        Some((k, path)) if (k..=k + 1).contains(&(*last as u64)) => format!(
             " (or copy {} over it to go on from the end of episode {k})",
             path.display()
         ),
