@@ -140,7 +140,9 @@ impl Plan {
     /// The agents in `base` not done yet (a sweep started again runs only
     /// those: a finished agent's dataset is gone, its run cannot go on),
     /// and those done whose last attempt failed after its last episode (its
-    /// copy back from scratch, say), which the same command completes.
+    /// copy back from scratch, say), which the same command finishes: from
+    /// scratch on the same node, else by redoing that episode from the
+    /// last copy.
     pub fn unfinished(&self, base: &Path) -> Vec<&Agent> {
         self.runs
             .iter()

@@ -427,9 +427,11 @@ fn a_run_on_a_network_filesystem_killed_before_its_first_copy_goes_on_on_its_nod
     let nfs = dir.path().join("nfs");
     let train = |scratch: &Path, run: &Path| train_on_scratch(&nfs, &args, scratch, run);
     // Killed hard once `now` says so of the dataset on scratch (and the
-    // run's position): the dataset there.
+    // run's position), asked while the process is held still (SIGSTOP):
+    // the dataset there.
     let kill_when = |scratch: &Path, run: &Path, now: &dyn Fn(&Path) -> bool| -> PathBuf {
         let mut child = train(scratch, run).spawn().unwrap();
+        let pid = child.id() as libc::pid_t;
         let t0 = Instant::now();
         let local = loop {
             assert!(child.try_wait().unwrap().is_none(), "the run ended first");
@@ -437,11 +439,15 @@ fn a_run_on_a_network_filesystem_killed_before_its_first_copy_goes_on_on_its_nod
             let found = std::fs::read_dir(scratch).ok().and_then(|mut d| d.next());
             if let Some(d) = found {
                 let ds = d.unwrap().path().join("dataset.sqlite");
+                // SAFETY: signals to our own child, which has not been
+                // waited for, so its pid is still its own.
+                unsafe { libc::kill(pid, libc::SIGSTOP) };
                 if now(&ds) {
                     break ds;
                 }
+                unsafe { libc::kill(pid, libc::SIGCONT) };
             }
-            std::thread::sleep(Duration::from_millis(5));
+            std::thread::sleep(Duration::from_millis(2));
         };
         child.kill().unwrap();
         child.wait().unwrap();
@@ -462,17 +468,28 @@ fn a_run_on_a_network_filesystem_killed_before_its_first_copy_goes_on_on_its_nod
     };
     // In day 1's training phase, after a minibatch's checkpoint and the
     // note that follows it. (A kill between the two falls back to the
-    // last copy, as elsewhere.)
+    // last copy, as elsewhere.) The note, as scratch.rs writes it: FNV-1a
+    // of latest and of the copy's note (none yet), and no copy.
+    let fnv1a = |bytes: &[u8]| -> u64 {
+        bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| {
+            (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+        })
+    };
     let kill_in_training = |scratch: &Path, run: &Path| {
-        let modified = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
         kill_when(scratch, run, &|ds| {
             let training = mdqn_learn::learner::progress_of(run).is_some_and(|p| {
                 p.episode == 1
                     && matches!(p.phase, mdqn_learn::Phase::Train { replay, minibatch } if replay + minibatch > 0)
             });
-            let latest = modified(&run.join("checkpoints/latest.safetensors"));
-            let noted = modified(&ds.with_file_name("dataset.ahead"));
-            training && latest.is_some() && noted >= latest
+            let current = || {
+                let latest = std::fs::read(run.join("checkpoints/latest.safetensors"));
+                let noted = std::fs::read_to_string(ds.with_file_name("dataset.ahead"));
+                match (latest, noted) {
+                    (Ok(l), Ok(n)) => n.trim() == format!("{:016x} {:016x} None", fnv1a(&l), 0),
+                    _ => false,
+                }
+            };
+            training && current()
         });
         assert!(
             !run.join("dataset.sqlite").exists(),
@@ -638,7 +655,9 @@ fn a_finished_run_whose_only_dataset_is_on_scratch_copies_it_back() {
     // written): the run ends done, its dataset only on scratch.
     let blocker = run.join("dataset.sqlite.part");
     std::fs::create_dir_all(&blocker).unwrap();
-    let out = train_on_scratch(&nfs, &args, &scratch, &run).output().unwrap();
+    let out = train_on_scratch(&nfs, &args, &scratch, &run)
+        .output()
+        .unwrap();
     let text = support::printed(&out);
     assert!(!out.status.success(), "{text}");
     assert!(
@@ -648,7 +667,9 @@ fn a_finished_run_whose_only_dataset_is_on_scratch_copies_it_back() {
     assert!(!run.join("dataset.sqlite").exists());
     std::fs::remove_dir(&blocker).unwrap();
     // Done, with no dataset in the run directory: not "nothing to train".
-    let out = train_on_scratch(&nfs, &args, &scratch, &run).output().unwrap();
+    let out = train_on_scratch(&nfs, &args, &scratch, &run)
+        .output()
+        .unwrap();
     let text = support::printed(&out);
     assert!(out.status.success(), "{text}");
     assert!(!text.contains("nothing to train"), "{text}");

@@ -128,7 +128,10 @@ fn recorded_steps_without_their_latest_checkpoint_are_not_trained_anew() {
         .err()
         .expect("refused")
         .to_string();
-    assert!(err.contains("is missing") && !err.contains("or copy"), "{err}");
+    assert!(
+        err.contains("is missing") && !err.contains("or copy"),
+        "{err}"
+    );
     std::fs::remove_file(&later).unwrap();
     // The way out the error gives goes on from day 2's recorded steps.
     std::fs::copy(run.episode_checkpoint(1), run.latest()).unwrap();
