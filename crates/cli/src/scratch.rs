@@ -30,9 +30,9 @@ use mdqn_model::checkpoint;
 pub const NETWORK_FS_ENV: &str = "MDQN_NETWORK_FS";
 
 /// In this run's scratch directory, beside its dataset: the fingerprint of
-/// the run directory it goes with (taken once the run is open, after each
-/// write of the latest checkpoint and each copy back, and where the exit
-/// copy failed).
+/// the run directory it goes with (taken once the run is open, around each
+/// write of the latest checkpoint, after each copy back, and where the exit
+/// copy failed), one a line.
 const AHEAD_NOTE: &str = "dataset.ahead";
 
 /// Beside the copied dataset in the run directory: the run's position when
@@ -307,7 +307,8 @@ impl Scratch {
     }
 
     /// Whether the dataset here is the one to go on from: the run directory
-    /// is still as it was when it was noted.
+    /// is as a line of its note says (a note taken as the latest checkpoint
+    /// was being replaced has two: before and after).
     fn ahead_of_copy(&self, latest: &Path) -> Result<bool> {
         let Ok(noted) = std::fs::read_to_string(self.local.join(AHEAD_NOTE)) else {
             return Ok(false);
@@ -315,16 +316,21 @@ impl Scratch {
         if !self.dataset().exists() {
             return Ok(false);
         }
-        Ok(noted.trim() == self.fingerprint(latest))
+        let Some(content) = content_of(latest) else {
+            return Ok(false);
+        };
+        let now = self.fingerprint(&content);
+        Ok(noted.lines().any(|l| l.trim() == now))
     }
 
-    /// The run directory's state that a dataset on scratch goes with: the
-    /// latest checkpoint and the last copy's note (which names each copy
-    /// back apart), as FNV-1a, and the copy's length and modification time
-    /// (a copy renamed into place by a process killed before its note);
-    /// any process that saved or copied since changes it.
-    fn fingerprint(&self, latest: &Path) -> String {
-        let of = |p: &Path| std::fs::read(p).map_or(0, |b| fnv1a(&b));
+    /// The run directory's state that a dataset on scratch goes with, its
+    /// latest checkpoint's content being `latest` (see [`content_of`]): that,
+    /// the last copy's note (which names each copy back apart) as FNV-1a,
+    /// and the copy's length and modification time (a copy renamed into
+    /// place by a process killed before its note). Any process that saved
+    /// or copied since changes it.
+    fn fingerprint(&self, latest: &str) -> String {
+        let note = std::fs::read(self.run.join(COPY_NOTE)).map_or(0, |b| fnv1a(&b));
         let copy = std::fs::metadata(self.copy_in_run()).ok().map(|m| {
             let t = m
                 .modified()
@@ -332,11 +338,7 @@ impl Scratch {
                 .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok());
             (m.len(), t.map_or(0, |t| t.as_nanos()))
         });
-        format!(
-            "{:016x} {:016x} {copy:?}",
-            of(latest),
-            of(&self.run.join(COPY_NOTE))
-        )
+        format!("{latest} {note:016x} {copy:?}")
     }
 
     /// Whether the dataset on scratch is the one the next start goes on
@@ -345,28 +347,53 @@ impl Scratch {
         self.ahead_of_copy(&learner::latest_checkpoint(&self.run))
     }
 
-    /// Notes the fingerprint of the run directory that the dataset here goes
-    /// with (once the run is open, and where its exit copy failed), so that
-    /// the next start on this node goes on from it, unless a checkpoint or a
-    /// copy back has been written since.
-    pub fn note_ahead(&self) -> Result<()> {
-        let latest = learner::latest_checkpoint(&self.run);
-        if !latest.exists() {
-            bail!("{} is missing", latest.display());
-        }
-        let note = format!("{}\n", self.fingerprint(&latest));
-        checkpoint::write_atomic(&self.local.join(AHEAD_NOTE), note.as_bytes())?;
+    /// Writes the note: `lines` of fingerprints.
+    fn write_note(&self, lines: &[String]) -> Result<()> {
+        let text: String = lines.iter().map(|l| format!("{l}\n")).collect();
+        checkpoint::write_atomic(&self.local.join(AHEAD_NOTE), text.as_bytes())?;
         Ok(())
     }
 
-    /// [`Scratch::note_ahead`] once the run is open, after each write of
-    /// the latest checkpoint and after each copy back: a process killed
-    /// hard (in its first day, before any copy back, say, or during its
-    /// exit copy) goes on from the dataset here on this node. (Only a
-    /// warning where it cannot be written: the next start then goes back
-    /// to the last copy, as without it.)
+    /// Notes the fingerprint of the run directory that the dataset here goes
+    /// with, so that the next start on this node goes on from it unless
+    /// another process has saved or copied back since (see
+    /// [`Scratch::note_in_use`]; also where the exit copy failed).
+    pub fn note_ahead(&self) -> Result<()> {
+        let latest = learner::latest_checkpoint(&self.run);
+        let Some(content) = content_of(&latest) else {
+            bail!("{} is missing or unreadable", latest.display());
+        };
+        self.write_note(&[self.fingerprint(&content)])
+    }
+
+    /// [`Scratch::note_ahead`], as a warning where it cannot be written (the
+    /// next start then goes back to the last copy, as without it), once the
+    /// run is open and after each copy back; around each write of the
+    /// latest checkpoint, [`Scratch::note_saving`]. So a process killed hard
+    /// at any moment (in its first day, before any copy back, say, or
+    /// during its exit copy) goes on from the dataset here on this node.
     pub fn note_in_use(&self) {
         if let Err(e) = self.note_ahead() {
+            tracing::warn!("{}", crate::error_text(&e));
+        }
+    }
+
+    /// Notes, around a write of the latest checkpoint (whose content will
+    /// have `checksum`), that the dataset here goes with the run directory
+    /// before it and after it (`About`), then after it alone (`Written`): a
+    /// kill in between finds one or the other. (A warning where the note
+    /// cannot be written.)
+    pub fn note_saving(&self, at: learner::Saving<'_>) {
+        let written = match at {
+            learner::Saving::About(sum) | learner::Saving::Written(sum) => self.fingerprint(sum),
+        };
+        let mut lines = vec![written];
+        if let learner::Saving::About(_) = at {
+            if let Some(now) = content_of(&learner::latest_checkpoint(&self.run)) {
+                lines.insert(0, self.fingerprint(&now));
+            }
+        }
+        if let Err(e) = self.write_note(&lines) {
             tracing::warn!("{}", crate::error_text(&e));
         }
     }
@@ -450,8 +477,21 @@ fn remove_if_present(path: &Path) -> Result<()> {
     }
 }
 
+/// What a checkpoint holds, for a fingerprint: the checksum of its content
+/// it records (read from its header alone), else FNV-1a of its bytes;
+/// `None` where it is missing or unreadable.
+fn content_of(checkpoint: &Path) -> Option<String> {
+    match checkpoint::recorded_checksum(checkpoint) {
+        Ok(Some(sum)) => Some(sum),
+        Ok(None) => std::fs::read(checkpoint)
+            .ok()
+            .map(|b| format!("fnv1a:{:016x}", fnv1a(&b))),
+        Err(_) => None,
+    }
+}
+
 /// FNV-1a: a short, stable name for a run's scratch directory, and a
-/// checkpoint's fingerprint.
+/// fingerprint of small files.
 fn fnv1a(bytes: &[u8]) -> u64 {
     bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| {
         (h ^ b as u64).wrapping_mul(0x100_0000_01b3)

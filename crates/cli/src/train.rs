@@ -291,7 +291,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
             Run::open_with_dataset(&dir, cfg, &s.dataset(), &mut stage).map(|run| {
                 let saved = s.clone();
                 let (s, dir, ahead) = (s.clone(), dir.clone(), scratch_ahead.clone());
-                run.after_save(Box::new(move || saved.note_in_use()))
+                run.on_save(Box::new(move |at| saved.note_saving(at)))
                     .after_episode(Box::new(move |ds, at| {
                         s.copy_back(ds, at)
                             .map_err(|e| mdqn_learn::LearnError::Run {

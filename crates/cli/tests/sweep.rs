@@ -403,6 +403,19 @@ fn a_run_on_a_network_filesystem_keeps_its_dataset_on_scratch_and_resumes_from_t
     assert_eq!(info["episodes"].as_array().map(Vec::len), Some(4), "{info}");
 }
 
+/// The position a checkpoint records, read from its header alone (a
+/// whole load, 15 MB, would hold a stopped process up for long).
+fn progress_in_header(path: &Path) -> Option<mdqn_learn::Progress> {
+    use std::io::Read;
+    let mut f = std::fs::File::open(path).ok()?;
+    let mut len = [0u8; 8];
+    f.read_exact(&mut len).ok()?;
+    let mut header = vec![0u8; u64::from_le_bytes(len).min(1 << 20) as usize];
+    f.read_exact(&mut header).ok()?;
+    let header: serde_json::Value = serde_json::from_slice(&header).ok()?;
+    serde_json::from_str(header["__metadata__"]["progress"].as_str()?).ok()
+}
+
 /// Steps of episode `k` a dataset holds, read beside the process writing
 /// it (WAL).
 fn steps_of(dataset: &Path, k: i64) -> i64 {
@@ -427,7 +440,7 @@ fn a_run_on_a_network_filesystem_killed_before_its_first_copy_goes_on_on_its_nod
     let nfs = dir.path().join("nfs");
     let train = |scratch: &Path, run: &Path| train_on_scratch(&nfs, &args, scratch, run);
     // Killed hard once `now` says so of the dataset on scratch (and the
-    // run's position), asked while the process is held still (SIGSTOP):
+    // run's position), also while the process is held still (SIGSTOP):
     // the dataset there.
     let kill_when = |scratch: &Path, run: &Path, now: &dyn Fn(&Path) -> bool| -> PathBuf {
         let mut child = train(scratch, run).spawn().unwrap();
@@ -439,13 +452,16 @@ fn a_run_on_a_network_filesystem_killed_before_its_first_copy_goes_on_on_its_nod
             let found = std::fs::read_dir(scratch).ok().and_then(|mut d| d.next());
             if let Some(d) = found {
                 let ds = d.unwrap().path().join("dataset.sqlite");
-                // SAFETY: signals to our own child, which has not been
-                // waited for, so its pid is still its own.
-                unsafe { libc::kill(pid, libc::SIGSTOP) };
+                // Asked again of the process held still, once it says so
+                // running. SAFETY: signals to our own child, which has not
+                // been waited for, so its pid is still its own.
                 if now(&ds) {
-                    break ds;
+                    unsafe { libc::kill(pid, libc::SIGSTOP) };
+                    if now(&ds) {
+                        break ds;
+                    }
+                    unsafe { libc::kill(pid, libc::SIGCONT) };
                 }
-                unsafe { libc::kill(pid, libc::SIGCONT) };
             }
             std::thread::sleep(Duration::from_millis(2));
         };
@@ -466,30 +482,14 @@ fn a_run_on_a_network_filesystem_killed_before_its_first_copy_goes_on_on_its_nod
         assert!(steps_of(&local, k) >= 5);
         local
     };
-    // In day 1's training phase, after a minibatch's checkpoint and the
-    // note that follows it. (A kill between the two falls back to the
-    // last copy, as elsewhere.) The note, as scratch.rs writes it: FNV-1a
-    // of latest and of the copy's note (none yet), and no copy.
-    let fnv1a = |bytes: &[u8]| -> u64 {
-        bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| {
-            (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
-        })
-    };
+    // In day 1's training phase, once a minibatch's checkpoint has been
+    // written (or is being written: the note covers both).
     let kill_in_training = |scratch: &Path, run: &Path| {
-        kill_when(scratch, run, &|ds| {
-            let training = mdqn_learn::learner::progress_of(run).is_some_and(|p| {
+        kill_when(scratch, run, &|_| {
+            progress_in_header(&run.join("checkpoints/latest.safetensors")).is_some_and(|p| {
                 p.episode == 1
                     && matches!(p.phase, mdqn_learn::Phase::Train { replay, minibatch } if replay + minibatch > 0)
-            });
-            let current = || {
-                let latest = std::fs::read(run.join("checkpoints/latest.safetensors"));
-                let noted = std::fs::read_to_string(ds.with_file_name("dataset.ahead"));
-                match (latest, noted) {
-                    (Ok(l), Ok(n)) => n.trim() == format!("{:016x} {:016x} None", fnv1a(&l), 0),
-                    _ => false,
-                }
-            };
-            training && current()
+            })
         });
         assert!(
             !run.join("dataset.sqlite").exists(),

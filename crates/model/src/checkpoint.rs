@@ -115,6 +115,24 @@ pub fn save(
     path: &Path,
     notes: &BTreeMap<String, String>,
 ) -> Result<(), CheckpointError> {
+    write_atomic(path, &encode(model, path, notes)?.bytes)
+}
+
+/// A checkpoint's file content, made before it is written.
+pub struct Encoded {
+    /// The safetensors file.
+    pub bytes: Vec<u8>,
+    /// Its content's checksum (the [`CHECKSUM_KEY`] entry): the same for
+    /// the same weights and metadata, whatever order the file lists them in.
+    pub checksum: String,
+}
+
+/// What [`save`] writes of `model` and `notes` (`path` names it in errors).
+pub fn encode(
+    model: &Mdqn,
+    path: &Path,
+    notes: &BTreeMap<String, String>,
+) -> Result<Encoded, CheckpointError> {
     let tensors = tensors_of(model);
     let bytes: BTreeMap<&str, (Vec<usize>, Vec<u8>)> = tensors
         .iter()
@@ -157,13 +175,44 @@ pub fn save(
             .map(|(k, (d, b))| (*k, d.as_slice(), b.as_slice())),
         &meta,
     );
-    meta.insert(CHECKSUM_KEY.into(), sum);
+    meta.insert(CHECKSUM_KEY.into(), sum.clone());
     let data =
         safetensors::tensor::serialize(views, Some(meta)).map_err(|e| CheckpointError::Format {
             path: path.to_path_buf(),
             message: e.to_string(),
         })?;
-    write_atomic(path, &data)
+    Ok(Encoded {
+        bytes: data,
+        checksum: sum,
+    })
+}
+
+/// The checksum a checkpoint records of its content, read from its header
+/// alone (not checked against the tensors: [`load`] does that); `None`
+/// for a file without one (weights from elsewhere).
+pub fn recorded_checksum(path: &Path) -> Result<Option<String>, CheckpointError> {
+    use std::io::Read;
+    let fmt_err = |message: String| CheckpointError::Format {
+        path: path.to_path_buf(),
+        message,
+    };
+    let mut f = fs::File::open(path).map_err(io_err(path))?;
+    let mut len = [0u8; 8];
+    f.read_exact(&mut len).map_err(io_err(path))?;
+    let len = u64::from_le_bytes(len);
+    let size = f.metadata().map_err(io_err(path))?.len();
+    if len > size.saturating_sub(8) {
+        return Err(fmt_err(format!(
+            "its header says {len} bytes, more than the file holds"
+        )));
+    }
+    let mut header = vec![0u8; len as usize];
+    f.read_exact(&mut header).map_err(io_err(path))?;
+    let header: serde_json::Value = serde_json::from_slice(&header)
+        .map_err(|e| fmt_err(format!("not a readable safetensors header ({e})")))?;
+    Ok(header["__metadata__"][CHECKSUM_KEY]
+        .as_str()
+        .map(str::to_string))
 }
 
 /// The metadata entry holding the checkpoint's checksum.

@@ -590,3 +590,36 @@ fn a_pytorch_state_dict_loads_as_weights_only() {
     let e = checkpoint::load(&path).unwrap_err().to_string();
     assert!(e.contains("missing tensor gray.fc1.bias"), "{e}");
 }
+
+#[test]
+fn a_checkpoints_recorded_checksum_is_read_from_its_header_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("m.safetensors");
+    let m = trained_model();
+    let notes = BTreeMap::from([("progress".to_string(), "{}".to_string())]);
+    let encoded = checkpoint::encode(&m, &path, &notes).unwrap();
+    checkpoint::save(&m, &path, &notes).unwrap();
+    // The same content, whatever order the file's header lists it in.
+    assert_eq!(
+        checkpoint::recorded_checksum(&path).unwrap().as_deref(),
+        Some(encoded.checksum.as_str())
+    );
+    let loaded = checkpoint::load(&path).unwrap();
+    assert_eq!(
+        loaded.metadata.get(checkpoint::CHECKSUM_KEY),
+        Some(&encoded.checksum)
+    );
+    // Other notes, another checksum.
+    let other = BTreeMap::from([("progress".to_string(), "{\"x\":1}".to_string())]);
+    assert_ne!(
+        checkpoint::encode(&m, &path, &other).unwrap().checksum,
+        encoded.checksum
+    );
+    // A header cut short is an error naming the file.
+    let bytes = std::fs::read(&path).unwrap();
+    std::fs::write(&path, &bytes[..40]).unwrap();
+    let err = checkpoint::recorded_checksum(&path)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("m.safetensors"), "{err}");
+}

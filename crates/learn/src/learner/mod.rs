@@ -70,17 +70,29 @@ pub struct Run {
     /// Called with the dataset and the run's position after each episode's
     /// checkpoints (a copy of a dataset on scratch back to the run, say).
     after_episode: Option<EpisodeHook>,
-    /// Called after each write of the latest checkpoint.
-    after_save: Option<SaveHook>,
+    /// Called around each write of the latest checkpoint.
+    on_save: Option<SaveHook>,
 }
 
 /// What [`Run::after_episode`] calls: the dataset and the position after
 /// the episode just done (the next episode's start, or done).
 pub type EpisodeHook = Box<dyn FnMut(&Dataset, Progress) -> Result<(), LearnError>>;
 
-/// What [`Run::after_save`] calls once the latest checkpoint is written
-/// (to note what a dataset on scratch goes with, say).
-pub type SaveHook = Box<dyn Fn()>;
+/// What [`Run::on_save`] calls around each write of the latest checkpoint,
+/// with the new checkpoint's checksum (to note what a dataset on scratch
+/// goes with, say: before the write, the old one or the new; after it, the
+/// new one alone).
+pub type SaveHook = Box<dyn Fn(Saving<'_>)>;
+
+/// The moment of a [`SaveHook`]'s call.
+#[derive(Clone, Copy, Debug)]
+pub enum Saving<'a> {
+    /// The latest checkpoint is about to be replaced by one whose content
+    /// has this checksum.
+    About(&'a str),
+    /// It was.
+    Written(&'a str),
+}
 
 pub use crate::run_dir::{CHECKPOINTS_DIR, CONFIG_FILE, DATASET_FILE, EPISODE_LOG, LOCK_FILE};
 

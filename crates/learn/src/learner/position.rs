@@ -185,7 +185,7 @@ impl Run {
             tally,
             finished,
             after_episode: None,
-            after_save: None,
+            on_save: None,
         };
         if !latest.exists() {
             run.save(&RunDir::episode_name(0))?;
@@ -218,9 +218,9 @@ impl Run {
         self
     }
 
-    /// Calls `hook` after each write of the latest checkpoint.
-    pub fn after_save(mut self, hook: SaveHook) -> Self {
-        self.after_save = Some(hook);
+    /// Calls `hook` before and after each write of the latest checkpoint.
+    pub fn on_save(mut self, hook: SaveHook) -> Self {
+        self.on_save = Some(hook);
         self
     }
 
@@ -273,13 +273,18 @@ impl Run {
                 serde_json::to_string(f).expect("serialisable"),
             );
         }
-        checkpoint::save(
-            &self.model,
-            &RunDir::new(&self.dir).checkpoint(name),
-            &notes,
-        )?;
-        if let (Some(hook), true) = (&self.after_save, name == RunDir::latest_name()) {
-            hook();
+        let path = RunDir::new(&self.dir).checkpoint(name);
+        let encoded = checkpoint::encode(&self.model, &path, &notes)?;
+        let hook = self
+            .on_save
+            .as_ref()
+            .filter(|_| name == RunDir::latest_name());
+        if let Some(hook) = hook {
+            hook(Saving::About(&encoded.checksum));
+        }
+        checkpoint::write_atomic(&path, &encoded.bytes)?;
+        if let Some(hook) = hook {
+            hook(Saving::Written(&encoded.checksum));
         }
         Ok(())
     }
