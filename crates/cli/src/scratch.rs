@@ -264,8 +264,15 @@ impl Scratch {
                 back.display()
             )
         })?;
-        // The later episodes first: a stop between the two leaves a state
-        // from which the same step is taken again.
+        // First a new stamp on the copy's note, saying what the copy holds:
+        // a note on another node's scratch that names the run directory as
+        // it was then matches no state half gone back. Then the later
+        // episodes: a stop between those and latest leaves a state from
+        // which the same step is taken again.
+        self.note_copy(Progress {
+            episode: whole + 1,
+            phase: Phase::Generate,
+        })?;
         self.drop_episodes_after(whole)?;
         checkpoint::write_atomic(&learner::latest_checkpoint(&self.run), &bytes)?;
         tracing::warn!(
@@ -404,19 +411,26 @@ impl Scratch {
         dataset.checkpoint_wal()?;
         let dest = self.copy_in_run();
         copy_file(dataset.path(), &dest)?;
-        // The stamp tells this copy from any other at the same position.
-        let mut note = serde_json::to_value(at).expect("serialisable");
-        let stamp = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_nanos());
-        note["copied"] = format!("{stamp} {}", std::process::id()).into();
-        checkpoint::write_atomic(&self.run.join(COPY_NOTE), note.to_string().as_bytes())?;
+        self.note_copy(at)?;
         tracing::info!(
             "copied the dataset back to {} (episode {}, {:?})",
             dest.display(),
             at.episode,
             at.phase
         );
+        Ok(())
+    }
+
+    /// Writes the copy's note: the run's position `at` when it was made (or
+    /// the episodes it holds whole, after a going back), and a stamp that
+    /// tells this note from any other at the same position.
+    fn note_copy(&self, at: Progress) -> Result<()> {
+        let mut note = serde_json::to_value(at).expect("serialisable");
+        let stamp = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos());
+        note["copied"] = format!("{stamp} {}", std::process::id()).into();
+        checkpoint::write_atomic(&self.run.join(COPY_NOTE), note.to_string().as_bytes())?;
         Ok(())
     }
 
@@ -500,6 +514,69 @@ fn fnv1a(bytes: &[u8]) -> u64 {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+    use mdqn_learn::learner::Saving;
+
+    /// A checkpoint's file and checksum, for notes `notes` of a model.
+    fn checkpoint_of(dir: &Path, note: &str) -> (Vec<u8>, String) {
+        let model = mdqn_model::Mdqn::new(1, Default::default());
+        let notes = [("progress".to_string(), note.to_string())].into();
+        let e = checkpoint::encode(&model, dir, &notes).unwrap();
+        (e.bytes, e.checksum)
+    }
+
+    #[test]
+    fn the_note_around_a_checkpoint_names_the_old_one_or_the_new_and_then_the_new() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = Scratch {
+            run: dir.path().join("run"),
+            local: dir.path().join("scratch"),
+        };
+        let latest = learner::latest_checkpoint(&s.run);
+        std::fs::create_dir_all(latest.parent().unwrap()).unwrap();
+        std::fs::create_dir_all(&s.local).unwrap();
+        std::fs::write(s.dataset(), b"").unwrap();
+        let (old, _) = checkpoint_of(dir.path(), "old");
+        let (new, new_sum) = checkpoint_of(dir.path(), "new");
+        std::fs::write(&latest, &old).unwrap();
+        assert!(!s.holds_the_run().unwrap(), "no note yet");
+        s.note_in_use();
+        assert!(s.holds_the_run().unwrap());
+        // About to write: the old checkpoint or the new one.
+        s.note_saving(Saving::About(&new_sum));
+        assert!(s.holds_the_run().unwrap(), "before the write");
+        std::fs::write(&latest, &new).unwrap();
+        assert!(
+            s.holds_the_run().unwrap(),
+            "after the write, before its note"
+        );
+        // Written: the new one alone.
+        s.note_saving(Saving::Written(&new_sum));
+        assert!(s.holds_the_run().unwrap());
+        std::fs::write(&latest, &old).unwrap();
+        assert!(!s.holds_the_run().unwrap(), "the old checkpoint again");
+        std::fs::write(&latest, &new).unwrap();
+        assert!(s.holds_the_run().unwrap());
+        // A copy back (or a going back) by another process since: no match.
+        s.note_copy(Progress {
+            episode: 2,
+            phase: Phase::Generate,
+        })
+        .unwrap();
+        assert!(!s.holds_the_run().unwrap(), "the copy's note changed");
+        s.note_in_use();
+        std::fs::write(s.copy_in_run(), b"a copy").unwrap();
+        assert!(!s.holds_the_run().unwrap(), "a copy renamed into place");
+        // Nor without its dataset, or its latest checkpoint.
+        s.note_in_use();
+        assert!(s.holds_the_run().unwrap());
+        std::fs::remove_file(&latest).unwrap();
+        assert!(!s.holds_the_run().unwrap(), "latest gone");
+        std::fs::write(&latest, &new).unwrap();
+        std::fs::remove_file(s.dataset()).unwrap();
+        assert!(!s.holds_the_run().unwrap(), "dataset gone");
+    }
+
     #[test]
     fn statfs_names_the_network_filesystems_and_not_local_ones() {
         assert_eq!(super::fs_name(0x6969).as_deref(), Some("NFS"));

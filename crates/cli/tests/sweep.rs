@@ -403,6 +403,17 @@ fn a_run_on_a_network_filesystem_keeps_its_dataset_on_scratch_and_resumes_from_t
     assert_eq!(info["episodes"].as_array().map(Vec::len), Some(4), "{info}");
 }
 
+/// A child process killed (also when stopped) and reaped when dropped, a
+/// failed assertion included.
+struct KilledOnDrop(std::process::Child);
+
+impl Drop for KilledOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
 /// The position a checkpoint records, read from its header alone (a
 /// whole load, 15 MB, would hold a stopped process up for long).
 fn progress_in_header(path: &Path) -> Option<mdqn_learn::Progress> {
@@ -443,7 +454,8 @@ fn a_run_on_a_network_filesystem_killed_before_its_first_copy_goes_on_on_its_nod
     // run's position), also while the process is held still (SIGSTOP):
     // the dataset there.
     let kill_when = |scratch: &Path, run: &Path, now: &dyn Fn(&Path) -> bool| -> PathBuf {
-        let mut child = train(scratch, run).spawn().unwrap();
+        let mut child = KilledOnDrop(train(scratch, run).spawn().unwrap());
+        let child = &mut child.0;
         let pid = child.id() as libc::pid_t;
         let t0 = Instant::now();
         let local = loop {
@@ -456,7 +468,15 @@ fn a_run_on_a_network_filesystem_killed_before_its_first_copy_goes_on_on_its_nod
                 // running. SAFETY: signals to our own child, which has not
                 // been waited for, so its pid is still its own.
                 if now(&ds) {
-                    unsafe { libc::kill(pid, libc::SIGSTOP) };
+                    let mut status = 0;
+                    let stopped = unsafe {
+                        libc::kill(pid, libc::SIGSTOP);
+                        libc::waitpid(pid, &mut status, libc::WUNTRACED)
+                    };
+                    assert!(
+                        stopped == pid && libc::WIFSTOPPED(status),
+                        "the run ended first"
+                    );
                     if now(&ds) {
                         break ds;
                     }

@@ -327,3 +327,48 @@ fn precisions_are_checked_recorded_in_the_run_and_reach_the_model() {
         .quiet();
     assert_eq!(run.model().gray.precision, want);
 }
+
+#[test]
+fn the_save_hook_brackets_each_write_of_latest_with_its_checksum() {
+    use mdqn_learn::learner::Saving;
+    use std::sync::{Arc, Mutex};
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = small();
+    let mut sim = mdqn_sim::Simulator::new(mdqn_sim::SimConfig {
+        seed: cfg.experiment.seed,
+        steps_per_episode: 3,
+        ..mdqn_sim::SimConfig::default()
+    })
+    .unwrap();
+    let calls: Arc<Mutex<Vec<(bool, String)>>> = Arc::default();
+    let latest = mdqn_learn::RunDir::new(dir.path()).latest();
+    let (seen, path) = (calls.clone(), latest.clone());
+    let hook = move |at: Saving<'_>| {
+        let on_disk = mdqn_model::checkpoint::recorded_checksum(&path).unwrap();
+        let mut seen = seen.lock().unwrap();
+        match at {
+            Saving::About(sum) => seen.push((false, sum.to_string())),
+            Saving::Written(sum) => {
+                assert_eq!(on_disk.as_deref(), Some(sum));
+                seen.push((true, sum.to_string()));
+            }
+        }
+    };
+    Run::open(dir.path(), cfg)
+        .unwrap()
+        .quiet()
+        .on_save(Box::new(hook))
+        .run(&mut sim, &|| false)
+        .unwrap();
+    let calls = calls.lock().unwrap();
+    // The phase's start, its minibatches' checkpoints, the episode's end.
+    assert!(calls.len() >= 4 && calls.len().is_multiple_of(2), "{calls:?}");
+    for pair in calls.chunks(2) {
+        assert!(
+            !pair[0].0 && pair[1].0 && pair[0].1 == pair[1].1,
+            "{calls:?}"
+        );
+    }
+    let last = mdqn_model::checkpoint::recorded_checksum(&latest).unwrap();
+    assert_eq!(last.as_deref(), Some(calls.last().unwrap().1.as_str()));
+}
