@@ -362,7 +362,10 @@ fn the_save_hook_brackets_each_write_of_latest_with_its_checksum() {
         .unwrap();
     let calls = calls.lock().unwrap();
     // The phase's start, its minibatches' checkpoints, the episode's end.
-    assert!(calls.len() >= 4 && calls.len().is_multiple_of(2), "{calls:?}");
+    assert!(
+        calls.len() >= 4 && calls.len().is_multiple_of(2),
+        "{calls:?}"
+    );
     for pair in calls.chunks(2) {
         assert!(
             !pair[0].0 && pair[1].0 && pair[0].1 == pair[1].1,
