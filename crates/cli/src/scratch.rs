@@ -218,12 +218,10 @@ impl Scratch {
         // (The note comes after the copy's rename: a kill between leaves it
         // behind the copy, never ahead.)
         let last = Dataset::open_read_only(&here)
-            .and_then(|ds| ds.episodes())
+            .and_then(|ds| ds.episodes_with_steps())
             .with_context(|| format!("reading the staged copy {}", here.display()))?
-            .iter()
-            .filter(|e| e.steps > 0)
-            .map(|e| e.id as u64)
-            .max()
+            .last()
+            .copied()
             .unwrap_or(0);
         let note = self.run.join(COPY_NOTE);
         let noted = match std::fs::read_to_string(&note) {
@@ -391,10 +389,8 @@ impl Scratch {
     /// kill in between finds one or the other. (A warning where the note
     /// cannot be written.)
     pub fn note_saving(&self, at: learner::Saving<'_>) {
-        let written = match at {
-            learner::Saving::About(sum) | learner::Saving::Written(sum) => self.fingerprint(sum),
-        };
-        let mut lines = vec![written];
+        let (learner::Saving::About(sum) | learner::Saving::Written(sum)) = at;
+        let mut lines = vec![self.fingerprint(sum)];
         if let learner::Saving::About(_) = at {
             if let Some(now) = content_of(&learner::latest_checkpoint(&self.run)) {
                 lines.insert(0, self.fingerprint(&now));

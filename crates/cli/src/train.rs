@@ -257,14 +257,17 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let cfg = run_config(&args, &dir)?;
     let run_dir = mdqn_learn::RunDir::new(&dir);
     let scratch = crate::scratch::Scratch::for_run(&dir, args.scratch.as_deref())?;
-    let finished = mdqn_learn::learner::progress_of(&dir)
-        .is_some_and(|p| p.phase == Phase::Done && p.episode >= cfg.experiment.episodes);
-    // (A dataset on scratch that the run goes on from is copied back first.)
-    let on_scratch = match &scratch {
-        Some(s) => s.holds_the_run()?,
-        None => false,
-    };
-    if finished && !run_dir.dataset().exists() && !on_scratch {
+    // Asked only where the dataset is gone (a run's checkpoint is not read
+    // twice at every start). A dataset on scratch that the run goes on from
+    // is copied back first.
+    let nothing_to_train = !run_dir.dataset().exists()
+        && mdqn_learn::learner::progress_of(&dir)
+            .is_some_and(|p| p.phase == Phase::Done && p.episode >= cfg.experiment.episodes)
+        && !match &scratch {
+            Some(s) => s.holds_the_run()?,
+            None => false,
+        };
+    if nothing_to_train {
         // A sweep's finished agent (its dataset removed), started again.
         println!(
             "run {}: all {} episodes are done and its dataset was removed; nothing to train",

@@ -417,14 +417,8 @@ impl Drop for KilledOnDrop {
 /// The position a checkpoint records, read from its header alone (a
 /// whole load, 15 MB, would hold a stopped process up for long).
 fn progress_in_header(path: &Path) -> Option<mdqn_learn::Progress> {
-    use std::io::Read;
-    let mut f = std::fs::File::open(path).ok()?;
-    let mut len = [0u8; 8];
-    f.read_exact(&mut len).ok()?;
-    let mut header = vec![0u8; u64::from_le_bytes(len).min(1 << 20) as usize];
-    f.read_exact(&mut header).ok()?;
-    let header: serde_json::Value = serde_json::from_slice(&header).ok()?;
-    serde_json::from_str(header["__metadata__"]["progress"].as_str()?).ok()
+    let notes = mdqn_model::checkpoint::read_metadata(path).ok()?;
+    serde_json::from_str(notes.get("progress")?).ok()
 }
 
 /// Steps of episode `k` a dataset holds, read beside the process writing

@@ -17,6 +17,16 @@ fn small() -> ExperimentConfig {
     c
 }
 
+/// The simulator of `cfg`'s experiment: its seed, its days' steps.
+fn simulator(cfg: &ExperimentConfig) -> mdqn_sim::Simulator {
+    mdqn_sim::Simulator::new(mdqn_sim::SimConfig {
+        seed: cfg.experiment.seed,
+        steps_per_episode: cfg.experiment.steps_per_episode as usize,
+        ..mdqn_sim::SimConfig::default()
+    })
+    .unwrap()
+}
+
 #[test]
 fn a_second_process_on_a_run_is_refused_naming_the_holder() {
     let dir = tempfile::tempdir().unwrap();
@@ -38,12 +48,7 @@ fn a_second_process_on_a_run_is_refused_naming_the_holder() {
 fn a_missing_dataset_is_not_made_anew_under_existing_checkpoints() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = small();
-    let mut sim = mdqn_sim::Simulator::new(mdqn_sim::SimConfig {
-        seed: cfg.experiment.seed,
-        steps_per_episode: 3,
-        ..mdqn_sim::SimConfig::default()
-    })
-    .unwrap();
+    let mut sim = simulator(&cfg);
     Run::open(dir.path(), cfg.clone())
         .unwrap()
         .quiet()
@@ -70,12 +75,7 @@ fn recorded_steps_without_their_latest_checkpoint_are_not_trained_anew() {
     let dir = tempfile::tempdir().unwrap();
     let mut cfg = small();
     cfg.set_all(&["experiment.episodes=2"]).unwrap();
-    let mut sim = mdqn_sim::Simulator::new(mdqn_sim::SimConfig {
-        seed: cfg.experiment.seed,
-        steps_per_episode: 3,
-        ..mdqn_sim::SimConfig::default()
-    })
-    .unwrap();
+    let mut sim = simulator(&cfg);
     let run = mdqn_learn::RunDir::new(dir.path());
     // Stopped in day 2, after its first step.
     let asked_since_day_1 = std::sync::atomic::AtomicUsize::new(0);
@@ -202,12 +202,7 @@ fn a_checkpoint_whose_progress_does_not_fit_the_dataset_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let mut cfg = small();
     cfg.set("experiment.episodes=3").unwrap();
-    let mut sim = mdqn_sim::Simulator::new(mdqn_sim::SimConfig {
-        seed: cfg.experiment.seed,
-        steps_per_episode: 3,
-        ..mdqn_sim::SimConfig::default()
-    })
-    .unwrap();
+    let mut sim = simulator(&cfg);
     // Stopped during day 2.
     let calls = std::cell::Cell::new(0);
     Run::open(dir.path(), cfg.clone())
@@ -255,14 +250,6 @@ fn a_checkpoint_whose_progress_does_not_fit_the_dataset_is_refused() {
 #[test]
 fn a_finished_run_extended_by_a_day_equals_a_run_of_two_days() {
     let base = tempfile::tempdir().unwrap();
-    let sim = |cfg: &ExperimentConfig| {
-        mdqn_sim::Simulator::new(mdqn_sim::SimConfig {
-            seed: cfg.experiment.seed,
-            steps_per_episode: cfg.experiment.steps_per_episode as usize,
-            ..mdqn_sim::SimConfig::default()
-        })
-        .unwrap()
-    };
     let state = |dir: &std::path::Path| {
         let l = mdqn_model::checkpoint::load(&dir.join("checkpoints/latest.safetensors")).unwrap();
         (
@@ -276,19 +263,19 @@ fn a_finished_run_extended_by_a_day_equals_a_run_of_two_days() {
     Run::open(&straight, two.clone())
         .unwrap()
         .quiet()
-        .run(&mut sim(&two), &|| false)
+        .run(&mut simulator(&two), &|| false)
         .unwrap();
     let extended = base.path().join("extended");
     Run::open(&extended, small())
         .unwrap()
         .quiet()
-        .run(&mut sim(&two), &|| false)
+        .run(&mut simulator(&two), &|| false)
         .unwrap();
     // As `mdqn train --extend --episodes 2` writes it.
     std::fs::write(extended.join("config.toml"), two.to_toml()).unwrap();
     let mut run = Run::open(&extended, small()).unwrap().quiet();
     assert_eq!(run.progress().episode, 2);
-    run.run(&mut sim(&two), &|| false).unwrap();
+    run.run(&mut simulator(&two), &|| false).unwrap();
     assert_eq!(run.progress().phase, mdqn_learn::Phase::Done);
     let (a, b) = (state(&straight), state(&extended));
     assert_eq!(a.1, b.1, "counters");
@@ -334,12 +321,7 @@ fn the_save_hook_brackets_each_write_of_latest_with_its_checksum() {
     use std::sync::{Arc, Mutex};
     let dir = tempfile::tempdir().unwrap();
     let cfg = small();
-    let mut sim = mdqn_sim::Simulator::new(mdqn_sim::SimConfig {
-        seed: cfg.experiment.seed,
-        steps_per_episode: 3,
-        ..mdqn_sim::SimConfig::default()
-    })
-    .unwrap();
+    let mut sim = simulator(&cfg);
     let calls: Arc<Mutex<Vec<(bool, String)>>> = Arc::default();
     let latest = mdqn_learn::RunDir::new(dir.path()).latest();
     let (seen, path) = (calls.clone(), latest.clone());

@@ -187,10 +187,10 @@ pub fn encode(
     })
 }
 
-/// The checksum a checkpoint records of its content, read from its header
-/// alone (not checked against the tensors: [`load`] does that); `None`
-/// for a file without one (weights from elsewhere).
-pub fn recorded_checksum(path: &Path) -> Result<Option<String>, CheckpointError> {
+/// A safetensors file's metadata, read from its header alone (nothing of
+/// it checked against the tensors: [`load`] does that); empty for a file
+/// without any.
+pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, String>, CheckpointError> {
     use std::io::Read;
     let fmt_err = |message: String| CheckpointError::Format {
         path: path.to_path_buf(),
@@ -210,9 +210,20 @@ pub fn recorded_checksum(path: &Path) -> Result<Option<String>, CheckpointError>
     f.read_exact(&mut header).map_err(io_err(path))?;
     let header: serde_json::Value = serde_json::from_slice(&header)
         .map_err(|e| fmt_err(format!("not a readable safetensors header ({e})")))?;
-    Ok(header["__metadata__"][CHECKSUM_KEY]
-        .as_str()
-        .map(str::to_string))
+    Ok(header["__metadata__"]
+        .as_object()
+        .map(|m| {
+            m.iter()
+                .filter_map(|(k, v)| Some((k.clone(), v.as_str()?.to_string())))
+                .collect()
+        })
+        .unwrap_or_default())
+}
+
+/// The checksum a checkpoint records of its content ([`read_metadata`]);
+/// `None` for a file without one (weights from elsewhere).
+pub fn recorded_checksum(path: &Path) -> Result<Option<String>, CheckpointError> {
+    Ok(read_metadata(path)?.remove(CHECKSUM_KEY))
 }
 
 /// The metadata entry holding the checkpoint's checksum.

@@ -3,6 +3,16 @@
 use super::*;
 
 impl Dataset {
+    /// The episodes that hold recorded steps, in order.
+    pub fn episodes_with_steps(&self) -> Result<Vec<u64>, DataError> {
+        Ok(self
+            .episodes()?
+            .iter()
+            .filter(|e| e.steps > 0)
+            .map(|e| e.id as u64)
+            .collect())
+    }
+
     /// Episodes with their counts, in order.
     pub fn episodes(&self) -> Result<Vec<EpisodeSummary>, DataError> {
         let mut st = self

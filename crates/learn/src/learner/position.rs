@@ -393,12 +393,7 @@ pub(super) fn check_progress(
             )));
         }
     }
-    let ids: Vec<u64> = dataset
-        .episodes()?
-        .iter()
-        .filter(|x| x.steps > 0)
-        .map(|x| x.id as u64)
-        .collect();
+    let ids = dataset.episodes_with_steps()?;
     let done: Vec<u64> = (1..e).collect();
     let fits = match progress.phase {
         // The day in progress may have recorded steps, or none yet.
@@ -421,12 +416,7 @@ fn refuse_steps_without_checkpoint(
     dataset_path: &Path,
     dataset: &Dataset,
 ) -> Result<(), LearnError> {
-    let days: Vec<i64> = dataset
-        .episodes()?
-        .iter()
-        .filter(|x| x.steps > 0)
-        .map(|x| x.id)
-        .collect();
+    let days = dataset.episodes_with_steps()?;
     let (Some(first), Some(last)) = (days.first(), days.last()) else {
         return Ok(());
     };
@@ -438,7 +428,7 @@ fn refuse_steps_without_checkpoint(
         .into_iter()
         .rfind(|&(k, _)| k >= 1);
     let copy = match newest {
-        Some((k, path)) if (k..=k + 1).contains(&(*last as u64)) => format!(
+        Some((k, path)) if (k..=k + 1).contains(last) => format!(
             " (or copy {} over it to go on from the end of episode {k})",
             path.display()
         ),
