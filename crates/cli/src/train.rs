@@ -256,13 +256,22 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let dir = args.experiment.run_dir();
     let cfg = run_config(&args, &dir)?;
     let run_dir = mdqn_learn::RunDir::new(&dir);
-    let scratch = crate::scratch::Scratch::for_run(&dir, args.scratch.as_deref())?;
     // Asked only where the dataset is gone (a run's checkpoint is not read
-    // twice at every start). A dataset on scratch that the run goes on from
-    // is copied back first.
-    let nothing_to_train = !run_dir.dataset().exists()
+    // twice at every start).
+    let done_without_dataset = !run_dir.dataset().exists()
         && mdqn_learn::learner::progress_of(&dir)
-            .is_some_and(|p| p.phase == Phase::Done && p.episode >= cfg.experiment.episodes)
+            .is_some_and(|p| p.phase == Phase::Done && p.episode >= cfg.experiment.episodes);
+    let scratch = match crate::scratch::Scratch::for_run(&dir, args.scratch.as_deref()) {
+        // A scratch directory mdqn refuses never held a dataset of this
+        // run, and a finished one needs none.
+        Err(e) if done_without_dataset => {
+            tracing::debug!("scratch not used: {e:#}");
+            None
+        }
+        s => s?,
+    };
+    // A dataset on scratch that the run goes on from is copied back first.
+    let nothing_to_train = done_without_dataset
         && !match &scratch {
             Some(s) => s.holds_the_run()?,
             None => false,

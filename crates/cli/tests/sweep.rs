@@ -572,6 +572,12 @@ fn a_run_on_a_network_filesystem_killed_before_its_first_copy_goes_on_on_its_nod
         text.contains("all 2 episodes are done and its dataset was removed; nothing to train"),
         "{text}"
     );
+    // The same where its scratch is on the network filesystem too (a
+    // requeued task on a node without local disk): it needs no scratch.
+    let out = train(&nfs.join("tmp"), &run).output().unwrap();
+    let text = support::printed(&out);
+    assert!(out.status.success(), "{text}");
+    assert!(text.contains("nothing to train"), "{text}");
     // Extended by a day, it needs the dataset: refused, not redone, its
     // experiment unchanged.
     let experiment = std::fs::read(run.join("config.toml")).unwrap();
@@ -665,6 +671,18 @@ fn a_finished_run_whose_only_dataset_is_on_scratch_copies_it_back() {
     let args = tiny(1);
     let nfs = dir.path().join("nfs");
     let (run, scratch) = (nfs.join("run"), dir.path().join("scratch"));
+    // Scratch on the network filesystem as well is refused, nothing made.
+    let out = train_on_scratch(&nfs, &args, &nfs.join("tmp"), &run)
+        .output()
+        .unwrap();
+    let text = support::printed(&out);
+    assert_eq!(out.status.code(), Some(2), "{text}");
+    assert!(
+        text.contains("and so is the scratch directory")
+            && text.contains("give --scratch a node-local directory"),
+        "{text}"
+    );
+    assert!(!run.exists(), "{text}");
     // Its copy back cannot be made (a directory where the copy is
     // written): the run ends done, its dataset only on scratch.
     let blocker = run.join("dataset.sqlite.part");
