@@ -20,6 +20,6 @@ pub mod reward;
 pub use dataset::{
     CompressedFrames, CompressedState, DataError, Dataset, DecisionRecord, Durability,
     EncodedFrame, EncodedState, EpisodeMeta, EpisodeSummary, Judgement, PreparedState, StepRecord,
-    SIMULATOR_JUDGE,
+    Synced, SIMULATOR_JUDGE,
 };
 pub use reward::RewardRule;

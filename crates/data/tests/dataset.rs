@@ -474,3 +474,31 @@ fn frames_compressed_for_another_step_are_refused() {
     ds.record_step_encoded(&a, &of_a, None, None).unwrap();
     assert_eq!(ds.load_step(1, 1).unwrap(), a);
 }
+
+#[test]
+fn a_reader_that_keeps_the_checkpoint_from_finishing_gets_the_log_synced() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("d.sqlite");
+    let mut ds = Dataset::create(&p).unwrap();
+    ds.set_durability(mdqn_data::Durability::Normal).unwrap();
+    ds.add_episode(Some(1), &meta()).unwrap();
+    ds.record_step(&common::step(1, 1, 64, 48)).unwrap();
+    assert_eq!(ds.sync().unwrap(), mdqn_data::Synced::Checkpointed);
+    // Another process's reader, its snapshot older than the next step.
+    let reader = rusqlite::Connection::open(&p).unwrap();
+    reader.execute_batch("BEGIN").unwrap();
+    let seen: i64 = reader
+        .query_row("SELECT COUNT(*) FROM steps", [], |r| r.get(0))
+        .unwrap();
+    assert_eq!(seen, 1);
+    ds.record_step(&common::step(1, 2, 64, 48)).unwrap();
+    let wal = std::fs::metadata(format!("{}-wal", p.display())).unwrap();
+    assert!(wal.len() > 0, "step 2 is in the log");
+    assert_eq!(ds.sync().unwrap(), mdqn_data::Synced::LogSynced);
+    reader.execute_batch("COMMIT").unwrap();
+    drop(reader);
+    assert_eq!(ds.sync().unwrap(), mdqn_data::Synced::Checkpointed);
+    drop(ds);
+    let ds = Dataset::open_read_only(&p).unwrap();
+    assert_eq!(ds.episodes().unwrap()[0].steps, 2);
+}

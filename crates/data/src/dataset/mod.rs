@@ -320,6 +320,16 @@ pub struct EpisodeSummary {
     pub reward_sum: f64,
 }
 
+/// How [`Dataset::sync`] put the committed steps on disk.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Synced {
+    /// A whole WAL checkpoint: the database file holds them, synced.
+    Checkpointed,
+    /// A reader kept the checkpoint from finishing: the WAL holding them
+    /// was synced instead.
+    LogSynced,
+}
+
 /// What a committed step survives (SQLite's `synchronous` in WAL mode).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -712,10 +722,27 @@ impl Dataset {
     /// Puts every committed step on disk whatever the durability (a WAL
     /// checkpoint, which syncs the log and the file): before anything
     /// outside the dataset, a checkpoint of the learner say, counts on them.
-    pub fn sync(&self) -> Result<(), DataError> {
-        self.conn
-            .query_row("PRAGMA wal_checkpoint(FULL)", [], |_| Ok(()))
-            .map_err(self.sql_err())
+    /// Where a reader of an older snapshot (another process, for up to the
+    /// busy timeout) keeps the checkpoint from finishing, SQLite may sync
+    /// nothing; the WAL, which holds every committed step, is then synced
+    /// here.
+    pub fn sync(&self) -> Result<Synced, DataError> {
+        let busy: i64 = self
+            .conn
+            .query_row("PRAGMA wal_checkpoint(FULL)", [], |r| r.get(0))
+            .map_err(self.sql_err())?;
+        if busy == 0 {
+            return Ok(Synced::Checkpointed);
+        }
+        let wal = self.wal_path();
+        std::fs::File::open(&wal)
+            .and_then(|f| f.sync_all())
+            .map_err(|source| DataError::Io { path: wal, source })?;
+        Ok(Synced::LogSynced)
+    }
+
+    fn wal_path(&self) -> PathBuf {
+        PathBuf::from(format!("{}-wal", self.path.display()))
     }
 
     /// The file.
@@ -952,8 +979,7 @@ impl Dataset {
 
     /// Size of the database file and its WAL, in bytes.
     pub fn file_bytes(&self) -> u64 {
-        let wal = PathBuf::from(format!("{}-wal", self.path.display()));
-        [self.path.clone(), wal]
+        [self.path.clone(), self.wal_path()]
             .iter()
             .filter_map(|p| std::fs::metadata(p).ok())
             .map(|m| m.len())

@@ -117,7 +117,12 @@ impl Run {
                 // The checkpoint below says the day is whole: with
                 // `durability = "normal"` its last steps may not be on disk
                 // yet.
-                self.dataset.sync()?;
+                if self.dataset.sync()? == mdqn_data::Synced::LogSynced {
+                    tracing::info!(
+                        "another process reads the dataset: its log was synced in place of a \
+                         checkpoint of it"
+                    );
+                }
                 self.progress.phase = Phase::Train {
                     replay: 0,
                     minibatch: 0,
