@@ -221,3 +221,31 @@ pub(crate) fn weight_grad_bf16(
         unreachable!("no bf16 kernel on this architecture")
     }
 }
+
+/// The input gradient of a stride-1 convolution without padding (`g` its
+/// forward geometry), scattered from the output gradient `dy` so that only
+/// its own products are made, with the flipped weights `wf` (`[kh'][kw'][co][ci]`)
+/// into `dx`, every value written. AVX2 alone: false, `dx` untouched,
+/// where it has no kernel for this geometry.
+pub(crate) fn input_grad_scatter(
+    isa: Isa,
+    g: &Geom,
+    dy: &[f32],
+    wf: &[f32],
+    dx: &mut [f32],
+) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if isa == Isa::Avx2 && g.s == 1 && g.cin.is_multiple_of(16) {
+        assert_eq!(dy.len(), g.n * g.out_sample());
+        assert_eq!(dx.len(), g.n * g.in_sample());
+        dx.par_chunks_mut(g.in_sample())
+            .zip(dy.par_chunks(g.out_sample()))
+            .for_each(|(dx, dy)| {
+                let one = Geom { n: 1, ..*g };
+                assert!(super::x86::input_grad_scatter_avx2(&one, dy, wf, dx));
+            });
+        return true;
+    }
+    let _ = (isa, g, dy, wf, dx);
+    false
+}

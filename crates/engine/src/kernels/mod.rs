@@ -7,8 +7,11 @@
 //! is a broadcast whose address is a compile-time displacement from the tile's
 //! base, whatever the stride. The same kernel computes the forward pass and,
 //! on the zero-padded output gradient with flipped weights, the input
-//! gradient; a second kernel computes the weight gradient with the taps in
-//! registers and the pixels streaming.
+//! gradient (with AVX2, where that would run the direct kernel on an
+//! unpadded convolution, the gradient is instead scattered through the
+//! taps, which skips the products of the padding's zeros: half of the third
+//! convolution's); a second kernel computes the weight gradient with the
+//! taps in registers and the pixels streaming.
 //!
 //! In bf16 ([`Precision::Bf16`]) the forward kernel (and so the input
 //! gradient) and the linear layers' forward and input-gradient products take

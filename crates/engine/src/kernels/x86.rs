@@ -627,3 +627,110 @@ fn dense<S: Simd>(k: usize, m: usize, x: &[f32], w: &[f32], bias: &[f32], y: &mu
         portable::dense_rows(k, m, x, w, bias, y, whole);
     }
 }
+
+/// The input gradient of one sample of a stride-1, unpadded convolution
+/// with AVX2 and FMA, scattered from its output gradient: `dx[oh+kh,
+/// ow+kw, ci] = Σ dy[oh, ow, co] · w[kh][kw][co][ci]` over `co` and the taps
+/// that reach each input pixel. Only the products of the gradient itself,
+/// where the forward kernel on the zero-padded gradient also multiplies its
+/// margin (half the products of the network's third convolution). `wf` is
+/// flipped `[kh'][kw'][co][ci]`, as that kernel reads it. False where `cin`
+/// is not a whole number of tiles (16 channels).
+pub(crate) fn input_grad_scatter_avx2(g: &Geom, dy: &[f32], wf: &[f32], dx: &mut [f32]) -> bool {
+    // SAFETY: the caller runs this only where `Isa::detect` found AVX2 and FMA.
+    unsafe { input_grad_scatter_256(g, dy, wf, dx) }
+}
+
+#[target_feature(enable = "avx2,fma")]
+unsafe fn input_grad_scatter_256(g: &Geom, dy: &[f32], wf: &[f32], dx: &mut [f32]) -> bool {
+    const NV: usize = 2;
+    let (ci_n, co_n, k) = (g.cin, g.cout, g.k);
+    if g.s != 1 || !ci_n.is_multiple_of(NV * Avx2::LANES) {
+        return false;
+    }
+    let pixels = g.out_h * g.out_w;
+    assert_eq!(dy.len(), pixels * co_n);
+    assert_eq!(dx.len(), g.in_h * g.in_w * ci_n);
+    assert_eq!(wf.len(), k * k * co_n * ci_n);
+    assert!(g.in_h == g.out_h + k - 1 && g.in_w == g.out_w + k - 1);
+    dx.fill(0.0);
+    // Where each output pixel's taps start in `dx`.
+    let base: Vec<usize> = (0..pixels)
+        .map(|p| ((p / g.out_w) * g.in_w + p % g.out_w) * ci_n)
+        .collect();
+    macro_rules! tile {
+        ($p:literal, $p0:expr, $w:expr, $off:expr) => {
+            // SAFETY: pixels p0..p0 + P lie in `dy`; the taps' block of `wf`
+            // and each pixel's tap in `dx` (an input pixel, the channels
+            // cb..cb + 16) are inside, as the asserts above check.
+            unsafe {
+                scatter_tile::<Avx2, NV, $p>(
+                    dy.as_ptr().add($p0 * co_n),
+                    co_n,
+                    $w,
+                    ci_n,
+                    dx.as_mut_ptr().add($off),
+                    &base[$p0..$p0 + $p],
+                )
+            }
+        };
+    }
+    for cb in (0..ci_n).step_by(NV * Avx2::LANES) {
+        for kh in 0..k {
+            for kw in 0..k {
+                let tap = (k - 1 - kh) * k + (k - 1 - kw);
+                // SAFETY: the tap's [co][ci] block, from channel cb.
+                let w = unsafe { wf.as_ptr().add(tap * co_n * ci_n + cb) };
+                let off = (kh * g.in_w + kw) * ci_n + cb;
+                let mut p0 = 0;
+                while p0 + 6 <= pixels {
+                    tile!(6, p0, w, off);
+                    p0 += 6;
+                }
+                match pixels - p0 {
+                    0 => {}
+                    1 => tile!(1, p0, w, off),
+                    2 => tile!(2, p0, w, off),
+                    3 => tile!(3, p0, w, off),
+                    4 => tile!(4, p0, w, off),
+                    _ => tile!(5, p0, w, off),
+                }
+            }
+        }
+    }
+    true
+}
+
+/// `P` output pixels' gradients times one tap's weights, `NV` vectors of
+/// input channels, added into each pixel's input at `dx + base[j]`.
+#[inline(always)]
+unsafe fn scatter_tile<S: Simd, const NV: usize, const P: usize>(
+    dy: *const f32,
+    cout: usize,
+    w: *const f32,
+    cin: usize,
+    dx: *mut f32,
+    base: &[usize],
+) {
+    let mut acc = [[S::zero(); NV]; P];
+    for co in 0..cout {
+        let mut wv = [S::zero(); NV];
+        for (v, wv) in wv.iter_mut().enumerate() {
+            *wv = S::load(w.add(co * cin + S::LANES * v));
+        }
+        for (j, a) in acc.iter_mut().enumerate() {
+            let g = S::splat(*dy.add(j * cout + co));
+            for v in 0..NV {
+                a[v] = S::fmadd(g, wv[v], a[v]);
+            }
+        }
+    }
+    // a·1 + x is rounded once: the sum a + x.
+    let one = S::splat(1.0);
+    for (a, &b) in acc.iter().zip(base) {
+        for (v, &a) in a.iter().enumerate() {
+            let p = dx.add(b + S::LANES * v);
+            S::store(p, S::fmadd(a, one, S::load(p)));
+        }
+    }
+}

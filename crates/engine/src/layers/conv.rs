@@ -620,7 +620,7 @@ impl Conv2d {
         g: &Geom,
         dy: &[f32],
         mask: Option<&[f32]>,
-        masked: Option<Vec<f32>>,
+        mut masked: Option<Vec<f32>>,
     ) -> Tensor {
         let (n, h, w) = (d[0], d[1], d[2]);
         // Stride 1 writes each value (the kernel, or the crop below); other
@@ -645,6 +645,19 @@ impl Conv2d {
                 self.packed.flip = Some(self.pack_weights(true));
             }
             let wf = self.packed.flip.as_ref().expect("packed above");
+            // Without padding, and where the padded gradient's forward would
+            // run the direct kernel, only the gradient's own products.
+            let (isa, precision) = (self.isa, self.precision);
+            if self.pad == 0
+                && !kconv::bf16_fits(isa, precision, &gb)
+                && !kconv::winograd_fits(isa, precision, &gb)
+            {
+                let dy = masked.take().unwrap_or_else(|| masked_copy(dy, mask));
+                if kconv::input_grad_scatter(isa, g, &dy, wf, dx.data_mut()) {
+                    return dx;
+                }
+                masked = Some(dy);
+            }
             let zero = vec![0.0; g.cin];
             let (hp, wp) = (gb.out_h, gb.out_w); // = padded input size
             let p = self.pad;
@@ -680,7 +693,6 @@ impl Conv2d {
                     |v| v,
                     &mut dyp,
                 );
-                let (isa, precision) = (self.isa, self.precision);
                 let u = &mut self.packed.winograd_flip;
                 forward_fp32(isa, precision, &gb, &dyp, wf, u, &zero, false, out);
             }
