@@ -59,7 +59,10 @@ pub enum DatasetCommand {
         /// Import the action and reward logs only, not the frames.
         #[arg(long)]
         logs_only: bool,
-        /// Learning reward of a failed handshake.
+        /// Learning reward of a failed handshake, under the paper's rule
+        /// (no costs, unscaled; the raw rewards are kept beside it). The
+        /// default is the authors' own, −0.1, not the −1 that mdqn's
+        /// experiments default to.
         #[arg(long, default_value_t = -0.1, allow_negative_numbers = true)]
         penalty: f64,
     },

@@ -34,6 +34,10 @@ pub enum Backend {
 
 /// Options of `mdqn sweep`.
 #[derive(Args)]
+#[command(mut_arg("run", |a| a.help(
+    "The sweep's directory: one run directory per agent under it, created or resumed \
+     (default: runs/sweep)"
+)))]
 pub struct SweepArgs {
     /// Failure penalties, one agent per seed each.
     #[arg(
