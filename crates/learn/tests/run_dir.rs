@@ -273,6 +273,20 @@ fn a_finished_run_extended_by_a_day_equals_a_run_of_two_days() {
         .unwrap();
     // As `mdqn train --extend --episodes 2` writes it.
     std::fs::write(extended.join("config.toml"), two.to_toml()).unwrap();
+    // Stopped a few steps into its new day, before any checkpoint of it
+    // (latest still says episode 1 is done), it goes on from those steps.
+    let checks = std::sync::atomic::AtomicUsize::new(0);
+    let mut run = Run::open(&extended, small()).unwrap().quiet();
+    assert_eq!(run.progress().episode, 2);
+    run.run(&mut simulator(&two), &|| {
+        checks.fetch_add(1, std::sync::atomic::Ordering::SeqCst) >= 3
+    })
+    .unwrap();
+    assert_eq!(run.progress().phase, mdqn_learn::Phase::Generate);
+    drop(run);
+    let info = mdqn_data::Dataset::open_read_only(&extended.join("dataset.sqlite")).unwrap();
+    assert_eq!(info.episodes_with_steps().unwrap(), [1, 2]);
+    drop(info);
     let mut run = Run::open(&extended, small()).unwrap().quiet();
     assert_eq!(run.progress().episode, 2);
     run.run(&mut simulator(&two), &|| false).unwrap();

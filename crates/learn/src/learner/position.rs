@@ -153,12 +153,9 @@ impl Run {
                 None,
             )
         };
-        if latest.exists() {
-            check_progress(&latest, &progress, &cfg, &dataset)?;
-        }
-        let mut model = model;
-        model.set_precision(cfg.precisions());
-        // A finished run whose experiment was extended goes on to its next day.
+        // A finished run whose experiment was extended goes on to its next
+        // day; checked as that day, which may hold steps recorded before a
+        // stop (its first checkpoint comes at its end).
         let progress = match progress.phase {
             Phase::Done if progress.episode < cfg.experiment.episodes => Progress {
                 episode: progress.episode + 1,
@@ -166,6 +163,11 @@ impl Run {
             },
             _ => progress,
         };
+        if latest.exists() {
+            check_progress(&latest, &progress, &cfg, &dataset)?;
+        }
+        let mut model = model;
+        model.set_precision(cfg.precisions());
         let events = if cfg.experiment.tensorboard {
             let tb = RunDir::new(dir).tensorboard();
             Some(EventWriter::create(&tb).map_err(LearnError::io(&tb))?)
