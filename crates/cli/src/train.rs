@@ -171,10 +171,15 @@ impl ExperimentArgs {
 /// The experiment of `mdqn train`: a new run's from the options; an
 /// existing run's own, which the options may not change (they were once
 /// dropped silently), except that with --extend --episodes may add episodes.
-fn run_config(args: &TrainArgs, dir: &std::path::Path) -> Result<ExperimentConfig> {
+fn run_config(
+    args: &TrainArgs,
+    dir: &std::path::Path,
+) -> Result<(ExperimentConfig, Option<Extension>)> {
+    // A damaged or lost record would be read as the defaults below.
+    mdqn_learn::learner::check_recorded_experiment(dir)?;
     let stored_path = mdqn_learn::RunDir::new(dir).config();
     if !stored_path.exists() {
-        return args.experiment.config(args.penalty);
+        return Ok((args.experiment.config(args.penalty)?, None));
     }
     let stored = ExperimentConfig::from_recorded_file(&stored_path)?;
     let wanted = args.experiment.over(stored.clone(), args.penalty)?;
@@ -186,7 +191,7 @@ fn run_config(args: &TrainArgs, dir: &std::path::Path) -> Result<ExperimentConfi
         .filter(|d| d.0 != "experiment.tensorboard" && !d.0.starts_with("slurm."))
         .collect();
     if diff.is_empty() {
-        return Ok(wanted);
+        return Ok((wanted, None));
     }
     let more_episodes = diff.iter().all(|d| d.0 == "experiment.episodes")
         && wanted.experiment.episodes > stored.experiment.episodes;
@@ -210,14 +215,16 @@ fn run_config(args: &TrainArgs, dir: &std::path::Path) -> Result<ExperimentConfi
             wanted.experiment.episodes,
             wanted.to_toml()
         );
+        let before = std::fs::read(&stored_path)
+            .with_context(|| format!("reading {}", stored_path.display()))?;
         checkpoint::write_atomic(&stored_path, text.as_bytes())?;
-        println!(
-            "run {}: extended from {} to {} episodes",
-            dir.display(),
-            stored.experiment.episodes,
-            wanted.experiment.episodes
-        );
-        return Ok(wanted);
+        let extension = Extension {
+            path: stored_path,
+            before,
+            episodes: (stored.experiment.episodes, wanted.experiment.episodes),
+            opened: false,
+        };
+        return Ok((wanted, Some(extension)));
     }
     let lines: Vec<String> = diff
         .iter()
@@ -234,6 +241,31 @@ fn run_config(args: &TrainArgs, dir: &std::path::Path) -> Result<ExperimentConfi
         lines.join("\n")
     ))
     .into())
+}
+
+/// An extension of the run's experiment, written into its `config.toml`
+/// before the run opens (which reads it there) and put back as it was if
+/// the run does not open: a failed --extend leaves the run as it was.
+struct Extension {
+    path: std::path::PathBuf,
+    before: Vec<u8>,
+    /// (from, to) episodes.
+    episodes: (u64, u64),
+    opened: bool,
+}
+
+impl Drop for Extension {
+    fn drop(&mut self) {
+        if !self.opened {
+            if let Err(e) = checkpoint::write_atomic(&self.path, &self.before) {
+                eprintln!(
+                    "{}: the extension could not be undone ({e}); it says {} episodes",
+                    self.path.display(),
+                    self.episodes.1
+                );
+            }
+        }
+    }
 }
 
 /// A run's error, with what to do where a full disk caused it.
@@ -254,7 +286,7 @@ fn with_disk_full_hint(e: mdqn_learn::LearnError) -> anyhow::Error {
 /// between steps.
 pub fn train(args: TrainArgs) -> Result<()> {
     let dir = args.experiment.run_dir();
-    let cfg = run_config(&args, &dir)?;
+    let (cfg, mut extension) = run_config(&args, &dir)?;
     let run_dir = mdqn_learn::RunDir::new(&dir);
     // Asked only where the dataset is gone (a run's checkpoint is not read
     // twice at every start).
@@ -320,6 +352,15 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let mut run = opened
         .map_err(with_disk_full_hint)
         .with_context(|| format!("opening the run in {}", dir.display()))?;
+    if let Some(x) = &mut extension {
+        x.opened = true;
+        println!(
+            "run {}: extended from {} to {} episodes",
+            dir.display(),
+            x.episodes.0,
+            x.episodes.1
+        );
+    }
     if let Some(s) = &scratch {
         s.note_in_use();
     }

@@ -135,6 +135,36 @@ fn options_that_would_change_an_existing_run_are_refused_and_extend_adds_days() 
         assert_eq!(out.status.code(), Some(2), "{extra:?}: {err}");
         assert!(err.contains(says), "{extra:?}: {err}");
     }
+    // An --extend whose run does not open (its latest checkpoint damaged)
+    // leaves the experiment as it was: the first command still fits it.
+    let latest = run.join("checkpoints/latest.safetensors");
+    let (config, good) = (
+        std::fs::read(run.join("config.toml")).unwrap(),
+        std::fs::read(&latest).unwrap(),
+    );
+    std::fs::write(&latest, &good[..good.len() / 2]).unwrap();
+    let out = train(&["--episodes", "2", "--extend"]);
+    let (text, err) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(!out.status.success(), "{text}{err}");
+    assert!(err.contains("latest.safetensors"), "{err}");
+    assert!(!text.contains("extended"), "{text}");
+    assert_eq!(std::fs::read(run.join("config.toml")).unwrap(), config);
+    std::fs::write(&latest, &good).unwrap();
+    ok(train(&["--episodes", "1"]));
+    // A lost record of the experiment is refused, not read as the defaults.
+    std::fs::remove_file(run.join("config.toml")).unwrap();
+    let out = train(&["--episodes", "1"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(
+        err.contains("config.toml: is missing, but the run has begun")
+            && err.contains("config.toml.recovered: check it and rename it to config.toml"),
+        "{err}"
+    );
+    std::fs::rename(run.join("config.toml.recovered"), run.join("config.toml")).unwrap();
     // --extend adds a day to the finished run.
     let text = ok(train(&["--episodes", "2", "--extend"]));
     assert!(text.contains("extended from 1 to 2 episodes"), "{text}");

@@ -371,3 +371,64 @@ fn the_save_hook_brackets_each_write_of_latest_with_its_checksum() {
     let last = mdqn_model::checkpoint::recorded_checksum(&latest).unwrap();
     assert_eq!(last.as_deref(), Some(calls.last().unwrap().1.as_str()));
 }
+
+#[test]
+fn a_run_whose_recorded_experiment_was_lost_or_damaged_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = small();
+    Run::open(dir.path(), cfg.clone())
+        .unwrap()
+        .quiet()
+        .run(&mut simulator(&cfg), &|| false)
+        .unwrap();
+    let config = dir.path().join("config.toml");
+    let recovered = dir.path().join("config.toml.recovered");
+    let good = std::fs::read_to_string(&config).unwrap();
+    let dataset = std::fs::read(dir.path().join("dataset.sqlite")).unwrap();
+    let truncated: String = good.lines().take(12).map(|l| format!("{l}\n")).collect();
+    for (what, text, says) in [
+        ("missing", None, "is missing"),
+        ("empty", Some(String::new()), "is not the experiment"),
+        ("truncated", Some(truncated), "is not the experiment"),
+    ] {
+        match &text {
+            None => std::fs::remove_file(&config).unwrap(),
+            Some(t) => std::fs::write(&config, t).unwrap(),
+        }
+        // Whatever experiment is asked for (a missing record is made from it).
+        let err = Run::open(dir.path(), ExperimentConfig::default())
+            .err()
+            .unwrap_or_else(|| panic!("{what}: opened"))
+            .to_string();
+        assert!(
+            err.contains(says) && err.contains("config.toml.recovered"),
+            "{what}: {err}"
+        );
+        if what != "missing" {
+            assert!(err.contains("in the checkpoint"), "{what}: {err}");
+        }
+        assert_eq!(
+            std::fs::read(dir.path().join("dataset.sqlite")).unwrap(),
+            dataset
+        );
+        assert_eq!(
+            ExperimentConfig::from_recorded_file(&recovered).unwrap(),
+            ExperimentConfig::from_recorded_toml(&good).unwrap(),
+            "{what}"
+        );
+        // Put back, as the message says, the run opens.
+        std::fs::rename(&recovered, &config).unwrap();
+        Run::open(dir.path(), ExperimentConfig::default()).unwrap();
+    }
+    // More episodes (as --extend records them) are no disagreement.
+    let mut longer = ExperimentConfig::from_recorded_file(&config).unwrap();
+    longer.set("experiment.episodes=2").unwrap();
+    std::fs::write(&config, longer.to_toml()).unwrap();
+    assert_eq!(
+        Run::open(dir.path(), ExperimentConfig::default())
+            .unwrap()
+            .progress()
+            .episode,
+        2
+    );
+}

@@ -44,7 +44,7 @@ use plumbing::{
     assemble, minibatch, phase_targets, unix_now, Commit, Job, Recorder, ROOM_SAMPLE_STEPS,
 };
 pub use plumbing::{pipelined, target_max_q};
-pub use position::{latest_checkpoint, progress_of, Phase, Progress};
+pub use position::{check_recorded_experiment, latest_checkpoint, progress_of, Phase, Progress};
 pub use tally::EpisodeFigures;
 use tally::Tally;
 

@@ -79,6 +79,7 @@ impl Run {
         stage().map_err(|m| run_err(dir, m))?;
         let cfg_path = dir.join(CONFIG_FILE);
         let latest = latest_checkpoint(dir);
+        check_recorded_experiment(dir)?;
         if latest.exists() && !dataset_path.exists() {
             return Err(run_err(
                 dataset_path,
@@ -408,6 +409,73 @@ pub(super) fn check_progress(
         )));
     }
     Ok(())
+}
+
+/// Refuses a run whose recorded experiment (`config.toml`) is missing or is
+/// not the one its latest checkpoint records (damaged, truncated, edited):
+/// read as it is, the defaults would fill what it lacks and the run would
+/// go on with other settings. The checkpoint's experiment is written to
+/// `config.toml.recovered` for the user to check and put back. Nothing to
+/// check before the first checkpoint, or in one that records none.
+pub fn check_recorded_experiment(dir: &Path) -> Result<(), LearnError> {
+    let latest = latest_checkpoint(dir);
+    if !latest.exists() {
+        return Ok(());
+    }
+    let metadata = checkpoint::read_metadata(&latest)?;
+    let Some(text) = metadata.get(crate::checkpointed::EXPERIMENT_KEY) else {
+        return Ok(());
+    };
+    let trained = ExperimentConfig::from_recorded_toml(text).map_err(|m| LearnError::Run {
+        path: latest.clone(),
+        message: format!("its recorded experiment: {m}"),
+    })?;
+    let cfg_path = dir.join(CONFIG_FILE);
+    let problem = if !cfg_path.exists() {
+        "is missing".to_string()
+    } else {
+        match ExperimentConfig::from_recorded_file(&cfg_path) {
+            Err(e) => format!("cannot be read ({})", e.message),
+            Ok(recorded) => {
+                // --extend adds episodes to config.toml before the next
+                // checkpoint records them; TensorBoard and Slurm change
+                // nothing of the run.
+                let differ: Vec<String> = trained
+                    .differences(&recorded)
+                    .into_iter()
+                    .filter(|(k, _, _)| k != "experiment.tensorboard" && !k.starts_with("slurm."))
+                    .filter(|(k, _, _)| {
+                        k != "experiment.episodes"
+                            || recorded.experiment.episodes < trained.experiment.episodes
+                    })
+                    .map(|(k, was, now)| format!("{k}: {was} in the checkpoint, {now} here"))
+                    .collect();
+                if differ.is_empty() {
+                    return Ok(());
+                }
+                format!(
+                    "is not the experiment the run was trained with ({})",
+                    differ.join("; ")
+                )
+            }
+        }
+    };
+    let recovered = dir.join(format!("{CONFIG_FILE}.recovered"));
+    let body = format!(
+        "# The experiment of this run, as {} records it (written by mdqn train).\n{}",
+        latest.display(),
+        trained.to_toml()
+    );
+    checkpoint::write_atomic(&recovered, body.as_bytes())?;
+    Err(LearnError::Run {
+        path: cfg_path,
+        message: format!(
+            "{problem}, but the run has begun ({}); the experiment that checkpoint records is in \
+             {}: check it and rename it to {CONFIG_FILE}, then run the same command again",
+            latest.display(),
+            recovered.display()
+        ),
+    })
 }
 
 /// Refuses a dataset with recorded steps where the run has no latest
