@@ -158,6 +158,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             layout: Layout::Deephri,
             out,
         } => {
+            crate::new_or_empty_dir(&out, "mdqn dataset export")?;
             let ds = Dataset::open_read_only(&dataset)?;
             let total: i64 = ds.episodes()?.iter().map(|e| e.steps).sum();
             let pb = bar(total as u64, "export");

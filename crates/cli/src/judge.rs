@@ -59,6 +59,8 @@ impl Draw {
 /// `out`: `sheet.md`, its pictures, and `grades.csv` with one row per state
 /// and the `actions` column left empty.
 pub fn sheet(dataset: &Path, out: &Path, draw: &Draw) -> Result<()> {
+    // (A judge's grades.csv there would be lost.)
+    crate::new_or_empty_dir(out, "mdqn dataset sheet")?;
     let ds = Dataset::open_read_only(dataset)?;
     let steps = draw.states_of(&ds)?;
     let pictures = out.join("states");

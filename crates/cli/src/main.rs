@@ -166,6 +166,39 @@ fn main() -> std::process::ExitCode {
     }
 }
 
+/// Lets a write to a closed pipe end the process (SIGPIPE's default), where
+/// Rust's runtime ignores the signal and `println!` then panics. Only for
+/// processes whose sockets and pipes to peers are none of its own: a
+/// vectored write to a closed socket (tokio, rustls) would end them too.
+pub fn end_quietly_on_closed_stdout() {
+    #[cfg(unix)]
+    // SAFETY: sets the signal's disposition back to the default; no
+    // handler is installed.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
+/// Refuses an output directory that holds anything: `what` writes files
+/// whose names may be those of files there (a judge's grades, the
+/// authors' logs), and replaces nothing.
+pub fn new_or_empty_dir(out: &Path, what: &str) -> Result<()> {
+    let used = match std::fs::read_dir(out) {
+        Ok(mut entries) => entries.next().is_some(),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => false,
+        Err(_) => true,
+    };
+    if used {
+        return Err(Usage(format!(
+            "{} exists and is not an empty directory; {what} writes into a new or empty one, \
+             so that nothing there is replaced",
+            out.display()
+        ))
+        .into());
+    }
+    Ok(())
+}
+
 /// A command line or setting that cannot be used (exit code 2).
 #[derive(Debug)]
 pub struct Usage(pub String);
@@ -209,8 +242,31 @@ fn run(cli: Cli) -> Result<()> {
             .build_global()
             .context("setting up worker threads")?;
     }
+    // Commands that talk to no network peer end quietly when what reads
+    // their output stops (`mdqn dataset info D | head`), as Unix tools do;
+    // `train` does so once it knows its world is the simulator.
+    let peers = matches!(
+        cli.command,
+        Command::Judge { .. }
+            | Command::Robot { .. }
+            | Command::Train(_)
+            | Command::Sim {
+                what: sim::SimCommand::Serve { .. }
+            }
+    );
+    if !peers {
+        end_quietly_on_closed_stdout();
+    }
     match cli.command {
         Command::Init { seed, out } => {
+            if out.exists() {
+                return Err(Usage(format!(
+                    "{} exists; mdqn init writes a new checkpoint only where there is none \
+                     (remove it first if it is to be replaced)",
+                    out.display()
+                ))
+                .into());
+            }
             let model = Mdqn::new(seed, RmsPropConfig::default());
             checkpoint::save(&model, &out, &init_notes(seed))?;
             println!("wrote {} (seed {seed})", out.display());

@@ -287,6 +287,9 @@ fn with_disk_full_hint(e: mdqn_learn::LearnError) -> anyhow::Error {
 pub fn train(args: TrainArgs) -> Result<()> {
     let dir = args.experiment.run_dir();
     let (cfg, mut extension) = run_config(&args, &dir)?;
+    if cfg.environment.kind == mdqn_learn::config::EnvironmentKind::Simulator {
+        crate::end_quietly_on_closed_stdout();
+    }
     let run_dir = mdqn_learn::RunDir::new(&dir);
     // Asked only where the dataset is gone (a run's checkpoint is not read
     // twice at every start).

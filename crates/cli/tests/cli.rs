@@ -61,6 +61,17 @@ fn init_then_infer_matches_the_library() {
     let dir = tempfile::tempdir().unwrap();
     let ckpt = dir.path().join("init.safetensors");
     run_ok(mdqn().args(["init", "--seed", "3", "--out"]).arg(&ckpt));
+    // Not over an existing checkpoint (a run's latest, say).
+    let before = std::fs::read(&ckpt).unwrap();
+    let out = mdqn()
+        .args(["init", "--seed", "4", "--out"])
+        .arg(&ckpt)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("init.safetensors exists"), "{err}");
+    assert_eq!(std::fs::read(&ckpt).unwrap(), before);
     let state = dir.path().join("step");
     std::fs::create_dir(&state).unwrap();
     write_step(&state, 17, true);
@@ -633,6 +644,20 @@ fn judges_grade_a_sheet_and_eval_scores_the_networks_against_them() {
     }
     let grades = sheet.join("grades.csv");
     std::fs::write(&grades, graded.join("\n")).unwrap();
+    // Another sheet into the same directory would lose her grades: refused.
+    let out = mdqn()
+        .args(["dataset", "sheet", "--states", "5", "--seed", "2", "--out"])
+        .arg(&sheet)
+        .arg(&ds)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("exists and is not an empty directory"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read_to_string(&grades).unwrap(), graded.join("\n"));
     let out = judge("ann", &grades);
     assert!(out.status.success());
     let out = String::from_utf8_lossy(&out.stdout);
@@ -1209,4 +1234,21 @@ fn sim_bench_times_a_step_its_judge_and_the_preprocessing() {
     let judge = ms("sim step", "of which the judge");
     assert!(step > 0.0 && judge > 0.0, "{out}");
     assert!(ms("preprocessing both cameras", "build):") > 0.0, "{out}");
+}
+
+#[test]
+fn output_into_a_closed_pipe_ends_the_command_quietly() {
+    use std::os::unix::process::ExitStatusExt;
+    // As `mdqn sim list | head -0`: the reader is gone before it writes.
+    let mut child = mdqn()
+        .args(["sim", "list"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+    assert_eq!(out.status.signal(), Some(libc::SIGPIPE), "{err}");
 }

@@ -143,6 +143,23 @@ fn a_stream_never_trained_is_left_out_or_refused_unless_asked() {
             .args(["--layout", "deephri", "--out"])
             .arg(&export),
     );
+    // Again into the same directory (the authors' files, say): refused.
+    let actions = export.join("files/action_history.dat");
+    std::fs::write(&actions, b"theirs").unwrap();
+    let out = mdqn()
+        .args(["dataset", "export"])
+        .arg(run.join("dataset.sqlite"))
+        .args(["--layout", "deephri", "--out"])
+        .arg(&export)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("exists and is not an empty directory"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read(&actions).unwrap(), b"theirs");
     for f in std::fs::read_dir(export.join("dataset/Depth/ep1")).unwrap() {
         let f = f.unwrap();
         std::fs::copy(f.path(), state.join(f.file_name())).unwrap();
