@@ -563,6 +563,15 @@ fn tensor_problem(st: &SafeTensors, name: &str, dims: &[usize]) -> Option<String
             "{name} has shape {:?}, expected {dims:?}",
             t.shape()
         )),
-        Ok(_) => None,
+        Ok(t) => {
+            // A NaN or an infinity would make every Q-value NaN downstream.
+            let bad = t
+                .data()
+                .chunks_exact(4)
+                .filter(|c| !f32::from_le_bytes([c[0], c[1], c[2], c[3]]).is_finite())
+                .count();
+            (bad > 0)
+                .then(|| format!("{name}: {bad} of its values are not finite (NaN or infinite)"))
+        }
     }
 }

@@ -111,7 +111,15 @@ pub fn import_stream(doc: &Document, stream: &mut StreamDqn) -> Result<ImportRep
             let (_, vals) = doc
                 .tensor_values(v)
                 .map_err(|e| err(format!("{name}.{key}: {e}")))?;
-            Ok(vals.into_iter().map(|x| x as f32).collect())
+            let vals: Vec<f32> = vals.into_iter().map(|x| x as f32).collect();
+            let bad = vals.iter().filter(|v| !v.is_finite()).count();
+            if bad > 0 {
+                return Err(err(format!(
+                    "{name}.{key}: {bad} of its values are not finite (NaN, infinite, or \
+                     beyond f32); the file is damaged"
+                )));
+            }
+            Ok(vals)
         };
         let (w, b) = (tensor("weight")?, tensor("bias")?);
         let want_w = if family == "conv" {

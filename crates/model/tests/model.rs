@@ -150,6 +150,28 @@ fn corrupt_checkpoints_say_what_is_wrong() {
         "{e}"
     );
 
+    // Values that are not numbers, here and in a plain state dict.
+    let mut t = base.clone();
+    let bias = t.get_mut("gray.fc2.bias").unwrap();
+    bias.1[1] = f32::NAN;
+    bias.1[2] = f32::INFINITY;
+    for (name, meta) in [
+        ("nan.safetensors", Some(meta.clone())),
+        ("plain.safetensors", None),
+    ] {
+        let plain: std::collections::BTreeMap<_, _> = t
+            .iter()
+            .filter(|(k, _)| meta.is_some() || k.starts_with("gray.") || k.starts_with("depth."))
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        write_tensors(&path(name), &plain, meta);
+        let e = checkpoint::load(&path(name)).unwrap_err().to_string();
+        assert!(
+            e.contains("gray.fc2.bias: 2 of its values are not finite"),
+            "{name}: {e}"
+        );
+    }
+
     // Missing tensor and an unexpected one.
     let mut t = base.clone();
     t.remove("depth.fc2.bias");
@@ -464,6 +486,24 @@ fn torch7_stream_imports_into_pytorch_names() {
     assert!(t["depth.fc2.bias"].1.iter().all(|&v| v == 0.25));
     // The other stream is untouched.
     assert_ne!(t["gray.conv1.weight"].1, conv1);
+}
+
+#[test]
+fn a_torch7_stream_with_a_value_that_is_not_a_number_is_refused() {
+    let (mut bytes, _) = torch7_stream(1.0);
+    // The last bias value (fc2's, 0.25) made NaN.
+    let quarter = 0.25f32.to_le_bytes();
+    let at = bytes.windows(4).rposition(|w| w == quarter).unwrap();
+    bytes[at..at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+    let doc = Document::from_bytes(&bytes).unwrap();
+    let mut m = Mdqn::new(1, RmsPropConfig::default());
+    let e = mdqn_model::import::import_stream(&doc, m.stream_mut(Camera::Depth))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("fc2.bias: 1 of its values are not finite"),
+        "{e}"
+    );
 }
 
 #[test]
