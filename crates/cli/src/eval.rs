@@ -74,7 +74,7 @@ pub struct RolloutArgs {
     #[arg(long, default_value_t = 64)]
     rollouts: u64,
     /// Steps of each rollout, the first action's included.
-    #[arg(long, default_value_t = 25)]
+    #[arg(long, default_value_t = 25, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     horizon: usize,
     /// How later rewards count: per-step (γ^step, the paper's) or
     /// per-second (γ per second of the robot's time, a semi-MDP).
@@ -241,7 +241,7 @@ impl EvalArgs {
             (None, None) => (ExperimentConfig::default(), "the paper's protocol".into()),
         };
         for s in &self.sets {
-            cfg.set(s).map_err(anyhow::Error::msg)?;
+            cfg.set(s).map_err(crate::Usage)?;
             what += &format!(", {s}");
         }
         Ok((cfg, what))
@@ -312,7 +312,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         let ocfg = args
             .rollouts
             .oracle(&cfg)?
-            .context("--oracle needs --rollouts of 1 or more")?;
+            .ok_or_else(|| crate::Usage("--oracle needs --rollouts of 1 or more".into()))?;
         if !args.json {
             println!("oracle's reward and γ from {from}");
         }
