@@ -150,7 +150,9 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
                 for p in &problems {
                     println!("{}: {p}", dataset.display());
                 }
-                bail!("{}: {} problems", dataset.display(), problems.len())
+                let n = problems.len();
+                let s = if n == 1 { "" } else { "s" };
+                bail!("{}: {n} problem{s}", dataset.display())
             }
         }
         DatasetCommand::Export {

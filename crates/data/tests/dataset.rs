@@ -289,6 +289,8 @@ fn a_damaged_cached_state_fails_its_checksum_and_verify_names_it() {
     let problems = ds.verify().unwrap();
     assert_eq!(problems.len(), 1, "{problems:?}");
     assert!(problems[0].contains("episode 1, step 1"), "{problems:?}");
+    // (The file is named once, by whoever lists them.)
+    assert!(!problems[0].contains("d.sqlite"), "{problems:?}");
 }
 
 #[test]

@@ -189,6 +189,16 @@ pub enum DataError {
 }
 
 impl DataError {
+    /// What is wrong, without the file's name (for a list of one file's
+    /// problems).
+    pub fn cause(&self) -> String {
+        match self {
+            DataError::Sqlite { source, .. } => source.to_string(),
+            DataError::Io { source, .. } => source.to_string(),
+            DataError::Invalid { message, .. } => message.clone(),
+        }
+    }
+
     /// Whether the disk is full (SQLite's SQLITE_FULL, or an I/O error
     /// saying so): room made, the same writes can succeed. A quota that
     /// SQLite hits is not recognised: it reports it as a plain write error.

@@ -33,7 +33,7 @@ impl Dataset {
                 location: "stored".into(),
             };
             match frame.decode(&self.path) {
-                Err(e) => problems.push(e.to_string()),
+                Err(e) => problems.push(e.cause()),
                 Ok(f) if frame_hash(&f)[..] != hash[..] => problems.push(format!(
                     "frame {}: content does not match its hash",
                     frame.id
@@ -94,7 +94,7 @@ impl Dataset {
             for row in rows {
                 let state = row.map_err(self.sql_err())?;
                 if let Err(err) = state.decode(&self.path, 8) {
-                    problems.push(err.to_string());
+                    problems.push(err.cause());
                 }
             }
         }
