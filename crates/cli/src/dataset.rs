@@ -181,10 +181,17 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             penalty,
         } => {
             if into.exists() {
-                bail!(
+                return Err(crate::Usage(format!(
                     "{} exists: import into a new file (an import is not added to an existing dataset)",
                     into.display()
-                );
+                ))
+                .into());
+            }
+            if !(penalty.is_finite() && penalty <= 0.0) {
+                return Err(crate::Usage(format!(
+                    "--penalty {penalty}: use a finite reward ≤ 0 for a failed handshake"
+                ))
+                .into());
             }
             let name = into
                 .file_name()

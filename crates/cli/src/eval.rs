@@ -240,8 +240,9 @@ impl EvalArgs {
             ),
             (None, None) => (ExperimentConfig::default(), "the paper's protocol".into()),
         };
+        // (Checked together: one setting may only fit beside another.)
+        cfg.set_all(&self.sets).map_err(crate::Usage)?;
         for s in &self.sets {
-            cfg.set(s).map_err(crate::Usage)?;
             what += &format!(", {s}");
         }
         Ok((cfg, what))

@@ -155,7 +155,14 @@ impl ExperimentArgs {
             ));
         }
         if let Some(v) = penalty {
-            sets.push(format!("reward.penalty={v:?}"));
+            // (TOML spells them nan and inf; the range check names them.)
+            sets.push(match v {
+                v if v.is_nan() => "reward.penalty=nan".into(),
+                v if v.is_infinite() => {
+                    format!("reward.penalty={}inf", if v < 0.0 { "-" } else { "" })
+                }
+                v => format!("reward.penalty={v:?}"),
+            });
         }
         if let Some(v) = &self.env {
             sets.push(format!("environment.kind={v:?}"));

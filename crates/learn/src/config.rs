@@ -421,11 +421,32 @@ impl ExperimentConfig {
                 "experiment.interaction_period_s = {p}; use seconds (0: steps only)"
             ));
         }
-        if self.training.minibatch == 0
-            || self.training.minibuffer == 0
-            || self.memory.capacity == 0
-        {
-            return Err("minibatch, minibuffer and capacity must be positive".into());
+        let (batch, buffer, capacity) = (
+            self.training.minibatch,
+            self.training.minibuffer,
+            self.memory.capacity,
+        );
+        for (name, v) in [
+            ("training.minibatch", batch),
+            ("training.minibuffer", buffer),
+            ("memory.capacity", capacity),
+        ] {
+            if v == 0 {
+                return Err(format!("{name} = 0: use at least 1"));
+            }
+        }
+        // A minibatch is drawn from a minibuffer, a minibuffer from memory.
+        if batch > buffer {
+            return Err(format!(
+                "training.minibatch = {batch} is more than training.minibuffer = {buffer}: \
+                 a minibatch is drawn from a minibuffer"
+            ));
+        }
+        if buffer > capacity {
+            return Err(format!(
+                "training.minibuffer = {buffer} is more than memory.capacity = {capacity}: \
+                 a minibuffer is drawn from the replay memory"
+            ));
         }
         self.check_ranges()
     }
@@ -520,13 +541,24 @@ impl ExperimentConfig {
                 m.depth_near_mm
             ),
         )?;
-        for (name, v) in [
-            ("reward.threshold", r.threshold),
-            ("reward.success", r.success),
-            ("reward.penalty", r.penalty),
-        ] {
-            within(name, v, |_| true, "a finite number")?;
-        }
+        within(
+            "reward.threshold",
+            r.threshold,
+            non_negative,
+            "a finite signal ≥ 0 (a negative signal is a failure)",
+        )?;
+        within(
+            "reward.penalty",
+            r.penalty,
+            |v| v <= 0.0,
+            "a finite reward ≤ 0 for a failed handshake",
+        )?;
+        within(
+            "reward.success",
+            r.success,
+            |v| v > r.penalty,
+            "a finite reward above reward.penalty",
+        )?;
         for (name, v) in [
             ("reward.cost_look", r.cost_look),
             ("reward.cost_wave", r.cost_wave),

@@ -11,7 +11,7 @@ use mdqn_sim::{SimConfig, Simulator};
 
 fn small() -> ExperimentConfig {
     let mut c = ExperimentConfig::default();
-    for s in [
+    c.set_all(&[
         "experiment.episodes=2",
         "experiment.steps_per_episode=6",
         "experiment.seed=7",
@@ -21,9 +21,8 @@ fn small() -> ExperimentConfig {
         "training.checkpoint_every_minibatches=2",
         "memory.capacity=100",
         "policy.epsilon_steps=8",
-    ] {
-        c.set(s).unwrap();
-    }
+    ])
+    .unwrap();
     c
 }
 

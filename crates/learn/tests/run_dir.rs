@@ -173,7 +173,31 @@ fn settings_out_of_their_range_are_refused_naming_setting_and_range() {
         ("reward.cost_look=nan", "reward.cost_look"),
         (
             "reward.penalty=-inf",
-            "reward.penalty = -inf: use a finite number",
+            "reward.penalty = -inf: use a finite reward ≤ 0 for a failed handshake",
+        ),
+        (
+            "reward.penalty=3",
+            "reward.penalty = 3: use a finite reward ≤ 0",
+        ),
+        (
+            "reward.threshold=-5",
+            "reward.threshold = -5: use a finite signal ≥ 0",
+        ),
+        (
+            "reward.success=-2",
+            "reward.success = -2: use a finite reward above reward.penalty",
+        ),
+        (
+            "training.minibuffer=1",
+            "training.minibatch = 25 is more than training.minibuffer = 1",
+        ),
+        (
+            "memory.capacity=100",
+            "training.minibuffer = 2000 is more than memory.capacity = 100",
+        ),
+        (
+            "training.minibatch=0",
+            "training.minibatch = 0: use at least 1",
         ),
         (
             "memory.depth_far_mm=300",
