@@ -184,14 +184,19 @@ pub fn judge(dataset: &Path, judge: &str, grades: &Path) -> Result<()> {
     }
     let (judged, ungraded) = read_grades(grades, judge)?;
     let mut ds = Dataset::open(dataset)?;
-    ds.add_judgements(&judged)?;
+    let changed = ds.add_judgements(&judged)?;
     println!(
-        "{}: stored {} judgements by {judge} from {}{}",
+        "{}: stored {} judgements by {judge} from {}{}{}",
         dataset.display(),
         judged.len(),
         grades.display(),
         if ungraded > 0 {
             format!(" ({ungraded} rows not graded yet)")
+        } else {
+            String::new()
+        },
+        if changed > 0 {
+            format!("; {changed} of them replace {judge}'s earlier, different grades")
         } else {
             String::new()
         }

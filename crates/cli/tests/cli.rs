@@ -666,6 +666,21 @@ fn judges_grade_a_sheet_and_eval_scores_the_networks_against_them() {
         "{out}"
     );
     assert_eq!(support::dataset_info(&run)["judged_steps"]["ann"], 4);
+    // Stored again, one grade changed: her new verdict replaces the old,
+    // and she is told so.
+    let mut again = graded.clone();
+    again[2] = again[2].replace("wait|look", "wave");
+    let regraded = sheet.join("again.csv");
+    std::fs::write(&regraded, again.join("\n")).unwrap();
+    let out = judge("ann", &regraded);
+    let out = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.contains("stored 4 judgements by ann")
+            && out.contains("; 1 of them replace ann's earlier, different grades"),
+        "{out}"
+    );
+    let out = judge("ann", &grades);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("; 1 of them replace"));
     // The simulator's judge beside hers: each state either agrees or is
     // listed where they differ.
     let out = run_ok(mdqn().args(["dataset", "agreement"]).arg(&ds));

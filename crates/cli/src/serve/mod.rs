@@ -654,7 +654,7 @@ async fn grade(State(app): State<Arc<App>>, body: Bytes) -> Answer {
                     note: note.to_string(),
                 };
                 match ds.add_judgements(&[(state.0, state.1, judgement)]) {
-                    Ok(()) => {
+                    Ok(_) => {
                         tracing::info!(
                             "{name} graded day {}, step {}: {}",
                             state.0,

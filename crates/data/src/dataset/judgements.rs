@@ -2,6 +2,7 @@
 //! appropriate in a step's state.
 
 use super::*;
+use rusqlite::OptionalExtension;
 
 impl Dataset {
     pub(super) fn check_judgement(
@@ -31,7 +32,8 @@ impl Dataset {
 
     /// Stores judgements of steps already recorded, as one transaction (all
     /// or none); a judge's new verdict on a step replaces their old one.
-    pub fn add_judgements(&mut self, judged: &[(i64, i64, Judgement)]) -> Result<(), DataError> {
+    /// Returns how many replaced a different verdict of the same judge.
+    pub fn add_judgements(&mut self, judged: &[(i64, i64, Judgement)]) -> Result<usize, DataError> {
         for (episode, step, j) in judged {
             self.check_judgement(*episode, *step, j)?;
         }
@@ -41,6 +43,7 @@ impl Dataset {
             source,
         };
         let tx = self.conn.transaction().map_err(e)?;
+        let mut changed = 0;
         for (episode, step, j) in judged {
             let known: bool = tx
                 .query_row(
@@ -55,9 +58,19 @@ impl Dataset {
                     message: format!("no step {episode}/{step} to judge; nothing was stored"),
                 });
             }
+            let before: Option<(i64, String)> = tx
+                .query_row(
+                    "SELECT appropriate, note FROM judgements WHERE episode = ?1 AND step = ?2 AND judge = ?3",
+                    params![episode, step, j.judge],
+                    |r| Ok((r.get(0)?, r.get(1)?)),
+                )
+                .optional()
+                .map_err(e)?;
+            changed += before.is_some_and(|b| b != (j.appropriate as i64, j.note.clone())) as usize;
             insert_judgement(&tx, *episode, *step, j).map_err(e)?;
         }
-        tx.commit().map_err(e)
+        tx.commit().map_err(e)?;
+        Ok(changed)
     }
 
     /// Every judgement, by episode, step and judge ([`SIMULATOR_JUDGE`] is
