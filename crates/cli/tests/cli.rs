@@ -1253,15 +1253,24 @@ fn sim_bench_times_a_step_its_judge_and_the_preprocessing() {
 
 #[test]
 fn output_into_a_closed_pipe_ends_the_command_quietly() {
+    use std::os::fd::{FromRawFd, OwnedFd};
     use std::os::unix::process::ExitStatusExt;
-    // As `mdqn sim list | head -0`: the reader is gone before it writes.
-    let mut child = mdqn()
+    // As `mdqn sim list | head -0`: a pipe whose reader is gone before the
+    // command starts.
+    let mut fds = [0; 2];
+    // SAFETY: pipe(2) fills `fds` with two new descriptors, each owned
+    // here alone.
+    let (read, write) = unsafe {
+        assert_eq!(libc::pipe(fds.as_mut_ptr()), 0);
+        (OwnedFd::from_raw_fd(fds[0]), OwnedFd::from_raw_fd(fds[1]))
+    };
+    drop(read);
+    let child = mdqn()
         .args(["sim", "list"])
-        .stdout(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::from(write))
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
-    drop(child.stdout.take());
     let out = child.wait_with_output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!err.contains("panicked"), "{err}");

@@ -503,4 +503,18 @@ fn a_reader_that_keeps_the_checkpoint_from_finishing_gets_the_log_synced() {
     drop(ds);
     let ds = Dataset::open_read_only(&p).unwrap();
     assert_eq!(ds.episodes().unwrap()[0].steps, 2);
+    drop(ds);
+    // Opened through a symbolic link, whose log SQLite names after the
+    // file it points to.
+    let link = dir.path().join("link.sqlite");
+    std::os::unix::fs::symlink(&p, &link).unwrap();
+    let mut ds = Dataset::open(&link).unwrap();
+    ds.set_durability(mdqn_data::Durability::Normal).unwrap();
+    let reader = rusqlite::Connection::open(&p).unwrap();
+    reader.execute_batch("BEGIN").unwrap();
+    let _: i64 = reader
+        .query_row("SELECT COUNT(*) FROM steps", [], |r| r.get(0))
+        .unwrap();
+    ds.record_step(&common::step(1, 3, 64, 48)).unwrap();
+    assert_eq!(ds.sync().unwrap(), mdqn_data::Synced::LogSynced);
 }

@@ -220,6 +220,23 @@ fn conv_matches_reference_on_every_kernel_shape() {
             },
             isa,
         );
+        // Output pixels leaving every remainder of the input gradient's
+        // tiles of six: 25 (1), 15 (3) and 35 (5).
+        for (h, w) in [(9, 9), (7, 9), (9, 11)] {
+            check_conv_case(
+                ConvCase {
+                    n: 2,
+                    cin: 16,
+                    cout: 16,
+                    h,
+                    w,
+                    k: 5,
+                    s: 1,
+                    p: 0,
+                },
+                isa,
+            );
+        }
         check_conv_case(
             ConvCase {
                 n: 1,

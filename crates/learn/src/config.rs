@@ -421,32 +421,16 @@ impl ExperimentConfig {
                 "experiment.interaction_period_s = {p}; use seconds (0: steps only)"
             ));
         }
-        let (batch, buffer, capacity) = (
-            self.training.minibatch,
-            self.training.minibuffer,
-            self.memory.capacity,
-        );
+        // (A minibatch larger than its minibuffer, or a minibuffer larger
+        // than the memory, takes what there is, as on a run's first day.)
         for (name, v) in [
-            ("training.minibatch", batch),
-            ("training.minibuffer", buffer),
-            ("memory.capacity", capacity),
+            ("training.minibatch", self.training.minibatch),
+            ("training.minibuffer", self.training.minibuffer),
+            ("memory.capacity", self.memory.capacity),
         ] {
             if v == 0 {
                 return Err(format!("{name} = 0: use at least 1"));
             }
-        }
-        // A minibatch is drawn from a minibuffer, a minibuffer from memory.
-        if batch > buffer {
-            return Err(format!(
-                "training.minibatch = {batch} is more than training.minibuffer = {buffer}: \
-                 a minibatch is drawn from a minibuffer"
-            ));
-        }
-        if buffer > capacity {
-            return Err(format!(
-                "training.minibuffer = {buffer} is more than memory.capacity = {capacity}: \
-                 a minibuffer is drawn from the replay memory"
-            ));
         }
         self.check_ranges()
     }

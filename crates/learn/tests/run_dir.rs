@@ -188,14 +188,6 @@ fn settings_out_of_their_range_are_refused_naming_setting_and_range() {
             "reward.success = -2: use a finite reward above reward.penalty",
         ),
         (
-            "training.minibuffer=1",
-            "training.minibatch = 25 is more than training.minibuffer = 1",
-        ),
-        (
-            "memory.capacity=100",
-            "training.minibuffer = 2000 is more than memory.capacity = 100",
-        ),
-        (
             "training.minibatch=0",
             "training.minibatch = 0: use at least 1",
         ),
@@ -444,9 +436,16 @@ fn a_run_whose_recorded_experiment_was_lost_or_damaged_is_refused() {
         std::fs::rename(&recovered, &config).unwrap();
         Run::open(dir.path(), ExperimentConfig::default()).unwrap();
     }
-    // More episodes (as --extend records them) are no disagreement.
+    // More episodes (as --extend records them), the robot's address or the
+    // durability edited by hand are no disagreement.
     let mut longer = ExperimentConfig::from_recorded_file(&config).unwrap();
-    longer.set("experiment.episodes=2").unwrap();
+    longer
+        .set_all(&[
+            "experiment.episodes=2",
+            "pepper.url=\"tcp://10.0.0.7:9559\"",
+            "experiment.durability=\"full\"",
+        ])
+        .unwrap();
     std::fs::write(&config, longer.to_toml()).unwrap();
     assert_eq!(
         Run::open(dir.path(), ExperimentConfig::default())

@@ -744,7 +744,12 @@ impl Dataset {
         if busy == 0 {
             return Ok(Synced::Checkpointed);
         }
-        let wal = self.wal_path();
+        // Named after the database as SQLite opened it (a symbolic link
+        // resolved), as SQLite names its log.
+        let wal = match self.conn.path() {
+            Some(p) if !p.is_empty() => PathBuf::from(format!("{p}-wal")),
+            _ => self.wal_path(),
+        };
         std::fs::File::open(&wal)
             .and_then(|f| f.sync_all())
             .map_err(|source| DataError::Io { path: wal, source })?;

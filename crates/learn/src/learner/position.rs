@@ -412,7 +412,8 @@ pub(super) fn check_progress(
 }
 
 /// Refuses a run whose recorded experiment (`config.toml`) is missing or is
-/// not the one its latest checkpoint records (damaged, truncated, edited):
+/// not the one its latest checkpoint records (damaged, truncated, its
+/// learning edited; episodes, the robot's address and the like may be):
 /// read as it is, the defaults would fill what it lacks and the run would
 /// go on with other settings. The checkpoint's experiment is written to
 /// `config.toml.recovered` for the user to check and put back. Nothing to
@@ -437,17 +438,23 @@ pub fn check_recorded_experiment(dir: &Path) -> Result<(), LearnError> {
         match ExperimentConfig::from_recorded_file(&cfg_path) {
             Err(e) => format!("cannot be read ({})", e.message),
             Ok(recorded) => {
-                // --extend adds episodes to config.toml before the next
-                // checkpoint records them; TensorBoard and Slurm change
-                // nothing of the run.
+                // What a user may change in a run's config.toml by hand:
+                // its episodes (--extend adds some before the next
+                // checkpoint records them; the progress check refuses too
+                // few), how to reach its robot, and what changes nothing of
+                // the learning (TensorBoard, durability, Slurm).
+                let editable = |k: &str| {
+                    matches!(
+                        k,
+                        "experiment.episodes" | "experiment.tensorboard" | "experiment.durability"
+                    ) || ["pepper.", "ros2.", "slurm."]
+                        .iter()
+                        .any(|p| k.starts_with(p))
+                };
                 let differ: Vec<String> = trained
                     .differences(&recorded)
                     .into_iter()
-                    .filter(|(k, _, _)| k != "experiment.tensorboard" && !k.starts_with("slurm."))
-                    .filter(|(k, _, _)| {
-                        k != "experiment.episodes"
-                            || recorded.experiment.episodes < trained.experiment.episodes
-                    })
+                    .filter(|(k, _, _)| !editable(k))
                     .map(|(k, was, now)| format!("{k}: {was} in the checkpoint, {now} here"))
                     .collect();
                 if differ.is_empty() {
