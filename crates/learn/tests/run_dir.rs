@@ -455,3 +455,34 @@ fn a_run_whose_recorded_experiment_was_lost_or_damaged_is_refused() {
         2
     );
 }
+
+#[test]
+fn another_runs_dataset_beside_a_runs_checkpoints_is_refused() {
+    let base = tempfile::tempdir().unwrap();
+    let (a, b) = (base.path().join("a"), base.path().join("b"));
+    let cfg = small();
+    for dir in [&a, &b] {
+        Run::open(dir, cfg.clone())
+            .unwrap()
+            .quiet()
+            .run(&mut simulator(&cfg), &|| false)
+            .unwrap();
+    }
+    // The same settings, even the same seed: still another run's steps.
+    let (mine, theirs) = (a.join("dataset.sqlite"), b.join("dataset.sqlite"));
+    let kept = std::fs::read(&mine).unwrap();
+    std::fs::copy(&theirs, &mine).unwrap();
+    let copied = std::fs::read(&mine).unwrap();
+    let err = Run::open(&a, cfg.clone())
+        .err()
+        .expect("opened")
+        .to_string();
+    assert!(
+        err.contains("holds the steps of another run (run ")
+            && err.contains("Put this run's own dataset back"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read(&mine).unwrap(), copied, "changed");
+    std::fs::write(&mine, kept).unwrap();
+    Run::open(&a, cfg).unwrap();
+}

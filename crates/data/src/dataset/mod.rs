@@ -721,6 +721,25 @@ impl Dataset {
         conn.busy_timeout(std::time::Duration::from_secs(10))
     }
 
+    /// A value of the `meta` table (the dataset's own settings).
+    pub fn meta(&self, key: &str) -> Result<Option<String>, DataError> {
+        self.conn
+            .query_row("SELECT value FROM meta WHERE key = ?1", [key], |r| r.get(0))
+            .optional()
+            .map_err(self.sql_err())
+    }
+
+    /// Sets a value of the `meta` table.
+    pub fn set_meta(&mut self, key: &str, value: &str) -> Result<(), DataError> {
+        self.conn
+            .execute(
+                "INSERT OR REPLACE INTO meta (key, value) VALUES (?1, ?2)",
+                [key, value],
+            )
+            .map(|_| ())
+            .map_err(self.sql_err())
+    }
+
     /// Sets what commits from now on survive (a new connection has
     /// [`Durability::Full`]).
     pub fn set_durability(&mut self, durability: Durability) -> Result<(), DataError> {

@@ -67,6 +67,9 @@ pub struct Run {
     /// next one ends: a stop between its checkpoint and its line in
     /// `episodes.jsonl` does not lose the line.
     finished: Option<EpisodeFigures>,
+    /// The run's name ([`position::RUN_ID_KEY`]); none for runs begun
+    /// before runs had one.
+    run_id: Option<String>,
     /// Called with the dataset and the run's position after each episode's
     /// checkpoints (a copy of a dataset on scratch back to the run, say).
     after_episode: Option<EpisodeHook>,

@@ -119,7 +119,7 @@ impl Run {
             std::fs::write(&cfg_path, text).map_err(LearnError::io(&cfg_path))?;
         }
         dataset.set_durability(cfg.durability())?;
-        let (model, progress, tally, finished) = if latest.exists() {
+        let (model, progress, tally, finished, run_id) = if latest.exists() {
             let l = checkpoint::load(&latest)?;
             let progress: Progress = l
                 .metadata
@@ -141,9 +141,13 @@ impl Run {
             }
             let tally: Tally = note(&l.metadata, "tally").unwrap_or_default();
             let finished: Option<EpisodeFigures> = note(&l.metadata, "finished_episode");
-            (l.model, progress, tally, finished)
+            let run_id = l.metadata.get(RUN_ID_KEY).cloned();
+            (l.model, progress, tally, finished, run_id)
         } else {
             let model = first.expect("made above for a run not begun");
+            // A new run's own name, in its dataset and each checkpoint.
+            let run_id = format!("{:016x}", rand::random::<u64>());
+            dataset.set_meta(RUN_ID_KEY, &run_id)?;
             (
                 model,
                 Progress {
@@ -152,8 +156,24 @@ impl Run {
                 },
                 Tally::default(),
                 None,
+                Some(run_id),
             )
         };
+        if let Some(id) = &run_id {
+            let held = dataset.meta(RUN_ID_KEY)?;
+            if held.as_deref() != Some(id) {
+                return Err(run_err(
+                    dataset_path,
+                    format!(
+                        "holds the steps of another run ({}), not of the run whose checkpoint \
+                         is {} (run {id}): a run's recorded steps are its replay memory. Put \
+                         this run's own dataset back, or start a new run in another directory",
+                        held.map_or("a run without a name".into(), |h| format!("run {h}")),
+                        latest.display()
+                    ),
+                ));
+            }
+        }
         // A finished run whose experiment was extended goes on to its next
         // day; checked as that day, which may hold steps recorded before a
         // stop (its first checkpoint comes at its end).
@@ -187,6 +207,7 @@ impl Run {
             show_progress: true,
             tally,
             finished,
+            run_id,
             after_episode: None,
             on_save: None,
         };
@@ -258,6 +279,9 @@ impl Run {
             crate::checkpointed::EXPERIMENT_KEY.to_string(),
             self.cfg.to_toml(),
         );
+        if let Some(id) = &self.run_id {
+            notes.insert(RUN_ID_KEY.to_string(), id.clone());
+        }
         notes.insert(
             crate::checkpointed::PREPROCESSING_KEY.to_string(),
             self.cfg.preprocessor().to_note(),
@@ -410,6 +434,11 @@ pub(super) fn check_progress(
     }
     Ok(())
 }
+
+/// The key of a run's name in its checkpoints' metadata and its dataset's
+/// `meta` table: a dataset of another run (or none made by a run) beside
+/// its checkpoints is refused. Runs begun before it have none.
+pub const RUN_ID_KEY: &str = "run_id";
 
 /// Refuses a run whose recorded experiment (`config.toml`) is missing or is
 /// not the one its latest checkpoint records (damaged, truncated, its
