@@ -148,6 +148,10 @@ impl Run {
             // A new run's own name, in its dataset and each checkpoint.
             let run_id = format!("{:016x}", rand::random::<u64>());
             dataset.set_meta(RUN_ID_KEY, &run_id)?;
+            // On disk before any checkpoint names it, whatever the
+            // durability: else a power cut could leave a named checkpoint
+            // beside a dataset without the name, refused for good.
+            dataset.sync()?;
             (
                 model,
                 Progress {
