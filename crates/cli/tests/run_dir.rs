@@ -106,6 +106,16 @@ fn options_that_would_change_an_existing_run_are_refused_and_extend_adds_days() 
         !run.join("config.toml").exists(),
         "config.toml written for a run that never started"
     );
+    // A scenario the simulator does not have: a usage error naming the
+    // setting, no run created.
+    let out = train(&["--episodes", "1", "--set", "environment.scenario=nope"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("environment.scenario = \"nope\": use day or a scenario of the catalogue"),
+        "{err}"
+    );
+    assert!(!run.join("config.toml").exists());
     let ok = |out: std::process::Output| {
         let text = String::from_utf8_lossy(&out.stdout).into_owned();
         assert!(

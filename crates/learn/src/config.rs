@@ -446,6 +446,8 @@ impl ExperimentConfig {
                 Err(format!("{name} = {v}: use {range}"))
             }
         }
+        // An f32 setting as written (-0.1, not -0.10000000149011612).
+        let written = |v: f32| v.to_string().parse().unwrap_or(v as f64);
         let unit = |v: f64| (0.0..=1.0).contains(&v);
         let positive = |v: f64| v > 0.0;
         let non_negative = |v: f64| v >= 0.0;
@@ -476,31 +478,31 @@ impl ExperimentConfig {
         )?;
         within(
             "training.gamma",
-            t.gamma as f64,
+            written(t.gamma),
             unit,
             "a discount in [0, 1]",
         )?;
         within(
             "training.learning_rate",
-            t.learning_rate as f64,
+            written(t.learning_rate),
             positive,
             "a finite rate > 0",
         )?;
         within(
             "training.decay",
-            t.decay as f64,
+            written(t.decay),
             |v| (0.0..1.0).contains(&v),
             "a decay in [0, 1)",
         )?;
         within(
             "training.rms_epsilon",
-            t.rms_epsilon as f64,
+            written(t.rms_epsilon),
             positive,
             "a finite value > 0",
         )?;
         within(
             "training.td_clip",
-            t.td_clip as f64,
+            written(t.td_clip),
             non_negative,
             "a finite bound ≥ 0 (0: no clipping)",
         )?;
@@ -512,13 +514,13 @@ impl ExperimentConfig {
         }
         within(
             "memory.depth_near_mm",
-            m.depth_near_mm as f64,
+            written(m.depth_near_mm),
             non_negative,
             "millimetres ≥ 0",
         )?;
         within(
             "memory.depth_far_mm",
-            m.depth_far_mm as f64,
+            written(m.depth_far_mm),
             |v| v > m.depth_near_mm as f64,
             &format!(
                 "millimetres beyond memory.depth_near_mm ({})",

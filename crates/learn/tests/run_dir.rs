@@ -148,6 +148,11 @@ fn settings_out_of_their_range_are_refused_naming_setting_and_range() {
             "training.gamma = NaN: use a discount in [0, 1]",
         ),
         ("training.gamma=1.5", "training.gamma = 1.5"),
+        // As written, not as the f32 widened (-0.10000000149011612).
+        (
+            "training.gamma=-0.1",
+            "training.gamma = -0.1: use a discount in [0, 1]",
+        ),
         (
             "training.learning_rate=inf",
             "training.learning_rate = inf: use a finite rate > 0",
