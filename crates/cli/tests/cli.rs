@@ -63,13 +63,7 @@ fn init_then_infer_matches_the_library() {
     run_ok(mdqn().args(["init", "--seed", "3", "--out"]).arg(&ckpt));
     // Not over an existing checkpoint (a run's latest, say).
     let before = std::fs::read(&ckpt).unwrap();
-    let out = mdqn()
-        .args(["init", "--seed", "4", "--out"])
-        .arg(&ckpt)
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "{err}");
+    let err = support::refused(mdqn().args(["init", "--seed", "4", "--out"]).arg(&ckpt));
     assert!(err.contains("init.safetensors exists"), "{err}");
     assert_eq!(std::fs::read(&ckpt).unwrap(), before);
     let state = dir.path().join("step");
@@ -645,14 +639,12 @@ fn judges_grade_a_sheet_and_eval_scores_the_networks_against_them() {
     let grades = sheet.join("grades.csv");
     std::fs::write(&grades, graded.join("\n")).unwrap();
     // Another sheet into the same directory would lose her grades: refused.
-    let out = mdqn()
-        .args(["dataset", "sheet", "--states", "5", "--seed", "2", "--out"])
-        .arg(&sheet)
-        .arg(&ds)
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "{err}");
+    let err = support::refused(
+        mdqn()
+            .args(["dataset", "sheet", "--states", "5", "--seed", "2", "--out"])
+            .arg(&sheet)
+            .arg(&ds),
+    );
     assert!(
         err.contains("exists and is not an empty directory"),
         "{err}"
@@ -935,13 +927,12 @@ fn eval_makes_test_states_as_the_checkpoint_records() {
     assert_eq!(d["fused"], d["depth"], "{d}");
     assert_eq!(depth_only["gray_share"], 0.0);
     assert_eq!(json["gray_share"], 0.5);
-    let out = mdqn()
-        .args(["eval", "--gray-share", "1.5", "--checkpoint"])
-        .arg(&ckpt)
-        .output()
-        .unwrap();
-    assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("\"1.5\" is not a share from 0 to 1"));
+    let err = support::refused(
+        mdqn()
+            .args(["eval", "--gray-share", "1.5", "--checkpoint"])
+            .arg(&ckpt),
+    );
+    assert!(err.contains("\"1.5\" is not a share from 0 to 1"), "{err}");
     // The curve as JSON: every episode's checkpoint, and the one validation chooses.
     let curve: serde_json::Value = serde_json::from_str(&run_ok(
         mdqn()
@@ -1207,9 +1198,7 @@ fn a_run_starts_from_plain_pytorch_weights() {
         "{streams}"
     );
     // The run's start is part of its settings: another is refused.
-    let out = mdqn().args(args(&ckpt, &run)).output().unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "{err}");
+    let err = support::refused(mdqn().args(args(&ckpt, &run)));
     assert!(err.contains("experiment.start"), "{err}");
     // A file without a trained or imported stream is no start.
     let out = mdqn()

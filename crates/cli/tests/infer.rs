@@ -146,15 +146,13 @@ fn a_stream_never_trained_is_left_out_or_refused_unless_asked() {
     // Again into the same directory (the authors' files, say): refused.
     let actions = export.join("files/action_history.dat");
     std::fs::write(&actions, b"theirs").unwrap();
-    let out = mdqn()
-        .args(["dataset", "export"])
-        .arg(run.join("dataset.sqlite"))
-        .args(["--layout", "deephri", "--out"])
-        .arg(&export)
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "{err}");
+    let err = support::refused(
+        mdqn()
+            .args(["dataset", "export"])
+            .arg(run.join("dataset.sqlite"))
+            .args(["--layout", "deephri", "--out"])
+            .arg(&export),
+    );
     assert!(
         err.contains("exists and is not an empty directory"),
         "{err}"

@@ -171,13 +171,11 @@ fn a_local_sweep_trains_each_penalty_and_seed_and_collects_fig_8_with_intervals(
 
     // The sweep's report links each run's own.
     // A sweep's report judges on its own states: other ones are refused.
-    let refused = mdqn()
-        .args(["report", "--seeds", "1", "--test", "validation"])
-        .arg(&base)
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&refused.stderr);
-    assert_eq!(refused.status.code(), Some(2), "{err}");
+    let err = support::refused(
+        mdqn()
+            .args(["report", "--seeds", "1", "--test", "validation"])
+            .arg(&base),
+    );
     assert!(
         err.contains("is a sweep") && err.contains("--test"),
         "{err}"

@@ -32,6 +32,20 @@ pub fn run_ok(cmd: &mut Command) -> String {
     stdout
 }
 
+/// Runs it, asserts it was refused as bad usage (exit 2, showing what it
+/// printed if not) and returns its standard error.
+pub fn refused(cmd: &mut Command) -> String {
+    let out = cmd.output().expect("run mdqn");
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "mdqn was not refused as bad usage:\n{}{stderr}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    stderr
+}
+
 /// `mdqn dataset info --json` of a run's dataset.
 pub fn dataset_info(run: &Path) -> serde_json::Value {
     let out = run_ok(
