@@ -66,7 +66,8 @@ impl Dataset {
                 )
                 .optional()
                 .map_err(e)?;
-            changed += before.is_some_and(|b| b != (j.appropriate as i64, j.note.clone())) as usize;
+            changed +=
+                before.is_some_and(|(a, n)| a != j.appropriate as i64 || n != j.note) as usize;
             insert_judgement(&tx, *episode, *step, j).map_err(e)?;
         }
         tx.commit().map_err(e)?;

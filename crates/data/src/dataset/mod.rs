@@ -763,20 +763,20 @@ impl Dataset {
         if busy == 0 {
             return Ok(Synced::Checkpointed);
         }
-        // Named after the database as SQLite opened it (a symbolic link
-        // resolved), as SQLite names its log.
-        let wal = match self.conn.path() {
-            Some(p) if !p.is_empty() => PathBuf::from(format!("{p}-wal")),
-            _ => self.wal_path(),
-        };
+        let wal = self.wal_path();
         std::fs::File::open(&wal)
             .and_then(|f| f.sync_all())
             .map_err(|source| DataError::Io { path: wal, source })?;
         Ok(Synced::LogSynced)
     }
 
+    /// The WAL, named as SQLite names it: after the database as SQLite
+    /// opened it (a symbolic link resolved).
     fn wal_path(&self) -> PathBuf {
-        PathBuf::from(format!("{}-wal", self.path.display()))
+        match self.conn.path() {
+            Some(p) if !p.is_empty() => PathBuf::from(format!("{p}-wal")),
+            _ => PathBuf::from(format!("{}-wal", self.path.display())),
+        }
     }
 
     /// The file.
