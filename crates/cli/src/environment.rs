@@ -12,14 +12,10 @@ use mdqn_learn::ExperimentConfig;
 pub fn simulator(cfg: &ExperimentConfig) -> Result<mdqn_sim::Simulator> {
     let e = &cfg.environment;
     if e.scenario != "day" && mdqn_sim::scenario::find(&e.scenario).is_none() {
-        let names: Vec<&str> = mdqn_sim::scenario::CATALOGUE
-            .iter()
-            .map(|s| s.name)
-            .collect();
         return Err(crate::Usage(format!(
             "environment.scenario = {:?}: use day or a scenario of the catalogue ({})",
             e.scenario,
-            names.join(", ")
+            mdqn_sim::scenario::names()
         ))
         .into());
     }

@@ -324,6 +324,12 @@ pub fn find(name: &str) -> Option<&'static Scenario> {
     CATALOGUE.iter().find(|s| s.name == name)
 }
 
+/// The catalogue's names, in its order, comma-separated (for messages).
+pub fn names() -> String {
+    let names: Vec<&str> = CATALOGUE.iter().map(|s| s.name).collect();
+    names.join(", ")
+}
+
 /// The place of a scenario.
 pub fn place_of(s: &Scenario) -> Place {
     Place::new(s.place)

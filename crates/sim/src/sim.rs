@@ -61,10 +61,9 @@ impl Simulator {
     pub fn new(cfg: SimConfig) -> Result<Simulator, EnvError> {
         let scenario = match &cfg.scenario {
             Some(n) => Some(scenario::find(n).ok_or_else(|| {
-                let names: Vec<&str> = scenario::CATALOGUE.iter().map(|s| s.name).collect();
                 EnvError::Other(format!(
                     "unknown scenario {n:?}; the catalogue has: {}",
-                    names.join(", ")
+                    scenario::names()
                 ))
             })?),
             None => None,
