@@ -243,7 +243,7 @@ fn prepare(dir: &Path, cfg: &ExperimentConfig) -> Result<()> {
         let diff: Vec<String> = stored
             .differences(cfg)
             .into_iter()
-            .filter(|d| d.0 != "experiment.tensorboard" && !d.0.starts_with("slurm."))
+            .filter(|d| !ExperimentConfig::is_bookkeeping(&d.0))
             .map(|(k, have, asked)| format!("  {k}: {have} in the run, {asked} asked"))
             .collect();
         if !diff.is_empty() {

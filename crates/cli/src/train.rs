@@ -195,7 +195,7 @@ fn run_config(
     let diff: Vec<_> = stored
         .differences(&wanted)
         .into_iter()
-        .filter(|d| d.0 != "experiment.tensorboard" && !d.0.starts_with("slurm."))
+        .filter(|d| !ExperimentConfig::is_bookkeeping(&d.0))
         .collect();
     if diff.is_empty() {
         return Ok((wanted, None));

@@ -682,6 +682,13 @@ impl ExperimentConfig {
         }
     }
 
+    /// Whether a setting (`section.key`) changes nothing of what a run
+    /// learns or records: writing TensorBoard events, and where a sweep
+    /// submits its jobs. It may differ between a run and its options.
+    pub fn is_bookkeeping(key: &str) -> bool {
+        key == "experiment.tensorboard" || key.starts_with("slurm.")
+    }
+
     /// Each setting whose value differs in `other`: (section.key, this
     /// value, the other value), in file order.
     pub fn differences(&self, other: &ExperimentConfig) -> Vec<(String, String, String)> {
