@@ -142,6 +142,22 @@ impl Run {
             let tally: Tally = note(&l.metadata, "tally").unwrap_or_default();
             let finished: Option<EpisodeFigures> = note(&l.metadata, "finished_episode");
             let run_id = l.metadata.get(RUN_ID_KEY).cloned();
+            if let Some(id) = &run_id {
+                let held = dataset.meta(RUN_ID_KEY)?;
+                if held.as_deref() != Some(id) {
+                    return Err(run_err(
+                        dataset_path,
+                        format!(
+                            "holds the steps of another run ({}), not of the run whose \
+                             checkpoint is {} (run {id}): a run's recorded steps are its replay \
+                             memory. Put this run's own dataset back, or start a new run in \
+                             another directory",
+                            held.map_or("a run without a name".into(), |h| format!("run {h}")),
+                            latest.display()
+                        ),
+                    ));
+                }
+            }
             (l.model, progress, tally, finished, run_id)
         } else {
             let model = first.expect("made above for a run not begun");
@@ -163,21 +179,6 @@ impl Run {
                 Some(run_id),
             )
         };
-        if let Some(id) = &run_id {
-            let held = dataset.meta(RUN_ID_KEY)?;
-            if held.as_deref() != Some(id) {
-                return Err(run_err(
-                    dataset_path,
-                    format!(
-                        "holds the steps of another run ({}), not of the run whose checkpoint \
-                         is {} (run {id}): a run's recorded steps are its replay memory. Put \
-                         this run's own dataset back, or start a new run in another directory",
-                        held.map_or("a run without a name".into(), |h| format!("run {h}")),
-                        latest.display()
-                    ),
-                ));
-            }
-        }
         // A finished run whose experiment was extended goes on to its next
         // day; checked as that day, which may hold steps recorded before a
         // stop (its first checkpoint comes at its end).
@@ -474,15 +475,13 @@ pub fn check_recorded_experiment(dir: &Path) -> Result<(), LearnError> {
                 // What a user may change in a run's config.toml by hand:
                 // its episodes (--extend adds some before the next
                 // checkpoint records them; the progress check refuses too
-                // few), how to reach its robot, and what changes nothing of
-                // the learning (TensorBoard, durability, Slurm).
+                // few), how to reach its robot, its durability, and what
+                // changes nothing of the run.
                 let editable = |k: &str| {
-                    matches!(
-                        k,
-                        "experiment.episodes" | "experiment.tensorboard" | "experiment.durability"
-                    ) || ["pepper.", "ros2.", "slurm."]
-                        .iter()
-                        .any(|p| k.starts_with(p))
+                    matches!(k, "experiment.episodes" | "experiment.durability")
+                        || k.starts_with("pepper.")
+                        || k.starts_with("ros2.")
+                        || ExperimentConfig::is_bookkeeping(k)
                 };
                 let differ: Vec<String> = trained
                     .differences(&recorded)
