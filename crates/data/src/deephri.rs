@@ -114,6 +114,44 @@ fn step_frames(dir: &Path, camera: Camera, step: usize) -> Option<Result<Vec<Fra
     )
 }
 
+/// Whether `v` is an action of the authors' logs (1…4).
+fn is_action(v: f64) -> bool {
+    v.fract() == 0.0 && (1.0..=4.0).contains(&v)
+}
+
+/// Refuses an action log of which most values are no action: the import
+/// would skip those steps and keep only notes of them (two history files
+/// swapped, or another log in the action log's place). A few such values
+/// are imported as skipped steps, as the authors' own logs need.
+fn refuse_non_actions(
+    ap: &Path,
+    actions: &[Vec<f64>],
+    rp: &Path,
+    rewards: &[Vec<f64>],
+) -> Result<(), DataError> {
+    let all = actions.iter().flatten();
+    let (n, bad) = (all.clone().count(), all.filter(|&&v| !is_action(v)).count());
+    if n == 0 || bad * 2 <= n {
+        return Ok(());
+    }
+    let swapped = rewards.iter().flatten().all(|&v| is_action(v));
+    Err(DataError::Invalid {
+        path: ap.to_path_buf(),
+        message: format!(
+            "{bad} of its {n} values are no action 1…4 (wait, look, wave, handshake){}; \
+             nothing was imported",
+            if swapped {
+                format!(
+                    ", and every value of {} is one: the two history files look swapped",
+                    rp.display()
+                )
+            } else {
+                String::new()
+            }
+        ),
+    })
+}
+
 /// Imports a root in the authors' layout into `ds`, one episode per day.
 /// With `logs_only` the frames are not read (for analysing the logs alone).
 pub fn import(
@@ -128,6 +166,7 @@ pub fn import(
         history_file(root, "reward_history.dat")?,
     );
     let (actions, rewards) = (read_history(&ap)?, read_history(&rp)?);
+    refuse_non_actions(&ap, &actions, &rp, &rewards)?;
     let days = actions.len().max(rewards.len());
     let total: usize = (0..days)
         .map(|d| {
@@ -178,7 +217,7 @@ pub fn import(
         // steps stay contiguous; skipped ones are listed in the notes.
         for i in 0..n {
             let act = a[i];
-            if act.fract() != 0.0 || !(1.0..=4.0).contains(&act) {
+            if !is_action(act) {
                 bad_actions.push((i + 1, act, r[i]));
                 continue;
             }

@@ -55,6 +55,25 @@ fn the_real_logs_import_with_their_per_day_counts() {
     // The paper: 13 938 steps over 14 days.
     assert!((13_000..=14_500).contains(&total), "{total} steps");
     assert!(ds.verify().unwrap().is_empty());
+    // The two logs swapped: refused, nothing imported.
+    let swapped = dir.path().join("swapped");
+    std::fs::create_dir(&swapped).unwrap();
+    for (from, to) in [
+        ("action_history.dat", "reward_history.dat"),
+        ("reward_history.dat", "action_history.dat"),
+    ] {
+        std::fs::copy(root.join(from), swapped.join(to)).unwrap();
+    }
+    let mut ds = Dataset::create(&dir.path().join("swapped.sqlite")).unwrap();
+    let e =
+        deephri::import(&swapped, &mut ds, &RewardRule::default(), true, |_, _| {}).unwrap_err();
+    assert!(e.is_bad_input());
+    let e = e.to_string();
+    assert!(
+        e.contains("action_history.dat: ") && e.contains("look swapped"),
+        "{e}"
+    );
+    assert!(ds.episodes().unwrap().is_empty());
 }
 
 #[test]
