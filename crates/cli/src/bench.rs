@@ -115,6 +115,16 @@ pub fn run(args: BenchArgs) -> Result<()> {
     if args.no_network {
         return Ok(());
     }
+    // The reference's interpreter and torch checked before mdqn's own runs,
+    // which take minutes.
+    let mut pytorch_missing = if args.compare_pytorch {
+        pytorch_available(&args)?.err()
+    } else {
+        None
+    };
+    if let Some(why) = &pytorch_missing {
+        println!("PyTorch reference unavailable: {why}; measuring mdqn alone");
+    }
     let threads = rayon::current_num_threads();
     let isa = mdqn_engine::Isa::detect();
     println!(
@@ -145,7 +155,6 @@ pub fn run(args: BenchArgs) -> Result<()> {
     let mut table = Table::default();
     let mut model = Mdqn::new(1, RmsPropConfig::default());
     let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let mut pytorch_missing = None;
     for round in 0..rounds {
         for &p in &args.precisions {
             model.set_precision(Precisions {
@@ -414,6 +423,34 @@ impl Table {
             println!("{line}");
         }
     }
+}
+
+/// Refuses a reference script or interpreter that is not there (exit code
+/// 2); says why PyTorch cannot run where torch does not import.
+fn pytorch_available(args: &BenchArgs) -> Result<Result<(), String>> {
+    let out = match Command::new(&args.python)
+        .args(["-c", "import torch, numpy"])
+        .output()
+    {
+        Ok(out) => out,
+        Err(e) => refuse!("--python {}: cannot be started: {e}", args.python),
+    };
+    if !args.reference.is_file() {
+        refuse!(
+            "--reference {}: no such file (run mdqn bench from the repository's root, or give \
+             the path of bench/pytorch_reference.py)",
+            args.reference.display()
+        );
+    }
+    if out.status.success() {
+        return Ok(Ok(()));
+    }
+    let err = String::from_utf8_lossy(&out.stderr);
+    Ok(Err(format!(
+        "{} cannot import torch and numpy: {}",
+        args.python,
+        err.lines().last().unwrap_or("no message")
+    )))
 }
 
 /// One run of the PyTorch reference in every precision asked: its figures

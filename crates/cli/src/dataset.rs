@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use clap::{Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use mdqn_data::codec::{self, Codec};
@@ -152,7 +152,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
                 }
                 let n = problems.len();
                 let s = if n == 1 { "" } else { "s" };
-                bail!("{}: {n} problem{s}", dataset.display())
+                refuse!("{}: {n} problem{s}", dataset.display())
             }
         }
         DatasetCommand::Export {
@@ -402,7 +402,7 @@ fn codecs(path: &std::path::Path, max_steps: usize) -> Result<()> {
         }
     }
     if frames.is_empty() {
-        bail!("{} holds no frames", path.display());
+        refuse!("{} holds no frames", path.display());
     }
     println!(
         "{:<6} {:<11} {:>7} {:>12} {:>13} {:>13}",

@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use mdqn_frames::{DepthRange, Preprocessor};
@@ -108,10 +108,21 @@ pub fn test_set(test: &str, seeds: u64, depth: &DepthRange) -> Result<Vec<TestSt
     }
     let path = Path::new(test);
     if !path.exists() {
-        bail!("test set {test:?}: use `sim`, `validation` or the path of a judged dataset");
+        refuse!("test set {test:?}: use `sim`, `validation` or the path of a judged dataset");
     }
     let ds = mdqn_data::Dataset::open_read_only(path)?;
     let (set, skipped) = eval::dataset_test_set(&ds, depth)?;
+    if set.is_empty() {
+        refuse!(
+            "{test}: no state there is judged{}; judge some with `mdqn dataset sheet` and \
+             `mdqn dataset judge`, or `mdqn judge serve`",
+            if skipped > 0 {
+                format!(" so that one action has half the judges ({skipped} states judged)")
+            } else {
+                String::new()
+            }
+        );
+    }
     println!(
         "test set {test}: {} judged states{}",
         set.len(),
@@ -143,7 +154,7 @@ pub fn test_set_with_worlds(
     depth: &DepthRange,
 ) -> Result<(Vec<TestState>, Vec<Simulator>)> {
     let Some(base) = simulator_seeds(test) else {
-        bail!("--oracle rolls out the simulator's worlds: use it with --test sim or validation");
+        refuse!("--oracle rolls out the simulator's worlds: use it with --test sim or validation");
     };
     Ok(eval::simulator_set_with_worlds(base, seeds, depth)?)
 }
@@ -193,7 +204,7 @@ pub fn measure_oracle(set: &[TestState], worlds: &[Simulator], cfg: &OracleConfi
 pub(crate) fn load_acting(path: &Path) -> Result<(mdqn_model::Mdqn, CheckpointSettings)> {
     let loaded = checkpoint::load(path)?;
     let settings = CheckpointSettings::of(&loaded.metadata)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        .map_err(|e| crate::Usage(format!("{}: {e}", path.display())))?;
     let mut m = loaded.model;
     m.set_precision(settings.precision);
     Ok((m, settings))
@@ -218,7 +229,7 @@ pub fn run_settings(run: &Path) -> Result<(Preprocessor, Normalisation)> {
 /// test states were made with.
 fn same_preprocessing(path: &Path, recorded: &Preprocessor, set: &Preprocessor) -> Result<()> {
     if recorded != set {
-        bail!(
+        refuse!(
             "{}: its networks were trained on states preprocessed as {}, but the test states were made as {}; evaluate each run's checkpoints on their own",
             path.display(),
             recorded.to_note(),
@@ -382,7 +393,7 @@ pub fn episode_checkpoints(run: &Path) -> Result<Vec<(u64, PathBuf)>> {
         .episode_checkpoints()
         .with_context(|| format!("reading {}", dir.checkpoints().display()))?;
     if v.is_empty() {
-        bail!(
+        refuse!(
             "{} holds no episode checkpoints",
             dir.checkpoints().display()
         );
@@ -458,7 +469,7 @@ pub struct CurveSets {
     #[arg(long, default_value = "sim")]
     pub test: String,
     /// Held-out seeds per scenario.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..))]
     pub seeds: u64,
     /// Validation seeds per scenario, on which a run's checkpoint is chosen
     /// (0: none).

@@ -9,7 +9,7 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use mdqn_data::replay::StoredStep;
 use mdqn_data::{Dataset, Judgement};
 use mdqn_env::Action;
@@ -45,7 +45,7 @@ impl Draw {
             steps.extend(ds.steps_of(e.id)?.into_iter().map(|s| (e.id, s)));
         }
         if steps.is_empty() {
-            bail!("{} has no steps to judge", ds.path().display());
+            refuse!("{} has no steps to judge", ds.path().display());
         }
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.seed);
         steps.shuffle(&mut rng);
@@ -144,21 +144,21 @@ pub fn read_grades(path: &Path, judge: &str) -> Result<(Vec<Graded>, usize)> {
         let at = || format!("{}:{}", path.display(), i + 1);
         let f: Vec<&str> = line.splitn(4, ',').collect();
         if f.len() < 3 {
-            bail!("{}: expected {GRADES_HEADER}, found {line:?}", at());
+            refuse!("{}: expected {GRADES_HEADER}, found {line:?}", at());
         }
         let num = |v: &str, what: &str| {
             v.trim()
                 .parse::<i64>()
-                .with_context(|| format!("{}: {what} {v:?} is not a number", at()))
+                .map_err(|_| crate::Usage(format!("{}: {what} {v:?} is not a number", at())))
         };
         let (e, s) = (num(f[0], "episode")?, num(f[1], "step")?);
         if let Some(first) = rows.insert((e, s), i + 1) {
-            bail!(
+            refuse!(
                 "{}: day {e}, step {s} is graded again (first on line {first}); keep one row per state",
                 at()
             );
         }
-        match parse_actions(f[2]).map_err(|m| anyhow::anyhow!("{}: {m}", at()))? {
+        match parse_actions(f[2]).map_err(|m| crate::Usage(format!("{}: {m}", at())))? {
             None => ungraded += 1,
             Some(appropriate) => out.push((
                 e,
@@ -180,7 +180,7 @@ pub fn read_grades(path: &Path, judge: &str) -> Result<(Vec<Graded>, usize)> {
 /// Stores a judge's grades in the dataset (all or none).
 pub fn judge(dataset: &Path, judge: &str, grades: &Path) -> Result<()> {
     if judge.trim().is_empty() || judge == SIMULATOR {
-        bail!("--judge: give the judge's own name (\"simulator\" is the simulator's)");
+        refuse!("--judge: give the judge's own name (\"simulator\" is the simulator's)");
     }
     let (judged, ungraded) = read_grades(grades, judge)?;
     let mut ds = Dataset::open(dataset)?;
@@ -272,7 +272,7 @@ pub fn agreement(dataset: &Path) -> Result<()> {
     let a = SimulatorAgreement::of(by_step.iter().map(|(k, js)| (*k, js.as_slice())));
     let n = a.states;
     if n == 0 {
-        bail!(
+        refuse!(
             "{}: no state is judged by both the simulator and a person (grade a sheet with `mdqn dataset sheet` and `mdqn dataset judge`)",
             dataset.display()
         );

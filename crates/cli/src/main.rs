@@ -3,7 +3,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use mdqn_engine::Tensor;
 use mdqn_frames::Camera;
@@ -13,6 +13,15 @@ use mdqn_learn::CheckpointSettings;
 use mdqn_model::checkpoint;
 use mdqn_model::provenance::STREAMS_KEY;
 use mdqn_model::{Action, Mdqn, Normalisation, Origin, Provenance, RmsPropConfig};
+
+/// Returns from the function with a [`Usage`] error (exit code 2), its text
+/// made as by `format!`: for a command line, setting or input file that
+/// cannot be used.
+macro_rules! refuse {
+    ($($text:tt)*) => {
+        return Err($crate::Usage(format!($($text)*)).into())
+    };
+}
 
 mod bench;
 mod dataset;
@@ -157,13 +166,29 @@ fn main() -> std::process::ExitCode {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {}", error_text(&e));
-            // 2 for bad usage or settings (as clap's own), 1 for failures.
-            let usage = e
-                .chain()
-                .any(|c| c.is::<Usage>() || c.is::<mdqn_learn::config::ConfigError>());
-            std::process::ExitCode::from(if usage { 2 } else { 1 })
+            std::process::ExitCode::from(if e.chain().any(is_bad_input) { 2 } else { 1 })
         }
     }
+}
+
+/// Exit code 2 (as clap's own) for bad input: a command line or setting
+/// that cannot be used, or a file whose content is wrong (corrupt, of
+/// another kind, of another run). 1 is left for failures of the system or
+/// of a peer (a file that cannot be read, a full disk, a robot that stops
+/// answering), after which the same command may succeed.
+fn is_bad_input(c: &(dyn std::error::Error + 'static)) -> bool {
+    c.is::<Usage>()
+        || c.is::<mdqn_learn::config::ConfigError>()
+        || c.is::<mdqn_torch7::Torch7Error>()
+        || c.is::<mdqn_sim::config::BehaviourError>()
+        || c.downcast_ref::<mdqn_data::DataError>()
+            .is_some_and(mdqn_data::DataError::is_bad_input)
+        || c.downcast_ref::<checkpoint::CheckpointError>()
+            .is_some_and(checkpoint::CheckpointError::is_bad_input)
+        || c.downcast_ref::<mdqn_learn::LearnError>()
+            .is_some_and(mdqn_learn::LearnError::is_bad_input)
+        || c.downcast_ref::<mdqn_frames::FrameError>()
+            .is_some_and(mdqn_frames::FrameError::is_bad_input)
 }
 
 /// Lets a write to a closed pipe end the process (SIGPIPE's default), where
@@ -199,7 +224,7 @@ pub fn new_or_empty_dir(out: &Path, what: &str) -> Result<()> {
     Ok(())
 }
 
-/// A command line or setting that cannot be used (exit code 2).
+/// A command line, setting or input file that cannot be used (exit code 2).
 #[derive(Debug)]
 pub struct Usage(pub String);
 
@@ -213,13 +238,15 @@ impl std::error::Error for Usage {}
 
 /// An error and its causes on one line, each said once: many of mdqn's
 /// errors already include their cause's text, which anyhow's chain would
-/// repeat.
+/// repeat. A cause already said has said what it holds too (SQLite's
+/// "file is not a database" holds "Error code 26: File opened that is not
+/// a database file"), so the chain ends there.
 fn error_text(e: &anyhow::Error) -> String {
     let mut out = String::new();
     for cause in e.chain() {
         let text = cause.to_string();
         if out.contains(&text) {
-            continue;
+            break;
         }
         if !out.is_empty() {
             out.push_str(": ");
@@ -311,8 +338,8 @@ fn import_torch7(file: &Path, stream: Camera, into: &Path, seed: u64) -> Result<
     } else {
         (Mdqn::new(seed, RmsPropConfig::default()), init_notes(seed))
     };
-    let mut provenance = Provenance::from_metadata(&notes)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", into.display()))?;
+    let mut provenance =
+        Provenance::from_metadata(&notes).map_err(|e| Usage(format!("{}: {e}", into.display())))?;
     let report = mdqn_model::import::import_stream(&doc, model.stream_mut(stream))
         .with_context(|| format!("{} does not hold an MDQN stream", file.display()))?;
     notes.insert(
@@ -374,7 +401,7 @@ fn infer(
 ) -> Result<()> {
     let loaded = checkpoint::load(ckpt)?;
     let settings = CheckpointSettings::of(&loaded.metadata)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", ckpt.display()))?;
+        .map_err(|e| Usage(format!("{}: {e}", ckpt.display())))?;
     let mut model = loaded.model;
     // The arithmetic the run acted with, so that infer gives its Q-values.
     model.set_precision(settings.precision);
@@ -389,12 +416,12 @@ fn infer(
             all.sort_unstable();
             all.dedup();
             match all.as_slice() {
-                [] => bail!(
+                [] => refuse!(
                     "{} holds no frames named image_<step>_<i>.png or depth_<step>_<i>.png",
                     dir.display()
                 ),
                 [s] => *s,
-                many => bail!(
+                many => refuse!(
                     "{} holds steps {many:?}; choose one with --step",
                     dir.display()
                 ),
@@ -403,12 +430,12 @@ fn infer(
     };
     let have = [gray_steps.contains(&step), depth_steps.contains(&step)];
     if have == [false, false] {
-        bail!("{} has no frames of step {step}", dir.display());
+        refuse!("{} has no frames of step {step}", dir.display());
     }
     let choice = settings
         .provenance
         .select(have, untrained)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", ckpt.display()))?;
+        .map_err(|e| Usage(format!("{}: {e}", ckpt.display())))?;
     let load = |cam: Camera, used: bool| -> Result<Option<Tensor>> {
         if !used {
             return Ok(None);

@@ -180,7 +180,7 @@ impl Scratch {
                 || "unreadable".to_string(),
                 |p| format!("episode {}, {:?}", p.episode, p.phase),
             );
-            bail!(
+            refuse!(
                 "{}: is missing, but {} says the run has begun ({at}): its recorded steps are \
                  the replay memory and cannot be made anew. Put the dataset back, or start a \
                  new run in another directory",
@@ -461,11 +461,11 @@ fn copy_file(from: &Path, to: &Path) -> Result<()> {
         );
     }
     let copied = std::fs::copy(from, &part)
-        .with_context(|| format!("copying {} to {}", from.display(), part.display()))
+        .with_context(|| format!("copying {} to {}", from.display(), to.display()))
         .and_then(|_| {
             std::fs::File::open(&part)
                 .and_then(|f| f.sync_all())
-                .with_context(|| format!("syncing {}", part.display()))
+                .with_context(|| format!("syncing the copy {}", to.display()))
         });
     if let Err(e) = copied {
         let _ = std::fs::remove_file(&part);

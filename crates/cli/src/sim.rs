@@ -117,7 +117,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             actions,
         } => {
             if !ros2 {
-                anyhow::bail!("say how to serve: --ros2");
+                refuse!("say how to serve: --ros2");
             }
             let mut sim = simulator(&scenario, seed, None, 1_000_000)?;
             let topics = mdqn_ros2::Ros2Config {

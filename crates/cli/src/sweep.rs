@@ -56,7 +56,7 @@ pub struct SweepArgs {
     #[command(flatten)]
     experiment: ExperimentArgs,
     /// Held-out seeds per scenario for the evaluation of each agent.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..))]
     eval_seeds: u64,
     /// Keep each finished agent's dataset (about 17 GB at the paper's
     /// scale); by default it is removed once the agent is done, keeping its
@@ -67,7 +67,7 @@ pub struct SweepArgs {
     #[arg(long, value_enum, default_value = "local")]
     backend: Backend,
     /// Local: agents at once (default: as many as memory and cores allow).
-    #[arg(long)]
+    #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     jobs: Option<usize>,
     /// Slurm: print the job script instead of submitting it.
     #[arg(long)]
@@ -85,7 +85,7 @@ pub struct SweepArgs {
     #[arg(long)]
     time: Option<String>,
     /// Slurm: cores per task.
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..))]
     cpus_per_task: u32,
     /// Node-local directory for the datasets of runs on a network
     /// filesystem (default: $SLURM_TMPDIR, else $TMPDIR).
@@ -200,6 +200,13 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
         .run
         .clone()
         .unwrap_or_else(|| PathBuf::from("runs/sweep"));
+    if base.join(learner::CONFIG_FILE).exists() {
+        refuse!(
+            "{} is the directory of one run (it has {}), not a sweep's; sweep into another --run",
+            base.display(),
+            learner::CONFIG_FILE
+        );
+    }
     let first = args.experiment.config(None)?.experiment.seed;
     let mut plan = Plan {
         runs: Vec::new(),

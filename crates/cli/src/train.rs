@@ -208,7 +208,7 @@ fn run_config(
         if done && !dataset.exists() {
             // (Refused before the experiment is rewritten: the run stays as
             // it was.)
-            bail!(
+            refuse!(
                 "{} is missing: an extended run's next days train on the steps of the days \
                  before, and this run's were removed when it finished (a sweep removes them \
                  without --keep-datasets). Put the dataset back to extend it, or train a new \
@@ -293,6 +293,14 @@ fn with_disk_full_hint(e: mdqn_learn::LearnError) -> anyhow::Error {
 /// between steps.
 pub fn train(args: TrainArgs) -> Result<()> {
     let dir = args.experiment.run_dir();
+    if dir.join(crate::sweep::PLAN_FILE).exists() {
+        refuse!(
+            "{} is a sweep's directory (it has {}), not one run's; train in one of its \
+             agents' directories, or in another --run",
+            dir.display(),
+            crate::sweep::PLAN_FILE
+        );
+    }
     let (cfg, mut extension) = run_config(&args, &dir)?;
     if cfg.environment.kind == mdqn_learn::config::EnvironmentKind::Simulator {
         crate::end_quietly_on_closed_stdout();
@@ -348,7 +356,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
                 run.on_save(Box::new(move |at| saved.note_saving(at)))
                     .after_episode(Box::new(move |ds, at| {
                         s.copy_back(ds, at)
-                            .map_err(|e| mdqn_learn::LearnError::Run {
+                            .map_err(|e| mdqn_learn::LearnError::Unavailable {
                                 path: dir.clone(),
                                 message: crate::error_text(&e),
                             })?;

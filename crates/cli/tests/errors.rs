@@ -1,5 +1,6 @@
-//! Errors are printed once, on one line, with exit code 2 for a command
-//! line or setting that cannot be used and 1 for a failure.
+//! Errors are printed once, on one line, with exit code 2 for bad input (a
+//! command line, setting or file that cannot be used) and 1 for a failure
+//! of the system.
 
 mod support;
 
@@ -59,4 +60,84 @@ fn errors_are_said_once_with_an_exit_code_for_their_kind() {
     assert!(!err.contains("Caused by"), "{err}");
     // Not a terminal: no colour codes.
     assert!(!err.contains('\u{1b}'), "{err:?}");
+}
+
+#[test]
+fn files_whose_content_is_wrong_are_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let junk = dir.path().join("junk");
+    std::fs::write(&junk, vec![0x5a_u8; 8192]).unwrap();
+    let junk = junk.to_str().unwrap();
+    // Not a dataset, read and verified.
+    for args in [
+        vec!["dataset", "info", junk],
+        vec!["dataset", "verify", junk],
+    ] {
+        let (code, err) = fails(&args);
+        assert_eq!(code, Some(2), "{args:?}: {err}");
+        assert!(err.contains(junk), "{args:?}: {err}");
+        // SQLite's text said once, not again as its code's.
+        assert!(!err.contains("Error code"), "{args:?}: {err}");
+    }
+    // Not a dataset to grade: the fault is the file, not its permission.
+    let (code, err) = fails(&["judge", "serve", junk, "--port", "0"]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("file is not a database"), "{err}");
+    assert!(!err.contains("writable"), "{err}");
+    // Not a checkpoint.
+    let (code, err) = fails(&["infer", "--checkpoint", junk, "--state", "."]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains(junk), "{err}");
+    // Not a Torch7 file.
+    let into = dir.path().join("into.safetensors");
+    let (code, err) = fails(&[
+        "import",
+        "torch7",
+        junk,
+        "--stream",
+        "depth",
+        "--into",
+        into.to_str().unwrap(),
+    ]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(!into.exists(), "a checkpoint was written");
+}
+
+#[test]
+fn bench_refuses_a_reference_it_cannot_start_before_measuring() {
+    let small = ["--batches", "2", "--iters", "1", "--decisions", "1"];
+    let (code, err) = fails(
+        &[
+            &[
+                "bench",
+                "--compare-pytorch",
+                "--python",
+                "/nonexistent/python",
+            ][..],
+            &small,
+        ]
+        .concat(),
+    );
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("--python /nonexistent/python: cannot be started"),
+        "{err}"
+    );
+    let (code, err) = fails(
+        &[
+            &[
+                "bench",
+                "--compare-pytorch",
+                "--reference",
+                "/nonexistent.py",
+            ][..],
+            &small,
+        ]
+        .concat(),
+    );
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("--reference /nonexistent.py: no such file"),
+        "{err}"
+    );
 }

@@ -34,6 +34,14 @@ pub enum FrameError {
     Layout(String),
 }
 
+impl FrameError {
+    /// Whether the frames themselves are wrong (not a usable PNG, a step
+    /// directory without its frames) rather than unreadable.
+    pub fn is_bad_input(&self) -> bool {
+        !matches!(self, FrameError::Io { .. })
+    }
+}
+
 /// A single-channel frame.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Frame {
@@ -552,7 +560,7 @@ pub fn load_state(
     pre: &Preprocessor,
 ) -> Result<Vec<f32>, FrameError> {
     let frames = pre.frames;
-    let mut read = Vec::with_capacity(frames);
+    let mut read: Vec<Frame> = Vec::with_capacity(frames);
     for i in 1..=frames {
         let path = frame_path(dir, camera, step, i);
         if !path.exists() {
@@ -563,7 +571,22 @@ pub fn load_state(
                 camera.prefix()
             )));
         }
-        read.push(read_png(&path)?);
+        let frame = read_png(&path)?;
+        // One camera's frames: another size is another camera's (or a
+        // damaged) frame, which scaling would hide.
+        if let Some(first) = read.first() {
+            let (w, h) = (first.width, first.height);
+            if (frame.width, frame.height) != (w, h) {
+                return Err(FrameError::Layout(format!(
+                    "{} is {}×{}, but {} is {w}×{h}: a step's frames come from one camera",
+                    path.display(),
+                    frame.width,
+                    frame.height,
+                    frame_path(dir, camera, step, 1).display()
+                )));
+            }
+        }
+        read.push(frame);
     }
     Ok(pre.to_input(&pre.state_u8(&read)))
 }

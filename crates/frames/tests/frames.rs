@@ -155,6 +155,22 @@ fn steps_are_found_and_incomplete_steps_refused() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("image_42_8.png is missing"), "{e}");
+    // One frame of another size among a step's: refused, naming it.
+    let small = Frame {
+        width: 50,
+        height: 40,
+        bits: 8,
+        pixels: vec![128; 50 * 40],
+    };
+    write_png(&frame_path(dir.path(), Camera::Gray, 42, 8), &small).unwrap();
+    write_png(&frame_path(dir.path(), Camera::Gray, 42, 3), &small).unwrap();
+    let e = load_state(dir.path(), Camera::Gray, 42, &Preprocessor::default()).unwrap_err();
+    assert!(e.is_bad_input());
+    let e = e.to_string();
+    assert!(
+        e.contains("image_42_3.png is 50×40, but") && e.contains("image_42_1.png is 320×240"),
+        "{e}"
+    );
 }
 
 /// CRC-32 of PNG chunks (ISO 3309), bit by bit.

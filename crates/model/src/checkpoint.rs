@@ -60,6 +60,14 @@ pub enum CheckpointError {
     },
 }
 
+impl CheckpointError {
+    /// Whether the file's content is wrong (not a checkpoint, another
+    /// model's tensors, non-finite weights) rather than unreadable.
+    pub fn is_bad_input(&self) -> bool {
+        !matches!(self, CheckpointError::Io { .. })
+    }
+}
+
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
     move |source| CheckpointError::Io {
         path: path.to_path_buf(),
@@ -272,10 +280,12 @@ pub fn write_atomic(path: &Path, data: &[u8]) -> Result<(), CheckpointError> {
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
     let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+    // Errors name the file the user asked for: the temporary one is gone
+    // after a failure.
     let result = (|| {
-        let mut f = fs::File::create(&tmp).map_err(io_err(&tmp))?;
-        f.write_all(data).map_err(io_err(&tmp))?;
-        f.sync_all().map_err(io_err(&tmp))?;
+        let mut f = fs::File::create(&tmp).map_err(io_err(path))?;
+        f.write_all(data).map_err(io_err(path))?;
+        f.sync_all().map_err(io_err(path))?;
         drop(f);
         fs::rename(&tmp, path).map_err(io_err(path))?;
         if let Ok(d) = fs::File::open(&dir) {

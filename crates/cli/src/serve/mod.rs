@@ -185,10 +185,8 @@ fn serve(args: ServeArgs) -> Result<()> {
                 tracing::warn!("{why}");
                 (ds, Some(why))
             }
-            Err(_) => {
-                return Err(anyhow::Error::from(write_err)
-                    .context("the grades go into the dataset, which must be writable"))
-            }
+            // Not readable either: what is wrong is not the permission.
+            Err(_) => return Err(write_err.into()),
         },
     };
     let states = args.draw.states_of(&ds)?;

@@ -44,7 +44,7 @@ pub fn script(
     let partition = pick(&args.partition, &cfg.slurm.partition);
     let account = pick(&args.account, &cfg.slurm.account);
     let time = pick(&args.time, &cfg.slurm.time).unwrap_or_else(|| DEFAULT_TIME.into());
-    let cpus = args.cpus_per_task.max(1);
+    let cpus = args.cpus_per_task;
     let mem_mib = agent.div_ceil(1 << 20);
     let logs = base.join("slurm");
     let mut s = String::new();

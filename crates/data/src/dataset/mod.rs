@@ -199,6 +199,28 @@ impl DataError {
         }
     }
 
+    /// Whether the file's content is wrong (not a dataset, damaged, values
+    /// of the wrong kind) rather than the system failing to read or write
+    /// it: the same command cannot succeed on the same file.
+    pub fn is_bad_input(&self) -> bool {
+        use rusqlite::ErrorCode::{DatabaseCorrupt, NotADatabase};
+        match self {
+            DataError::Invalid { .. } => true,
+            DataError::Sqlite { source, .. } => {
+                matches!(
+                    source.sqlite_error_code(),
+                    Some(DatabaseCorrupt | NotADatabase)
+                ) || matches!(
+                    source,
+                    rusqlite::Error::FromSqlConversionFailure(..)
+                        | rusqlite::Error::InvalidColumnType(..)
+                        | rusqlite::Error::IntegralValueOutOfRange(..)
+                )
+            }
+            DataError::Io { .. } => false,
+        }
+    }
+
     /// Whether the disk is full (SQLite's SQLITE_FULL, or an I/O error
     /// saying so): room made, the same writes can succeed. A quota that
     /// SQLite hits is not recognised: it reports it as a plain write error.

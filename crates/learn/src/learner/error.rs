@@ -27,12 +27,22 @@ pub enum LearnError {
         /// What the system said.
         source: std::io::Error,
     },
-    /// The run directory is not usable.
+    /// The run directory's content does not fit the run (a checkpoint,
+    /// dataset or experiment of another run, a file missing).
     #[error("{path}: {message}")]
     Run {
         /// The directory or file.
         path: PathBuf,
         /// What is wrong.
+        message: String,
+    },
+    /// The run directory cannot be used now: another process holds it, or
+    /// its lock or its dataset's scratch copy failed.
+    #[error("{path}: {message}")]
+    Unavailable {
+        /// The directory or file.
+        path: PathBuf,
+        /// What happened.
         message: String,
     },
 }
@@ -43,6 +53,21 @@ impl LearnError {
         move |source| LearnError::Io {
             path: path.to_path_buf(),
             source,
+        }
+    }
+
+    /// Whether what the run was given is wrong (a corrupt or foreign file,
+    /// a run directory whose parts do not fit) rather than the system or a
+    /// peer failing: the same command cannot succeed on the same files.
+    pub fn is_bad_input(&self) -> bool {
+        match self {
+            LearnError::Data(e) => e.is_bad_input(),
+            LearnError::Checkpoint(e) => e.is_bad_input(),
+            LearnError::Run { .. } => true,
+            LearnError::Env(_)
+            | LearnError::Engine(_)
+            | LearnError::Io { .. }
+            | LearnError::Unavailable { .. } => false,
         }
     }
 

@@ -76,7 +76,10 @@ impl Run {
         let checkpoints = RunDir::new(dir).checkpoints();
         std::fs::create_dir_all(&checkpoints).map_err(LearnError::io(&checkpoints))?;
         let lock = lock_run_dir(dir)?;
-        stage().map_err(|m| run_err(dir, m))?;
+        stage().map_err(|message| LearnError::Unavailable {
+            path: dir.to_path_buf(),
+            message,
+        })?;
         let cfg_path = dir.join(CONFIG_FILE);
         let latest = latest_checkpoint(dir);
         check_recorded_experiment(dir)?;
@@ -562,7 +565,7 @@ fn refuse_steps_without_checkpoint(
 pub(super) fn lock_run_dir(dir: &Path) -> Result<std::fs::File, LearnError> {
     use std::io::{Read, Seek, Write};
     let path = RunDir::new(dir).lock();
-    let err = |message: String| LearnError::Run {
+    let err = |message: String| LearnError::Unavailable {
         path: path.clone(),
         message,
     };
