@@ -428,13 +428,6 @@ impl Table {
 /// Refuses a reference script or interpreter that is not there (exit code
 /// 2); says why PyTorch cannot run where torch does not import.
 fn pytorch_available(args: &BenchArgs) -> Result<Result<(), String>> {
-    let out = match Command::new(&args.python)
-        .args(["-c", "import torch, numpy"])
-        .output()
-    {
-        Ok(out) => out,
-        Err(e) => refuse!("--python {}: cannot be started: {e}", args.python),
-    };
     if !args.reference.is_file() {
         refuse!(
             "--reference {}: no such file (run mdqn bench from the repository's root, or give \
@@ -442,6 +435,13 @@ fn pytorch_available(args: &BenchArgs) -> Result<Result<(), String>> {
             args.reference.display()
         );
     }
+    let out = match Command::new(&args.python)
+        .args(["-c", "import torch, numpy"])
+        .output()
+    {
+        Ok(out) => out,
+        Err(e) => refuse!("--python {}: cannot be started: {e}", args.python),
+    };
     if out.status.success() {
         return Ok(Ok(()));
     }

@@ -176,11 +176,13 @@ fn main() -> std::process::ExitCode {
 /// another kind, of another run). 1 is left for failures of the system or
 /// of a peer (a file that cannot be read, a full disk, a robot that stops
 /// answering), after which the same command may succeed.
-fn is_bad_input(c: &(dyn std::error::Error + 'static)) -> bool {
+pub fn is_bad_input(c: &(dyn std::error::Error + 'static)) -> bool {
     c.is::<Usage>()
-        || c.is::<mdqn_learn::config::ConfigError>()
+        || c.downcast_ref::<mdqn_learn::config::ConfigError>()
+            .is_some_and(|e| !e.unreadable)
         || c.is::<mdqn_torch7::Torch7Error>()
-        || c.is::<mdqn_sim::config::BehaviourError>()
+        || c.downcast_ref::<mdqn_sim::config::BehaviourError>()
+            .is_some_and(|e| !e.unreadable)
         || c.downcast_ref::<mdqn_data::DataError>()
             .is_some_and(mdqn_data::DataError::is_bad_input)
         || c.downcast_ref::<checkpoint::CheckpointError>()
@@ -238,15 +240,13 @@ impl std::error::Error for Usage {}
 
 /// An error and its causes on one line, each said once: many of mdqn's
 /// errors already include their cause's text, which anyhow's chain would
-/// repeat. A cause already said has said what it holds too (SQLite's
-/// "file is not a database" holds "Error code 26: File opened that is not
-/// a database file"), so the chain ends there.
+/// repeat.
 fn error_text(e: &anyhow::Error) -> String {
     let mut out = String::new();
     for cause in e.chain() {
         let text = cause.to_string();
         if out.contains(&text) {
-            break;
+            continue;
         }
         if !out.is_empty() {
             out.push_str(": ");

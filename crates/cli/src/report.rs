@@ -53,6 +53,8 @@ pub fn report(args: ReportArgs) -> Result<()> {
         .out
         .clone()
         .unwrap_or_else(|| mdqn_learn::RunDir::new(&args.run).report());
+    // Read before the evaluation (minutes): a damaged log is said at once.
+    let episodes = episode_log(&args.run)?;
     std::fs::create_dir_all(out.join("examples"))
         .with_context(|| format!("creating {}", out.display()))?;
     let cfg = mdqn_learn::ExperimentConfig::from_recorded_file(
@@ -207,7 +209,7 @@ pub fn report(args: ReportArgs) -> Result<()> {
         md.push('\n');
     }
     md += &last_episodes_summary(&curve, 5, &blind);
-    md += &episode_log(&args.run)?;
+    md += &episodes;
     md += &handshakes_taken(&args.run)?;
     let (mut model, _) =
         crate::eval::load_acting(&mdqn_learn::RunDir::new(&args.run).episode_checkpoint(last))?;
@@ -288,8 +290,12 @@ fn episode_log(run: &Path) -> Result<String> {
     let mut total = [0.0f64; 3];
     let mut steps = 0;
     for line in text.lines().filter(|l| !l.trim().is_empty()) {
-        let f: mdqn_learn::EpisodeFigures =
-            serde_json::from_str(line).with_context(|| format!("{}: {line}", path.display()))?;
+        let f: mdqn_learn::EpisodeFigures = serde_json::from_str(line).map_err(|e| {
+            crate::Usage(format!(
+                "{}: {e}: a line that is not an episode's figures: {line}",
+                path.display()
+            ))
+        })?;
         let a = f.actions;
         writeln!(
             md,

@@ -219,7 +219,7 @@ impl Scratch {
         // behind the copy, never ahead.)
         let last = Dataset::open_read_only(&here)
             .and_then(|ds| ds.episodes_with_steps())
-            .with_context(|| format!("reading the staged copy {}", here.display()))?
+            .context("reading the staged copy")?
             .last()
             .copied()
             .unwrap_or(0);

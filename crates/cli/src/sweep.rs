@@ -163,10 +163,18 @@ impl Plan {
     /// The plan in `dir`.
     pub fn read(dir: &Path) -> Result<Plan> {
         let path = dir.join(PLAN_FILE);
+        if !path.exists() && dir.join(learner::CONFIG_FILE).exists() {
+            refuse!(
+                "{} is the directory of one run (it has {}), not a sweep's",
+                dir.display(),
+                learner::CONFIG_FILE
+            );
+        }
         let text = std::fs::read_to_string(&path)
             .with_context(|| format!("reading {}", path.display()))?;
-        serde_json::from_str(&text)
-            .with_context(|| format!("{} is not a sweep's plan", path.display()))
+        serde_json::from_str(&text).map_err(|e| {
+            crate::Usage(format!("{} is not a sweep's plan: {e}", path.display())).into()
+        })
     }
 }
 

@@ -291,6 +291,14 @@ fn with_disk_full_hint(e: mdqn_learn::LearnError) -> anyhow::Error {
 
 /// Runs (or resumes) an experiment; Ctrl-C or SIGTERM stops it cleanly
 /// between steps.
+/// A failure of the dataset's copy to or from scratch, as the learner's.
+fn bookkeeping(e: anyhow::Error) -> mdqn_learn::LearnError {
+    mdqn_learn::LearnError::Bookkeeping {
+        bad_input: e.chain().any(crate::is_bad_input),
+        message: crate::error_text(&e),
+    }
+}
+
 pub fn train(args: TrainArgs) -> Result<()> {
     let dir = args.experiment.run_dir();
     if dir.join(crate::sweep::PLAN_FILE).exists() {
@@ -348,18 +356,14 @@ pub fn train(args: TrainArgs) -> Result<()> {
             let mut stage = || {
                 s.stage_in()
                     .map(|kept| scratch_ahead.store(kept, Ordering::SeqCst))
-                    .map_err(|e| crate::error_text(&e))
+                    .map_err(bookkeeping)
             };
             Run::open_with_dataset(&dir, cfg, &s.dataset(), &mut stage).map(|run| {
                 let saved = s.clone();
-                let (s, dir, ahead) = (s.clone(), dir.clone(), scratch_ahead.clone());
+                let (s, ahead) = (s.clone(), scratch_ahead.clone());
                 run.on_save(Box::new(move |at| saved.note_saving(at)))
                     .after_episode(Box::new(move |ds, at| {
-                        s.copy_back(ds, at)
-                            .map_err(|e| mdqn_learn::LearnError::Unavailable {
-                                path: dir.clone(),
-                                message: crate::error_text(&e),
-                            })?;
+                        s.copy_back(ds, at).map_err(bookkeeping)?;
                         ahead.store(false, Ordering::SeqCst);
                         s.note_in_use();
                         Ok(())

@@ -88,6 +88,39 @@ fn files_whose_content_is_wrong_are_bad_input() {
     let (code, err) = fails(&["infer", "--checkpoint", junk, "--state", "."]);
     assert_eq!(code, Some(2), "{err}");
     assert!(err.contains(junk), "{err}");
+    // Shorter than any checkpoint's header.
+    let short = dir.path().join("short.safetensors");
+    std::fs::write(&short, b"abc").unwrap();
+    let (code, err) = fails(&[
+        "infer",
+        "--checkpoint",
+        short.to_str().unwrap(),
+        "--state",
+        ".",
+    ]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("header too small"), "{err}");
+    // ... and as a run's latest checkpoint, whose header is read alone.
+    let begun = dir.path().join("begun");
+    std::fs::create_dir_all(begun.join("checkpoints")).unwrap();
+    std::fs::copy(&short, begun.join("checkpoints/latest.safetensors")).unwrap();
+    let (code, err) = fails(&["train", "--quick", "--run", begun.to_str().unwrap()]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("shorter than a safetensors header"), "{err}");
+    // A sweep's plan that is not one, and one run's directory gathered as
+    // a sweep.
+    let sweep = dir.path().join("sweep");
+    std::fs::create_dir(&sweep).unwrap();
+    std::fs::write(sweep.join("sweep.json"), "[1, 2]").unwrap();
+    let (code, err) = fails(&["sweep", "--collect", sweep.to_str().unwrap()]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("is not a sweep's plan"), "{err}");
+    let run = dir.path().join("run");
+    std::fs::create_dir(&run).unwrap();
+    std::fs::write(run.join("config.toml"), "").unwrap();
+    let (code, err) = fails(&["sweep", "--collect", run.to_str().unwrap()]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("is the directory of one run"), "{err}");
     // Not a Torch7 file.
     let into = dir.path().join("into.safetensors");
     let (code, err) = fails(&[
@@ -113,6 +146,11 @@ fn bench_refuses_a_reference_it_cannot_start_before_measuring() {
                 "--compare-pytorch",
                 "--python",
                 "/nonexistent/python",
+                "--reference",
+                concat!(
+                    env!("CARGO_MANIFEST_DIR"),
+                    "/../../bench/pytorch_reference.py"
+                ),
             ][..],
             &small,
         ]

@@ -49,7 +49,8 @@ fn a_second_train_on_a_run_is_refused_and_ctrl_c_exits_130() {
     let t1 = Instant::now();
     let out = second.output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "the second train ran: {err}");
+    // Not bad input: the same command succeeds once the first has ended.
+    assert_eq!(out.status.code(), Some(1), "{err}");
     assert!(err.contains(&format!("in use by process {pid}")), "{err}");
     assert!(
         t1.elapsed() < Duration::from_secs(10),

@@ -711,4 +711,15 @@ fn a_finished_run_whose_only_dataset_is_on_scratch_copies_it_back() {
     let info = support::dataset_info(&run);
     assert_eq!(info["episodes"].as_array().map(Vec::len), Some(1), "{info}");
     assert!(!scratch.read_dir().unwrap().any(|_| true), "scratch kept");
+    // A damaged dataset brought to scratch is bad input, as it is without
+    // scratch (exit code 2), named once.
+    std::fs::write(run.join("dataset.sqlite"), vec![0x5a_u8; 8192]).unwrap();
+    let out = train_on_scratch(&nfs, &args, &scratch, &run)
+        .output()
+        .unwrap();
+    let text = support::printed(&out);
+    assert_eq!(out.status.code(), Some(2), "{text}");
+    assert_eq!(text.matches("file is not a database").count(), 1, "{text}");
+    let error = text.lines().find(|l| l.starts_with("error: ")).unwrap();
+    assert_eq!(error.matches("scratch/").count(), 1, "{text}");
 }

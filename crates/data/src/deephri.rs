@@ -105,9 +105,15 @@ fn step_frames(dir: &Path, camera: Camera, step: usize) -> Option<Result<Vec<Fra
         paths
             .iter()
             .map(|p| {
-                read_png(p).map_err(|e| DataError::Invalid {
-                    path: p.clone(),
-                    message: e.to_string(),
+                read_png(p).map_err(|e| match e {
+                    mdqn_frames::FrameError::Io { path, source } => DataError::Io { path, source },
+                    mdqn_frames::FrameError::Decode { path, message } => {
+                        DataError::Invalid { path, message }
+                    }
+                    mdqn_frames::FrameError::Layout(message) => DataError::Invalid {
+                        path: p.clone(),
+                        message,
+                    },
                 })
             })
             .collect(),
@@ -134,7 +140,8 @@ fn refuse_non_actions(
     if n == 0 || bad * 2 <= n {
         return Ok(());
     }
-    let swapped = rewards.iter().flatten().all(|&v| is_action(v));
+    let mut other = rewards.iter().flatten();
+    let swapped = other.clone().next().is_some() && other.all(|&v| is_action(v));
     Err(DataError::Invalid {
         path: ap.to_path_buf(),
         message: format!(

@@ -288,17 +288,21 @@ pub struct ConfigError {
     pub path: String,
     /// What is wrong.
     pub message: String,
+    /// The file could not be read (a failure of the system, not a wrong
+    /// experiment).
+    pub unreadable: bool,
 }
 
 impl ExperimentConfig {
     /// Reads a file; sections and keys it lacks keep the paper's values.
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
-        let err = |message: String| ConfigError {
+        let err = |message: String, unreadable| ConfigError {
             path: path.display().to_string(),
             message,
+            unreadable,
         };
-        let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
-        Self::from_toml(&text).map_err(err)
+        let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string(), true))?;
+        Self::from_toml(&text).map_err(|m| err(m, false))
     }
 
     /// Reads the experiment a run recorded (its `config.toml`, or a
@@ -311,10 +315,12 @@ impl ExperimentConfig {
         let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
             path: path.display().to_string(),
             message: e.to_string(),
+            unreadable: true,
         })?;
         Self::from_recorded_toml(&text).map_err(|message| ConfigError {
             path: path.display().to_string(),
             message,
+            unreadable: false,
         })
     }
 

@@ -206,7 +206,12 @@ pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, String>, Checkpoint
     };
     let mut f = fs::File::open(path).map_err(io_err(path))?;
     let mut len = [0u8; 8];
-    f.read_exact(&mut len).map_err(io_err(path))?;
+    f.read_exact(&mut len).map_err(|e| match e.kind() {
+        std::io::ErrorKind::UnexpectedEof => {
+            fmt_err("shorter than a safetensors header (8 bytes)".into())
+        }
+        _ => io_err(path)(e),
+    })?;
     let len = u64::from_le_bytes(len);
     let size = f.metadata().map_err(io_err(path))?.len();
     if len > size.saturating_sub(8) {

@@ -143,6 +143,9 @@ pub struct BehaviourError {
     pub path: String,
     /// What is wrong.
     pub message: String,
+    /// The file could not be read (a failure of the system, not a wrong
+    /// behaviour).
+    pub unreadable: bool,
 }
 
 impl Behaviour {
@@ -151,8 +154,12 @@ impl Behaviour {
         let err = |message: String| BehaviourError {
             path: path.display().to_string(),
             message,
+            unreadable: false,
         };
-        let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
+        let text = std::fs::read_to_string(path).map_err(|e| BehaviourError {
+            unreadable: true,
+            ..err(e.to_string())
+        })?;
         let base = overlay(DEFAULT_BEHAVIOUR, &text).map_err(err)?;
         let b: Behaviour = toml::Value::Table(base)
             .try_into()

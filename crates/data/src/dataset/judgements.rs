@@ -40,7 +40,7 @@ impl Dataset {
         let path = self.path.clone();
         let e = |source| DataError::Sqlite {
             path: path.clone(),
-            source,
+            error: source,
         };
         let tx = self.conn.transaction().map_err(e)?;
         let mut changed = 0;

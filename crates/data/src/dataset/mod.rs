@@ -163,12 +163,14 @@ const JUDGEMENTS_TABLE: &str = judgements_table!();
 #[derive(Debug, thiserror::Error)]
 pub enum DataError {
     /// SQLite refused (a full disk, a read-only path, a corrupt file, …).
-    #[error("{path}: {source}")]
+    /// Its text is SQLite's whole (not a source to chain: rusqlite's cause
+    /// only says the message again as a code).
+    #[error("{path}: {}", sqlite_text(error))]
     Sqlite {
         /// The dataset file.
         path: PathBuf,
         /// SQLite's error.
-        source: rusqlite::Error,
+        error: rusqlite::Error,
     },
     /// A file of the dataset or of an import could not be read or written.
     #[error("{path}: {source}")]
@@ -188,12 +190,30 @@ pub enum DataError {
     },
 }
 
+/// SQLite's message, with its extended code's name where that says more
+/// ("attempt to write a readonly database (SQLITE_READONLY_DIRECTORY)").
+fn sqlite_text(e: &rusqlite::Error) -> String {
+    match e {
+        rusqlite::Error::SqliteFailure(f, message) => {
+            let text = message
+                .clone()
+                .unwrap_or_else(|| rusqlite::ffi::code_to_str(f.extended_code & 0xff).into());
+            if f.extended_code & 0xff == f.extended_code {
+                text
+            } else {
+                format!("{text} ({})", rusqlite::ffi::code_to_str(f.extended_code))
+            }
+        }
+        e => e.to_string(),
+    }
+}
+
 impl DataError {
     /// What is wrong, without the file's name (for a list of one file's
     /// problems).
     pub fn cause(&self) -> String {
         match self {
-            DataError::Sqlite { source, .. } => source.to_string(),
+            DataError::Sqlite { error, .. } => sqlite_text(error),
             DataError::Io { source, .. } => source.to_string(),
             DataError::Invalid { message, .. } => message.clone(),
         }
@@ -206,7 +226,7 @@ impl DataError {
         use rusqlite::ErrorCode::{DatabaseCorrupt, NotADatabase};
         match self {
             DataError::Invalid { .. } => true,
-            DataError::Sqlite { source, .. } => {
+            DataError::Sqlite { error: source, .. } => {
                 matches!(
                     source.sqlite_error_code(),
                     Some(DatabaseCorrupt | NotADatabase)
@@ -226,7 +246,7 @@ impl DataError {
     /// SQLite hits is not recognised: it reports it as a plain write error.
     pub fn is_disk_full(&self) -> bool {
         match self {
-            DataError::Sqlite { source, .. } => {
+            DataError::Sqlite { error: source, .. } => {
                 source.sqlite_error_code() == Some(rusqlite::ErrorCode::DiskFull)
             }
             DataError::Io { source, .. } => crate::fs::is_full(source),
@@ -556,7 +576,7 @@ impl Dataset {
     fn sql_err(&self) -> impl Fn(rusqlite::Error) -> DataError + '_ {
         |source| DataError::Sqlite {
             path: self.path.clone(),
-            source,
+            error: source,
         }
     }
 
@@ -576,7 +596,7 @@ impl Dataset {
     fn initialise(path: &Path) -> Result<Dataset, DataError> {
         let e = |source| DataError::Sqlite {
             path: path.to_path_buf(),
-            source,
+            error: source,
         };
         let conn = Connection::open(path).map_err(e)?;
         Self::configure(&conn).map_err(e)?;
@@ -606,13 +626,17 @@ impl Dataset {
 
     /// Opens a dataset, creating it if absent.
     pub fn open_or_create(path: &Path) -> Result<Dataset, DataError> {
-        if !path.exists() {
+        let present = path.try_exists().map_err(|source| DataError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        if !present {
             return Self::create(path);
         }
         // A file whose creation was cut short holds no table yet.
         let e = |source| DataError::Sqlite {
             path: path.to_path_buf(),
-            source,
+            error: source,
         };
         let empty = {
             let conn =
@@ -630,29 +654,34 @@ impl Dataset {
     }
 
     fn open_with(path: &Path, flags: OpenFlags) -> Result<Dataset, DataError> {
-        if !path.exists() {
-            return Err(DataError::Io {
-                path: path.to_path_buf(),
-                source: std::io::Error::new(std::io::ErrorKind::NotFound, "no such dataset"),
-            });
-        }
+        let io = |source| DataError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        // The system's own words where the file cannot be reached or read
+        // (SQLite would say "unable to open database file").
+        let meta = std::fs::metadata(path).map_err(|e| match e.kind() {
+            std::io::ErrorKind::NotFound => io(std::io::Error::new(e.kind(), "no such dataset")),
+            _ => io(e),
+        })?;
         let invalid = |message: &str| DataError::Invalid {
             path: path.to_path_buf(),
             message: message.to_string(),
         };
-        if path.is_dir() {
+        if meta.is_dir() {
             return Err(invalid(
                 "is a directory, not a dataset; name the .sqlite file (a run's is RUN/dataset.sqlite)",
             ));
         }
-        if std::fs::metadata(path).is_ok_and(|m| m.len() == 0) {
+        if meta.len() == 0 {
             return Err(invalid(
                 "is empty, not a dataset; `mdqn train` or `mdqn dataset import` makes one",
             ));
         }
+        std::fs::File::open(path).map_err(io)?;
         let e = |source| DataError::Sqlite {
             path: path.to_path_buf(),
-            source,
+            error: source,
         };
         let read_only = flags.contains(OpenFlags::SQLITE_OPEN_READ_ONLY);
         let opened = Connection::open_with_flags(path, flags | OpenFlags::SQLITE_OPEN_NO_MUTEX)
@@ -722,7 +751,7 @@ impl Dataset {
         uri += "?immutable=1";
         let sql = |source| DataError::Sqlite {
             path: path.to_path_buf(),
-            source,
+            error: source,
         };
         let conn = Connection::open_with_flags(
             &uri,
@@ -945,7 +974,7 @@ impl Dataset {
         let path = self.path.clone();
         let e = |source| DataError::Sqlite {
             path: path.clone(),
-            source,
+            error: source,
         };
         let json = |v: &Option<Vec<f32>>| {
             v.as_ref()
@@ -1204,5 +1233,38 @@ fn writable_dir(path: &Path) -> bool {
             true
         }
         Err(_) => false,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn failure(extended: i32, message: &str) -> DataError {
+        DataError::Sqlite {
+            path: "d.sqlite".into(),
+            error: rusqlite::Error::SqliteFailure(
+                rusqlite::ffi::Error::new(extended),
+                Some(message.into()),
+            ),
+        }
+    }
+
+    #[test]
+    fn sqlite_is_said_once_with_the_extended_code_where_it_says_more() {
+        let plain = failure(26, "file is not a database");
+        assert_eq!(plain.to_string(), "d.sqlite: file is not a database");
+        assert!(plain.is_bad_input());
+        assert!(std::error::Error::source(&plain).is_none());
+        let dir = failure(1544, "attempt to write a readonly database");
+        assert_eq!(
+            dir.to_string(),
+            "d.sqlite: attempt to write a readonly database (SQLITE_READONLY_DIRECTORY)"
+        );
+        assert!(!dir.is_bad_input());
+        assert_eq!(
+            dir.cause(),
+            "attempt to write a readonly database (SQLITE_READONLY_DIRECTORY)"
+        );
     }
 }

@@ -12,7 +12,7 @@ impl Dataset {
         let path = self.path.clone();
         let e = |source| DataError::Sqlite {
             path: path.clone(),
-            source,
+            error: source,
         };
         let tx = self.conn.transaction().map_err(e)?;
         for ((episode, step, p), enc) in states.iter().zip(&encoded) {

@@ -36,8 +36,19 @@ pub enum LearnError {
         /// What is wrong.
         message: String,
     },
-    /// The run directory cannot be used now: another process holds it, or
-    /// its lock or its dataset's scratch copy failed.
+    /// The bookkeeping around the run (its dataset's copy to or from
+    /// node-local scratch) failed; the text says where.
+    #[error("{message}")]
+    Bookkeeping {
+        /// What happened, the file named.
+        message: String,
+        /// Whether what it was given is wrong (a damaged copy), rather than
+        /// the system failing.
+        bad_input: bool,
+    },
+    /// The run directory cannot be used now: another process holds it, its
+    /// lock or its dataset's scratch copy failed, or a file of it cannot be
+    /// read.
     #[error("{path}: {message}")]
     Unavailable {
         /// The directory or file.
@@ -64,6 +75,7 @@ impl LearnError {
             LearnError::Data(e) => e.is_bad_input(),
             LearnError::Checkpoint(e) => e.is_bad_input(),
             LearnError::Run { .. } => true,
+            LearnError::Bookkeeping { bad_input, .. } => *bad_input,
             LearnError::Env(_)
             | LearnError::Engine(_)
             | LearnError::Io { .. }

@@ -67,7 +67,7 @@ impl Run {
         dir: &Path,
         cfg: ExperimentConfig,
         dataset_path: &Path,
-        stage: &mut dyn FnMut() -> Result<(), String>,
+        stage: &mut dyn FnMut() -> Result<(), LearnError>,
     ) -> Result<Run, LearnError> {
         let run_err = |path: &Path, message: String| LearnError::Run {
             path: path.to_path_buf(),
@@ -76,10 +76,7 @@ impl Run {
         let checkpoints = RunDir::new(dir).checkpoints();
         std::fs::create_dir_all(&checkpoints).map_err(LearnError::io(&checkpoints))?;
         let lock = lock_run_dir(dir)?;
-        stage().map_err(|message| LearnError::Unavailable {
-            path: dir.to_path_buf(),
-            message,
-        })?;
+        stage()?;
         let cfg_path = dir.join(CONFIG_FILE);
         let latest = latest_checkpoint(dir);
         check_recorded_experiment(dir)?;
@@ -473,6 +470,13 @@ pub fn check_recorded_experiment(dir: &Path) -> Result<(), LearnError> {
         "is missing".to_string()
     } else {
         match ExperimentConfig::from_recorded_file(&cfg_path) {
+            // Unreadable is not damaged: nothing to recover.
+            Err(e) if e.unreadable => {
+                return Err(LearnError::Unavailable {
+                    path: cfg_path,
+                    message: e.message,
+                })
+            }
             Err(e) => format!("cannot be read ({})", e.message),
             Ok(recorded) => {
                 // What a user may change in a run's config.toml by hand:
