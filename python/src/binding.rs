@@ -11,7 +11,9 @@ use mdqn_env::{Action, Environment, GroundTruth, Observation, FRAMES_PER_STEP};
 use mdqn_frames::{DepthRange, Frame, Preprocessor, MAX_FRAME_PIXELS};
 use mdqn_learn::{CheckpointSettings, ExperimentConfig};
 use mdqn_sim::{Behaviour, SimConfig, Simulator};
-use pyo3::exceptions::{PyFileNotFoundError, PyIndexError, PyRuntimeError, PyValueError};
+use pyo3::exceptions::{
+    PyFileNotFoundError, PyIndexError, PyOSError, PyRuntimeError, PyValueError,
+};
 use pyo3::prelude::*;
 use pyo3::types::{PyByteArray, PyDict, PyList};
 
@@ -23,6 +25,21 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn value_err(e: impl std::fmt::Display) -> PyErr {
     PyValueError::new_err(e.to_string())
+}
+
+/// A file whose content is wrong raises ValueError, as Python's own
+/// parsers do; one the system cannot read or write raises OSError.
+fn file_err(e: impl std::fmt::Display, bad_input: bool) -> PyErr {
+    if bad_input {
+        value_err(e)
+    } else {
+        PyOSError::new_err(e.to_string())
+    }
+}
+
+fn data_err(e: mdqn_data::DataError) -> PyErr {
+    let bad = e.is_bad_input();
+    file_err(e, bad)
 }
 
 /// A frame sequence as one `bytearray`: 8-bit samples as bytes, 16-bit as
@@ -104,11 +121,17 @@ impl Sim {
             return Err(value_err("steps = 0: an episode needs at least one step"));
         }
         let cfg = match &experiment {
-            Some(p) => ExperimentConfig::from_file(p).map_err(value_err)?,
+            Some(p) => ExperimentConfig::from_file(p).map_err(|e| {
+                let bad = !e.unreadable;
+                file_err(e, bad)
+            })?,
             None => ExperimentConfig::default(),
         };
         let behaviour = match &behaviour {
-            Some(p) => Behaviour::from_file(p).map_err(value_err)?,
+            Some(p) => Behaviour::from_file(p).map_err(|e| {
+                let bad = !e.unreadable;
+                file_err(e, bad)
+            })?,
             None => Behaviour::default(),
         };
         let sim = Simulator::new(SimConfig {
@@ -304,7 +327,10 @@ fn load_checkpoint<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, P
     }
     let loaded = py
         .detach(|| mdqn_model::checkpoint::load(&path))
-        .map_err(value_err)?;
+        .map_err(|e| {
+            let bad = e.is_bad_input();
+            file_err(e, bad)
+        })?;
     let settings = CheckpointSettings::of(&loaded.metadata)
         .map_err(|e| value_err(format!("{}: {e}", path.display())))?;
     let tensors = PyDict::new(py);
@@ -340,7 +366,7 @@ impl Data {
             .ds
             .lock()
             .map_err(|_| PyRuntimeError::new_err("the dataset's lock is poisoned"))?;
-        f(&ds).map_err(value_err)
+        f(&ds).map_err(data_err)
     }
 }
 
@@ -354,7 +380,7 @@ impl Data {
                 path.display()
             )));
         }
-        let ds = Dataset::open_read_only(&path).map_err(value_err)?;
+        let ds = Dataset::open_read_only(&path).map_err(data_err)?;
         Ok(Data { ds: Mutex::new(ds) })
     }
 

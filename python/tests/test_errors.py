@@ -83,6 +83,10 @@ def test_bad_checkpoints_and_datasets(tmp_path):
         mdqn.load_checkpoint(junk)
     with pytest.raises(TypeError, match="path must be a file path"):
         mdqn.load_checkpoint(3)
+    # One that cannot be read (a directory) is the system's failure.
+    with pytest.raises(OSError, match="Is a directory") as e:
+        mdqn.load_checkpoint(tmp_path)
+    assert not isinstance(e.value, ValueError)
     with pytest.raises(FileNotFoundError, match="no such dataset"):
         mdqn.open_dataset(tmp_path / "missing.sqlite")
     with pytest.raises(ValueError, match="is a directory, not a dataset"):

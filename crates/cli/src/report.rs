@@ -257,9 +257,12 @@ pub fn report(args: ReportArgs) -> Result<()> {
 /// as wrong.
 fn handshakes_taken(run: &Path) -> Result<String> {
     let path = mdqn_learn::RunDir::new(run).dataset();
-    let Ok(ds) = mdqn_data::Dataset::open_read_only(&path) else {
+    // A run whose dataset was removed (a sweep's, when done) has no such
+    // table; a damaged or unreadable one is said.
+    if !path.exists() {
         return Ok(String::new());
-    };
+    }
+    let ds = mdqn_data::Dataset::open_read_only(&path)?;
     let days = ds.episodes()?.len() as i64;
     let from = days / 2 + 1;
     let rows = ds.handshakes_by_judgement(mdqn_data::SIMULATOR_JUDGE, from)?;
@@ -283,17 +286,24 @@ fn handshakes_taken(run: &Path) -> Result<String> {
 /// The run's `episodes.jsonl` as a table.
 fn episode_log(run: &Path) -> Result<String> {
     let path = mdqn_learn::RunDir::new(run).episode_log();
-    let Ok(text) = std::fs::read_to_string(&path) else {
-        return Ok(String::new());
+    let text = match std::fs::read_to_string(&path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(String::new()),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
     };
     let mut md = String::from("\n## Episodes\n\n| episode | steps | handshakes ok | failed | reward | ε | wait | look | wave | handshake | TD grey | TD depth | max Q grey | max Q depth | generation s | training s | of which targets s |\n|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
     let mut total = [0.0f64; 3];
     let mut steps = 0;
-    for line in text.lines().filter(|l| !l.trim().is_empty()) {
+    for (i, line) in text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+    {
         let f: mdqn_learn::EpisodeFigures = serde_json::from_str(line).map_err(|e| {
             crate::Usage(format!(
-                "{}: {e}: a line that is not an episode's figures: {line}",
-                path.display()
+                "{}:{}: not an episode's figures ({e}): {line}",
+                path.display(),
+                i + 1
             ))
         })?;
         let a = f.actions;

@@ -226,8 +226,9 @@ impl Scratch {
         let note = self.run.join(COPY_NOTE);
         let noted = match std::fs::read_to_string(&note) {
             Ok(text) => {
-                let at: Progress = serde_json::from_str(&text)
-                    .with_context(|| format!("{} is not a run's position", note.display()))?;
+                let at: Progress = serde_json::from_str(&text).map_err(|e| {
+                    crate::Usage(format!("{} is not a run's position: {e}", note.display()))
+                })?;
                 match at.phase {
                     Phase::Generate => at.episode - 1,
                     _ => at.episode,

@@ -289,16 +289,25 @@ fn with_disk_full_hint(e: mdqn_learn::LearnError) -> anyhow::Error {
     }
 }
 
-/// Runs (or resumes) an experiment; Ctrl-C or SIGTERM stops it cleanly
-/// between steps.
 /// A failure of the dataset's copy to or from scratch, as the learner's.
 fn bookkeeping(e: anyhow::Error) -> mdqn_learn::LearnError {
+    let full = |c: &(dyn std::error::Error + 'static)| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(mdqn_data::fs::is_full)
+            || c.downcast_ref::<mdqn_data::DataError>()
+                .is_some_and(mdqn_data::DataError::is_disk_full)
+            || c.downcast_ref::<mdqn_learn::LearnError>()
+                .is_some_and(mdqn_learn::LearnError::is_disk_full)
+    };
     mdqn_learn::LearnError::Bookkeeping {
         bad_input: e.chain().any(crate::is_bad_input),
+        disk_full: e.chain().any(full),
         message: crate::error_text(&e),
     }
 }
 
+/// Runs (or resumes) an experiment; Ctrl-C or SIGTERM stops it cleanly
+/// between steps.
 pub fn train(args: TrainArgs) -> Result<()> {
     let dir = args.experiment.run_dir();
     if dir.join(crate::sweep::PLAN_FILE).exists() {

@@ -179,3 +179,27 @@ fn bench_refuses_a_reference_it_cannot_start_before_measuring() {
         "{err}"
     );
 }
+
+#[test]
+fn a_damaged_episode_log_is_said_with_its_line_before_the_report_evaluates() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let out = mdqn()
+        .args(["train", "--quick", "--episodes", "1", "--eval-seeds", "0"])
+        .args(["--set", "experiment.steps_per_episode=4", "--run"])
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let log = run.join("episodes.jsonl");
+    let mut text = std::fs::read_to_string(&log).unwrap();
+    text.push_str("{\"episode\": 2, \"steps\":\n");
+    std::fs::write(&log, text).unwrap();
+    let (code, err) = fails(&["report", run.to_str().unwrap()]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("episodes.jsonl:2: not an episode's figures"),
+        "{err}"
+    );
+    assert!(!run.join("report").exists(), "the report was begun: {err}");
+}

@@ -178,10 +178,7 @@ fn serve(args: ServeArgs) -> Result<()> {
         },
         Err(write_err) => match Dataset::open_read_only(path) {
             Ok(ds) => {
-                let why = format!(
-                    "{write_err}: {} cannot be written, so grades cannot be saved",
-                    path.display()
-                );
+                let why = format!("{write_err}; grades cannot be saved");
                 tracing::warn!("{why}");
                 (ds, Some(why))
             }

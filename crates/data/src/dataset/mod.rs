@@ -165,7 +165,7 @@ pub enum DataError {
     /// SQLite refused (a full disk, a read-only path, a corrupt file, …).
     /// Its text is SQLite's whole (not a source to chain: rusqlite's cause
     /// only says the message again as a code).
-    #[error("{path}: {}", sqlite_text(error))]
+    #[error("{path}: {}", sqlite_text(path, error))]
     Sqlite {
         /// The dataset file.
         path: PathBuf,
@@ -190,18 +190,33 @@ pub enum DataError {
     },
 }
 
-/// SQLite's message, with its extended code's name where that says more
-/// ("attempt to write a readonly database (SQLITE_READONLY_DIRECTORY)").
-fn sqlite_text(e: &rusqlite::Error) -> String {
+/// SQLite's message about `path`, said once: without the path rusqlite
+/// appends where a file cannot be opened, and with what the extended code
+/// adds where the cause is the file or the system (a read-only directory,
+/// a short read: the families of SQLITE_READONLY, SQLITE_IOERR and
+/// SQLITE_CANTOPEN), which the message alone does not say.
+fn sqlite_text(path: &Path, e: &rusqlite::Error) -> String {
+    use rusqlite::ffi;
     match e {
         rusqlite::Error::SqliteFailure(f, message) => {
+            let code = f.extended_code;
             let text = message
-                .clone()
-                .unwrap_or_else(|| rusqlite::ffi::code_to_str(f.extended_code & 0xff).into());
-            if f.extended_code & 0xff == f.extended_code {
+                .as_deref()
+                .map(|m| {
+                    m.strip_suffix(&format!(": {}", path.display()))
+                        .unwrap_or(m)
+                        .to_string()
+                })
+                .unwrap_or_else(|| ffi::code_to_str(code & 0xff).into());
+            let telling = matches!(
+                code & 0xff,
+                ffi::SQLITE_READONLY | ffi::SQLITE_IOERR | ffi::SQLITE_CANTOPEN
+            );
+            let more = ffi::code_to_str(code);
+            if code & 0xff == code || !telling || more == "Unknown error code" {
                 text
             } else {
-                format!("{text} ({})", rusqlite::ffi::code_to_str(f.extended_code))
+                format!("{text} ({more})")
             }
         }
         e => e.to_string(),
@@ -213,7 +228,7 @@ impl DataError {
     /// problems).
     pub fn cause(&self) -> String {
         match self {
-            DataError::Sqlite { error, .. } => sqlite_text(error),
+            DataError::Sqlite { path, error } => sqlite_text(path, error),
             DataError::Io { source, .. } => source.to_string(),
             DataError::Invalid { message, .. } => message.clone(),
         }
@@ -633,6 +648,12 @@ impl Dataset {
         if !present {
             return Self::create(path);
         }
+        // The system's words for a file it cannot read (SQLite would say
+        // "unable to open database file").
+        std::fs::File::open(path).map_err(|source| DataError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
         // A file whose creation was cut short holds no table yet.
         let e = |source| DataError::Sqlite {
             path: path.to_path_buf(),
@@ -1265,6 +1286,15 @@ mod tests {
         assert_eq!(
             dir.cause(),
             "attempt to write a readonly database (SQLITE_READONLY_DIRECTORY)"
+        );
+        // The path rusqlite appends is not said again.
+        let cant = failure(14, "unable to open database file: d.sqlite");
+        assert_eq!(cant.to_string(), "d.sqlite: unable to open database file");
+        // An extended code that only restates the message adds nothing.
+        let unique = failure(2067, "UNIQUE constraint failed: t.c");
+        assert_eq!(
+            unique.to_string(),
+            "d.sqlite: UNIQUE constraint failed: t.c"
         );
     }
 }

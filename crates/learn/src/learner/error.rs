@@ -45,6 +45,8 @@ pub enum LearnError {
         /// Whether what it was given is wrong (a damaged copy), rather than
         /// the system failing.
         bad_input: bool,
+        /// Whether a full disk stopped it.
+        disk_full: bool,
     },
     /// The run directory cannot be used now: another process holds it, its
     /// lock or its dataset's scratch copy failed, or a file of it cannot be
@@ -93,6 +95,7 @@ impl LearnError {
                 mdqn_data::fs::is_full(source)
             }
             LearnError::Io { source, .. } => mdqn_data::fs::is_full(source),
+            LearnError::Bookkeeping { disk_full, .. } => *disk_full,
             _ => false,
         }
     }

@@ -477,7 +477,7 @@ pub fn check_recorded_experiment(dir: &Path) -> Result<(), LearnError> {
                     message: e.message,
                 })
             }
-            Err(e) => format!("cannot be read ({})", e.message),
+            Err(e) => format!("is not a valid experiment ({})", e.message),
             Ok(recorded) => {
                 // What a user may change in a run's config.toml by hand:
                 // its episodes (--extend adds some before the next
