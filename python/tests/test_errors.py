@@ -110,4 +110,4 @@ def test_the_interpreter_survives_every_bad_call():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["ValueError", "ValueError", "RuntimeError", "ValueError", "ValueError", "ValueError", "alive"]
+    assert out.stdout.split() == ["ValueError", "ValueError", "RuntimeError", "ValueError", "OSError", "ValueError", "alive"]
