@@ -121,6 +121,19 @@ fn files_whose_content_is_wrong_are_bad_input() {
     let (code, err) = fails(&["sweep", "--collect", run.to_str().unwrap()]);
     assert_eq!(code, Some(2), "{err}");
     assert!(err.contains("is the directory of one run"), "{err}");
+    // An experiment that does not parse: where, on one line.
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(&bad, "[training]\ngamma = = 3\n").unwrap();
+    let (code, err) = fails(&[
+        "train",
+        "--config",
+        bad.to_str().unwrap(),
+        "--run",
+        dir.path().join("never").to_str().unwrap(),
+    ]);
+    assert_eq!(code, Some(2), "{err}");
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert!(err.contains("bad.toml: line 2, column 9: "), "{err}");
     // Not a Torch7 file.
     let into = dir.path().join("into.safetensors");
     let (code, err) = fails(&[

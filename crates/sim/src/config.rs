@@ -274,11 +274,27 @@ impl Behaviour {
     }
 }
 
+/// A parse error of the TOML `text` on one line, as mdqn's errors are
+/// ("line 2, column 9: extra `=`, expected nothing"), where the toml
+/// crate's own shows the line under a caret.
+fn parse_error(text: &str, e: &toml::de::Error) -> String {
+    let message = e.message().split_whitespace().collect::<Vec<_>>().join(" ");
+    match e.span() {
+        Some(span) => {
+            let before = text.get(..span.start).unwrap_or(text);
+            let line = before.matches('\n').count() + 1;
+            let column = before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;
+            format!("line {line}, column {column}: {message}")
+        }
+        None => message,
+    }
+}
+
 /// `user` TOML laid over `base` TOML, section by section: keys `user` lacks
 /// keep `base`'s values. (Shared by the behaviour and experiment files.)
 pub fn overlay(base: &str, user: &str) -> Result<toml::Table, String> {
-    let mut base: toml::Table = toml::from_str(base).map_err(|e| e.to_string())?;
-    let user: toml::Table = toml::from_str(user).map_err(|e| e.to_string())?;
+    let mut base: toml::Table = toml::from_str(base).map_err(|e| parse_error(base, &e))?;
+    let user: toml::Table = toml::from_str(user).map_err(|e| parse_error(user, &e))?;
     for (k, v) in user {
         match (base.get_mut(&k), v) {
             (Some(toml::Value::Table(b)), toml::Value::Table(u)) => b.extend(u),
