@@ -29,17 +29,12 @@ fn value_err(e: impl std::fmt::Display) -> PyErr {
 
 /// A file whose content is wrong raises ValueError, as Python's own
 /// parsers do; one the system cannot read or write raises OSError.
-fn file_err(e: impl std::fmt::Display, bad_input: bool) -> PyErr {
+fn file_err(bad_input: bool, e: impl std::fmt::Display) -> PyErr {
     if bad_input {
         value_err(e)
     } else {
         PyOSError::new_err(e.to_string())
     }
-}
-
-fn data_err(e: mdqn_data::DataError) -> PyErr {
-    let bad = e.is_bad_input();
-    file_err(e, bad)
 }
 
 /// A frame sequence as one `bytearray`: 8-bit samples as bytes, 16-bit as
@@ -121,17 +116,11 @@ impl Sim {
             return Err(value_err("steps = 0: an episode needs at least one step"));
         }
         let cfg = match &experiment {
-            Some(p) => ExperimentConfig::from_file(p).map_err(|e| {
-                let bad = !e.unreadable;
-                file_err(e, bad)
-            })?,
+            Some(p) => ExperimentConfig::from_file(p).map_err(|e| file_err(e.is_bad_input(), e))?,
             None => ExperimentConfig::default(),
         };
         let behaviour = match &behaviour {
-            Some(p) => Behaviour::from_file(p).map_err(|e| {
-                let bad = !e.unreadable;
-                file_err(e, bad)
-            })?,
+            Some(p) => Behaviour::from_file(p).map_err(|e| file_err(e.is_bad_input(), e))?,
             None => Behaviour::default(),
         };
         let sim = Simulator::new(SimConfig {
@@ -327,10 +316,7 @@ fn load_checkpoint<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, P
     }
     let loaded = py
         .detach(|| mdqn_model::checkpoint::load(&path))
-        .map_err(|e| {
-            let bad = e.is_bad_input();
-            file_err(e, bad)
-        })?;
+        .map_err(|e| file_err(e.is_bad_input(), e))?;
     let settings = CheckpointSettings::of(&loaded.metadata)
         .map_err(|e| value_err(format!("{}: {e}", path.display())))?;
     let tensors = PyDict::new(py);
@@ -366,7 +352,7 @@ impl Data {
             .ds
             .lock()
             .map_err(|_| PyRuntimeError::new_err("the dataset's lock is poisoned"))?;
-        f(&ds).map_err(data_err)
+        f(&ds).map_err(|e| file_err(e.is_bad_input(), e))
     }
 }
 
@@ -380,7 +366,7 @@ impl Data {
                 path.display()
             )));
         }
-        let ds = Dataset::open_read_only(&path).map_err(data_err)?;
+        let ds = Dataset::open_read_only(&path).map_err(|e| file_err(e.is_bad_input(), e))?;
         Ok(Data { ds: Mutex::new(ds) })
     }
 

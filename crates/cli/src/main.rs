@@ -179,10 +179,10 @@ fn main() -> std::process::ExitCode {
 pub fn is_bad_input(c: &(dyn std::error::Error + 'static)) -> bool {
     c.is::<Usage>()
         || c.downcast_ref::<mdqn_learn::config::ConfigError>()
-            .is_some_and(|e| !e.unreadable)
+            .is_some_and(mdqn_learn::config::ConfigError::is_bad_input)
         || c.is::<mdqn_torch7::Torch7Error>()
         || c.downcast_ref::<mdqn_sim::config::BehaviourError>()
-            .is_some_and(|e| !e.unreadable)
+            .is_some_and(mdqn_sim::config::BehaviourError::is_bad_input)
         || c.downcast_ref::<mdqn_data::DataError>()
             .is_some_and(mdqn_data::DataError::is_bad_input)
         || c.downcast_ref::<checkpoint::CheckpointError>()

@@ -163,12 +163,8 @@ impl Plan {
     /// The plan in `dir`.
     pub fn read(dir: &Path) -> Result<Plan> {
         let path = dir.join(PLAN_FILE);
-        if !path.exists() && dir.join(learner::CONFIG_FILE).exists() {
-            refuse!(
-                "{} is the directory of one run (it has {}), not a sweep's",
-                dir.display(),
-                learner::CONFIG_FILE
-            );
+        if !path.exists() {
+            refuse_one_run(dir, "")?;
         }
         let text = std::fs::read_to_string(&path)
             .with_context(|| format!("reading {}", path.display()))?;
@@ -208,13 +204,7 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
         .run
         .clone()
         .unwrap_or_else(|| PathBuf::from("runs/sweep"));
-    if base.join(learner::CONFIG_FILE).exists() {
-        refuse!(
-            "{} is the directory of one run (it has {}), not a sweep's; sweep into another --run",
-            base.display(),
-            learner::CONFIG_FILE
-        );
-    }
+    refuse_one_run(&base, "; sweep into another --run")?;
     let first = args.experiment.config(None)?.experiment.seed;
     let mut plan = Plan {
         runs: Vec::new(),
@@ -247,6 +237,19 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
         Backend::Local => local::run(&args, &base, &plan, agent),
         Backend::Slurm => slurm::submit(&args, &base, &plan, &configs[0].1, agent),
     }
+}
+
+/// Refuses `dir` as a sweep's directory where it is one run's (it holds
+/// that run's experiment); `hint` ends the message.
+fn refuse_one_run(dir: &Path, hint: &str) -> Result<()> {
+    if dir.join(learner::CONFIG_FILE).exists() {
+        refuse!(
+            "{} is the directory of one run (it has {}), not a sweep's{hint}",
+            dir.display(),
+            learner::CONFIG_FILE
+        );
+    }
+    Ok(())
 }
 
 /// Writes a run's experiment into its directory, where it has none yet; an

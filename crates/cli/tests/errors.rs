@@ -121,6 +121,27 @@ fn files_whose_content_is_wrong_are_bad_input() {
     let (code, err) = fails(&["sweep", "--collect", run.to_str().unwrap()]);
     assert_eq!(code, Some(2), "{err}");
     assert!(err.contains("is the directory of one run"), "{err}");
+    // ... or swept into, and a sweep's directory trained in as one run.
+    let (code, err) = fails(&[
+        "sweep",
+        "--dry-run",
+        "--backend",
+        "slurm",
+        "--run",
+        run.to_str().unwrap(),
+    ]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("is the directory of one run") && err.contains("sweep into another --run"),
+        "{err}"
+    );
+    let (code, err) = fails(&["train", "--quick", "--run", sweep.to_str().unwrap()]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("is a sweep's directory"), "{err}");
+    assert!(
+        !sweep.join("config.toml").exists(),
+        "a run was made in the sweep"
+    );
     // An experiment that does not parse: where, on one line.
     let bad = dir.path().join("bad.toml");
     std::fs::write(&bad, "[training]\ngamma = = 3\n").unwrap();
@@ -151,41 +172,22 @@ fn files_whose_content_is_wrong_are_bad_input() {
 
 #[test]
 fn bench_refuses_a_reference_it_cannot_start_before_measuring() {
-    let small = ["--batches", "2", "--iters", "1", "--decisions", "1"];
-    let (code, err) = fails(
-        &[
-            &[
-                "bench",
-                "--compare-pytorch",
-                "--python",
-                "/nonexistent/python",
-                "--reference",
-                concat!(
-                    env!("CARGO_MANIFEST_DIR"),
-                    "/../../bench/pytorch_reference.py"
-                ),
-            ][..],
-            &small,
-        ]
-        .concat(),
+    // Each refused before any measurement (minutes at the defaults).
+    let bench = |extra: &[&str]| {
+        let small = ["--batches", "2", "--iters", "1", "--decisions", "1"];
+        fails(&[&["bench", "--compare-pytorch"][..], extra, &small].concat())
+    };
+    let reference = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../bench/pytorch_reference.py"
     );
+    let (code, err) = bench(&["--python", "/nonexistent/python", "--reference", reference]);
     assert_eq!(code, Some(2), "{err}");
     assert!(
         err.contains("--python /nonexistent/python: cannot be started"),
         "{err}"
     );
-    let (code, err) = fails(
-        &[
-            &[
-                "bench",
-                "--compare-pytorch",
-                "--reference",
-                "/nonexistent.py",
-            ][..],
-            &small,
-        ]
-        .concat(),
-    );
+    let (code, err) = bench(&["--reference", "/nonexistent.py"]);
     assert_eq!(code, Some(2), "{err}");
     assert!(
         err.contains("--reference /nonexistent.py: no such file"),
@@ -197,13 +199,13 @@ fn bench_refuses_a_reference_it_cannot_start_before_measuring() {
 fn a_damaged_episode_log_is_said_with_its_line_before_the_report_evaluates() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let out = mdqn()
-        .args(["train", "--quick", "--episodes", "1", "--eval-seeds", "0"])
-        .args(["--set", "experiment.steps_per_episode=4", "--run"])
-        .arg(&run)
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{out:?}");
+    support::run_ok(
+        mdqn()
+            .arg("train")
+            .args(support::tiny_experiment(1))
+            .args(["--eval-seeds", "0", "--run"])
+            .arg(&run),
+    );
     let log = run.join("episodes.jsonl");
     let mut text = std::fs::read_to_string(&log).unwrap();
     text.push_str("{\"episode\": 2, \"steps\":\n");

@@ -293,6 +293,13 @@ pub struct ConfigError {
     pub unreadable: bool,
 }
 
+impl ConfigError {
+    /// Whether the experiment is wrong rather than its file unreadable.
+    pub fn is_bad_input(&self) -> bool {
+        !self.unreadable
+    }
+}
+
 impl ExperimentConfig {
     /// Reads a file; sections and keys it lacks keep the paper's values.
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {

@@ -148,6 +148,13 @@ pub struct BehaviourError {
     pub unreadable: bool,
 }
 
+impl BehaviourError {
+    /// Whether the behaviour is wrong rather than its file unreadable.
+    pub fn is_bad_input(&self) -> bool {
+        !self.unreadable
+    }
+}
+
 impl Behaviour {
     /// Reads a behaviour file; keys it lacks keep the built-in values.
     pub fn from_file(path: &std::path::Path) -> Result<Behaviour, BehaviourError> {
